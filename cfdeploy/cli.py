@@ -1,0 +1,187 @@
+"""The command line: a thin shell that parses, calls the library, and prints.
+
+Every error a user can cause ends in one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from cfdeploy.errors import BadInput
+from cfdeploy.metrics import METRIC_KEYS
+
+app = typer.Typer(
+    name="cfdeploy",
+    help="Run learned controllers in one fixed-rate loop, in simulation and in flight, and measure them.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+err = Console(stderr=True)
+out = Console()
+
+
+@app.callback()
+def _root() -> None:
+    """Run learned controllers in one fixed-rate loop, in simulation and in flight, and measure them."""
+
+
+def _floats(text: str | None, option: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
+    except ValueError:
+        raise BadInput(f"{option} must be a comma-separated list of numbers, not {text!r}") from None
+
+
+def _scales(items: list[str]) -> dict[str, float]:
+    scales = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            scales[name.strip()] = float(value)
+        except ValueError:
+            raise BadInput(f"--scale takes PARAMETER=FACTOR (e.g. m=1.2), not {item!r}") from None
+    return scales
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return f"{value:.4g}"
+
+
+def metrics_table(metrics: dict, title: str) -> Table:
+    table = Table(title=title, title_justify="left")
+    table.add_column("metric")
+    table.add_column("overall", justify="right")
+    segments = metrics.get("segments", [])
+    for i, seg in enumerate(segments):
+        table.add_column(f"step {i + 1}: {seg['r_from']:.3g}->{seg['r_to']:.3g}", justify="right")
+    for key in METRIC_KEYS:
+        table.add_row(key, _fmt(metrics["overall"].get(key)), *(_fmt(seg.get(key)) for seg in segments))
+    return table
+
+
+@app.command()
+def sim(
+    plant: str = typer.Option("crazyflie", help="crazyflie, nmp, tms or auv"),
+    controller: str = typer.Option("lqi", help="the controller (lqi)"),
+    scenario: str = typer.Option("nominal", help="nominal, perturbed, or (auv) operational"),
+    profile: Optional[str] = typer.Option(None, help="step, multistep or a CSV file (time_s,reference); default: the plant's benchmark test (multistep for the crazyflie, step otherwise)"),
+    duration: Optional[float] = typer.Option(None, help="run length, s (default: the profile's)"),
+    rate: Optional[float] = typer.Option(None, help="control rate, Hz (default: the plant's, 100 Hz for the crazyflie, 10 Hz otherwise)"),
+    realtime: bool = typer.Option(False, "--realtime", help="pace the loop by the wall clock instead of simulated time"),
+    seed: int = typer.Option(0, help="seed of every random draw (measurement noise)"),
+    disturbance: Optional[float] = typer.Option(None, help="step disturbance size (plant input units, or output units with --disturbance-at output)"),
+    disturbance_time: Optional[float] = typer.Option(None, help="when the step disturbance starts, s"),
+    disturbance_at: str = typer.Option("input", help="where it enters: input, plant (the plant's own channel, e.g. body 2 of the tms) or output"),
+    noise: Optional[float] = typer.Option(None, help="measurement noise sigma, output units"),
+    noise_time: Optional[float] = typer.Option(None, help="when the noise starts, s"),
+    delay: Optional[float] = typer.Option(None, help="input time delay, s"),
+    saturation: Optional[float] = typer.Option(None, help="actuator amplitude limit |u| <= A"),
+    rate_limit: Optional[float] = typer.Option(None, help="actuator rate limit |du/dt| <= R per second"),
+    unmodelled: bool = typer.Option(False, "--unmodelled", help="put Rohrs' Gu(s) = 225/(s^2+12s+225) in series with the input"),
+    scale: list[str] = typer.Option([], help="scale a plant parameter, PARAMETER=FACTOR (repeatable), e.g. m=1.2"),
+    q: Optional[str] = typer.Option(None, "--Q", help="LQI state weights, comma-separated over (states..., integral of e); default: the plant's"),
+    r_weight: Optional[float] = typer.Option(None, "--R", help="LQI input weight; default: the plant's"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-<plant>-...)"),
+    margins: bool = typer.Option(True, "--margins/--no-margins", help="compute gain and delay margins"),
+    as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
+) -> None:
+    """Run a controller against a software plant and write a run directory."""
+    from cfdeploy.simulate import PerturbationOptions, SimConfig, execute, prepare
+
+    config = SimConfig(
+        plant=plant, controller=controller, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
+        realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins,
+        perturb=PerturbationOptions(
+            disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
+            noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,
+            unmodelled=unmodelled, scale=_scales(scale),
+        ),
+    )
+    run = prepare(config)
+    show_progress = realtime or run.profile.duration_s * run.rate_hz > 200_000
+    if show_progress:
+        with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
+            task = bar.add_task("run", total=1.0)
+            outcome = execute(run, progress=lambda f: bar.update(task, completed=f))
+    else:
+        outcome = execute(run)
+    if as_json:
+        sys.stdout.write(json.dumps(json.loads((outcome.path / "metrics.json").read_text()), indent=2) + "\n")
+    else:
+        metrics = outcome.metrics
+        if "overall" in metrics:
+            out.print(metrics_table(metrics, f"{run.spec.name} / {controller} / {run.scenario.name} / {run.profile.name}"))
+        timing = metrics["timing"]
+        out.print(
+            f"timing: period p50 {_fmt(timing['period_ms_p50'])} ms, late p99 {_fmt(timing['late_ms_p99'])} ms, "
+            f"overruns {timing['overruns']}"
+        )
+    for event in outcome.metrics.get("events", []):
+        err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
+    if outcome.status == "unstable":
+        err.print("[bold red]the closed loop went unstable[/]: the run is marked unstable in metrics.json")
+    err.print(f"run directory: {outcome.path}")
+    if outcome.status == "interrupted":
+        raise typer.Exit(130)
+
+
+def _error_line(message: str, prefix: str = "error: ") -> None:
+    """One line on stderr, never wrapped."""
+    print(f"cfdeploy: {prefix}{' '.join(message.split())}", file=sys.stderr, flush=True)
+
+
+def _usage_error(exc: BaseException) -> bool:
+    """A command-line usage error (bad option, bad value) from typer's click, whichever copy it uses."""
+    return getattr(exc, "exit_code", None) == 2 and hasattr(exc, "format_message")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the app and turn user errors into one line and exit code 2."""
+    try:
+        result = app(args=argv, standalone_mode=False, prog_name="cfdeploy")
+    except BadInput as exc:
+        _error_line(str(exc))
+        return 2
+    except (typer.Exit, typer.Abort, KeyboardInterrupt) as exc:
+        if isinstance(exc, typer.Exit):
+            return exc.exit_code
+        _error_line("interrupted", prefix="")
+        return 130
+    except Exception as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError" and getattr(exc, "ctx", None) is not None:
+            print(exc.ctx.get_help())
+            return 0
+        if _usage_error(exc):
+            message = " ".join(exc.format_message().split())
+            _error_line(message)
+            return 2
+        raise
+    return result if isinstance(result, int) else 0
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,25 @@
+"""The contract every controller meets, whatever computes its action."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+
+from cfdeploy.card import ModelCard
+
+
+class Controller(Protocol):
+    card: ModelCard
+
+    def reset(self) -> None:
+        """Forget any internal state before a run."""
+
+    def act(self, obs: np.ndarray) -> float:
+        """The command, in the physical unit of ``card.action``, already within its bounds."""
+
+    def linear_gain(self) -> np.ndarray | None:
+        """du/d(obs) where the controller is linear (for loop-transfer margins); None otherwise."""
+
+    def describe(self) -> dict[str, Any]:
+        """What ran, for the manifest."""

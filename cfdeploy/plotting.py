@@ -1,0 +1,50 @@
+"""Plots people would rather look at than tables: reference, output and command against time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # no screen needed; must precede pyplot
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_run(
+    path: Path,
+    t: np.ndarray,
+    r: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    y_unit: str,
+    u_name: str,
+    u_unit: str,
+    title: str,
+    y_meas: np.ndarray | None = None,
+    u_bounds: tuple[float, float] | None = None,
+    events: list[dict] | None = None,
+) -> None:
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=(3, 2))
+    if y_meas is not None and not np.allclose(y_meas, y):
+        ax_y.plot(t, y_meas, color="0.75", lw=0.8, label="measured")
+    ax_y.step(t, r, where="post", color="k", ls="--", lw=1.2, label="reference")
+    ax_y.plot(t, y, color="C0", lw=1.6, label="output")
+    ax_y.set_ylabel(f"output [{y_unit}]")
+    ax_y.set_title(title)
+    ax_y.grid(alpha=0.3)
+    ax_u.step(t, u, where="post", color="C1", lw=1.2, label=u_name)
+    if u_bounds is not None:
+        for bound in u_bounds:
+            ax_u.axhline(bound, color="C3", lw=0.8, ls=":")
+    ax_u.set_ylabel(f"{u_name} [{u_unit}]")
+    ax_u.set_xlabel("time [s]")
+    ax_u.grid(alpha=0.3)
+    for event in events or []:
+        for ax in (ax_y, ax_u):
+            ax.axvline(event["t_s"], color="C3", lw=1.0)
+        ax_y.annotate(event["kind"], (event["t_s"], 0.95), xycoords=("data", "axes fraction"), color="C3", fontsize=8)
+    ax_y.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

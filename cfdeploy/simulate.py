@@ -1,0 +1,331 @@
+"""A simulated run, start to finish: resolve and check everything, run the loop, write the run directory.
+
+``prepare`` turns a ``SimConfig`` into a ``SimRun`` (plant with its
+perturbations, controller, profile) and raises ``BadInput`` before anything
+is written. ``execute`` runs it through the one loop and writes log.csv,
+manifest.json, metrics.json and plot.png.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import platform
+import socket
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy import __version__
+from cfdeploy.backends.plant import PlantBackend
+from cfdeploy.clock import RealTimeClock, SimulatedClock
+from cfdeploy.controllers.base import Controller
+from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.errors import BadInput
+from cfdeploy.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
+from cfdeploy.margins import empirical_margins, linear_margins
+from cfdeploy.metrics import SETTLING_BAND, oscillation_growing, run_metrics
+from cfdeploy.observation import ObservationBuilder
+from cfdeploy.plotting import plot_run
+from cfdeploy.profiles import Profile, builtin_profile, load_profile
+from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, new_run_dir, write_json
+from sim.perturbations import (
+    ActuatorLimits,
+    InputDelay,
+    InputDynamics,
+    InputGain,
+    MeasurementNoise,
+    PlantWrapper,
+    StepDisturbance,
+    compose,
+)
+from sim.plants import PLANTS, make_plant
+from sim.plants.base import Plant, PlantSpec
+from sim.scenarios import SCENARIOS, Scenario
+
+CONTROLLERS = ("lqi",)
+OVERRUN_POLICY = "skip missed deadlines (never burst), count each as an overrun"
+Perturbation = tuple[type[PlantWrapper], dict[str, Any]]
+STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
+
+
+@dataclass
+class PerturbationOptions:
+    """Perturbations asked for on the command line; each replaces the scenario's of its kind."""
+
+    disturbance: float | None = None
+    disturbance_time_s: float | None = None
+    disturbance_entry: str = "input"
+    noise_sigma: float | None = None
+    noise_time_s: float | None = None
+    delay_s: float | None = None
+    saturation: float | None = None
+    rate_limit: float | None = None
+    unmodelled: bool = False
+    scale: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SimConfig:
+    plant: str = "crazyflie"
+    controller: str = "lqi"
+    scenario: str = "nominal"
+    profile: str | None = None  # None: the plant's benchmark test (multistep for the Crazyflie, step otherwise)
+    duration_s: float | None = None
+    rate_hz: float | None = None
+    realtime: bool = False
+    seed: int = 0
+    perturb: PerturbationOptions = field(default_factory=PerturbationOptions)
+    Q: list[float] | None = None
+    R: float | None = None
+    out: Path | None = None
+    runs_root: Path = Path("runs")
+    margins: bool = True
+
+
+@dataclass
+class SimRun:
+    config: SimConfig
+    spec: PlantSpec
+    scenario: Scenario
+    profile: Profile
+    perturbations: list[Perturbation]
+    plant: Plant
+    controller: Controller
+    rate_hz: float
+
+
+def default_profile(plant: str) -> str:
+    return "multistep" if plant == "crazyflie" else "step"
+
+
+def _perturbations(spec: PlantSpec, scenario: Scenario, options: PerturbationOptions, seed: int) -> list[Perturbation]:
+    """The scenario's perturbations with the command line's put over them, kind by kind."""
+    items: list[Perturbation] = [(cls, dict(kwargs)) for cls, kwargs in scenario.perturbations]
+
+    def replace(cls: type[PlantWrapper], kwargs: dict[str, Any] | None) -> None:
+        nonlocal items
+        items = [item for item in items if item[0] is not cls]
+        if kwargs is not None:
+            items.append((cls, kwargs))
+
+    def existing(cls: type[PlantWrapper]) -> dict[str, Any]:
+        return next((dict(kwargs) for c, kwargs in items if c is cls), {})
+
+    if options.disturbance is not None:
+        replace(StepDisturbance, {"size": options.disturbance, "t_on_s": options.disturbance_time_s or 0.0, "entry": options.disturbance_entry})
+    elif options.disturbance_time_s is not None:
+        raise BadInput("--disturbance-time needs --disturbance SIZE")
+    if options.noise_sigma is not None:
+        replace(MeasurementNoise, {"sigma": options.noise_sigma, "t_on_s": options.noise_time_s or 0.0})
+    elif options.noise_time_s is not None:
+        noise = existing(MeasurementNoise)
+        if not noise:
+            raise BadInput("--noise-time needs --noise SIGMA")
+        replace(MeasurementNoise, {**noise, "t_on_s": options.noise_time_s})
+    if options.delay_s is not None:
+        replace(InputDelay, {"delay_s": options.delay_s} if options.delay_s > 0 else None)
+        if options.delay_s < 0 or not math.isfinite(options.delay_s):
+            raise BadInput(f"--delay must be a finite number of seconds >= 0, not {options.delay_s:g}")
+    if options.saturation is not None or options.rate_limit is not None:
+        limits = existing(ActuatorLimits)
+        if options.saturation is not None:
+            limits["amplitude"] = options.saturation
+        if options.rate_limit is not None:
+            limits["rate_per_s"] = options.rate_limit
+        replace(ActuatorLimits, limits)
+    if options.unmodelled:
+        replace(InputDynamics, {})
+    for cls, kwargs in items:
+        if cls is MeasurementNoise:
+            kwargs["seed"] = seed
+    return items
+
+
+def _build_plant(spec: PlantSpec, scale: dict[str, float], perturbations: list[Perturbation]) -> Plant:
+    try:
+        plant = make_plant(spec.name, scale=scale)
+    except KeyError as exc:
+        raise BadInput(f"--scale: {exc.args[0]}") from None
+    try:
+        return compose(plant, perturbations)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def prepare(config: SimConfig) -> SimRun:
+    """Resolve and check a simulated run; raises BadInput naming the first problem."""
+    if config.plant not in PLANTS:
+        raise BadInput(f"unknown plant {config.plant!r}; choose one of {', '.join(PLANTS)}")
+    spec = PLANTS[config.plant].spec
+    scenarios = SCENARIOS[config.plant]
+    if config.scenario not in scenarios:
+        raise BadInput(f"the {config.plant} plant has no scenario {config.scenario!r}; it has {', '.join(scenarios)}")
+    scenario = scenarios[config.scenario]
+    if config.controller not in CONTROLLERS:
+        raise BadInput(f"unknown controller {config.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    rate_hz = config.rate_hz if config.rate_hz is not None else 1.0 / spec.period_s
+    if not (rate_hz > 0 and math.isfinite(rate_hz)) or rate_hz > 10000:
+        raise BadInput(f"--rate must be a number of Hz in (0, 10000], not {rate_hz:g}")
+    for name, factor in config.perturb.scale.items():
+        if not (factor > 0 and math.isfinite(factor)):
+            raise BadInput(f"--scale {name}={factor:g}: a factor must be a finite number > 0")
+    if config.perturb.disturbance_entry not in StepDisturbance.ENTRIES:
+        raise BadInput(f"--disturbance-at must be one of {', '.join(StepDisturbance.ENTRIES)}, not {config.perturb.disturbance_entry!r}")
+    profile = load_profile(config.profile or default_profile(config.plant), spec, config.duration_s, scenario.step_reference)
+    if profile.duration_s * rate_hz < 2:
+        raise BadInput(f"a run of {profile.duration_s:g} s at {rate_hz:g} Hz has fewer than two ticks")
+    perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
+    plant = _build_plant(spec, config.perturb.scale, perturbations)
+    # The controller is designed on the nominal model: parameter scaling is a perturbation it does not know of.
+    controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
+    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz)
+
+
+def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
+    units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit, "u": spec.input_unit,
+             "late": "ms", "compute": "ms", "meas_age": "ms"}
+    for obs in controller.card.observations:
+        units[f"obs.{obs.name}"] = obs.unit
+    return units
+
+
+def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False) -> LoopResult:
+    """One pass of the loop: the plant backend, the run's controller, the given profile."""
+    controller = run.controller
+    builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
+    clock = RealTimeClock() if realtime else SimulatedClock()
+    with PlantBackend(plant) as backend:
+        return run_loop(
+            backend, controller, builder, profile, clock, run.rate_hz, "y",
+            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
+        )
+
+
+def margin_tests(run: SimRun) -> dict[str, Any]:
+    """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
+
+    The empirical test runs the plant's step (the scenario's reference) for
+    twice its usual length on the plant with the run's structural
+    perturbations (delay, actuator limits and dynamics, parameter scaling),
+    without its disturbances and noise.
+    """
+    spec = run.spec
+    structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
+    base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
+    structural = [(cls, kwargs) for cls, kwargs in structural if cls is not InputDelay]
+    step = builtin_profile("step", spec, run.scenario.step_reference)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
+        if base_delay + delay_s > 0:
+            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
+        plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
+        result = closed_loop(run, plant, test)
+        if result.status != "complete":
+            return False
+        t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
+        # An oscillation the plant filters out of y (a command chattering at
+        # the Nyquist rate) is still a loss of stability: look at u too.
+        return not (
+            oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
+            or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0]))
+        )
+
+    margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
+    gain = run.controller.linear_gain()
+    if gain is not None:
+        model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
+        margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
+        margins["linear"]["note"] = "of the linear model; input delay, actuator limits and dynamics are not in it"
+    margins["GM_dB"] = margins["empirical"]["GM_dB"]
+    margins["DM_s"] = margins["empirical"]["DM_s"]
+    margins["headline"] = "empirical"
+    return margins
+
+
+def timing_figures(result: LoopResult, rate_hz: float) -> dict[str, Any]:
+    late = result.array("late")
+    compute = result.array("compute")
+    t = result.array("t")
+    period_ms = np.diff(t) * 1e3 if len(t) > 1 else np.array([1e3 / rate_hz])
+
+    def pct(values: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(values, q)) if len(values) else None
+
+    return {
+        "ticks": len(result.rows),
+        "late_ms_p50": pct(late, 50), "late_ms_p99": pct(late, 99), "late_ms_max": float(np.max(late)) if len(late) else None,
+        "period_ms_p50": pct(period_ms, 50), "period_ms_p99": pct(period_ms, 99),
+        "compute_ms_p50": pct(compute, 50), "compute_ms_p99": pct(compute, 99),
+        "overruns": result.overruns,
+        "overrun_policy": OVERRUN_POLICY,
+    }
+
+
+def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[str, Any]:
+    cfg = run.config
+    return {
+        "format": RUN_FORMAT,
+        "kind": "sim",
+        "status": status,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cfdeploy_version": __version__,
+        "command": sys.argv[1:],
+        "plant": run.plant.describe(),
+        "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
+        "controller": {**run.controller.describe(), "card": run.controller.card.to_dict()},
+        "profile": run.profile.describe(),
+        "loop": {"rate_hz": run.rate_hz, "period_s": 1.0 / run.rate_hz, "clock": "realtime" if cfg.realtime else "simulated",
+                 "overrun_policy": OVERRUN_POLICY},
+        "backend": backend_info,
+        "seed": cfg.seed,
+        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
+    }
+
+
+@dataclass
+class RunOutcome:
+    path: Path
+    status: str
+    metrics: dict[str, Any]
+
+
+def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
+    """Run the loop and write the run directory; the log is on disk whatever happens to the run."""
+    cfg = run.config
+    label = f"{run.spec.name}-{cfg.controller}-{run.scenario.name}-{run.profile.name}"
+    path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
+    backend_info = PlantBackend(run.plant).describe()
+    manifest = _manifest(run, backend_info, "running")
+    write_json(path / "manifest.json", manifest)
+    columns_units = _units(run.spec, run.controller)
+    columns = loop_columns([o.name for o in run.controller.card.observations])
+    with LogWriter(path / "log.csv", columns, columns_units) as log:
+        result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
+    status = result.status
+    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": status}
+    if result.rows:
+        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
+        margins = margin_tests(run) if cfg.margins and status != "interrupted" else None
+        measured = run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=margins)
+        stable = measured.pop("stable") and status != "unstable"
+        metrics.update({"stable": stable, **measured, "margins": margins})
+        plot_run(
+            path / "plot.png", t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
+            f"{run.spec.name} / {cfg.controller} / {run.scenario.name} / {run.profile.name}"
+            + ("" if stable else "  (UNSTABLE)"),
+            y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=[e.to_dict() for e in result.events],
+        )
+    metrics["timing"] = timing_figures(result, run.rate_hz)
+    metrics["events"] = [e.to_dict() for e in result.events]
+    write_json(path / "metrics.json", metrics)
+    manifest["status"] = status
+    manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    write_json(path / "manifest.json", manifest)
+    return RunOutcome(path, status, metrics)
