@@ -137,6 +137,9 @@ def card_from_dict(data: Any) -> ModelCard:
     for i, q in enumerate(Q):
         _finite(q, f"cost.Q[{i}]")
     _finite(_field(cost, "R", (int, float), "cost"), "cost.R")
+    for key in ("training", "export"):
+        if not isinstance(data.get(key) or {}, dict):
+            raise BadInput(f"model card: {key} must be an object, not {type(data[key]).__name__}")
     return ModelCard(
         plant=plant,
         algorithm=algorithm,

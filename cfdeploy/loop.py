@@ -156,7 +156,7 @@ def run_loop(
             c0 = perf()
             u = act(obs)
             compute = perf() - c0
-            row = (k, t, r, y, y_meas, u, *obs.tolist(), late * 1e3, compute * 1e3, (start - measurement.t_s) * 1e3)
+            row = (k, t, r, y, y_meas, u, *obs, late * 1e3, compute * 1e3, (start - measurement.t_s) * 1e3)
             event = check(t, measurement, y, r, u) if check is not None else None
             if event is None:
                 apply(u, clock.now())

@@ -56,7 +56,12 @@ def loop_transfer(model: LinearModel, observations: tuple[ObservationSpec, ...],
             g_int += g
             D -= g * period_s * C
         # a reference is zero in the loop
-    controller = control.ss([[1.0]], -period_s * C, [[g_int]], D, period_s)
+    if g_int != 0.0:
+        controller = control.ss([[1.0]], -period_s * C, [[g_int]], D, period_s)
+    else:
+        # No integral action: a static gain. An unused integrator state would be a
+        # hidden closed-loop pole at z = 1 and make every such loop look unstable.
+        controller = control.ss(np.zeros((0, 0)), np.zeros((0, n)), np.zeros((1, 0)), D, period_s)
     return -(controller * plant_d)
 
 

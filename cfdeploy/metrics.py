@@ -145,7 +145,13 @@ def run_metrics(
     period_s: float | None = None,
     margins: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The metrics of a whole run: {"overall": {...}, "segments": [{...}, ...], "stable": bool}."""
+    """The metrics of a whole run: {"overall": {...}, "segments": [{...}, ...], "stable": bool}.
+
+    ``stable`` is False when the error's swing, larger than the settling
+    band, does not shrink over the last segment (a growing or sustained
+    oscillation). Only the output is judged: in a noisy run (any flight) the
+    command always keeps moving.
+    """
     t = np.asarray(t, dtype=float)
     r = np.asarray(r, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -159,20 +165,26 @@ def run_metrics(
     du = np.abs(np.diff(u, prepend=u[0]))
     segments = []
     bounds = segment_bounds(r)
+    ise_total = itae_total = 0.0
     for n, (i0, i1) in enumerate(bounds):
         j1 = min(i1 + 1, len(t)) if n < len(bounds) - 1 else i1  # integrals run to the next segment's start
         r_from = float(y[0]) if n == 0 else float(r[i0 - 1])
         r_to = float(r[i0])
         info = step_info(t[i0:i1], y[i0:i1], r_from, r_to)
         tau = t[i0:j1] - t[i0]
+        # The reference is held until the next segment's first sample: the last
+        # interval's error is against this segment's reference, not the next one.
+        e_seg = r_to - y[i0:j1]
+        ise_total += _trapezoid(t[i0:j1], e_seg**2)
+        itae_total += _trapezoid(t[i0:j1], (t[i0:j1] - t[0]) * np.abs(e_seg))
         segment = {
             "t_start": float(t[i0]),
             "t_end": float(t[j1 - 1]) if n < len(bounds) - 1 else float(t[i1 - 1] + period_s),
             "r_from": r_from,
             "r_to": r_to,
             **{key: info[key] for key in ("t_r", "M_p", "M_u", "t_s", "e_ss")},
-            "ISE": _trapezoid(t[i0:j1], e[i0:j1] ** 2),
-            "ITAE": _trapezoid(t[i0:j1], tau * np.abs(e[i0:j1])),
+            "ISE": _trapezoid(t[i0:j1], e_seg**2),
+            "ITAE": _trapezoid(t[i0:j1], tau * np.abs(e_seg)),
             "IACE": float(np.sum(np.abs(u[i0:i1]) * held[i0:i1])),
             "IACER": float(np.sum(du[i0:i1])),
             "u_max": float(np.max(np.abs(u[i0:i1]))),
@@ -194,8 +206,8 @@ def run_metrics(
         "M_u": worst("M_u"),
         "t_s": worst("t_s"),
         "e_ss": segments[-1]["e_ss"],
-        "ISE": _trapezoid(t, e**2),
-        "ITAE": _trapezoid(t, (t - t[0]) * np.abs(e)),
+        "ISE": ise_total,
+        "ITAE": itae_total,
         "IACE": float(np.sum(np.abs(u) * held)),
         "IACER": float(np.sum(du)),
         "u_max": float(np.max(np.abs(u))),

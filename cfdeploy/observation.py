@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from cfdeploy.card import ObservationSpec
 
 _SIGNAL, _ERROR, _INTEGRAL, _REFERENCE = range(4)
@@ -24,16 +22,19 @@ class ObservationBuilder:
         self.output = output
         self.period_s = float(period_s)
         self._plan = [(_CODES[o.kind], o.signal, o.clip) for o in spec]
-        self.obs = np.zeros(len(spec))
+        self.obs = [0.0] * len(spec)
         self.reset()
 
     def reset(self) -> None:
         self.integral = 0.0
         self._t_prev: float | None = None
-        self.obs[:] = 0.0
+        self.obs = [0.0] * len(self.spec)
 
-    def build(self, signals: dict[str, float], reference: float, t: float) -> np.ndarray:
-        """The observation at tick time ``t`` (s); also updates the integral state."""
+    def build(self, signals: dict[str, float], reference: float, t: float) -> list[float]:
+        """The observation at tick time ``t`` (s), as a list of floats; also updates the integral state.
+
+        The list is reused from tick to tick: copy it to keep it.
+        """
         dt = self.period_s if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         error = reference - signals[self.output]

@@ -57,7 +57,8 @@ def read_profile_file(path: Path, duration_s: float | None = None) -> Profile:
     times: list[float] = []
     refs: list[float] = []
     try:
-        with path.open(newline="") as handle:
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" starts with a byte-order mark before the header.
+        with path.open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.reader(handle)
             header = next(reader, None)
             if header is None or [cell.strip() for cell in header[:2]] != ["time_s", "reference"]:
@@ -77,7 +78,7 @@ def read_profile_file(path: Path, duration_s: float | None = None) -> Profile:
                     raise BadInput(f"profile {path.name}, line {line_no}: times must increase ({t} after {times[-1]})")
                 times.append(t)
                 refs.append(r)
-    except UnicodeDecodeError:
+    except (UnicodeDecodeError, csv.Error):  # csv.Error: e.g. a binary file's "field larger than field limit"
         raise BadInput(f"profile {path.name} is not a text CSV file") from None
     if not times:
         raise BadInput(f"profile {path.name} has no steps")

@@ -39,6 +39,7 @@ class LogWriter:
         self._handle.write(",".join(header) + "\n")
         self._handle.flush()
         self._pending: list[tuple] = []
+        self._row_format = "%d" + ",%.10g" * (len(columns) - 1)
         self._last_flush = time.monotonic()
 
     def append(self, row: tuple) -> None:
@@ -50,10 +51,8 @@ class LogWriter:
 
     def flush(self) -> None:
         if self._pending:
-            lines = []
-            for row in self._pending:
-                lines.append(str(row[0]) + "," + ",".join(["%.10g" % value for value in row[1:]]))
-            self._handle.write("\n".join(lines) + "\n")
+            fmt = self._row_format
+            self._handle.write("\n".join([fmt % row for row in self._pending]) + "\n")
             self._pending.clear()
         self._handle.flush()
 

@@ -27,14 +27,15 @@ class LqiController:
         self.K = np.asarray(K, dtype=float).ravel()
         self.card = card
         self._neg_K = -self.K
+        self._gains = self._neg_K.tolist()
         self._low = card.action.low
         self._high = card.action.high
 
     def reset(self) -> None:
         pass
 
-    def act(self, obs: np.ndarray) -> float:
-        u = float(self._neg_K @ obs)
+    def act(self, obs) -> float:
+        u = sum([g * o for g, o in zip(self._gains, obs)])
         if u < self._low:
             return self._low
         if u > self._high:

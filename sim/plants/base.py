@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy.linalg import expm
@@ -158,17 +158,35 @@ class LinearPlant(Plant):
 
     The transition matrices are computed once per interval length, so the
     result is exact for any control period and any split of an interval.
+    The state is kept as a Python list: for two to four states, plain float
+    arithmetic is several times faster than numpy's per-call overhead.
     """
 
     def __init__(self, params: Any, step_s: float = 0.005):
+        self._xs = [0.0] * len(self.spec.states)
         super().__init__(params, step_s)
         self.model = self.linearize()
-        self._zoh_cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._zoh_cache: dict[float, Callable[[list, float, float], list]] = {}
+        self._last: tuple[float, Callable[[list, float, float], list]] | None = None
+        self._y_row = self.model.signals["y"].tolist()
+        self._names = self.spec.states
+        self._y_index = self.spec.states.index(self.spec.output) if self.spec.output in self.spec.states else None
 
-    def _zoh(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    @property
+    def x(self) -> np.ndarray:  # type: ignore[override]
+        return np.array(self._xs)
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self._xs = [float(v) for v in np.asarray(value, dtype=float).ravel()]
+
+    def _zoh(self, h: float) -> Callable[[list, float, float], list]:
+        """The exact one-interval update x(t + h) = Phi x + Gam u + GamD d, as a function."""
+        if self._last is not None and self._last[0] == h:
+            return self._last[1]
         key = round(h, 12)
-        cached = self._zoh_cache.get(key)
-        if cached is None:
+        update = self._zoh_cache.get(key)
+        if update is None:
             A, B, E = self.model.A, self.model.B, self.model.E
             n = A.shape[0]
             M = np.zeros((n + 2, n + 2))
@@ -176,22 +194,28 @@ class LinearPlant(Plant):
             M[:n, n] = B.ravel()
             M[:n, n + 1] = E.ravel()
             F = expm(M * h)
-            cached = (F[:n, :n].copy(), F[:n, n].copy(), F[:n, n + 1].copy())
+            update = _straight_line_update(F[:n, :n], F[:n, n], F[:n, n + 1])
             if len(self._zoh_cache) < 256:
-                self._zoh_cache[key] = cached
-        return cached
+                self._zoh_cache[key] = update
+        self._last = (h, update)
+        return update
 
     def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:
         if duration_s <= 0.0:
             return
-        Phi, Gam, GamD = self._zoh(duration_s)
-        self.x = Phi @ self.x + Gam * u + GamD * d
+        self._xs = self._zoh(duration_s)(self._xs, u, d)
         self.t += duration_s
 
+    @property
+    def output(self) -> float:
+        if self._y_index is not None:
+            return self._xs[self._y_index]
+        return sum([c * xi for c, xi in zip(self._y_row, self._xs)])
+
     def signals_true(self) -> dict[str, float]:
-        values = dict(zip(self.spec.states, self.x.tolist()))
+        values = dict(zip(self._names, self._xs))
         if "y" not in values:
-            values["y"] = float(self.model.signals["y"] @ self.x) if self.spec.output == "y" else values[self.spec.output]
+            values["y"] = values[self.spec.output] if self.spec.output != "y" else self.output
         return values
 
 
@@ -216,6 +240,24 @@ class NonlinearPlant(Plant):
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         self.x = x
         self.t += duration_s
+
+
+def _straight_line_update(Phi: np.ndarray, Gam: np.ndarray, GamD: np.ndarray) -> Callable[[list, float, float], list]:
+    """x -> Phi x + Gam u + GamD d written out as float arithmetic (no loops, no numpy calls).
+
+    A few states updated through numpy cost microseconds of call overhead per
+    tick; this is what lets a simulated run go over a thousand times real time.
+    """
+    n = len(Gam)
+    terms = []
+    for i in range(n):
+        parts = [f"{float(Phi[i, j])!r} * x[{j}]" for j in range(n)]
+        parts += [f"{float(Gam[i])!r} * u", f"{float(GamD[i])!r} * d"]
+        terms.append(" + ".join(parts))
+    source = "def update(x, u, d):\n    return [" + ", ".join(terms) + "]\n"
+    namespace: dict[str, Any] = {}
+    exec(compile(source, "<zoh update>", "exec"), namespace)  # noqa: S102 - our own numbers, no input
+    return namespace["update"]
 
 
 def signal_rows(names: tuple[str, ...], y_row: np.ndarray | None = None, output: str | None = None) -> dict[str, np.ndarray]:

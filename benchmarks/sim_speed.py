@@ -1,0 +1,59 @@
+"""As fast as possible: simulated seconds per wall second, one 25 s episode per plant with LQI.
+
+Prints, per plant, the median over repeats of the loop alone and of the loop
+writing its log.csv (what `cfdeploy sim` does, before metrics and margins).
+Target: at least 1000x real time for the Crazyflie.
+
+    python benchmarks/sim_speed.py [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from cfdeploy.loop import loop_columns
+from cfdeploy.runlog import LogWriter
+from cfdeploy.simulate import SimConfig, _units, closed_loop, prepare
+from sim.plants import PLANTS
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--seconds", type=float, default=25.0, help="simulated seconds per episode")
+    args = parser.parse_args()
+    table = Table(title=f"simulated {args.seconds:g} s episode, LQI, nominal, step (median of {args.repeats})")
+    for column in ("plant", "rate [Hz]", "ticks", "loop only [x real time]", "with log.csv [x real time]", "per tick [us]"):
+        table.add_column(column, justify="right")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in PLANTS:
+            run = prepare(SimConfig(plant=name, profile="step", duration_s=args.seconds, margins=False))
+            columns = loop_columns([o.name for o in run.controller.card.observations])
+            bare, logged = [], []
+            closed_loop(run, run.plant, run.profile)  # warm caches (matrix exponentials)
+            for i in range(args.repeats):
+                t0 = time.perf_counter()
+                closed_loop(run, run.plant, run.profile)
+                bare.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                with LogWriter(Path(tmp) / f"{name}-{i}.csv", columns, _units(run.spec, run.controller)) as log:
+                    closed_loop(run, run.plant, run.profile, sink=log)
+                logged.append(time.perf_counter() - t0)  # the last rows are written when the log closes
+            ticks = int(round(args.seconds * run.rate_hz))
+            wall_bare, wall_logged = statistics.median(bare), statistics.median(logged)
+            table.add_row(
+                name, f"{run.rate_hz:g}", str(ticks), f"{args.seconds / wall_bare:,.0f}",
+                f"{args.seconds / wall_logged:,.0f}", f"{wall_logged / ticks * 1e6:.1f}",
+            )
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    main()

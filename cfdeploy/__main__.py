@@ -1,0 +1,3 @@
+from cfdeploy.cli import entry
+
+entry()
