@@ -81,8 +81,9 @@ def metrics_table(metrics: dict, title: str) -> Table:
 
 @app.command()
 def sim(
-    plant: str = typer.Option("crazyflie", help="crazyflie, nmp, tms or auv"),
-    controller: str = typer.Option("lqi", help="the controller (lqi)"),
+    plant: Optional[str] = typer.Option(None, help="crazyflie, nmp, tms or auv (default: crazyflie, or the plant of --policy's card)"),
+    controller: Optional[str] = typer.Option(None, help="a built-in controller: lqi (the default)"),
+    policy: Optional[str] = typer.Option(None, help="an ONNX controller: a path, or a bare name (td3.onnx) in trained_models/<plant>/"),
     scenario: str = typer.Option("nominal", help="nominal, perturbed, or (auv) operational"),
     profile: Optional[str] = typer.Option(None, help="step, multistep or a CSV file (time_s,reference); default: the plant's benchmark test (multistep for the crazyflie, step otherwise)"),
     duration: Optional[float] = typer.Option(None, help="run length, s (default: the profile's)"),
@@ -109,7 +110,7 @@ def sim(
     from cfdeploy.simulate import PerturbationOptions, SimConfig, execute, prepare
 
     config = SimConfig(
-        plant=plant, controller=controller, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
+        plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
         realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins,
         perturb=PerturbationOptions(
             disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
@@ -130,7 +131,7 @@ def sim(
     else:
         metrics = outcome.metrics
         if "overall" in metrics:
-            out.print(metrics_table(metrics, f"{run.spec.name} / {controller} / {run.scenario.name} / {run.profile.name}"))
+            out.print(metrics_table(metrics, f"{run.spec.name} / {run.controller_label} / {run.scenario.name} / {run.profile.name}"))
         timing = metrics["timing"]
         out.print(
             f"timing: period p50 {_fmt(timing['period_ms_p50'])} ms, late p99 {_fmt(timing['late_ms_p99'])} ms, "
@@ -143,6 +144,93 @@ def sim(
     err.print(f"run directory: {outcome.path}")
     if outcome.status == "interrupted":
         raise typer.Exit(130)
+
+
+@app.command()
+def train(
+    plant: str = typer.Option(..., help="crazyflie, nmp, tms or auv"),
+    algo: str = typer.Option(..., help="ddpg, td3 or ppo"),
+    steps: int = typer.Option(200_000, help="environment steps"),
+    seed: int = typer.Option(0, help="seed of the environment, the networks and the exploration"),
+    out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),
+    fixed_reference: bool = typer.Option(False, "--fixed-reference", help="train on the benchmark step only (no random references)"),
+) -> None:
+    """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
+    try:
+        from cfdeploy.training.train import TrainSettings
+        from cfdeploy.training.train import train as run_training
+    except ImportError as exc:
+        raise BadInput(f"training needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
+    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed,
+                             env={"random_references": not fixed_reference})
+    with Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+                  TimeRemainingColumn(), console=err) as bar:
+        task = bar.add_task("train", total=steps)
+        result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done))
+    err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
+    err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
+
+
+@app.command()
+def inspect(model: Path = typer.Argument(..., help="an ONNX controller")) -> None:
+    """Print a model's card: plant, algorithm, period, observations, action, cost, training, export."""
+    from cfdeploy.controllers.onnx_policy import read_card
+
+    card = read_card(model)
+    out.print_json(json.dumps(card.to_dict()))
+
+
+models_app = typer.Typer(help="The shipped controllers in trained_models/.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+
+@models_app.command("lqi")
+def models_lqi(
+    plant: list[str] = typer.Option([], help="plants to export (default: all)"),
+    root: Optional[Path] = typer.Option(None, help="trained_models directory"),
+) -> None:
+    """Export each plant's LQI baseline as a linear ONNX graph (trained_models/<plant>/lqi.onnx)."""
+    from cfdeploy.catalog import export_lqi
+    from cfdeploy.simulate import trained_models_dir
+    from sim.plants import PLANTS
+
+    for name in plant or list(PLANTS):
+        if name not in PLANTS:
+            raise BadInput(f"unknown plant {name!r}; choose one of {', '.join(PLANTS)}")
+        path = (root or trained_models_dir()) / name / "lqi.onnx"
+        error = export_lqi(name, path)
+        err.print(f"{path}: parity error {error:.2g}")
+
+
+@models_app.command("table")
+def models_table(
+    root: Optional[Path] = typer.Option(None, help="trained_models directory"),
+) -> None:
+    """Evaluate every shipped controller and write trained_models/README.md."""
+    from cfdeploy.catalog import catalog_markdown
+    from cfdeploy.simulate import trained_models_dir
+
+    root = root or trained_models_dir()
+    text = catalog_markdown(root)
+    (root / "README.md").write_text(text)
+    err.print(f"wrote {root / 'README.md'}")
+
+
+@models_app.command("accept")
+def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
+    """Run the acceptance tests of each model's plant; exit 1 if any fails."""
+    from cfdeploy.catalog import acceptance
+    from cfdeploy.controllers.onnx_policy import read_card
+
+    failed = False
+    for model in models:
+        plant = read_card(model).plant
+        for check in acceptance(model, plant):
+            failed |= not check.passed
+            mark = "[green]pass[/]" if check.passed else "[bold red]FAIL[/]"
+            out.print(f"{model} ({plant}) {check.name}: {mark} {'' if check.passed else check.reason}")
+    if failed:
+        raise typer.Exit(1)
 
 
 def _error_line(message: str, prefix: str = "error: ") -> None:

@@ -13,7 +13,7 @@ import math
 import platform
 import socket
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,6 +24,7 @@ from cfdeploy.backends.plant import PlantBackend
 from cfdeploy.clock import RealTimeClock, SimulatedClock
 from cfdeploy.controllers.base import Controller
 from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.controllers.onnx_policy import OnnxController, read_card
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
 from cfdeploy.margins import empirical_margins, linear_margins
@@ -70,8 +71,9 @@ class PerturbationOptions:
 
 @dataclass
 class SimConfig:
-    plant: str = "crazyflie"
-    controller: str = "lqi"
+    plant: str | None = None  # None: crazyflie, or the plant of the --policy model's card
+    controller: str | None = None  # None: lqi, unless a policy is given
+    policy: str | None = None  # an ONNX model: a path, or a bare name in trained_models/<plant>/
     scenario: str = "nominal"
     profile: str | None = None  # None: the plant's benchmark test (multistep for the Crazyflie, step otherwise)
     duration_s: float | None = None
@@ -96,6 +98,30 @@ class SimRun:
     plant: Plant
     controller: Controller
     rate_hz: float
+    controller_label: str = "lqi"
+
+
+def controller_label(config: SimConfig, policy_path: Path | None) -> str:
+    return policy_path.stem if policy_path is not None else (config.controller or "lqi")
+
+
+def trained_models_dir() -> Path:
+    """trained_models/ of the source tree this package runs from, else of the working directory."""
+    beside = Path(__file__).resolve().parents[1] / "trained_models"
+    return beside if beside.is_dir() else Path("trained_models")
+
+
+def resolve_policy(policy: str, plant: str | None) -> Path:
+    """A bare name (``td3`` or ``td3.onnx``) is trained_models/<plant>/td3.onnx; a path is used as is."""
+    path = Path(policy)
+    if len(path.parts) == 1 and not path.exists():
+        name = path.name if path.suffix == ".onnx" else f"{path.name}.onnx"
+        path = trained_models_dir() / (plant or "crazyflie") / name
+        if not path.is_file():
+            raise BadInput(f"no shipped model {name!r} for the {plant or 'crazyflie'} plant (looked in {path.parent})")
+    elif not path.is_file():
+        raise BadInput(f"no model file at {path}")
+    return path
 
 
 def default_profile(plant: str) -> str:
@@ -158,15 +184,37 @@ def _build_plant(spec: PlantSpec, scale: dict[str, float], perturbations: list[P
 
 def prepare(config: SimConfig) -> SimRun:
     """Resolve and check a simulated run; raises BadInput naming the first problem."""
-    if config.plant not in PLANTS:
-        raise BadInput(f"unknown plant {config.plant!r}; choose one of {', '.join(PLANTS)}")
-    spec = PLANTS[config.plant].spec
-    scenarios = SCENARIOS[config.plant]
+    policy_path = None
+    plant_name = config.plant
+    if config.policy is not None:
+        if config.controller is not None:
+            raise BadInput("give either --controller or --policy, not both")
+        policy_path = resolve_policy(config.policy, config.plant)
+        card = read_card(policy_path)
+        plant_name = plant_name or card.plant
+        if card.plant not in PLANTS:
+            raise BadInput(f"{policy_path.name}: its card names an unknown plant {card.plant!r}")
+    plant_name = plant_name or "crazyflie"
+    if plant_name not in PLANTS:
+        raise BadInput(f"unknown plant {plant_name!r}; choose one of {', '.join(PLANTS)}")
+    config = replace(config, plant=plant_name)
+    spec = PLANTS[plant_name].spec
+    scenarios = SCENARIOS[plant_name]
     if config.scenario not in scenarios:
-        raise BadInput(f"the {config.plant} plant has no scenario {config.scenario!r}; it has {', '.join(scenarios)}")
+        raise BadInput(f"the {plant_name} plant has no scenario {config.scenario!r}; it has {', '.join(scenarios)}")
     scenario = scenarios[config.scenario]
-    if config.controller not in CONTROLLERS:
-        raise BadInput(f"unknown controller {config.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    controller_name = config.controller or "lqi"
+    if policy_path is None and controller_name not in CONTROLLERS:
+        raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
+    controller: Controller | None = OnnxController(policy_path, spec) if policy_path is not None else None
+    if controller is not None:
+        model_rate = 1.0 / controller.card.period_s
+        if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:
+            raise BadInput(
+                f"--rate {config.rate_hz:g} Hz does not match {policy_path.name}'s control period "
+                f"{controller.card.period_s:g} s ({model_rate:g} Hz)"
+            )
+        config = replace(config, rate_hz=model_rate)
     rate_hz = config.rate_hz if config.rate_hz is not None else 1.0 / spec.period_s
     if not (rate_hz > 0 and math.isfinite(rate_hz)) or rate_hz > 10000:
         raise BadInput(f"--rate must be a number of Hz in (0, 10000], not {rate_hz:g}")
@@ -180,9 +228,12 @@ def prepare(config: SimConfig) -> SimRun:
         raise BadInput(f"a run of {profile.duration_s:g} s at {rate_hz:g} Hz has fewer than two ticks")
     perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
     plant = _build_plant(spec, config.perturb.scale, perturbations)
-    # The controller is designed on the nominal model: parameter scaling is a perturbation it does not know of.
-    controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
-    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz)
+    if controller is None:
+        # Designed on the nominal model: parameter scaling is a perturbation it does not know of.
+        controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
+    elif config.Q is not None or config.R is not None:
+        raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
+    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path))
 
 
 def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
@@ -289,6 +340,23 @@ def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[st
     }
 
 
+def measure(run: SimRun, result: LoopResult, margins: bool = True) -> dict[str, Any]:
+    """metrics.json's content for a finished loop: metrics, margins, timing and events."""
+    status = result.status
+    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": status}
+    if result.rows:
+        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
+        loop_margins = margin_tests(run) if margins and status != "interrupted" else None
+        measured = run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=loop_margins)
+        stable = measured.pop("stable") and status != "unstable"
+        metrics.update({"stable": stable, **measured, "margins": loop_margins})
+    else:
+        metrics["stable"] = status != "unstable"
+    metrics["timing"] = timing_figures(result, run.rate_hz)
+    metrics["events"] = [e.to_dict() for e in result.events]
+    return metrics
+
+
 @dataclass
 class RunOutcome:
     path: Path
@@ -299,7 +367,7 @@ class RunOutcome:
 def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
     """Run the loop and write the run directory; the log is on disk whatever happens to the run."""
     cfg = run.config
-    label = f"{run.spec.name}-{cfg.controller}-{run.scenario.name}-{run.profile.name}"
+    label = f"{run.spec.name}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
     path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
     backend_info = PlantBackend(run.plant).describe()
     manifest = _manifest(run, backend_info, "running")
@@ -308,22 +376,16 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
     columns = loop_columns([o.name for o in run.controller.card.observations])
     with LogWriter(path / "log.csv", columns, columns_units) as log:
         result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
-    status = result.status
-    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": status}
+    metrics = measure(run, result, margins=cfg.margins)
     if result.rows:
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
-        margins = margin_tests(run) if cfg.margins and status != "interrupted" else None
-        measured = run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=margins)
-        stable = measured.pop("stable") and status != "unstable"
-        metrics.update({"stable": stable, **measured, "margins": margins})
         plot_run(
             path / "plot.png", t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
-            f"{run.spec.name} / {cfg.controller} / {run.scenario.name} / {run.profile.name}"
-            + ("" if stable else "  (UNSTABLE)"),
-            y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=[e.to_dict() for e in result.events],
+            f"{run.spec.name} / {run.controller_label} / {run.scenario.name} / {run.profile.name}"
+            + ("" if metrics["stable"] else "  (UNSTABLE)"),
+            y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=metrics["events"],
         )
-    metrics["timing"] = timing_figures(result, run.rate_hz)
-    metrics["events"] = [e.to_dict() for e in result.events]
+    status = result.status
     write_json(path / "metrics.json", metrics)
     manifest["status"] = status
     manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")

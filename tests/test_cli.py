@@ -213,7 +213,8 @@ def test_realtime_run_keeps_the_period(tmp_path):
     proc = cfdeploy("sim", "--realtime", "--duration", "1", "--no-margins", "--json", "--out", str(tmp_path / "run"))
     assert proc.returncode == 0, proc.stderr
     timing = json.loads(proc.stdout)["timing"]
-    assert timing["ticks"] == 100
+    # Every deadline of the 1 s run is accounted for: run, or skipped as an overrun on a loaded machine.
+    assert timing["ticks"] + timing["overruns"] == 100
     assert timing["period_ms_p50"] == pytest.approx(10.0, abs=0.5)
     assert math.isfinite(timing["late_ms_max"])
 

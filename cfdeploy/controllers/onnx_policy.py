@@ -1,0 +1,85 @@
+"""Any controller exported to ONNX with a model card, run by onnxruntime and set for latency.
+
+One thread, no spinning (the default spins and burns the second core), a
+preallocated contiguous float32 input. The card is checked against the plant
+before the first tick: a missing or malformed card, another plant, a wrong
+observation or action size, a non-finite weight each end in one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import onnxruntime as ort
+
+from cfdeploy.card import ModelCard, check_card
+from cfdeploy.errors import BadInput
+from cfdeploy.onnx_io import card_of, load_model, non_finite_weights
+from sim.plants.base import PlantSpec
+
+
+def latency_session_options() -> ort.SessionOptions:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return options
+
+
+def read_card(path: Path) -> ModelCard:
+    """The card of an ONNX file, structurally checked (not yet against a plant)."""
+    return card_of(load_model(path), Path(path).name)
+
+
+class OnnxController:
+    def __init__(self, path: Path, spec: PlantSpec):
+        path = Path(path)
+        model = load_model(path)
+        card = check_card(card_of(model, path.name), spec)
+        bad = non_finite_weights(model)
+        if bad:
+            raise BadInput(f"{path.name}: weight {bad[0]!r} holds NaN or infinity")
+        try:
+            session = ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime's errors for an invalid graph
+            raise BadInput(f"{path.name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
+        inputs, outputs = session.get_inputs(), session.get_outputs()
+        n_obs = len(card.observations)
+        if len(inputs) != 1 or list(inputs[0].shape) != [1, n_obs]:
+            shapes = ", ".join(f"{i.name}{list(i.shape)}" for i in inputs)
+            raise BadInput(f"{path.name}: the graph takes {shapes}, but its card lists {n_obs} observations (expected input [1, {n_obs}])")
+        if len(outputs) != 1 or list(outputs[0].shape) != [1, 1]:
+            shapes = ", ".join(f"{o.name}{list(o.shape)}" for o in outputs)
+            raise BadInput(f"{path.name}: the graph returns {shapes}, but a controller returns one action (expected [1, 1])")
+        if inputs[0].type != "tensor(float)":
+            raise BadInput(f"{path.name}: the graph's input is {inputs[0].type}, expected tensor(float)")
+        self.path = path
+        self.card = card
+        self.session = session
+        self._input = np.zeros((1, n_obs), dtype=np.float32)
+        self._feed = {inputs[0].name: self._input}
+        self._outputs = [outputs[0].name]
+        self._row = self._input[0]
+        self._run = session.run
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: Sequence[float]) -> float:
+        self._row[:] = obs
+        return float(self._run(self._outputs, self._feed)[0][0, 0])
+
+    def linear_gain(self) -> np.ndarray | None:
+        # An exported LQI is linear by construction; its gain is in its card.
+        if self.card.algorithm == "lqi" and "K" in self.card.training:
+            return -np.asarray(self.card.training["K"], dtype=float)
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        return {"algorithm": self.card.algorithm, "model": self.path.name, "card_sha256": self.card.sha256(),
+                "runtime": f"onnxruntime {ort.__version__}"}

@@ -1,0 +1,159 @@
+"""Gymnasium environments for the four plants, built on the loop's own plant and observation builder.
+
+Each step holds the action for one control period on the same ``sim`` plant
+the loop drives, then builds the observation with the same
+``ObservationBuilder`` from the same observation spec the model card will
+carry, so training, simulation and flight cannot disagree.
+
+Reward: the plant's quadratic cost (its LQI weights, one source of truth),
+in deviation coordinates from the equilibrium of the reference,
+
+    r_k = -(x~' Q x~ + R u~^2) dt / step^2,   x~ = [x_p - x_ss(r), integral of e],  u~ = u - u_ss(r),
+
+normalised by the benchmark step so that every plant's returns are of order
+one. An episode ends only by truncation at its time limit: a time-out is not
+a terminal state.
+
+Options for what makes a policy survive reality: random piecewise-constant
+references (so multi-step tracking is in distribution), a spread of the
+initial state, parameter randomisation, measurement noise and input delay.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cfdeploy.observation import ObservationBuilder
+from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
+from sim.perturbations import InputDelay, MeasurementNoise, compose
+from sim.plants import PLANTS, make_plant
+
+ENV_IDS = {"crazyflie": "cfdeploy/Crazyflie-v0", "nmp": "cfdeploy/NMP-v0", "tms": "cfdeploy/TMS-v0", "auv": "cfdeploy/AUV-v0"}
+
+
+@dataclass
+class EnvOptions:
+    """How an environment is randomised; the defaults come from the plant's training facts."""
+
+    random_references: bool = True
+    max_reference_changes: int = 2
+    initial_spread: float = 0.05  # fraction of the state scale
+    randomise_parameters: bool = True
+    noise: bool = True
+    delay: bool = True
+    fixed_reference: float | None = None  # with random_references False: the benchmark step
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def equilibrium(plant_name: str, reference: float) -> tuple[np.ndarray, float]:
+    """x_ss and u_ss holding the output at ``reference`` (from the nominal linear model)."""
+    model = make_plant(plant_name).linearize()
+    n = model.A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = model.A
+    M[:n, n] = model.B
+    M[n, :n] = model.C.ravel()
+    rhs = np.zeros(n + 1)
+    rhs[n] = reference
+    solution = np.linalg.lstsq(M, rhs, rcond=None)[0]
+    return solution[:n], float(solution[n])
+
+
+class PlantEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, plant: str = "crazyflie", options: EnvOptions | None = None, period_s: float | None = None):
+        if plant not in PLANTS:
+            raise ValueError(f"unknown plant {plant!r}")
+        self.plant_name = plant
+        self.plant_spec = PLANTS[plant].spec
+        self.training = TRAINING[plant]
+        self.options = options or EnvOptions()
+        self.period_s = period_s or self.plant_spec.period_s
+        self.obs_spec = observation_spec(self.plant_spec)
+        self.obs_scale = np.asarray(observation_scale(self.plant_spec), dtype=np.float64)
+        self.builder = ObservationBuilder(self.obs_spec, "y", self.period_s)
+        self.n_steps = int(round(self.training.episode_s / self.period_s))
+        low, high = self.plant_spec.u_bounds
+        self.action_space = gym.spaces.Box(low=np.float32(low), high=np.float32(high), shape=(1,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(len(self.obs_spec),), dtype=np.float32)
+        Q = np.asarray(self.plant_spec.Q, dtype=float)
+        self._Qp, self._Qi, self._R = Q[:-1], float(Q[-1]), float(self.plant_spec.R)
+        self._x_ss_unit, self._u_ss_unit = equilibrium(plant, 1.0)  # linear in the reference
+        self._reward_norm = self.period_s / self.plant_spec.step_reference**2
+        self._states = self.plant_spec.states
+
+    # -- episode set-up -----------------------------------------------------
+    def _references(self) -> np.ndarray:
+        rng = self.np_random
+        refs = np.empty(self.n_steps)
+        if not self.options.random_references:
+            refs[:] = self.plant_spec.step_reference if self.options.fixed_reference is None else self.options.fixed_reference
+            return refs
+        low, high = self.training.reference_range
+        changes = int(rng.integers(0, self.options.max_reference_changes + 1))
+        cuts = np.sort(rng.integers(int(0.15 * self.n_steps), int(0.85 * self.n_steps), size=changes))
+        starts = [0, *cuts.tolist(), self.n_steps]
+        for a, b in zip(starts[:-1], starts[1:]):
+            refs[a:b] = rng.uniform(low, high)
+        return refs
+
+    def _make_plant(self):
+        rng = self.np_random
+        scale = {}
+        if self.options.randomise_parameters:
+            for name, spread in self.training.param_spread.items():
+                scale[name] = float(rng.uniform(1.0 - spread, 1.0 + spread))
+        wrappers = []
+        if self.options.delay and self.training.max_delay_s > 0:
+            wrappers.append((InputDelay, {"delay_s": float(rng.uniform(0.0, self.training.max_delay_s))}))
+        if self.options.noise and self.training.noise_sigma > 0:
+            wrappers.append((MeasurementNoise, {"sigma": self.training.noise_sigma, "seed": int(rng.integers(2**31))}))
+        plant = compose(make_plant(self.plant_name, scale=scale), wrappers)
+        self.episode_info = {"scale": scale, "perturbations": [w[0].__name__ for w in wrappers]}
+        return plant
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.plant = self._make_plant()
+        x0 = self.np_random.normal(0.0, 1.0, size=len(self._states)) * self.options.initial_spread * np.asarray(self.training.state_scale)
+        self.plant.reset(x0)
+        self.refs = self._references()
+        self.k = 0
+        self.builder.reset()
+        obs = self.builder.build(self.plant.signals(), float(self.refs[0]), 0.0)
+        return self._scaled(obs), {}
+
+    def _scaled(self, obs: list[float]) -> np.ndarray:
+        return (np.asarray(obs, dtype=np.float64) / self.obs_scale).astype(np.float32)
+
+    def step(self, action):
+        u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], *self.plant_spec.u_bounds))
+        r = float(self.refs[self.k])
+        self.plant.advance(u, self.period_s)
+        self.k += 1
+        t = self.k * self.period_s
+        r_next = float(self.refs[min(self.k, self.n_steps - 1)])
+        obs = self.builder.build(self.plant.signals(), r_next, t)
+        x = self.plant.unwrapped.x
+        x_dev = x - self._x_ss_unit * r
+        u_dev = u - self._u_ss_unit * r
+        cost = float(self._Qp @ (x_dev * x_dev)) + self._Qi * self.builder.integral**2 + self._R * u_dev**2
+        reward = -min(cost * self._reward_norm, 10.0)
+        diverged = not math.isfinite(cost) or abs(r - self.plant.output) > self.plant_spec.divergence_bound
+        truncated = self.k >= self.n_steps or diverged
+        return self._scaled(obs), reward, False, truncated, {"cost": cost}
+
+
+def register_envs() -> None:
+    for plant, env_id in ENV_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=PlantEnv, kwargs={"plant": plant})
+
+
+register_envs()

@@ -1,0 +1,223 @@
+"""Train DDPG, TD3 or PPO (stable-baselines3) on a plant's environment, then export it to ONNX with its card.
+
+Defaults are the study's settings (PLANTS.md): 200k steps, batch 256 (PPO
+64), discount 0.99, tau 0.005, actor/critic learning rates 1e-4/1e-3, [64, 64]
+ReLU networks with a tanh output, OU noise for DDPG, Gaussian for TD3 with
+policy noise 0.2, clip 0.5 and delay 2, a 100k buffer, PPO clip 0.2.
+stable-baselines3 has one learning rate per algorithm; the split
+actor/critic rates are set on the optimizers here (and recorded).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy import __version__
+from cfdeploy.errors import BadInput
+from cfdeploy.training.config import TRAINING
+
+ALGORITHMS = ("ddpg", "td3", "ppo")
+
+
+@dataclass
+class TrainSettings:
+    plant: str
+    algo: str
+    steps: int = 200_000
+    seed: int = 0
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    batch_size: int | None = None  # 256, PPO 64
+    buffer_size: int = 100_000
+    learning_starts: int = 1000
+    hidden: tuple[int, ...] = (64, 64)
+    exploration_sigma: float = 0.1  # fraction of the action range
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    ppo_clip: float = 0.2
+    ppo_n_steps: int = 2048
+    env: dict[str, Any] = field(default_factory=dict)
+
+    def resolved_batch(self) -> int:
+        return self.batch_size or (64 if self.algo == "ppo" else 256)
+
+
+def code_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        if rev.returncode == 0 and rev.stdout.strip():
+            return f"{__version__}+g{rev.stdout.strip()}"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return __version__
+
+
+def _split_lr_td3(base):
+    """A TD3/DDPG whose actor and critic learn at their own rates."""
+
+    class SplitLR(base):
+        actor_lr = 1e-4
+        critic_lr = 1e-3
+
+        def _update_learning_rate(self, optimizers):  # noqa: D401 - stable-baselines3 hook
+            from stable_baselines3.common.utils import update_learning_rate
+
+            self.logger.record("train/actor_lr", self.actor_lr)
+            update_learning_rate(self.actor.optimizer, self.actor_lr)
+            update_learning_rate(self.critic.optimizer, self.critic_lr)
+
+    SplitLR.__name__ = base.__name__
+    return SplitLR
+
+
+def _make_model(settings: TrainSettings, env):
+    import torch
+    from stable_baselines3 import DDPG, PPO, TD3
+    from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+    low, high = env.action_space.low, env.action_space.high
+    sigma = settings.exploration_sigma * (high - low) / 2.0
+    net = list(settings.hidden)
+    common = dict(gamma=settings.gamma, seed=settings.seed, verbose=0, device="cpu")
+    if settings.algo in ("ddpg", "td3"):
+        base = TD3 if settings.algo == "td3" else DDPG
+        cls = _split_lr_td3(base)
+        noise = (OrnsteinUhlenbeckActionNoise if settings.algo == "ddpg" else NormalActionNoise)(np.zeros(1), sigma)
+        kwargs = dict(
+            learning_rate=settings.actor_lr, buffer_size=settings.buffer_size, batch_size=settings.resolved_batch(),
+            tau=settings.tau, learning_starts=settings.learning_starts, action_noise=noise,
+            policy_kwargs=dict(net_arch=net, activation_fn=torch.nn.ReLU),
+        )
+        if settings.algo == "td3":
+            kwargs.update(policy_delay=2, target_policy_noise=settings.policy_noise, target_noise_clip=settings.noise_clip)
+        model = cls("MlpPolicy", env, **kwargs, **common)
+        model.actor_lr, model.critic_lr = settings.actor_lr, settings.critic_lr
+        return model
+
+    class SplitPPO(PPO):
+        def _setup_model(self) -> None:
+            super()._setup_model()
+            policy = self.policy
+            value_params = list(policy.mlp_extractor.value_net.parameters()) + list(policy.value_net.parameters())
+            value_ids = {id(p) for p in value_params}
+            actor_params = [p for p in policy.parameters() if id(p) not in value_ids]
+            policy.optimizer = torch.optim.Adam(
+                [{"params": actor_params, "lr": settings.actor_lr}, {"params": value_params, "lr": settings.critic_lr}], eps=1e-5
+            )
+
+        def _update_learning_rate(self, optimizers):
+            groups = self.policy.optimizer.param_groups
+            groups[0]["lr"], groups[1]["lr"] = settings.actor_lr, settings.critic_lr
+
+    return SplitPPO(
+        "MlpPolicy", env, learning_rate=settings.actor_lr, n_steps=settings.ppo_n_steps, batch_size=settings.resolved_batch(),
+        clip_range=settings.ppo_clip,
+        policy_kwargs=dict(net_arch=dict(pi=net, vf=net), activation_fn=torch.nn.ReLU),
+        **common,
+    )
+
+
+@dataclass
+class TrainResult:
+    onnx_path: Path
+    config_path: Path
+    curve_path: Path
+    wall_time_s: float
+    parity_error: float
+
+
+def _plot_curve(path: Path, steps: list[int], returns: list[float], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if returns:
+        ax.plot(steps, returns, ".", color="C0", alpha=0.4, label="episode return")
+        window = max(1, len(returns) // 20)
+        smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1:], smooth, color="C1", label=f"moving mean ({window})")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None) -> TrainResult:
+    """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths."""
+    if settings.plant not in TRAINING:
+        raise BadInput(f"unknown plant {settings.plant!r}; choose one of {', '.join(TRAINING)}")
+    if settings.algo not in ALGORITHMS:
+        raise BadInput(f"unknown algorithm {settings.algo!r}; choose one of {', '.join(ALGORITHMS)}")
+    if settings.steps < 1:
+        raise BadInput("--steps must be at least 1")
+    import stable_baselines3
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    from cfdeploy.training.envs import EnvOptions, PlantEnv
+    from cfdeploy.training.export import export_policy
+
+    torch.set_num_threads(1)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env_options = EnvOptions(**settings.env)
+    env = Monitor(PlantEnv(settings.plant, env_options))
+    env.reset(seed=settings.seed)
+    env.action_space.seed(settings.seed)
+    model = _make_model(settings, env)
+    curve_steps: list[int] = []
+    curve_returns: list[float] = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                if "episode" in info:
+                    curve_steps.append(self.num_timesteps)
+                    curve_returns.append(float(info["episode"]["r"]))
+            if progress is not None and self.num_timesteps % 500 == 0:
+                progress(self.num_timesteps, settings.steps)
+            return True
+
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=settings.steps, callback=Record())
+    wall = time.perf_counter() - t0
+    if progress is not None:
+        progress(settings.steps, settings.steps)
+    algo = settings.algo
+    curve_path = out_dir / f"{algo}.curve.png"
+    _plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / {algo}: learning curve")
+    training_record = {
+        "algorithm": algo,
+        "library": f"stable-baselines3 {stable_baselines3.__version__}",
+        "torch": torch.__version__,
+        "steps": settings.steps,
+        "seed": settings.seed,
+        "wall_time_s": round(wall, 1),
+        "code_version": code_version(),
+        "settings": {**asdict(settings), "batch_size": settings.resolved_batch(), "hidden": list(settings.hidden)},
+        "episodes": len(curve_returns),
+        "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
+    }
+    onnx_path = out_dir / f"{algo}.onnx"
+    parity = export_policy(model, PlantEnv(settings.plant, env_options), onnx_path, training_record)
+    config_path = out_dir / f"{algo}.train.json"
+    config_path.write_text(json.dumps({**training_record, "parity_max_abs_error": parity, "curve": [curve_steps, curve_returns]}, indent=1) + "\n")
+    model.save(out_dir / f"{algo}.zip")
+    return TrainResult(onnx_path, config_path, curve_path, wall, parity)
