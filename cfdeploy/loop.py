@@ -134,7 +134,7 @@ def run_loop(
             start = clock.now()
             late = start - deadline
             if late >= dt:  # missed whole periods: skip them, never burst
-                missed = int(late // dt)
+                missed = min(int(late // dt), n_ticks - k)  # ticks past the profile's end were never due
                 result.overruns += missed
                 k += missed
                 if k >= n_ticks:

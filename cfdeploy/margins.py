@@ -91,7 +91,7 @@ def linear_margins(model: LinearModel, observations: tuple[ObservationSpec, ...]
         DM_s, PM_deg, w_cg = math.inf, math.inf, None
     w_pc = float(wpc[np.argmin(np.abs(gm - (10 ** (GM_dB / 20.0))))]) if up.size else None
     if not stable:
-        GM_dB, DM_s = 0.0, 0.0
+        GM_dB, GM_low_dB, DM_s = 0.0, 0.0, 0.0
     return {
         "method": "linear: sampled loop broken at the plant input, python-control stability_margins",
         "stable": stable,

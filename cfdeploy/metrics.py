@@ -23,7 +23,8 @@ Definitions (per segment, time measured from the segment's start):
 - ``e_ss``: steady-state error, abs(r_to - mean of y over the last 10 % of
   the segment).
 - ``ISE`` = integral of e^2 dt, ``ITAE`` = integral of t abs(e) dt
-  (trapezoidal rule; e = r - y).
+  (trapezoidal rule; e = r - y, each step's reference held up to the next
+  step's first sample, so a step's integrals hold none of the next one's error).
 - ``IACE`` = integral of abs(u) dt (the command is held between ticks, so the
   rectangle rule is exact), ``IACER`` = integral of abs(du/dt) dt = sum of
   abs(du) between ticks, ``u_max`` = max abs(u).

@@ -209,14 +209,18 @@ def test_a_limit_cycle_is_marked_unstable(tmp_path):
     assert metrics["overall"]["u_max"] == pytest.approx(20.0)  # pinned at the rudder limit
 
 
-def test_realtime_run_keeps_the_period(tmp_path):
-    proc = cfdeploy("sim", "--realtime", "--duration", "1", "--no-margins", "--json", "--out", str(tmp_path / "run"))
+def test_realtime_run_keeps_its_deadlines(tmp_path):
+    out = tmp_path / "run"
+    proc = cfdeploy("sim", "--realtime", "--duration", "1", "--no-margins", "--json", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     timing = json.loads(proc.stdout)["timing"]
     # Every deadline of the 1 s run is accounted for: run, or skipped as an overrun on a loaded machine.
     assert timing["ticks"] + timing["overruns"] == 100
-    assert timing["period_ms_p50"] == pytest.approx(10.0, abs=0.5)
-    assert math.isfinite(timing["late_ms_max"])
+    log = pd.read_csv(out / "log.csv")
+    # Each tick starts after its own deadline (tick x 10 ms) and within one period of it: no drift.
+    offset = log["t [s]"] - log["tick"] * 0.01
+    assert (offset >= -1e-9).all() and (offset < 0.01).all()
+    assert (log["late [ms]"] - offset * 1e3).abs().max() < 1e-6
 
 
 def test_help_lists_the_commands():

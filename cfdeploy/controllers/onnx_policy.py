@@ -65,7 +65,14 @@ class OnnxController:
         self._feed = {inputs[0].name: self._input}
         self._outputs = [outputs[0].name]
         self._row = self._input[0]
-        self._run = session.run
+        # The public run() re-validates its arguments on every call (about 4 us);
+        # the inputs here are fixed and checked above, so call the session directly.
+        inner = getattr(session, "_sess", None)
+        if inner is not None and hasattr(inner, "run"):
+            run_options = ort.RunOptions()
+            self._run = lambda outputs, feed: inner.run(outputs, feed, run_options)
+        else:
+            self._run = session.run
 
     def reset(self) -> None:
         pass
