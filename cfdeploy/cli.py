@@ -144,6 +144,8 @@ def sim(
     err.print(f"run directory: {outcome.path}")
     if outcome.status == "interrupted":
         raise typer.Exit(130)
+    if outcome.status == "fault":  # the controller broke (a non-finite action): not a result to trust
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -82,10 +82,21 @@ class OnnxController:
         return float(self._run(self._outputs, self._feed)[0][0, 0])
 
     def linear_gain(self) -> np.ndarray | None:
-        # An exported LQI is linear by construction; its gain is in its card.
-        if self.card.algorithm == "lqi" and "K" in self.card.training:
-            return -np.asarray(self.card.training["K"], dtype=float)
-        return None
+        """The gain of an exported LQI, from its card, once the graph is checked to compute it."""
+        if self.card.algorithm != "lqi" or "K" not in self.card.training:
+            return None
+        gain = -np.asarray(self.card.training["K"], dtype=float)
+        if gain.shape != (len(self.card.observations),):
+            return None
+        # Probe the graph inside its bounds: u(h e_i) = h g_i for each observation.
+        span = min(abs(self.card.action.low), abs(self.card.action.high))
+        for i, g in enumerate(gain):
+            h = 0.1 * span / max(abs(g), 1e-12)
+            obs = np.zeros(len(gain))
+            obs[i] = h
+            if abs(self.act(obs) - g * h) > 1e-4 * span:
+                return None
+        return gain
 
     def describe(self) -> dict[str, Any]:
         return {"algorithm": self.card.algorithm, "model": self.path.name, "card_sha256": self.card.sha256(),

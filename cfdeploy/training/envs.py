@@ -11,8 +11,10 @@ in deviation coordinates from the equilibrium of the reference,
     r_k = -(x~' Q x~ + R u~^2) dt / step^2,   x~ = [x_p - x_ss(r), integral of e],  u~ = u - u_ss(r),
 
 normalised by the benchmark step so that every plant's returns are of order
-one. An episode ends only by truncation at its time limit: a time-out is not
-a terminal state.
+one, and capped at 10 per step so a diverging exploration does not swamp the
+critic. An episode ends only by truncation (at its time limit, or early when
+the output diverges past the plant's bound): never by termination, because a
+time-out is not a terminal state.
 
 Options for what makes a policy survive reality: random piecewise-constant
 references (so multi-step tracking is in distribution), a spread of the

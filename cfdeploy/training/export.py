@@ -58,15 +58,19 @@ def _graph_module(model, obs_scale: np.ndarray, low: float, high: float):
     return Exported().eval()
 
 
-def parity_observations(model, env, n: int = PARITY_SAMPLES, seed: int = 12345) -> np.ndarray:
-    """Scaled observations the policy meets in training: its own rollouts with exploration noise."""
+def parity_observations(act, env, n: int = PARITY_SAMPLES, seed: int = 12345) -> np.ndarray:
+    """Scaled observations the policy meets in training: its own rollouts with exploration noise.
+
+    ``act`` maps one scaled observation to an action (the exported graph
+    drives the rollouts: it is fast, and only the distribution matters here).
+    """
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
     obs_list = []
     obs, _ = env.reset(seed=seed)
     while len(obs_list) < n:
         obs_list.append(obs)
-        action, _ = model.predict(obs, deterministic=True)
+        action = act(obs)
         action = np.clip(action + rng.normal(0.0, 0.3 * (high - low) / 2.0, size=action.shape), low, high)
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
@@ -95,10 +99,15 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
                           opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
         graph = onnx.load(str(raw_path))
     # Parity against predict() on observations from the training distribution.
-    scaled = parity_observations(model, env)
-    expected, _ = model.predict(scaled, deterministic=True)
-    expected = np.asarray(expected, dtype=np.float64).reshape(-1)
     session = ort.InferenceSession(graph.SerializeToString(), providers=["CPUExecutionProvider"])
+    scale32 = obs_scale.astype(np.float32)
+
+    def act(scaled_obs: np.ndarray) -> np.ndarray:
+        return session.run(None, {"obs": (scaled_obs * scale32).reshape(1, -1).astype(np.float32)})[0][0]
+
+    scaled = parity_observations(act, env)
+    expected, _ = model.predict(scaled, deterministic=True)  # batched: one call
+    expected = np.asarray(expected, dtype=np.float64).reshape(-1)
     physical = (scaled.astype(np.float64) * obs_scale).astype(np.float32)
     got = np.array([session.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
     error = float(np.max(np.abs(got - expected)))

@@ -62,36 +62,75 @@ def code_version() -> str:
     return __version__
 
 
-def _split_lr_td3(base):
-    """A TD3/DDPG whose actor and critic learn at their own rates."""
+_CLASSES: dict[str, type] = {}
 
-    class SplitLR(base):
-        actor_lr = 1e-4
-        critic_lr = 1e-3
 
-        def _update_learning_rate(self, optimizers):  # noqa: D401 - stable-baselines3 hook
-            from stable_baselines3.common.utils import update_learning_rate
+def algorithm_class(algo: str) -> type:
+    """The stable-baselines3 class cfdeploy trains ``algo`` with: actor and critic at their own rates.
 
-            self.logger.record("train/actor_lr", self.actor_lr)
-            update_learning_rate(self.actor.optimizer, self.actor_lr)
-            update_learning_rate(self.critic.optimizer, self.critic_lr)
+    stable-baselines3 has one learning rate per algorithm; these subclasses
+    keep the two rates of PLANTS.md (class attributes ``actor_lr`` and
+    ``critic_lr``, saved with the model). ``algorithm_class("ppo").load(zip)``
+    loads what ``train`` saved.
+    """
+    if algo in _CLASSES:
+        return _CLASSES[algo]
+    import torch
+    from stable_baselines3 import DDPG, PPO, TD3
+    from stable_baselines3.common.utils import update_learning_rate
 
-    SplitLR.__name__ = base.__name__
-    return SplitLR
+    if algo in ("td3", "ddpg"):
+        base = TD3 if algo == "td3" else DDPG
+
+        class SplitLR(base):  # type: ignore[misc, valid-type]
+            actor_lr = 1e-4
+            critic_lr = 1e-3
+
+            def _update_learning_rate(self, optimizers):  # stable-baselines3 hook
+                self.logger.record("train/actor_lr", self.actor_lr)
+                update_learning_rate(self.actor.optimizer, self.actor_lr)
+                update_learning_rate(self.critic.optimizer, self.critic_lr)
+
+        cls: type = SplitLR
+    elif algo == "ppo":
+
+        class SplitPPO(PPO):
+            actor_lr = 1e-4
+            critic_lr = 1e-3
+
+            def _setup_model(self) -> None:
+                super()._setup_model()
+                policy = self.policy
+                value_params = list(policy.mlp_extractor.value_net.parameters()) + list(policy.value_net.parameters())
+                value_ids = {id(p) for p in value_params}
+                actor_params = [p for p in policy.parameters() if id(p) not in value_ids]
+                policy.optimizer = torch.optim.Adam(
+                    [{"params": actor_params, "lr": self.actor_lr}, {"params": value_params, "lr": self.critic_lr}], eps=1e-5
+                )
+
+            def _update_learning_rate(self, optimizers):
+                groups = self.policy.optimizer.param_groups
+                groups[0]["lr"], groups[1]["lr"] = self.actor_lr, self.critic_lr
+
+        cls = SplitPPO
+    else:
+        raise BadInput(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGORITHMS)}")
+    cls.__name__ = cls.__qualname__ = {"td3": "TD3", "ddpg": "DDPG", "ppo": "PPO"}[algo]
+    _CLASSES[algo] = cls
+    return cls
 
 
 def _make_model(settings: TrainSettings, env):
     import torch
-    from stable_baselines3 import DDPG, PPO, TD3
     from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
     low, high = env.action_space.low, env.action_space.high
     sigma = settings.exploration_sigma * (high - low) / 2.0
     net = list(settings.hidden)
     common = dict(gamma=settings.gamma, seed=settings.seed, verbose=0, device="cpu")
+    cls = algorithm_class(settings.algo)
+    cls.actor_lr, cls.critic_lr = settings.actor_lr, settings.critic_lr
     if settings.algo in ("ddpg", "td3"):
-        base = TD3 if settings.algo == "td3" else DDPG
-        cls = _split_lr_td3(base)
         noise = (OrnsteinUhlenbeckActionNoise if settings.algo == "ddpg" else NormalActionNoise)(np.zeros(1), sigma)
         kwargs = dict(
             learning_rate=settings.actor_lr, buffer_size=settings.buffer_size, batch_size=settings.resolved_batch(),
@@ -100,26 +139,8 @@ def _make_model(settings: TrainSettings, env):
         )
         if settings.algo == "td3":
             kwargs.update(policy_delay=2, target_policy_noise=settings.policy_noise, target_noise_clip=settings.noise_clip)
-        model = cls("MlpPolicy", env, **kwargs, **common)
-        model.actor_lr, model.critic_lr = settings.actor_lr, settings.critic_lr
-        return model
-
-    class SplitPPO(PPO):
-        def _setup_model(self) -> None:
-            super()._setup_model()
-            policy = self.policy
-            value_params = list(policy.mlp_extractor.value_net.parameters()) + list(policy.value_net.parameters())
-            value_ids = {id(p) for p in value_params}
-            actor_params = [p for p in policy.parameters() if id(p) not in value_ids]
-            policy.optimizer = torch.optim.Adam(
-                [{"params": actor_params, "lr": settings.actor_lr}, {"params": value_params, "lr": settings.critic_lr}], eps=1e-5
-            )
-
-        def _update_learning_rate(self, optimizers):
-            groups = self.policy.optimizer.param_groups
-            groups[0]["lr"], groups[1]["lr"] = settings.actor_lr, settings.critic_lr
-
-    return SplitPPO(
+        return cls("MlpPolicy", env, **kwargs, **common)
+    return cls(
         "MlpPolicy", env, learning_rate=settings.actor_lr, n_steps=settings.ppo_n_steps, batch_size=settings.resolved_batch(),
         clip_range=settings.ppo_clip,
         policy_kwargs=dict(net_arch=dict(pi=net, vf=net), activation_fn=torch.nn.ReLU),
