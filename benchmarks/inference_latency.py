@@ -44,7 +44,7 @@ def main() -> None:
                 times[i] = clock() - t0
             times /= 1e3
             table.add_row(plant, path.stem, f"{np.percentile(times, 50):.1f}", f"{np.percentile(times, 99):.1f}", f"{times.max():.0f}")
-    Console().print(table)
+    Console(width=160).print(table)
 
 
 if __name__ == "__main__":

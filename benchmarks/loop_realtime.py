@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--rates", default="100,500")
     args = parser.parse_args()
-    console = Console()
+    console = Console(width=160)
     table = Table(title=f"real-time loop, {args.seconds:g} s per rate, crazyflie + LQI")
     for column in ("rate [Hz]", "ticks", "period p50 [ms]", "period p99 [ms]", "period max [ms]",
                    "late p50 [ms]", "late p99 [ms]", "late max [ms]", "overruns"):

@@ -52,7 +52,7 @@ def main() -> None:
                 name, f"{run.rate_hz:g}", str(ticks), f"{args.seconds / wall_bare:,.0f}",
                 f"{args.seconds / wall_logged:,.0f}", f"{wall_logged / ticks * 1e6:.1f}",
             )
-    Console().print(table)
+    Console(width=160).print(table)
 
 
 if __name__ == "__main__":

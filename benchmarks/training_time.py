@@ -44,7 +44,7 @@ def main() -> None:
             model.learn(total_timesteps=args.steps)
             rate = args.steps / (time.perf_counter() - t0)
             table.add_row(algo, label, f"{rate:,.0f}", f"{200_000 / rate / 60:.1f}")
-    Console().print(table)
+    Console(width=160).print(table)
 
 
 if __name__ == "__main__":
