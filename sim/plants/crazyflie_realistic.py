@@ -1,0 +1,436 @@
+"""A realistic Crazyflie 2.1+ altitude plant, driven in firmware thrust units.
+
+Beside the study's reduced model (``sim.plants.crazyflie``, the training
+default), this is the vehicle a flight meets: the input is the thrust command
+the firmware hands its motors (0..65535, after the firmware's own low-thrust
+cut and 60000 clip, which live in the virtual firmware, not here), and the
+plant adds what the reduced model leaves out:
+
+- the firmware's thrust map (2025.12 and later, battery compensated): each
+  motor makes ``motor_thrust_full_n * cmd / 65535`` newtons, as long as the
+  battery can deliver it; with a sagging battery the compensated motors
+  saturate at ``cmd / 65535 = vbat / vbat_compensation_v``;
+- a first-order thrust lag (time constant ``thrust_tau_s``);
+- linear vertical drag;
+- ground effect, a smooth fit through +27 % at 4 cm, +4 % at 10 cm and +1 % at
+  20 cm (``ground_effect_gain``, ``fit_ground_effect``);
+- the floor at z = 0: no penetration, the velocity is reset on contact, and the
+  vehicle rests there while its thrust does not carry its weight;
+- a state estimate with white noise (seeded) that arrives through a delay line;
+- a battery whose voltage falls with load (internal resistance), discharges
+  slowly, and can be made to sag further (fault injection).
+
+Model, with T the lagged rotor thrust (N), x = [z, vz, T]::
+
+    T'  = (T_cmd - T) / tau
+    T_cmd = N F_motor min(cmd / 65535, vbat / V_comp)
+    m z'' = T (1 + g(z)) - m g - c vz + d          (d: external force, N)
+    g(z) = G0 / (1 + (z / z_h)^n)                   (ground effect)
+    vbat = V_rest - (R_drop + sag) T / T_full,   V_rest' = -k_dis T / T_full
+
+All parameters come from a calibration, one JSON file per vehicle
+(``sim/plants/calibrations/cf21plus_default.json`` holds the defaults of
+DESIGN.md); docs/plants/crazyflie_realistic.md says where each comes from.
+This plant is not in the ``PLANTS`` registry: it is what the virtual
+Crazyflie flies, and what a dry run of a flight can be simulated against.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
+
+CMD_FULL = 65535  # the thrust command's full scale (uint16)
+CALIBRATIONS_DIR = Path(__file__).resolve().parent / "calibrations"
+DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "cf21plus_default.json"
+
+# The three ground-effect points of DESIGN.md: height (m) -> extra thrust fraction.
+DESIGN_GROUND_EFFECT = ((0.04, 0.27), (0.10, 0.04), (0.20, 0.01))
+
+
+@dataclass(frozen=True)
+class CrazyflieCalibration:
+    """The per-vehicle parameters of the realistic plant (all SI units).
+
+    Every numeric field is required in a calibration file; ``load_calibration``
+    names the field that is missing, unknown or not a number.
+    """
+
+    name: str
+    mass_kg: float  # take-off mass
+    gravity_mps2: float
+    motor_count: int
+    motor_thrust_full_n: float  # one motor's thrust at cmd 65535 (battery compensated)
+    thrust_tau_s: float  # first-order lag of the rotor thrust
+    drag_n_per_mps: float  # linear vertical drag
+    ground_effect_floor: float  # g(0): extra thrust fraction at z = 0
+    ground_effect_height_m: float  # z_h: height where g falls to half of g(0)
+    ground_effect_exponent: float  # n: how fast g falls with height
+    estimate_noise_z_m: float  # sigma of the estimated z
+    estimate_noise_vz_mps: float  # sigma of the estimated vz
+    estimate_delay_s: float  # age of the estimate when it is read
+    vbat_full_v: float  # rest voltage of a full battery
+    vbat_drop_full_v: float  # internal-resistance drop at full thrust
+    vbat_discharge_v_per_s: float  # fall of the rest voltage per second at full thrust
+    vbat_compensation_v: float  # reference voltage of the firmware's battery compensation
+    vbat_empty_v: float  # the rest voltage never falls below this
+    vbat_sag_v: float = 0.0  # extra drop at full thrust (an aged battery; fault injection)
+    notes: str = ""
+
+    # -- derived figures ---------------------------------------------------------
+    @property
+    def thrust_full_n(self) -> float:
+        """Total thrust at cmd 65535 (N)."""
+        return self.motor_count * self.motor_thrust_full_n
+
+    @property
+    def newtons_per_cmd(self) -> float:
+        """Thrust per command unit (N), the slope of the firmware's map."""
+        return self.thrust_full_n / CMD_FULL
+
+    @property
+    def weight_n(self) -> float:
+        return self.mass_kg * self.gravity_mps2
+
+    def hover_cmd(self) -> float:
+        """The command that holds the vehicle out of ground effect (full battery, no sag)."""
+        return self.weight_n / self.newtons_per_cmd
+
+    def numbers(self) -> dict[str, float]:
+        """The numeric parameters by name (what ``Plant.parameters`` reports)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in _TEXT_FIELDS}
+
+
+_TEXT_FIELDS = ("name", "notes")
+_POSITIVE = (
+    "mass_kg", "gravity_mps2", "motor_count", "motor_thrust_full_n", "thrust_tau_s",
+    "ground_effect_height_m", "ground_effect_exponent", "vbat_full_v", "vbat_compensation_v",
+)
+_NON_NEGATIVE = (
+    "drag_n_per_mps", "ground_effect_floor", "estimate_noise_z_m", "estimate_noise_vz_mps",
+    "estimate_delay_s", "vbat_drop_full_v", "vbat_discharge_v_per_s", "vbat_empty_v", "vbat_sag_v",
+)
+
+
+def calibration_from_dict(values: dict[str, Any], source: str = "calibration") -> CrazyflieCalibration:
+    """A checked calibration from a plain dict (the JSON file's content).
+
+    Raises ``ValueError`` with one line naming the bad field.
+    """
+    if not isinstance(values, dict):
+        raise ValueError(f"{source}: expected a JSON object of parameters, got {type(values).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(CrazyflieCalibration)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ValueError(f"{source}: unknown field {unknown[0]!r}; the fields are {', '.join(fields)}")
+    required = [f.name for f in fields.values() if f.default is dataclasses.MISSING]
+    missing = [name for name in required if name not in values]
+    if missing:
+        raise ValueError(f"{source}: missing field {missing[0]!r}")
+    checked: dict[str, Any] = {}
+    for name, value in values.items():
+        if name in _TEXT_FIELDS:
+            if not isinstance(value, str):
+                raise ValueError(f"{source}: field {name!r} must be a string, not {value!r}")
+            checked[name] = value
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{source}: field {name!r} must be a finite number, not {value!r}")
+        if name in _POSITIVE and not value > 0:
+            raise ValueError(f"{source}: field {name!r} must be > 0, not {value!r}")
+        if name in _NON_NEGATIVE and not value >= 0:
+            raise ValueError(f"{source}: field {name!r} must be >= 0, not {value!r}")
+        checked[name] = int(value) if name == "motor_count" else float(value)
+    if checked["motor_count"] != values["motor_count"]:
+        raise ValueError(f"{source}: field 'motor_count' must be a whole number, not {values['motor_count']!r}")
+    return CrazyflieCalibration(**checked)
+
+
+def load_calibration(path: str | Path = DEFAULT_CALIBRATION) -> CrazyflieCalibration:
+    """Read a vehicle calibration from a JSON file (default: the Crazyflie 2.1+ defaults)."""
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"no calibration file at {path}") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
+    return calibration_from_dict(values, source=str(path))
+
+
+def save_calibration(calibration: CrazyflieCalibration, path: str | Path) -> Path:
+    """Write a calibration as JSON (the format ``load_calibration`` reads)."""
+    path = Path(path)
+    path.write_text(json.dumps(dataclasses.asdict(calibration), indent=2) + "\n")
+    return path
+
+
+def default_calibration() -> CrazyflieCalibration:
+    return load_calibration(DEFAULT_CALIBRATION)
+
+
+# -- ground effect -------------------------------------------------------------------
+def ground_effect_gain(z_m: float, floor: float, height_m: float, exponent: float) -> float:
+    """Extra thrust fraction at height ``z_m``: g(z) = floor / (1 + (z / height)^exponent).
+
+    Smooth, monotone, finite on the floor (g(0) = floor) and falling like
+    z^-exponent far from it.
+    """
+    if floor == 0.0:
+        return 0.0
+    z = z_m if z_m > 0.0 else 0.0
+    return floor / (1.0 + (z / height_m) ** exponent)
+
+
+def fit_ground_effect(points: tuple[tuple[float, float], ...] = DESIGN_GROUND_EFFECT, floor: float = 1.0) -> tuple[float, float]:
+    """(height_m, exponent) of ``ground_effect_gain`` that best fit measured points.
+
+    ``points`` are (height in m, extra thrust fraction) pairs; ``floor`` is the
+    chosen g(0). The fit is least squares on the logarithm of the gain (relative
+    errors). With the default points and floor 1.0 it gives z_h = 0.0249 m and
+    n = 2.227, within 8 % of each point (docs/plants/crazyflie_realistic.md).
+    """
+    z = np.array([p[0] for p in points], dtype=float)
+    g = np.array([p[1] for p in points], dtype=float)
+    if np.any(z <= 0) or np.any(g <= 0) or np.any(g >= floor):
+        raise ValueError("ground-effect points need heights > 0 and gains between 0 and the floor gain")
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        return np.log(floor / (1.0 + (z / p[0]) ** p[1])) - np.log(g)
+
+    result = least_squares(residual, x0=[float(np.median(z)) / 2.0, 2.0], bounds=([1e-4, 0.5], [1.0, 8.0]))
+    return float(result.x[0]), float(result.x[1])
+
+
+# -- the plant -------------------------------------------------------------------------
+_DEFAULT = default_calibration()
+
+SPEC = PlantSpec(
+    name="crazyflie_realistic",
+    title="Crazyflie 2.1+ altitude (realistic: thrust map, lag, drag, ground effect, floor, estimator, battery)",
+    states=("z", "vz", "thrust_n"),
+    output="z",
+    input_name="thrust",
+    input_unit="cmd",
+    units={"z": "m", "vz": "m/s", "thrust_n": "N", "y": "m", "vbat": "V", "thrust": "cmd"},
+    u_bounds=(0.0, 60000.0),  # the firmware's clip
+    period_s=0.01,
+    episode_s=15.0,
+    step_reference=1.0,
+    reference_range=(0.0, 2.5),
+    # The reduced model's weights, with R carried from N^2 to cmd^2 through the default map.
+    Q=(5.0, 0.5, 0.0, 10.0),
+    R=20.0 * _DEFAULT.newtons_per_cmd**2,
+    divergence_bound=10.0,
+)
+
+_NOISE_BLOCK = 4096
+
+
+class CrazyflieRealistic(Plant):
+    """The realistic altitude plant; input in firmware thrust units (cmd).
+
+    Parameters
+    ----------
+    params : the vehicle calibration (default: ``default_calibration()``).
+    step_s : the integration substep (RK4); the estimator is sampled at every
+        substep, so it is also the resolution of the estimate's delay.
+    seed : seed of the estimator's noise.
+
+    ``signals()`` gives what the vehicle's estimator and power monitor report:
+    "z" and "vz" (the delayed, noisy estimate), "y" (= estimated z) and
+    "vbat" (V, under load). ``signals_true()`` gives the true states.
+    """
+
+    spec = SPEC
+
+    def __init__(self, params: CrazyflieCalibration | None = None, step_s: float = 0.001, seed: int = 0):
+        self.seed = int(seed)
+        super().__init__(params or _DEFAULT, step_s)
+        self.reset()
+
+    # -- state --------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:  # type: ignore[override]
+        return np.array([self._z, self._vz, self._thrust])
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        z, vz, thrust = (float(v) for v in np.asarray(value, dtype=float).ravel())
+        self._z, self._vz, self._thrust = max(z, 0.0), vz, thrust
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """Back to t = 0: on the floor (or at ``x0``), full battery, fresh estimator."""
+        p = self.params
+        self.t = 0.0
+        self.x = np.zeros(3) if x0 is None else x0
+        self.vbat_rest_v = p.vbat_full_v
+        self.sag_v = p.vbat_sag_v
+        self._cache_ground_effect()
+        self._rng = np.random.default_rng(self.seed)
+        self._noise = self._rng.standard_normal((_NOISE_BLOCK, 2))
+        self._noise_i = 0
+        self._estimates: deque[tuple[float, float, float]] = deque()
+        self._push_estimate()
+
+    def set_battery_sag(self, sag_v: float) -> None:
+        """Fault injection: an extra battery drop of ``sag_v`` volts at full thrust, from now on."""
+        if not sag_v >= 0.0 or not math.isfinite(sag_v):
+            raise ValueError(f"battery sag must be a finite number >= 0 V, not {sag_v}")
+        self.sag_v = float(sag_v)
+
+    def _cache_ground_effect(self) -> None:
+        p = self.params
+        self._ge = (p.ground_effect_floor, p.ground_effect_height_m, p.ground_effect_exponent)
+
+    # -- physics --------------------------------------------------------------------
+    def vbat_for(self, thrust_n: float) -> float:
+        """Battery voltage under the load of rotor thrust ``thrust_n``."""
+        p = self.params
+        return self.vbat_rest_v - (p.vbat_drop_full_v + self.sag_v) * max(thrust_n, 0.0) / p.thrust_full_n
+
+    def thrust_target_n(self, cmd: float, thrust_n: float | None = None) -> float:
+        """What the motors settle to for command ``cmd``: the map, capped by the battery."""
+        p = self.params
+        ratio = min(max(cmd / CMD_FULL, 0.0), 1.0)
+        vbat = self.vbat_for(self._thrust if thrust_n is None else thrust_n)
+        available = max(vbat, 0.0) / p.vbat_compensation_v
+        return p.thrust_full_n * min(ratio, available)
+
+    def _derivative(self, z: float, vz: float, thrust: float, cmd: float, d: float) -> tuple[float, float, float]:
+        p = self.params
+        floor, height, exponent = self._ge
+        ge = floor / (1.0 + ((z if z > 0.0 else 0.0) / height) ** exponent) if floor else 0.0
+        force = thrust * (1.0 + ge) - p.mass_kg * p.gravity_mps2 - p.drag_n_per_mps * vz + d
+        dthrust = (self.thrust_target_n(cmd, thrust) - thrust) / p.thrust_tau_s
+        if z <= 0.0 and vz <= 0.0 and force <= 0.0:
+            return 0.0, 0.0, dthrust  # resting on the floor: the floor carries the rest
+        return vz, force / p.mass_kg, dthrust
+
+    def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:
+        """Hold thrust command ``u`` (cmd) and external force ``d`` (N) for ``duration_s``."""
+        if duration_s <= 0.0:
+            return
+        p = self.params
+        n = max(1, int(math.ceil(duration_s / self.step_s - 1e-9)))
+        h = duration_s / n
+        u = float(u)
+        f = self._derivative
+        z, vz, thrust = self._z, self._vz, self._thrust
+        discharge = p.vbat_discharge_v_per_s / p.thrust_full_n
+        t0 = self.t
+        for i in range(n):
+            k1 = f(z, vz, thrust, u, d)
+            k2 = f(z + 0.5 * h * k1[0], vz + 0.5 * h * k1[1], thrust + 0.5 * h * k1[2], u, d)
+            k3 = f(z + 0.5 * h * k2[0], vz + 0.5 * h * k2[1], thrust + 0.5 * h * k2[2], u, d)
+            k4 = f(z + h * k3[0], vz + h * k3[1], thrust + h * k3[2], u, d)
+            z += h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            vz += h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            thrust += h / 6.0 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            if z <= 0.0:  # the floor: no penetration, an inelastic contact
+                z = 0.0
+                if vz < 0.0:
+                    vz = 0.0
+            # The battery's rest voltage falls slowly with the charge drawn (Euler is plenty).
+            self.vbat_rest_v = max(p.vbat_empty_v, self.vbat_rest_v - discharge * max(thrust, 0.0) * h)
+            self._z, self._vz, self._thrust = z, vz, thrust
+            self.t = t0 + (i + 1) * h
+            self._push_estimate()
+
+    # -- the estimator ---------------------------------------------------------------
+    def _push_estimate(self) -> None:
+        p = self.params
+        if self._noise_i >= _NOISE_BLOCK:
+            self._noise = self._rng.standard_normal((_NOISE_BLOCK, 2))
+            self._noise_i = 0
+        nz, nvz = self._noise[self._noise_i].tolist()
+        self._noise_i += 1
+        estimates = self._estimates
+        estimates.append((self.t, self._z + p.estimate_noise_z_m * nz, self._vz + p.estimate_noise_vz_mps * nvz))
+        due = self.t - p.estimate_delay_s + 1e-9
+        while len(estimates) > 1 and estimates[1][0] <= due:
+            estimates.popleft()
+
+    def estimate(self) -> tuple[float, float, float]:
+        """(time the estimate describes, z, vz): the newest sample at least the delay old."""
+        return self._estimates[0]
+
+    # -- what the tool reads -------------------------------------------------------------
+    @property
+    def output(self) -> float:
+        return self._z
+
+    @property
+    def vbat(self) -> float:
+        """Battery voltage under the present load (V)."""
+        return self.vbat_for(self._thrust)
+
+    def ground_effect(self, z_m: float | None = None) -> float:
+        """Extra thrust fraction g(z) at ``z_m`` (default: the present height)."""
+        return ground_effect_gain(self._z if z_m is None else z_m, *self._ge)
+
+    def signals_true(self) -> dict[str, float]:
+        return {"z": self._z, "vz": self._vz, "thrust_n": self._thrust, "y": self._z, "vbat": self.vbat}
+
+    def signals(self) -> dict[str, float]:
+        _, z, vz = self._estimates[0]
+        return {"z": z, "vz": vz, "y": z, "vbat": self.vbat}
+
+    def linearize(self) -> LinearModel:
+        """The linearisation about hover out of ground effect.
+
+        States and input are deviations from hover (z, vz, thrust_n - m g; cmd -
+        hover cmd); ground effect, the floor and battery saturation are left out.
+        """
+        p = self.params
+        A = np.array([[0.0, 1.0, 0.0], [0.0, -p.drag_n_per_mps / p.mass_kg, 1.0 / p.mass_kg], [0.0, 0.0, -1.0 / p.thrust_tau_s]])
+        B = np.array([0.0, 0.0, p.newtons_per_cmd / p.thrust_tau_s])
+        E = np.array([0.0, 1.0 / p.mass_kg, 0.0])
+        return LinearModel(A=A, B=B, E=E, signals=signal_rows(SPEC.states, output="z"))
+
+    def parameters(self) -> dict[str, float]:
+        return self.params.numbers()
+
+    def with_parameters(self, **values: float) -> "CrazyflieRealistic":
+        unknown = set(values) - set(self.parameters())
+        if unknown:
+            raise KeyError(
+                f"plant {self.spec.name!r} has no parameter {sorted(unknown)[0]!r}; "
+                f"it has {', '.join(sorted(self.parameters()))}"
+            )
+        merged = {**dataclasses.asdict(self.params), **values}
+        return type(self)(calibration_from_dict(merged, source=self.params.name), step_s=self.step_s, seed=self.seed)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.spec.name,
+            "calibration": self.params.name,
+            "parameters": self.parameters(),
+            "step_s": self.step_s,
+            "seed": self.seed,
+        }
+
+
+__all__ = [
+    "CMD_FULL",
+    "DEFAULT_CALIBRATION",
+    "CrazyflieCalibration",
+    "CrazyflieRealistic",
+    "SPEC",
+    "calibration_from_dict",
+    "default_calibration",
+    "fit_ground_effect",
+    "ground_effect_gain",
+    "load_calibration",
+    "save_calibration",
+]
