@@ -45,11 +45,10 @@ from sim.perturbations import (
 )
 from sim.plants import PLANTS, make_plant
 from sim.plants.base import Plant, PlantSpec
-from sim.scenarios import SCENARIOS, Scenario
+from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
 OVERRUN_POLICY = "skip missed deadlines (never burst), count each as an overrun"
-Perturbation = tuple[type[PlantWrapper], dict[str, Any]]
 STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
 
 
@@ -153,9 +152,9 @@ def _perturbations(spec: PlantSpec, scenario: Scenario, options: PerturbationOpt
             raise BadInput("--noise-time needs --noise SIGMA")
         replace(MeasurementNoise, {**noise, "t_on_s": options.noise_time_s})
     if options.delay_s is not None:
-        replace(InputDelay, {"delay_s": options.delay_s} if options.delay_s > 0 else None)
         if options.delay_s < 0 or not math.isfinite(options.delay_s):
             raise BadInput(f"--delay must be a finite number of seconds >= 0, not {options.delay_s:g}")
+        replace(InputDelay, {"delay_s": options.delay_s} if options.delay_s > 0 else None)
     if options.saturation is not None or options.rate_limit is not None:
         limits = existing(ActuatorLimits)
         if options.saturation is not None:
