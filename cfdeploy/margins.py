@@ -1,8 +1,8 @@
 """Gain and delay margins, two ways.
 
 (a) ``linear_margins``: from the loop transfer function broken at the plant
-    input, for a controller that is linear in its observation (LQI; later the
-    Jacobian of any policy at its operating point). The loop is the sampled
+    input, for a controller that is linear in its observation (LQI) or, for
+    any other, its Jacobian at its operating point (``policy_jacobian``). The loop is the sampled
     one the tool really runs: the plant discretised by zero-order hold at the
     control period, the observation built as ``ObservationBuilder`` builds it
     (the integral of the error accumulated with the period). Margins by
@@ -63,6 +63,26 @@ def loop_transfer(model: LinearModel, observations: tuple[ObservationSpec, ...],
         # hidden closed-loop pole at z = 1 and make every such loop look unstable.
         controller = control.ss(np.zeros((0, 0)), np.zeros((0, n)), np.zeros((1, 0)), D, period_s)
     return -(controller * plant_d)
+
+
+def observation_steps(observations: tuple[ObservationSpec, ...], size: float) -> np.ndarray:
+    """Finite-difference steps per observation: a thousandth of the step size (of the clip for integrals)."""
+    steps = []
+    for obs in observations:
+        scale = obs.clip if obs.kind == "integral_error" and obs.clip else size
+        steps.append(1e-3 * abs(scale or 1.0))
+    return np.array(steps)
+
+
+def policy_jacobian(act: Callable[[list[float]], float], point: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """du/d(obs) of any controller at ``point``, by central differences (one step per observation)."""
+    gain = np.zeros(len(point))
+    for i, h in enumerate(steps):
+        up, down = point.copy(), point.copy()
+        up[i] += h
+        down[i] -= h
+        gain[i] = (act(up.tolist()) - act(down.tolist())) / (2.0 * h)
+    return gain
 
 
 def linear_margins(model: LinearModel, observations: tuple[ObservationSpec, ...], gain: np.ndarray, period_s: float) -> dict[str, Any]:

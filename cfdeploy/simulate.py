@@ -27,7 +27,7 @@ from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_policy import OnnxController, read_card
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
-from cfdeploy.margins import empirical_margins, linear_margins
+from cfdeploy.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
 from cfdeploy.metrics import SETTLING_BAND, oscillation_growing, run_metrics
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.plotting import plot_run
@@ -289,10 +289,20 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
 
     margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
     gain = run.controller.linear_gain()
+    note = "of the linear model; input delay, actuator limits and dynamics are not in it"
+    if gain is None:
+        # Any other controller: its Jacobian at the operating point the nominal step settles at.
+        nominal = closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test)
+        if nominal.status == "complete":
+            names = [f"obs.{o.name}" for o in run.controller.card.observations]
+            point = np.array([nominal.array(name)[-1] for name in names])
+            gain = policy_jacobian(run.controller.act, point, observation_steps(run.controller.card.observations, size))
+            note = (f"Jacobian of the policy at the operating point where the nominal step settles (obs = "
+                    f"{np.round(point, 6).tolist()}); " + note)
     if gain is not None:
         model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
         margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
-        margins["linear"]["note"] = "of the linear model; input delay, actuator limits and dynamics are not in it"
+        margins["linear"]["note"] = note
     margins["GM_dB"] = margins["empirical"]["GM_dB"]
     margins["DM_s"] = margins["empirical"]["DM_s"]
     margins["headline"] = "empirical"

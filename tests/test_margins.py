@@ -257,3 +257,24 @@ def test_empirical_margins_of_a_loop_with_known_margins() -> None:
     assert linear["stable"] is True
     assert linear["GM_dB"] == pytest.approx(gm_exact_db, abs=1e-6)
     assert linear["DM_s"] == pytest.approx(dm_exact, rel=0.02)
+
+
+def test_a_learned_policy_gets_linear_margins_from_its_jacobian():
+    # The shipped Crazyflie TD3 is nonlinear (tanh); near its operating point it is close to linear,
+    # so the Jacobian's loop margins must agree with the black-box bisection.
+    from cfdeploy.simulate import SimConfig, margin_tests, prepare
+
+    run = prepare(SimConfig(policy="td3.onnx", plant="crazyflie"))
+    margins = margin_tests(run)
+    linear, empirical = margins["linear"], margins["empirical"]
+    assert "Jacobian" in linear["note"]
+    assert abs(linear["GM_dB"] - empirical["GM_dB"]) < 1.0
+    assert abs(linear["DM_s"] - empirical["DM_s"]) < 0.1 * empirical["DM_s"]
+
+
+def test_policy_jacobian_of_a_linear_map_is_its_gain():
+    from cfdeploy.margins import policy_jacobian
+
+    gain = np.array([0.5, -2.0, 3.0])
+    jac = policy_jacobian(lambda obs: float(gain @ np.asarray(obs)), np.array([1.0, 2.0, -1.0]), np.full(3, 1e-3))
+    assert np.allclose(jac, gain, atol=1e-9)
