@@ -25,21 +25,9 @@ import numpy as np
 
 from cfdeploy.backends.base import Backend, Measurement
 from cfdeploy.controllers.base import Controller
+from cfdeploy.events import Event
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.profiles import Profile
-
-
-@dataclass
-class Event:
-    """Something the run must report: a fault, a failsafe, an instability, an interruption."""
-
-    t_s: float
-    kind: str
-    reason: str
-    action: str = "stop"
-
-    def to_dict(self) -> dict:
-        return {"t_s": self.t_s, "kind": self.kind, "reason": self.reason, "action": self.action}
 
 
 class Monitor(Protocol):
