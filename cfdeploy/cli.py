@@ -165,10 +165,16 @@ def train(
         raise BadInput(f"training needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
     settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed,
                              env={"random_references": not fixed_reference})
+    from cfdeploy.training.train import TrainingFailed
+
     with Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
                   TimeRemainingColumn(), console=err) as bar:
         task = bar.add_task("train", total=steps)
-        result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done))
+        try:
+            result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done))
+        except TrainingFailed as exc:
+            _error_line(str(exc))
+            raise typer.Exit(1) from None
     err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
 
@@ -233,6 +239,89 @@ def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controller
             out.print(f"{model} ({plant}) {check.name}: {mark} {'' if check.passed else check.reason}")
     if failed:
         raise typer.Exit(1)
+
+
+@app.command()
+def fly(
+    policy: str = typer.Option(..., help="an ONNX controller: a path, or a bare name (td3.onnx) in trained_models/crazyflie/"),
+    profile: str = typer.Option("multistep", help="step, multistep or a CSV file (time_s,reference)"),
+    duration: Optional[float] = typer.Option(None, help="profile length, s (default: the profile's)"),
+    uri: str = typer.Option("radio://0/80/2M/E7E7E7E7E7", help="the vehicle: radio://DONGLE/CHANNEL/RATE/ADDRESS, or udp://HOST:PORT (cfdeploy emulate)"),
+    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
+    connect_timeout: float = typer.Option(5.0, help="give up connecting after this many seconds"),
+    keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
+) -> None:
+    """Fly a Crazyflie (real or virtual) through cflib under the safety layer and write a run directory."""
+    from cfdeploy.backends.crazyflie import check_uri
+
+    check_uri(uri)  # before the heavy imports: a typo costs no wait
+    from cfdeploy.flight import FlightConfig, fly as run_flight, prepare_flight
+
+    flight = prepare_flight(FlightConfig(
+        policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
+        connect_timeout_s=connect_timeout, keepalive=keepalive,
+    ))
+    # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
+    with Progress(TextColumn("{task.description}"), console=err, transient=True) as bar:
+        task = bar.add_task(f"connecting to {flight.config.uri}")
+        outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
+    metrics = outcome.metrics
+    if "overall" in metrics:
+        out.print(metrics_table(metrics, f"flight / {flight.controller.path.stem} / {flight.profile.name}"))
+    link = metrics["link"]
+    out.print(
+        f"link: telemetry age p50 {_fmt(link['telemetry_age_ms_p50'])} ms, p99 {_fmt(link['telemetry_age_ms_p99'])} ms, "
+        f"loss {_fmt(link['telemetry_loss'])}, round trip {_fmt(link['round_trip_ms'])} ms"
+    )
+    for event in metrics["safety"]["events"]:
+        if event["action"] in ("failsafe_landing", "emergency_stop"):
+            err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
+    err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
+    if outcome.exit_code:
+        raise typer.Exit(outcome.exit_code)
+
+
+@app.command()
+def emulate(
+    port: int = typer.Option(19850, help="UDP port on 127.0.0.1 (0: any free one)"),
+    duration: float = typer.Option(600.0, help="stop by itself after this many seconds"),
+    loss: float = typer.Option(0.0, help="packet loss rate, each direction (0..1)"),
+    loss_from: float = typer.Option(0.0, help="loss starts at this time, s (so a link can connect first)"),
+    latency_ms: float = typer.Option(0.0, help="added one-way latency, ms"),
+    jitter_ms: float = typer.Option(0.0, help="latency jitter, +/- ms"),
+    mute_at: Optional[float] = typer.Option(None, help="go mute at this time, s (socket open, no traffic)"),
+    die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
+    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON"),
+    seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
+) -> None:
+    """Run the virtual Crazyflie in the foreground: udp://127.0.0.1:PORT, for cfdeploy fly --uri."""
+    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
+    from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie
+
+    try:
+        vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
+        faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
+                            mute_at_s=mute_at, die_at_s=die_at, seed=seed)
+        vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed)
+        vcf.start()
+    except (ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    out.print(f"virtual Crazyflie on {vcf.uri} for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    try:
+        while not vcf.join(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        vcf.stop()
+    state = vcf.state()
+    out.print(
+        f"{'died' if state.dead else 'stopped'} at t = {state.t_s:.1f} s: z = {state.z_m:.3f} m, "
+        f"motors {'on' if state.motors_on else 'off'}, {'locked (' + state.lock_reason + ')' if state.locked else 'not locked'}, "
+        f"{state.setpoint_count} setpoints",
+        highlight=False,
+    )
 
 
 def _error_line(message: str, prefix: str = "error: ") -> None:

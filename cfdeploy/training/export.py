@@ -105,10 +105,12 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
     def act(scaled_obs: np.ndarray) -> np.ndarray:
         return session.run(None, {"obs": (scaled_obs * scale32).reshape(1, -1).astype(np.float32)})[0][0]
 
-    scaled = parity_observations(act, env)
+    physical = (parity_observations(act, env).astype(np.float64) * obs_scale).astype(np.float32)
+    # predict() gets exactly what the graph feeds its network: the float32 quotient (IEEE division
+    # is correctly rounded, so numpy's float32 division equals the graph's).
+    scaled = physical / scale32
     expected, _ = model.predict(scaled, deterministic=True)  # batched: one call
     expected = np.asarray(expected, dtype=np.float64).reshape(-1)
-    physical = (scaled.astype(np.float64) * obs_scale).astype(np.float32)
     got = np.array([session.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
     error = float(np.max(np.abs(got - expected)))
     if not error < PARITY_TOLERANCE:

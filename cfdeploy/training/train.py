@@ -26,6 +26,10 @@ from cfdeploy.training.config import TRAINING
 ALGORITHMS = ("ddpg", "td3", "ppo")
 
 
+class TrainingFailed(Exception):
+    """Training ran but its result cannot be shipped (e.g. the export's parity gate failed)."""
+
+
 @dataclass
 class TrainSettings:
     plant: str
@@ -193,7 +197,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     from stable_baselines3.common.monitor import Monitor
 
     from cfdeploy.training.envs import EnvOptions, PlantEnv
-    from cfdeploy.training.export import export_policy
+    from cfdeploy.training.export import ExportFailed, export_policy
 
     torch.set_num_threads(1)
     out_dir = Path(out_dir)
@@ -236,9 +240,16 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
     }
-    onnx_path = out_dir / f"{algo}.onnx"
-    parity = export_policy(model, PlantEnv(settings.plant, env_options), onnx_path, training_record)
-    config_path = out_dir / f"{algo}.train.json"
-    config_path.write_text(json.dumps({**training_record, "parity_max_abs_error": parity, "curve": [curve_steps, curve_returns]}, indent=1) + "\n")
+    # Save the trained model first: a failed export must not lose the training.
     model.save(out_dir / f"{algo}.zip")
+    config_path = out_dir / f"{algo}.train.json"
+    record = {**training_record, "curve": [curve_steps, curve_returns]}
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    onnx_path = out_dir / f"{algo}.onnx"
+    try:
+        parity = export_policy(model, PlantEnv(settings.plant, env_options), onnx_path, training_record)
+    except ExportFailed as exc:
+        raise TrainingFailed(f"export of {out_dir / (algo + '.zip')} failed: {exc}") from None
+    record["parity_max_abs_error"] = parity
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
     return TrainResult(onnx_path, config_path, curve_path, wall, parity)

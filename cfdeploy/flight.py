@@ -1,0 +1,436 @@
+"""A flight, start to finish: check everything, connect, fly the profile under the safety machine, write the run directory.
+
+``prepare_flight`` turns a ``FlightConfig`` into a ``Flight`` (controller,
+profile, vehicle calibration, URI) and raises ``BadInput`` before anything is
+opened. ``fly`` connects, runs preflight, and runs the flight loop:
+
+- in phase with telemetry: each tick acts on the sample that just arrived. It
+  waits for a sample newer than the last one until the tick's deadline plus
+  ``PHASE_MARGIN`` of a period; a sample re-phases the deadline onto its
+  arrival, and when none comes the tick runs on the absolute deadline grid of
+  the monotonic clock (tick k+1 due one period after tick k's deadline), so a
+  silent link still gets a decision every period and the watchdog sees it.
+- the safety machine decides every tick (``cfdeploy.safety``): preflight, the
+  unlock setpoints, the takeoff ramp, the profile with the policy in control
+  (observations from the card through ``ObservationBuilder``), landing, motors
+  off; then notify-stop and close. SIGINT and SIGTERM are counted, never
+  raised: the machine lands on the first, and cuts on the second during a
+  failsafe landing.
+- every tick is one row of log.csv, flushed as it goes (a SIGKILL loses at
+  most 0.1 s); manifest.json is written before the first tick and again at
+  the end, metrics.json and plot.png at the end.
+
+The process exits with the machine's exit code: 0 after a normal flight, 1
+after any failsafe, 2 for a refused preflight (and any other BadInput).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import math
+import os
+import platform
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy import __version__
+from cfdeploy.backends.crazyflie import DEFAULT_URI, CrazyflieBackend, check_uri
+from cfdeploy.clock import RealTimeClock
+from cfdeploy.controllers.onnx_policy import OnnxController
+from cfdeploy.errors import BadInput
+from cfdeploy.loop import loop_columns
+from cfdeploy.metrics import run_metrics
+from cfdeploy.observation import ObservationBuilder
+from cfdeploy.plotting import plot_run
+from cfdeploy.profiles import Profile, load_profile
+from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, new_run_dir, write_json
+from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration, crazyflie_thrust_calibration
+from cfdeploy.simulate import resolve_policy
+from sim.plants import PLANTS
+from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
+
+PLANT = "crazyflie"
+PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
+PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
+FLIGHT_COLUMNS = ("phase", "vz", "vbat", "thrust", "cmd", "link")
+FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "thrust": "N", "cmd": "units", "link": "alive"}
+OVERRUN_POLICY = "a tick that starts a whole period or more after its deadline counts each missed period as an overrun"
+
+
+@dataclass
+class FlightConfig:
+    policy: str  # an ONNX model: a path, or a bare name in trained_models/crazyflie/
+    profile: str = "multistep"  # a built-in profile or a CSV file (time_s,reference)
+    duration_s: float | None = None  # the profile's length (default: the profile's own)
+    uri: str = DEFAULT_URI
+    calibration: Path | None = None  # vehicle calibration JSON (default: the Crazyflie 2.1+ defaults)
+    out: Path | None = None
+    runs_root: Path = Path("runs")
+    connect_timeout_s: float = 5.0
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    keepalive: bool = True  # feed the firmware's emergency-stop watchdog once armed
+    max_ticks: int | None = None  # a cap on the loop (tests); None: until the machine is done
+
+
+@dataclass
+class Flight:
+    config: FlightConfig
+    controller: OnnxController
+    profile: Profile
+    vehicle: CrazyflieCalibration
+    calibration_path: Path
+    thrust: ThrustCalibration
+    rate_hz: float
+
+
+def prepare_flight(config: FlightConfig) -> Flight:
+    """Resolve and check a flight; raises BadInput naming the first problem, before anything is opened."""
+    uri = check_uri(config.uri)
+    spec = PLANTS[PLANT].spec
+    controller = OnnxController(resolve_policy(config.policy, PLANT), spec)
+    card = controller.card
+    if card.action.unit != "N":
+        raise BadInput(f"{controller.path.name}: a flight needs a thrust action in N (the deviation from hover), not {card.action.unit!r}")
+    period_ms = card.period_s * 1000.0
+    if abs(period_ms - round(period_ms / 10) * 10) > 1e-6 or round(period_ms) < 10:
+        raise BadInput(f"{controller.path.name}: its control period {card.period_s:g} s is not a multiple of the Crazyflie's 10 ms log period")
+    profile = load_profile(config.profile, spec, config.duration_s)
+    calibration_path = Path(config.calibration) if config.calibration is not None else DEFAULT_CALIBRATION
+    try:
+        vehicle = load_calibration(calibration_path)
+    except ValueError as exc:
+        raise BadInput(f"--calibration: {exc}") from None
+    thrust = crazyflie_thrust_calibration(vehicle)
+    problems = thrust.problems()
+    if problems:
+        raise BadInput(f"--calibration {calibration_path.name}: {'; '.join(problems)}")
+    if config.out is not None and Path(config.out).exists() and (not Path(config.out).is_dir() or any(Path(config.out).iterdir())):
+        claim_run_dir(Path(config.out))  # raises the one-line reason
+    return Flight(replace(config, uri=uri), controller, profile, vehicle, calibration_path, thrust, 1.0 / card.period_s)
+
+
+# -- stop requests ------------------------------------------------------------------------------
+
+
+class StopRequests:
+    """Counts SIGINT and SIGTERM while installed (main thread only); the safety machine reads the count."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.source = "SIGINT (Ctrl-C)"
+        self.times: list[float] = []
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.count += 1
+        self.source = "SIGINT (Ctrl-C)" if signum == signal.SIGINT else "SIGTERM"
+        self.times.append(time.monotonic())
+
+    def __enter__(self) -> "StopRequests":
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+
+# -- the flight loop ----------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
+    """Run the calling thread ahead of the machine's other work while the vehicle flies.
+
+    SCHED_FIFO where the OS allows it (Linux, with the privilege; otherwise the
+    thread keeps its priority, silently), and a shorter GIL switch interval so
+    cflib's threads hand the interpreter back within half a millisecond, not 5 ms.
+    The loop never spins (it waits on a condition), so the priority starves no one.
+    Both are restored on the way out.
+    """
+    previous_interval = sys.getswitchinterval()
+    previous_policy = None
+    sys.setswitchinterval(switch_interval_s)
+    try:
+        if hasattr(os, "sched_setscheduler"):
+            try:
+                previous_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (OSError, AttributeError):
+                previous_policy = None
+        yield
+    finally:
+        sys.setswitchinterval(previous_interval)
+        if previous_policy is not None:
+            try:
+                os.sched_setscheduler(0, previous_policy[0], previous_policy[1])
+            except OSError:
+                pass
+
+
+
+@dataclass
+class FlightResult:
+    columns: list[str]
+    rows: list[tuple]
+    machine: SafetyMachine
+    overruns: int = 0
+    fly_t_s: float | None = None  # when the profile began (on the loop's clock, like every row's t)
+
+    def array(self, name: str) -> np.ndarray:
+        i = self.columns.index(name)
+        return np.array([row[i] for row in self.rows], dtype=float)
+
+
+def flight_columns(obs_names: list[str]) -> list[str]:
+    return [*loop_columns(obs_names), *FLIGHT_COLUMNS]
+
+
+def run_flight_loop(
+    backend: CrazyflieBackend,
+    controller: OnnxController,
+    machine: SafetyMachine,
+    clock: RealTimeClock,
+    rate_hz: float,
+    stops: StopRequests,
+    sink: Any = None,
+    max_ticks: int | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> FlightResult:
+    """Fly until the machine is done (armed by preflight before this is called). Every tick is one row."""
+    dt = 1.0 / rate_hz
+    margin = PHASE_MARGIN * dt
+    card = controller.card
+    builder = ObservationBuilder(card.observations, "y", dt)
+    n_obs = len(card.observations)
+    nan_obs = (math.nan,) * n_obs
+    columns = flight_columns([o.name for o in card.observations])
+    result = FlightResult(columns, [], machine)
+    rows = result.rows
+    append = sink.append if sink is not None else None
+    hover_n = machine.calibration.hover_thrust_n
+    perf = time.perf_counter
+    policy_started = False
+    backend.arm(clock.now())
+    deadline = clock.now()
+    last_seq = -1
+    k = 0
+    while max_ticks is None or k < max_ticks:
+        fresh = backend.wait_for_sample(last_seq, deadline + margin)
+        start = clock.now()
+        if fresh:
+            due = backend.sample.t_s  # in phase: the tick is due when its sample arrives
+            last_seq = backend.sample.seq
+        else:
+            due = deadline + margin
+        late = max(start - due, 0.0)
+        if start - deadline >= dt + margin:  # missed whole periods (a stall): count them, never burst
+            result.overruns += int((start - deadline - margin) // dt)
+        deadline = (due if fresh else deadline) + dt
+        if deadline <= start:
+            deadline = start + dt  # back on a grid from now
+        measurement = backend.read(start)
+        telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
+        link_alive = backend.link_alive(start)
+        reference = machine.reference_m(start)
+        u = math.nan
+        obs: Any = nan_obs
+        compute = 0.0
+        if reference is not None and measurement is not None:
+            if not policy_started:
+                builder.reset()
+                controller.reset()
+                policy_started = True
+            obs = builder.build(measurement.signals, reference, start)
+            c0 = perf()
+            u = controller.act(obs)
+            compute = perf() - c0
+        command = machine.step(
+            start, telemetry, link_alive=link_alive, thrust_n=hover_n + u, overruns=result.overruns,
+            stop_requests=stops.count, stop_source=stops.source,
+        )
+        if command.emergency_stop:
+            backend.emergency_stop()
+        else:
+            backend.apply(0.0 if command.motors_off else command.thrust_n, clock.now())
+        if command.phase is Phase.FLYING and result.fly_t_s is None:
+            result.fly_t_s = start
+        z = telemetry.z_m if telemetry is not None else math.nan
+        r = command.reference_m if command.reference_m is not None else math.nan
+        row = (
+            k, start, r, z, z, u, *obs, late * 1e3, compute * 1e3,
+            (start - measurement.t_s) * 1e3 if measurement is not None else math.nan,
+            PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
+            (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
+            command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
+        )
+        rows.append(row)
+        if append is not None:
+            append(row)
+        if progress is not None and (k % 10 == 0 or command.events):
+            progress(command.phase.value, z)
+        k += 1
+        if command.done:
+            break
+    return result
+
+
+# -- the run directory --------------------------------------------------------------------------
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def link_and_timing_figures(result: FlightResult, backend: CrazyflieBackend, rate_hz: float) -> dict[str, Any]:
+    t, age, late, compute = (result.array(c) for c in ("t", "meas_age", "late", "compute"))
+    period_ms = np.diff(t) * 1e3 if len(t) > 1 else np.array([])
+    airborne = np.isin(result.array("phase"), [PHASE_CODES[p.value] for p in (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)])
+    return {
+        "timing": {
+            "ticks": len(result.rows),
+            "rate_hz": rate_hz,
+            "period_ms_p50": _pct(period_ms, 50), "period_ms_p99": _pct(period_ms, 99),
+            "late_ms_p50": _pct(late, 50), "late_ms_p99": _pct(late, 99),
+            "compute_ms_p50": _pct(compute, 50), "compute_ms_p99": _pct(compute, 99),
+            "overruns": result.overruns, "overrun_policy": OVERRUN_POLICY,
+        },
+        "link": {
+            "telemetry_age_ms_p50": _pct(age, 50), "telemetry_age_ms_p99": _pct(age, 99),
+            "telemetry_age_ms_max_airborne": float(np.nanmax(age[airborne])) if airborne.any() and np.isfinite(age[airborne]).any() else None,
+            "telemetry_age_note": "host side: tick start minus the sample's arrival (the vehicle's own estimate delay is not in it)",
+            **backend.link_figures(),
+        },
+    }
+
+
+def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | None:
+    """The sim metrics (run_metrics) over the FLYING phase, time from the profile's start."""
+    phase = result.array("phase")
+    flying = phase == PHASE_CODES[Phase.FLYING.value]
+    if flying.sum() < 2 or result.fly_t_s is None:
+        return None
+    t = result.array("t")[flying] - result.fly_t_s
+    r, y, u = (result.array(c)[flying] for c in ("r", "y", "u"))
+    keep = np.isfinite(r) & np.isfinite(y) & np.isfinite(u)
+    if keep.sum() < 2:
+        return None
+    measured = run_metrics(t[keep], r[keep], y[keep], u[keep], period_s=1.0 / rate_hz)
+    measured["scope"] = "the profile phase (FLYING) only; t from the profile's start; u is the policy's thrust deviation (N)"
+    return measured
+
+
+def _manifest(flight: Flight, backend: CrazyflieBackend | None, status: str, t0_unix: float | None) -> dict[str, Any]:
+    ctrl = flight.controller
+    return {
+        "format": RUN_FORMAT,
+        "kind": "flight",
+        "status": status,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cfdeploy_version": __version__,
+        "command": sys.argv[1:],
+        "plant": {"name": PLANT, "vehicle": flight.vehicle.name},
+        "uri": flight.config.uri,
+        "controller": {**ctrl.describe(), "card": ctrl.card.to_dict()},
+        "profile": flight.profile.describe(),
+        "loop": {"rate_hz": flight.rate_hz, "period_s": 1.0 / flight.rate_hz, "clock": "realtime", "paced_by": "telemetry",
+                 "phase_margin_s": PHASE_MARGIN / flight.rate_hz, "overrun_policy": OVERRUN_POLICY},
+        "calibration": {"file": str(flight.calibration_path), **flight.vehicle.numbers(), "name": flight.vehicle.name,
+                        "hover_cmd": flight.vehicle.hover_cmd(), "newtons_per_cmd": flight.vehicle.newtons_per_cmd},
+        "thrust_calibration": {"hover_thrust_n": flight.thrust.hover_thrust_n, "max_thrust_n": flight.thrust.max_thrust_n,
+                               "newtons_per_unit": flight.thrust.newtons_per_unit},
+        "thrust_law": "total thrust = hover_thrust_n + the policy's action (N); command = total / newtons_per_cmd, clipped to [0, 60000]",
+        "limits": {name: getattr(flight.config.limits, name) for name in flight.config.limits.__dataclass_fields__},
+        "phase_codes": PHASE_CODES,
+        "backend": backend.describe() if backend is not None else {"name": "crazyflie", "uri": flight.config.uri},
+        "t0_unix": t0_unix,
+        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
+    }
+
+
+def _units(flight: Flight) -> dict[str, str]:
+    units = {"t": "s", "r": "m", "y": "m", "y_meas": "m", "u": "N", "late": "ms", "compute": "ms", "meas_age": "ms", **FLIGHT_UNITS}
+    for obs in flight.controller.card.observations:
+        units[f"obs.{obs.name}"] = obs.unit
+    return units
+
+
+@dataclass
+class FlightOutcome:
+    path: Path
+    exit_code: int
+    metrics: dict[str, Any]
+
+
+def connect(flight: Flight, clock: RealTimeClock) -> CrazyflieBackend:
+    backend = CrazyflieBackend(
+        flight.config.uri, flight.vehicle.newtons_per_cmd, clock, connect_timeout_s=flight.config.connect_timeout_s,
+        log_period_ms=int(round(1000.0 / flight.rate_hz)), watchdog_s=flight.config.limits.stale_telemetry_s,
+        keepalive=flight.config.keepalive,
+    )
+    backend.open()
+    return backend
+
+
+def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on_connected: Callable[[Path], None] | None = None) -> FlightOutcome:
+    """Connect, preflight, fly, land, and write the run directory. BadInput when nothing answers or preflight refuses."""
+    cfg = flight.config
+    clock = RealTimeClock()
+    machine = SafetyMachine(flight.profile, flight.thrust, cfg.limits, plant=PLANT)
+    with StopRequests() as stops:
+        backend = connect(flight, clock)
+        try:
+            now = clock.now()
+            measurement = backend.read(now)
+            telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
+            verdict = machine.preflight(now, telemetry, link_alive=backend.link_alive(now), card=flight.controller.card)
+            if not verdict.ok:
+                raise BadInput(verdict.message())
+            label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"
+            path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
+            # log.csv's t and every event's t_s are on the loop's clock; t0_unix is that clock's zero in wall time.
+            manifest = _manifest(flight, backend, "flying", time.time() - clock.now())
+            write_json(path / "manifest.json", manifest)
+            if on_connected is not None:
+                on_connected(path)
+            columns = flight_columns([o.name for o in flight.controller.card.observations])
+            with LogWriter(path / "log.csv", columns, _units(flight)) as log, realtime_thread():
+                result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
+                                         max_ticks=cfg.max_ticks, progress=progress)
+        finally:
+            backend.safe_stop()  # thrust 0 (unless the vehicle was cut) and notify-setpoint-stop
+            backend.close()
+    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": machine.phase.value, "exit_code": machine.exit_code}
+    measured = profile_metrics(result, flight.rate_hz)
+    if measured is not None:
+        stable = measured.pop("stable")
+        metrics.update({"stable": stable, **measured})
+    metrics.update(link_and_timing_figures(result, backend, flight.rate_hz))
+    metrics["safety"] = machine.summary()
+    metrics["events"] = [e.to_dict() for e in machine.events]
+    write_json(path / "metrics.json", metrics)
+    if result.rows:
+        t = result.array("t")
+        plot_run(
+            path / "plot.png", t, result.array("r"), result.array("y"), result.array("thrust"), "m", "thrust", "N",
+            f"flight / {flight.controller.path.stem} / {flight.profile.name} / {machine.phase.value}",
+            u_bounds=(0.0, flight.thrust.max_thrust_n), events=[e for e in metrics["events"] if e["t_s"] is not None and e["action"] != "arm"],
+        )
+    manifest["status"] = machine.phase.value
+    manifest["exit_code"] = machine.exit_code
+    manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    write_json(path / "manifest.json", manifest)
+    return FlightOutcome(path, machine.exit_code, metrics)
