@@ -157,7 +157,8 @@ def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
     SCHED_FIFO where the OS allows it (Linux, with the privilege; otherwise the
     thread keeps its priority, silently), and a shorter GIL switch interval so
     cflib's threads hand the interpreter back within half a millisecond, not 5 ms.
-    The loop never spins (it waits on a condition), so the priority starves no one.
+    The loop never spins (it waits on a condition), nor do cflib's threads (blocking
+    reads with timeouts), so the priority starves no one.
     Both are restored on the way out.
     """
     previous_interval = sys.getswitchinterval()
@@ -390,7 +391,9 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     cfg = flight.config
     clock = RealTimeClock()
     machine = SafetyMachine(flight.profile, flight.thrust, cfg.limits, plant=PLANT)
-    with StopRequests() as stops:
+    # realtime_thread before connecting: cflib's threads (receive, incoming, ping) inherit its policy,
+    # so none of them holds the interpreter's lock at a lower priority than the loop.
+    with StopRequests() as stops, realtime_thread():
         backend = connect(flight, clock)
         try:
             now = clock.now()
@@ -407,7 +410,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             if on_connected is not None:
                 on_connected(path)
             columns = flight_columns([o.name for o in flight.controller.card.observations])
-            with LogWriter(path / "log.csv", columns, _units(flight)) as log, realtime_thread():
+            with LogWriter(path / "log.csv", columns, _units(flight)) as log:
                 result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
                                          max_ticks=cfg.max_ticks, progress=progress)
         finally:

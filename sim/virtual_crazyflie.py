@@ -606,7 +606,7 @@ class VirtualCrazyflie:
                 return
             with self._lock:
                 wake = min(next_tick, self._next_due(), self.duration_s)
-            if faults.mute_at_s is not None:
+            if faults.mute_at_s is not None and not self._muted:  # once mute, the past mute time must not wake it: a busy loop
                 wake = min(wake, max(faults.mute_at_s, now))
             if faults.die_at_s is not None:
                 wake = min(wake, faults.die_at_s)

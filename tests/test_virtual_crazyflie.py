@@ -316,7 +316,9 @@ def test_30_percent_loss_from_the_start_fails_to_connect_cleanly():
         assert not connected.wait(2.0)
         t0 = time.monotonic()
         cf.close_link()
-        assert time.monotonic() - t0 < 2.0
+        # close_link waits out two 1 s timeouts (the UDP receive thread's recv, the incoming
+        # handler's queue get): 1.0 or 2.0 s by their phase, so 2.0 itself is a pass.
+        assert time.monotonic() - t0 < 2.5
         state = vcf.state()
         assert state.dropped_in + state.dropped_out >= 1  # the chain broke at a lost packet
 
