@@ -19,7 +19,7 @@ import numpy as np
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.metrics import METRIC_KEYS
 from cfdeploy.onnx_io import linear_policy_graph
-from cfdeploy.simulate import PerturbationOptions, SimConfig, closed_loop, measure, prepare, trained_models_dir
+from cfdeploy.simulate import PerturbationOptions, SimConfig, closed_loop, default_profile, measure, prepare, trained_models_dir
 from sim.plants import PLANTS, make_plant
 from sim.scenarios import SCENARIOS
 
@@ -134,8 +134,10 @@ def catalog_markdown(root: Path | None = None) -> str:
         spec = PLANTS[plant].spec
         tests = ["nominal", *[s for s in SCENARIOS[plant] if s != "nominal"]]
         lines += ["", f"## {plant}: {spec.title}", ""]
+        profile = default_profile(plant)
         for scenario in tests:
-            lines += [f"### {scenario}", "", "| controller | " + " | ".join(METRIC_KEYS) + " | stable |",
+            margins_note = "margins on the nominal plant" if scenario == "nominal" else "margins: see nominal"
+            lines += [f"### {scenario} ({profile} profile; {margins_note})", "", "| controller | " + " | ".join(METRIC_KEYS) + " | stable |",
                       "|---" * (len(METRIC_KEYS) + 2) + "|"]
             for path in paths:
                 metrics = _run(path, plant, scenario=scenario, margins=scenario == "nominal")
