@@ -6,6 +6,9 @@ deadline; it never sleeps for a duration, so no drift accumulates.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 
 
@@ -57,3 +60,34 @@ class RealTimeClock:
             time.sleep(remaining - self.spin_s)
         while time.perf_counter() < target:
             pass
+
+
+@contextlib.contextmanager
+def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
+    """Run the calling thread ahead of the machine's other work while the vehicle flies.
+
+    SCHED_FIFO where the OS allows it (Linux, with the privilege; otherwise the
+    thread keeps its priority, silently), and a shorter GIL switch interval so
+    cflib's threads hand the interpreter back within half a millisecond, not 5 ms.
+    The loop spins at most ``RealTimeClock.spin_s`` per tick and otherwise
+    sleeps or waits, so the priority starves no one.
+    Both are restored on the way out.
+    """
+    previous_interval = sys.getswitchinterval()
+    previous_policy = None
+    sys.setswitchinterval(switch_interval_s)
+    try:
+        if hasattr(os, "sched_setscheduler"):
+            try:
+                previous_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (OSError, AttributeError):
+                previous_policy = None
+        yield
+    finally:
+        sys.setswitchinterval(previous_interval)
+        if previous_policy is not None:
+            try:
+                os.sched_setscheduler(0, previous_policy[0], previous_policy[1])
+            except OSError:
+                pass

@@ -44,7 +44,7 @@ import numpy as np
 
 from cfdeploy import __version__
 from cfdeploy.backends.crazyflie import DEFAULT_URI, CrazyflieBackend, check_uri
-from cfdeploy.clock import RealTimeClock
+from cfdeploy.clock import RealTimeClock, realtime_thread
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import loop_columns
@@ -148,38 +148,6 @@ class StopRequests:
 
 
 # -- the flight loop ----------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
-    """Run the calling thread ahead of the machine's other work while the vehicle flies.
-
-    SCHED_FIFO where the OS allows it (Linux, with the privilege; otherwise the
-    thread keeps its priority, silently), and a shorter GIL switch interval so
-    cflib's threads hand the interpreter back within half a millisecond, not 5 ms.
-    The loop never spins (it waits on a condition), nor do cflib's threads (blocking
-    reads with timeouts), so the priority starves no one.
-    Both are restored on the way out.
-    """
-    previous_interval = sys.getswitchinterval()
-    previous_policy = None
-    sys.setswitchinterval(switch_interval_s)
-    try:
-        if hasattr(os, "sched_setscheduler"):
-            try:
-                previous_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (OSError, AttributeError):
-                previous_policy = None
-        yield
-    finally:
-        sys.setswitchinterval(previous_interval)
-        if previous_policy is not None:
-            try:
-                os.sched_setscheduler(0, previous_policy[0], previous_policy[1])
-            except OSError:
-                pass
-
 
 
 @dataclass

@@ -8,6 +8,7 @@ manifest.json, metrics.json and plot.png.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import math
 import platform
@@ -21,7 +22,7 @@ import numpy as np
 
 from cfdeploy import __version__
 from cfdeploy.backends.plant import PlantBackend
-from cfdeploy.clock import RealTimeClock, SimulatedClock
+from cfdeploy.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.controllers.base import Controller
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_policy import OnnxController, read_card
@@ -248,7 +249,7 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
     controller = run.controller
     builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
     clock = RealTimeClock() if realtime else SimulatedClock()
-    with PlantBackend(plant) as backend:
+    with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
         return run_loop(
             backend, controller, builder, profile, clock, run.rate_hz, "y",
             monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
