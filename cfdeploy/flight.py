@@ -26,14 +26,9 @@ after any failsafe, 2 for a refused preflight (and any other BadInput).
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import math
-import os
-import platform
 import signal
-import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -42,7 +37,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy import __version__
 from cfdeploy.backends.crazyflie import DEFAULT_URI, CrazyflieBackend, check_uri
 from cfdeploy.clock import RealTimeClock, realtime_thread
 from cfdeploy.controllers.onnx_policy import OnnxController
@@ -52,7 +46,7 @@ from cfdeploy.metrics import run_metrics
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.plotting import plot_run
 from cfdeploy.profiles import Profile, load_profile
-from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, new_run_dir, write_json
+from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, manifest_header, new_run_dir, write_json
 from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration, crazyflie_thrust_calibration
 from cfdeploy.simulate import resolve_policy
 from sim.plants import PLANTS
@@ -305,12 +299,7 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
 def _manifest(flight: Flight, backend: CrazyflieBackend | None, status: str, t0_unix: float | None) -> dict[str, Any]:
     ctrl = flight.controller
     return {
-        "format": RUN_FORMAT,
-        "kind": "flight",
-        "status": status,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "cfdeploy_version": __version__,
-        "command": sys.argv[1:],
+        **manifest_header("flight", status),
         "plant": {"name": PLANT, "vehicle": flight.vehicle.name},
         "uri": flight.config.uri,
         "controller": {**ctrl.describe(), "card": ctrl.card.to_dict()},
@@ -326,7 +315,6 @@ def _manifest(flight: Flight, backend: CrazyflieBackend | None, status: str, t0_
         "phase_codes": PHASE_CODES,
         "backend": backend.describe() if backend is not None else {"name": "crazyflie", "uri": flight.config.uri},
         "t0_unix": t0_unix,
-        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
     }
 
 

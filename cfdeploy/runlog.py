@@ -13,7 +13,10 @@ import csv
 import datetime as _dt
 import json
 import os
+import platform
 import re
+import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -114,6 +117,21 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         raise BadInput(f"{path} is not a text CSV file") from None
     array = np.array(data, dtype=float).reshape(-1, len(names))
     return {name: array[:, i] for i, name in enumerate(names)}, units
+
+
+def manifest_header(kind: str, status: str) -> dict:
+    """What every manifest.json starts with, whatever ran (a simulation, a flight)."""
+    from cfdeploy import __version__
+
+    return {
+        "format": RUN_FORMAT,
+        "kind": kind,
+        "status": status,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cfdeploy_version": __version__,
+        "command": sys.argv[1:],
+        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
+    }
 
 
 def new_run_dir(root: Path, label: str) -> Path:

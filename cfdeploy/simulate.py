@@ -11,16 +11,12 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import math
-import platform
-import socket
-import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy import __version__
 from cfdeploy.backends.plant import PlantBackend
 from cfdeploy.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.controllers.base import Controller
@@ -33,7 +29,7 @@ from cfdeploy.metrics import SETTLING_BAND, oscillation_growing, run_metrics
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.plotting import plot_run
 from cfdeploy.profiles import Profile, builtin_profile, load_profile
-from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, new_run_dir, write_json
+from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, manifest_header, new_run_dir, write_json
 from sim.perturbations import (
     ActuatorLimits,
     InputDelay,
@@ -332,12 +328,7 @@ def timing_figures(result: LoopResult, rate_hz: float) -> dict[str, Any]:
 def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[str, Any]:
     cfg = run.config
     return {
-        "format": RUN_FORMAT,
-        "kind": "sim",
-        "status": status,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "cfdeploy_version": __version__,
-        "command": sys.argv[1:],
+        **manifest_header("sim", status),
         "plant": run.plant.describe(),
         "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
         "controller": {**run.controller.describe(), "card": run.controller.card.to_dict()},
@@ -346,7 +337,6 @@ def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[st
                  "overrun_policy": OVERRUN_POLICY},
         "backend": backend_info,
         "seed": cfg.seed,
-        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
     }
 
 
