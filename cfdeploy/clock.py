@@ -7,6 +7,7 @@ deadline; it never sleeps for a duration, so no drift accumulates.
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import sys
 import time
@@ -75,6 +76,9 @@ def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
     """
     previous_interval = sys.getswitchinterval()
     previous_policy = None
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()  # a full collection can stall the loop for milliseconds; collect before and after instead
     sys.setswitchinterval(switch_interval_s)
     try:
         if hasattr(os, "sched_setscheduler"):
@@ -85,6 +89,8 @@ def realtime_thread(priority: int = 10, switch_interval_s: float = 0.0005):
                 previous_policy = None
         yield
     finally:
+        if gc_was_enabled:
+            gc.enable()
         sys.setswitchinterval(previous_interval)
         if previous_policy is not None:
             try:
