@@ -297,7 +297,7 @@ def emulate(
 ) -> None:
     """Run the virtual Crazyflie in the foreground: udp://127.0.0.1:PORT, for cfdeploy fly --uri."""
     from sim.plants.crazyflie_realistic import default_calibration, load_calibration
-    from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie
+    from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
 
     try:
         vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
@@ -308,20 +308,7 @@ def emulate(
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     out.print(f"virtual Crazyflie on {vcf.uri} for {duration:g} s (Ctrl-C stops it)", highlight=False)
-    try:
-        while not vcf.join(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        vcf.stop()
-    state = vcf.state()
-    out.print(
-        f"{'died' if state.dead else 'stopped'} at t = {state.t_s:.1f} s: z = {state.z_m:.3f} m, "
-        f"motors {'on' if state.motors_on else 'off'}, {'locked (' + state.lock_reason + ')' if state.locked else 'not locked'}, "
-        f"{state.setpoint_count} setpoints",
-        highlight=False,
-    )
+    out.print(serve_in_foreground(vcf), highlight=False)
 
 
 def _error_line(message: str, prefix: str = "error: ") -> None:

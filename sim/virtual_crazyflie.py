@@ -1073,6 +1073,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"virtual Crazyflie on {vcf.uri} for {args.duration:g} s (Ctrl-C stops it)", flush=True)
+    print(serve_in_foreground(vcf), flush=True)
+    return 0
+
+
+def serve_in_foreground(vcf: VirtualCrazyflie) -> str:
+    """Serve a started vehicle until its duration ends, it dies, or Ctrl-C; stop it; return a summary line."""
     try:
         while not vcf.join(0.5):
             pass
@@ -1082,14 +1088,12 @@ def main(argv: list[str] | None = None) -> int:
         vcf.stop()
     state = vcf.state()
     how = "died" if state.dead else "stopped"
-    print(
+    return (
         f"{how} at t = {state.t_s:.1f} s{' (muted before)' if state.muted else ''}: "
         f"z = {state.z_m:.3f} m, motors {'on' if state.motors_on else 'off'}, "
         f"{'locked (' + state.lock_reason + ')' if state.locked else 'not locked'}, "
-        f"{state.setpoint_count} setpoints, {state.packets_in} packets in, {state.packets_out} out",
-        flush=True,
+        f"{state.setpoint_count} setpoints, {state.packets_in} packets in, {state.packets_out} out"
     )
-    return 0
 
 
 if __name__ == "__main__":
