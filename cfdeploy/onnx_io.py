@@ -31,6 +31,20 @@ def attach_card(model: onnx.ModelProto, card: ModelCard) -> onnx.ModelProto:
     return model
 
 
+def strip_provenance(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Drop what an exporter records about the machine it ran on (source paths and stack traces on each node)."""
+    for node in model.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+    for value in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output):
+        del value.metadata_props[:]
+        value.doc_string = ""
+    for init in model.graph.initializer:
+        del init.metadata_props[:]
+    model.graph.doc_string = ""
+    return model
+
+
 def load_model(path: Path) -> onnx.ModelProto:
     path = Path(path)
     if not path.is_file():

@@ -19,7 +19,7 @@ import numpy as np
 
 from cfdeploy.card import ActionSpec, ModelCard
 from cfdeploy.errors import BadInput
-from cfdeploy.onnx_io import OPSET, attach_card
+from cfdeploy.onnx_io import OPSET, attach_card, strip_provenance
 
 PARITY_SAMPLES = 10_000
 PARITY_TOLERANCE = 1e-5
@@ -97,7 +97,7 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
         raw_path = Path(tmp) / "raw.onnx"
         torch.onnx.export(module, (dummy,), str(raw_path), input_names=["obs"], output_names=["action"],
                           opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
-        graph = onnx.load(str(raw_path))
+        graph = strip_provenance(onnx.load(str(raw_path)))
     # Parity against predict() on observations from the training distribution.
     session = ort.InferenceSession(graph.SerializeToString(), providers=["CPUExecutionProvider"])
     scale32 = obs_scale.astype(np.float32)
