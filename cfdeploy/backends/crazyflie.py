@@ -20,7 +20,13 @@ time and the safety machine owns every decision. What it adds to cflib
   armed, so a host that stops deciding (a killed process, a hung loop) cuts
   the motors within 1 s instead of leaving the last thrust on for 2 s;
 - the emergency stop, and notify-setpoint-stop at the end; ``safe_stop`` and
-  ``close`` may be called any number of times, from any path.
+  ``close`` may be called any number of times, from any path;
+- link errors handled off the sending thread. cflib reports a failed send
+  (a dead peer: "connection refused") by calling its link-error handler from
+  inside ``Crazyflie.send_packet`` while it holds the send lock; the handler
+  joins the ping thread, which waits for that lock: the caller (our loop)
+  deadlocks forever. The backend hands every link error to a thread of its
+  own, once, and no send of the loop's can raise into the loop.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 from cfdeploy.backends.base import Backend, Measurement
 from cfdeploy.errors import BadInput
@@ -63,6 +69,17 @@ def check_uri(uri: str) -> str:
         f"--uri {uri!r} is not a Crazyflie URI; expected radio://DONGLE/CHANNEL/RATE/ADDRESS "
         f"(e.g. {DEFAULT_URI}) or udp://HOST:PORT (e.g. udp://127.0.0.1:19850)"
     )
+
+
+def deferred_link_errors(handler: Callable[[str], None]) -> Callable[[str], None]:
+    """``handler`` run on its own thread for the first link error; later ones are dropped (the link is gone)."""
+    taken = threading.Lock()
+
+    def on_error(message: str) -> None:
+        if taken.acquire(blocking=False):
+            threading.Thread(target=handler, args=(message,), name="cflib-link-error", daemon=True).start()
+
+    return on_error
 
 
 def init_drivers_once() -> None:
@@ -163,6 +180,7 @@ class CrazyflieBackend(Backend):
         from cflib.crazyflie import Crazyflie
 
         cf = Crazyflie(rw_cache=None)
+        cf._link_error_cb = deferred_link_errors(cf._link_error_cb)  # before open_link hands it to the driver
         self.cf = cf
         fully, failed = threading.Event(), threading.Event()
         why: list[str] = []
@@ -311,9 +329,12 @@ class CrazyflieBackend(Backend):
         self.last_cmd = cmd
         if self._estopped or self.cf is None or self.cf.link is None:
             return
-        self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
-        self.setpoints_sent += 1
-        self._feed_keepalive(now)
+        try:
+            self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
+            self.setpoints_sent += 1
+            self._feed_keepalive(now)
+        except Exception as exc:  # the link went away between the check and the send
+            self._on_lost(self.uri, f"send failed: {exc}")
 
     def _feed_keepalive(self, now: float, force: bool = False) -> None:
         if not (self.keepalive and self._armed) or self._estopped or self.cf is None or self.cf.link is None:
@@ -321,7 +342,10 @@ class CrazyflieBackend(Backend):
         if force or self._keepalive_t is None or now - self._keepalive_t >= KEEPALIVE_PERIOD_S:
             supervisor = getattr(self.cf, "supervisor", None)
             if supervisor is not None and hasattr(supervisor, "send_emergency_stop_watchdog"):
-                supervisor.send_emergency_stop_watchdog()
+                try:
+                    supervisor.send_emergency_stop_watchdog()
+                except Exception as exc:
+                    self._on_lost(self.uri, f"send failed: {exc}")
                 self._keepalive_t = now
 
     def emergency_stop(self) -> None:
