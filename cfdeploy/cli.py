@@ -246,16 +246,16 @@ def fly(
     policy: str = typer.Option(..., help="an ONNX controller: a path, or a bare name (td3.onnx) in trained_models/crazyflie/"),
     profile: str = typer.Option("multistep", help="step, multistep or a CSV file (time_s,reference)"),
     duration: Optional[float] = typer.Option(None, help="profile length, s (default: the profile's)"),
-    uri: str = typer.Option("radio://0/80/2M/E7E7E7E7E7", help="the vehicle: radio://DONGLE/CHANNEL/RATE/ADDRESS, or udp://HOST:PORT (cfdeploy emulate)"),
-    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
+    uri: str = typer.Option("radio://0/80/2M/E7E7E7E7E7", help="the vehicle: a Crazyflie at radio://DONGLE/CHANNEL/RATE/ADDRESS or udp://HOST:PORT (cfdeploy emulate), or a PX4/ArduPilot multirotor at mavlink:CONNECTION, any pymavlink connection string (e.g. mavlink:udpin:127.0.0.1:14550; cfdeploy emulate --mavlink)"),
+    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json; for mavlink: quad250_mavlink.json)"),
     connect_timeout: float = typer.Option(5.0, help="give up connecting after this many seconds"),
-    keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
+    keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
-    """Fly a Crazyflie (real or virtual) through cflib under the safety layer and write a run directory."""
-    from cfdeploy.backends.crazyflie import check_uri
+    """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
+    from cfdeploy.backends.vehicle import check_vehicle_uri
 
-    check_uri(uri)  # before the heavy imports: a typo costs no wait
+    check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
     from cfdeploy.flight import FlightConfig, fly as run_flight, prepare_flight
 
     flight = prepare_flight(FlightConfig(
@@ -277,6 +277,9 @@ def fly(
     for event in metrics["safety"]["events"]:
         if event["action"] in ("failsafe_landing", "emergency_stop"):
             err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
+    for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
+        if event["text"].startswith(("emergency stop", "no link", "left to", "the flight ended", "the autopilot did not")):
+            err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['text']}", highlight=False)
     err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
     if outcome.exit_code:
         raise typer.Exit(outcome.exit_code)
@@ -284,7 +287,12 @@ def fly(
 
 @app.command()
 def emulate(
-    port: int = typer.Option(19850, help="UDP port on 127.0.0.1 (0: any free one)"),
+    mavlink: bool = typer.Option(False, "--mavlink", help="a virtual MAVLink multirotor (ArduPilot Copter, or --autopilot px4) instead of a Crazyflie"),
+    port: Optional[int] = typer.Option(None, help="UDP port on 127.0.0.1 (0: any free one; default 19850, or 14555 with --mavlink: fly it with mavlink:udpout)"),
+    gcs_port: int = typer.Option(14550, help="--mavlink: the UDP port it streams to, as SITL does (fly it with mavlink:udpin:127.0.0.1:PORT)"),
+    autopilot: str = typer.Option("ardupilot", help="--mavlink: ardupilot or px4"),
+    origin_at: float = typer.Option(0.0, help="--mavlink: its EKF origin is set at this time, s (no altitude before it)"),
+    no_origin: bool = typer.Option(False, "--no-origin", help="--mavlink: never set the EKF origin (armable, but never an altitude)"),
     duration: float = typer.Option(600.0, help="stop by itself after this many seconds"),
     loss: float = typer.Option(0.0, help="packet loss rate, each direction (0..1)"),
     loss_from: float = typer.Option(0.0, help="loss starts at this time, s (so a link can connect first)"),
@@ -292,10 +300,15 @@ def emulate(
     jitter_ms: float = typer.Option(0.0, help="latency jitter, +/- ms"),
     mute_at: Optional[float] = typer.Option(None, help="go mute at this time, s (socket open, no traffic)"),
     die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
-    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON"),
+    calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
     seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
 ) -> None:
-    """Run the virtual Crazyflie in the foreground: udp://127.0.0.1:PORT, for cfdeploy fly --uri."""
+    """Run a virtual vehicle in the foreground, for cfdeploy fly --uri: a Crazyflie (udp://127.0.0.1:PORT) or, with --mavlink, a MAVLink multirotor."""
+    if mavlink:
+        _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
+                         mute_at, die_at, calibration, seed)
+        return
+    port = 19850 if port is None else port
     from sim.plants.crazyflie_realistic import default_calibration, load_calibration
     from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
 
@@ -309,6 +322,27 @@ def emulate(
         raise BadInput(str(exc)) from None
     out.print(f"virtual Crazyflie on {vcf.uri} for {duration:g} s (Ctrl-C stops it)", highlight=False)
     out.print(serve_in_foreground(vcf), highlight=False)
+
+
+def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, loss_from, latency_ms, jitter_ms, mute_at, die_at,
+                     calibration, seed) -> None:
+    from sim.plants.crazyflie_realistic import load_calibration
+    from sim.virtual_crazyflie import LinkFaults
+    from sim.virtual_mavlink import DEFAULT_PORT, HOST, VirtualMavlinkVehicle, serve_in_foreground
+
+    try:
+        plant = load_calibration(calibration) if calibration is not None else None
+        faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
+                            mute_at_s=mute_at, die_at_s=die_at, seed=seed)
+        vehicle = VirtualMavlinkVehicle(DEFAULT_PORT if port is None else port, gcs=(HOST, gcs_port), autopilot=autopilot,
+                                        calibration=plant, origin_at_s=origin_at_s, faults=faults, duration_s=duration, seed=seed)
+        vehicle.start()
+    except (ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    origin = "never" if origin_at_s is None else f"at {origin_at_s:g} s"
+    out.print(f"virtual {autopilot} multirotor on udp {HOST}:{vehicle.port}, streaming to {HOST}:{gcs_port}, EKF origin {origin}; "
+              f"fly it with --uri {vehicle.gcs_uri} (or {vehicle.uri}) for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    out.print(serve_in_foreground(vehicle), highlight=False)
 
 
 def _error_line(message: str, prefix: str = "error: ") -> None:

@@ -1,5 +1,10 @@
 """A flight, start to finish: check everything, connect, fly the profile under the safety machine, write the run directory.
 
+One loop for every vehicle: the URI picks the backend (``radio://`` and
+``udp://``: a Crazyflie through cflib; ``mavlink:<connection>``: a PX4 or
+ArduPilot multirotor through pymavlink), and the loop sees only the
+``FlightBackend`` protocol (``cfdeploy.backends.vehicle``).
+
 ``prepare_flight`` turns a ``FlightConfig`` into a ``Flight`` (controller,
 profile, vehicle calibration, URI) and raises ``BadInput`` before anything is
 opened. ``fly`` connects, runs preflight, and runs the flight loop:
@@ -13,7 +18,7 @@ opened. ``fly`` connects, runs preflight, and runs the flight loop:
 - the safety machine decides every tick (``cfdeploy.safety``): preflight, the
   unlock setpoints, the takeoff ramp, the profile with the policy in control
   (observations from the card through ``ObservationBuilder``), landing, motors
-  off; then notify-stop and close. SIGINT and SIGTERM are counted, never
+  off, disarm; then the backend's safe stop and close. SIGINT and SIGTERM are counted, never
   raised: the machine lands on the first, and cuts on the second during a
   failsafe landing.
 - every tick is one row of log.csv, flushed as it goes (a SIGKILL loses at
@@ -37,7 +42,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.backends.crazyflie import DEFAULT_URI, CrazyflieBackend, check_uri
+from cfdeploy.backends.crazyflie import DEFAULT_URI
+from cfdeploy.backends.vehicle import CRAZYFLIE, MAVLINK, FlightBackend, check_vehicle_uri, vehicle_kind
 from cfdeploy.clock import RealTimeClock, realtime_thread
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.errors import BadInput
@@ -50,13 +56,16 @@ from cfdeploy.runlog import RUN_FORMAT, LogWriter, claim_run_dir, manifest_heade
 from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration, crazyflie_thrust_calibration
 from cfdeploy.simulate import resolve_policy
 from sim.plants import PLANTS
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
+from sim.plants.crazyflie import CrazyflieParams
+from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, load_calibration
 
 PLANT = "crazyflie"
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
 FLIGHT_COLUMNS = ("phase", "vz", "vbat", "thrust", "cmd", "link")
 FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "thrust": "N", "cmd": "units", "link": "alive"}
+COMMAND_UNITS = {CRAZYFLIE: "units", MAVLINK: "throttle"}  # log.csv's "cmd": firmware thrust units, or normalised throttle
+VBAT_UNITS = {CRAZYFLIE: "V", MAVLINK: "V/cell"}
 OVERRUN_POLICY = "a tick that starts a whole period or more after its deadline counts each missed period as an overrun"
 
 
@@ -65,13 +74,13 @@ class FlightConfig:
     policy: str  # an ONNX model: a path, or a bare name in trained_models/crazyflie/
     profile: str = "multistep"  # a built-in profile or a CSV file (time_s,reference)
     duration_s: float | None = None  # the profile's length (default: the profile's own)
-    uri: str = DEFAULT_URI
-    calibration: Path | None = None  # vehicle calibration JSON (default: the Crazyflie 2.1+ defaults)
+    uri: str = DEFAULT_URI  # radio:// or udp:// (a Crazyflie), or mavlink:<pymavlink connection string>
+    calibration: Path | None = None  # vehicle calibration JSON (default: the Crazyflie 2.1+'s, or for mavlink: the virtual quad's)
     out: Path | None = None
     runs_root: Path = Path("runs")
     connect_timeout_s: float = 5.0
     limits: SafetyLimits = field(default_factory=SafetyLimits)
-    keepalive: bool = True  # feed the firmware's emergency-stop watchdog once armed
+    keepalive: bool = True  # a Crazyflie: feed the firmware's emergency-stop watchdog once armed
     max_ticks: int | None = None  # a cap on the loop (tests); None: until the machine is done
 
 
@@ -80,24 +89,41 @@ class Flight:
     config: FlightConfig
     controller: OnnxController
     profile: Profile
-    vehicle: CrazyflieCalibration
+    vehicle: Any  # CrazyflieCalibration, or MavlinkCalibration for a MAVLink vehicle
     calibration_path: Path
     thrust: ThrustCalibration
     rate_hz: float
+    kind: str = CRAZYFLIE  # which backend the URI picked
+    thrust_scale: float = 1.0  # the policy's thrust is multiplied by this: vehicle mass / trained mass (MAVLink), 1 (Crazyflie)
+    limits: SafetyLimits | None = None  # the limits the machine runs (a MAVLink vehicle's thrust-rate limit is scaled too)
+
+    @property
+    def safety_limits(self) -> SafetyLimits:
+        return self.limits if self.limits is not None else self.config.limits
+
+
+def trained_mass_kg() -> float:
+    """The mass the shipped Crazyflie policies were trained for (the reduced plant's)."""
+    return float(CrazyflieParams().m)
 
 
 def prepare_flight(config: FlightConfig) -> Flight:
     """Resolve and check a flight; raises BadInput naming the first problem, before anything is opened."""
-    uri = check_uri(config.uri)
+    kind = vehicle_kind(config.uri)
+    uri = check_vehicle_uri(config.uri)
     spec = PLANTS[PLANT].spec
     controller = OnnxController(resolve_policy(config.policy, PLANT), spec)
     card = controller.card
     if card.action.unit != "N":
         raise BadInput(f"{controller.path.name}: a flight needs a thrust action in N (the deviation from hover), not {card.action.unit!r}")
     period_ms = card.period_s * 1000.0
-    if abs(period_ms - round(period_ms / 10) * 10) > 1e-6 or round(period_ms) < 10:
+    if kind == CRAZYFLIE and (abs(period_ms - round(period_ms / 10) * 10) > 1e-6 or round(period_ms) < 10):
         raise BadInput(f"{controller.path.name}: its control period {card.period_s:g} s is not a multiple of the Crazyflie's 10 ms log period")
     profile = load_profile(config.profile, spec, config.duration_s)
+    if config.out is not None and Path(config.out).exists() and (not Path(config.out).is_dir() or any(Path(config.out).iterdir())):
+        claim_run_dir(Path(config.out))  # raises the one-line reason
+    if kind == MAVLINK:
+        return _prepare_mavlink(replace(config, uri=uri), controller, profile)
     calibration_path = Path(config.calibration) if config.calibration is not None else DEFAULT_CALIBRATION
     try:
         vehicle = load_calibration(calibration_path)
@@ -107,9 +133,29 @@ def prepare_flight(config: FlightConfig) -> Flight:
     problems = thrust.problems()
     if problems:
         raise BadInput(f"--calibration {calibration_path.name}: {'; '.join(problems)}")
-    if config.out is not None and Path(config.out).exists() and (not Path(config.out).is_dir() or any(Path(config.out).iterdir())):
-        claim_run_dir(Path(config.out))  # raises the one-line reason
     return Flight(replace(config, uri=uri), controller, profile, vehicle, calibration_path, thrust, 1.0 / card.period_s)
+
+
+def _prepare_mavlink(config: FlightConfig, controller: OnnxController, profile: Profile) -> Flight:
+    """A MAVLink vehicle: its calibration, and the policy's thrust scaled to its mass (docs/mavlink.md, "Thrust")."""
+    from cfdeploy.backends.mavlink import DEFAULT_CALIBRATION as MAVLINK_CALIBRATION
+    from cfdeploy.backends.mavlink import load_mavlink_calibration
+
+    calibration_path = Path(config.calibration) if config.calibration is not None else MAVLINK_CALIBRATION
+    try:
+        vehicle = load_mavlink_calibration(calibration_path)
+    except ValueError as exc:
+        raise BadInput(f"--calibration: {exc}") from None
+    thrust = vehicle.thrust_calibration()
+    problems = thrust.problems()
+    if problems:
+        raise BadInput(f"--calibration {calibration_path.name}: {'; '.join(problems)}")
+    scale = vehicle.mass_kg / trained_mass_kg()
+    # The same commanded acceleration, so the same policy: every newton of the policy's becomes `scale` newtons,
+    # and the thrust-rate limit (a Crazyflie's, in N/s) with it.
+    limits = replace(config.limits, max_thrust_rate_n_s=config.limits.max_thrust_rate_n_s * scale)
+    return Flight(config, controller, profile, vehicle, calibration_path, thrust, 1.0 / controller.card.period_s,
+                  kind=MAVLINK, thrust_scale=scale, limits=limits)
 
 
 # -- stop requests ------------------------------------------------------------------------------
@@ -162,7 +208,7 @@ def flight_columns(obs_names: list[str]) -> list[str]:
 
 
 def run_flight_loop(
-    backend: CrazyflieBackend,
+    backend: FlightBackend,
     controller: OnnxController,
     machine: SafetyMachine,
     clock: RealTimeClock,
@@ -171,8 +217,13 @@ def run_flight_loop(
     sink: Any = None,
     max_ticks: int | None = None,
     progress: Callable[[str, float], None] | None = None,
+    thrust_scale: float = 1.0,
 ) -> FlightResult:
-    """Fly until the machine is done (armed by preflight before this is called). Every tick is one row."""
+    """Fly until the machine is done (armed by preflight before this is called). Every tick is one row.
+
+    The policy's action u (N, for the plant it was trained on) asks for total thrust
+    ``hover + thrust_scale * u`` of this vehicle (``Flight.thrust_scale``).
+    """
     dt = 1.0 / rate_hz
     margin = PHASE_MARGIN * dt
     card = controller.card
@@ -221,13 +272,15 @@ def run_flight_loop(
             u = controller.act(obs)
             compute = perf() - c0
         command = machine.step(
-            start, telemetry, link_alive=link_alive, thrust_n=hover_n + u, overruns=result.overruns,
-            stop_requests=stops.count, stop_source=stops.source,
+            start, telemetry, link_alive=link_alive, thrust_n=hover_n + thrust_scale * u, overruns=result.overruns,
+            stop_requests=stops.count, stop_source=stops.source, link_lost_reason=None if link_alive else backend.lost_reason,
         )
         if command.emergency_stop:
             backend.emergency_stop()
         else:
             backend.apply(0.0 if command.motors_off else command.thrust_n, clock.now())
+            if command.phase is Phase.DISARMED:
+                backend.disarm(clock.now())
         if command.phase is Phase.FLYING and result.fly_t_s is None:
             result.fly_t_s = start
         z = telemetry.z_m if telemetry is not None else math.nan
@@ -258,7 +311,7 @@ def _pct(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
 
-def link_and_timing_figures(result: FlightResult, backend: CrazyflieBackend, rate_hz: float) -> dict[str, Any]:
+def link_and_timing_figures(result: FlightResult, backend: FlightBackend, rate_hz: float) -> dict[str, Any]:
     t, age, late, compute = (result.array(c) for c in ("t", "meas_age", "late", "compute"))
     period_ms = np.diff(t) * 1e3 if len(t) > 1 else np.array([])
     airborne = np.isin(result.array("phase"), [PHASE_CODES[p.value] for p in (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)])
@@ -296,8 +349,27 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
     return measured
 
 
-def _manifest(flight: Flight, backend: CrazyflieBackend | None, status: str, t0_unix: float | None) -> dict[str, Any]:
+def _calibration_manifest(flight: Flight) -> dict[str, Any]:
+    if flight.kind == MAVLINK:
+        return {
+            "calibration": {"file": str(flight.calibration_path), "name": flight.vehicle.name, **flight.vehicle.numbers(),
+                            "trained_mass_kg": trained_mass_kg(), "thrust_scale": flight.thrust_scale},
+            "thrust_law": (
+                "total thrust = hover_thrust_n + thrust_scale x the policy's action (N), thrust_scale = mass_kg / trained_mass_kg "
+                "(the same commanded acceleration); throttle linear through (0 N, 0), (hover_thrust_n, hover_throttle), "
+                "(max_thrust_n, 1), clipped to [0, 1]"
+            ),
+        }
+    return {
+        "calibration": {"file": str(flight.calibration_path), **flight.vehicle.numbers(), "name": flight.vehicle.name,
+                        "hover_cmd": flight.vehicle.hover_cmd(), "newtons_per_cmd": flight.vehicle.newtons_per_cmd},
+        "thrust_law": "total thrust = hover_thrust_n + the policy's action (N); command = total / newtons_per_cmd, clipped to [0, 60000]",
+    }
+
+
+def _manifest(flight: Flight, backend: FlightBackend | None, status: str, t0_unix: float | None) -> dict[str, Any]:
     ctrl = flight.controller
+    limits = flight.safety_limits
     return {
         **manifest_header("flight", status),
         "plant": {"name": PLANT, "vehicle": flight.vehicle.name},
@@ -306,20 +378,19 @@ def _manifest(flight: Flight, backend: CrazyflieBackend | None, status: str, t0_
         "profile": flight.profile.describe(),
         "loop": {"rate_hz": flight.rate_hz, "period_s": 1.0 / flight.rate_hz, "clock": "realtime", "paced_by": "telemetry",
                  "phase_margin_s": PHASE_MARGIN / flight.rate_hz, "overrun_policy": OVERRUN_POLICY},
-        "calibration": {"file": str(flight.calibration_path), **flight.vehicle.numbers(), "name": flight.vehicle.name,
-                        "hover_cmd": flight.vehicle.hover_cmd(), "newtons_per_cmd": flight.vehicle.newtons_per_cmd},
+        **_calibration_manifest(flight),
         "thrust_calibration": {"hover_thrust_n": flight.thrust.hover_thrust_n, "max_thrust_n": flight.thrust.max_thrust_n,
                                "newtons_per_unit": flight.thrust.newtons_per_unit},
-        "thrust_law": "total thrust = hover_thrust_n + the policy's action (N); command = total / newtons_per_cmd, clipped to [0, 60000]",
-        "limits": {name: getattr(flight.config.limits, name) for name in flight.config.limits.__dataclass_fields__},
+        "limits": {name: getattr(limits, name) for name in limits.__dataclass_fields__},
         "phase_codes": PHASE_CODES,
-        "backend": backend.describe() if backend is not None else {"name": "crazyflie", "uri": flight.config.uri},
+        "backend": backend.describe() if backend is not None else {"name": flight.kind, "uri": flight.config.uri},
         "t0_unix": t0_unix,
     }
 
 
 def _units(flight: Flight) -> dict[str, str]:
-    units = {"t": "s", "r": "m", "y": "m", "y_meas": "m", "u": "N", "late": "ms", "compute": "ms", "meas_age": "ms", **FLIGHT_UNITS}
+    units = {"t": "s", "r": "m", "y": "m", "y_meas": "m", "u": "N", "late": "ms", "compute": "ms", "meas_age": "ms", **FLIGHT_UNITS,
+             "cmd": COMMAND_UNITS[flight.kind], "vbat": VBAT_UNITS[flight.kind]}
     for obs in flight.controller.card.observations:
         units[f"obs.{obs.name}"] = obs.unit
     return units
@@ -332,12 +403,24 @@ class FlightOutcome:
     metrics: dict[str, Any]
 
 
-def connect(flight: Flight, clock: RealTimeClock) -> CrazyflieBackend:
-    backend = CrazyflieBackend(
-        flight.config.uri, flight.vehicle.newtons_per_cmd, clock, connect_timeout_s=flight.config.connect_timeout_s,
-        log_period_ms=int(round(1000.0 / flight.rate_hz)), watchdog_s=flight.config.limits.stale_telemetry_s,
-        keepalive=flight.config.keepalive,
-    )
+def connect(flight: Flight, clock: RealTimeClock) -> FlightBackend:
+    """The backend the URI picked, opened (BadInput when nothing usable answers)."""
+    backend: FlightBackend
+    if flight.kind == MAVLINK:
+        from cfdeploy.backends.mavlink import MavlinkBackend
+
+        backend = MavlinkBackend(
+            flight.config.uri, flight.vehicle, clock, connect_timeout_s=flight.config.connect_timeout_s,
+            rate_hz=flight.rate_hz, watchdog_s=flight.safety_limits.stale_telemetry_s,
+        )
+    else:
+        from cfdeploy.backends.crazyflie import CrazyflieBackend
+
+        backend = CrazyflieBackend(
+            flight.config.uri, flight.vehicle.newtons_per_cmd, clock, connect_timeout_s=flight.config.connect_timeout_s,
+            log_period_ms=int(round(1000.0 / flight.rate_hz)), watchdog_s=flight.config.limits.stale_telemetry_s,
+            keepalive=flight.config.keepalive,
+        )
     backend.open()
     return backend
 
@@ -346,7 +429,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     """Connect, preflight, fly, land, and write the run directory. BadInput when nothing answers or preflight refuses."""
     cfg = flight.config
     clock = RealTimeClock()
-    machine = SafetyMachine(flight.profile, flight.thrust, cfg.limits, plant=PLANT)
+    machine = SafetyMachine(flight.profile, flight.thrust, flight.safety_limits, plant=PLANT)
     # realtime_thread before connecting: cflib's threads (receive, incoming, ping) inherit its policy,
     # so none of them holds the interpreter's lock at a lower priority than the loop.
     with StopRequests() as stops, realtime_thread():
@@ -366,11 +449,16 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             if on_connected is not None:
                 on_connected(path)
             columns = flight_columns([o.name for o in flight.controller.card.observations])
-            with LogWriter(path / "log.csv", columns, _units(flight)) as log:
-                result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
-                                         max_ticks=cfg.max_ticks, progress=progress)
+            try:
+                with LogWriter(path / "log.csv", columns, _units(flight)) as log:
+                    result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
+                                             max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale)
+            except BadInput:  # the vehicle refused to arm: nothing flew
+                manifest["status"] = "refused"
+                write_json(path / "manifest.json", manifest)
+                raise
         finally:
-            backend.safe_stop()  # thrust 0 (unless the vehicle was cut) and notify-setpoint-stop
+            backend.safe_stop()  # leave it safe: a Crazyflie thrust 0 and notify-stop; a MAVLink vehicle disarmed or landing
             backend.close()
     metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": machine.phase.value, "exit_code": machine.exit_code}
     measured = profile_metrics(result, flight.rate_hz)

@@ -532,6 +532,7 @@ class _Tick:
     new_stop: bool
     stop_source: str
     policy_asked: bool  # the phase was the policy's when the caller asked reference_m()
+    link_lost_reason: str | None = None
 
     @property
     def age_s(self) -> float:
@@ -619,6 +620,7 @@ class SafetyMachine:
         overruns: int = 0,
         stop_requests: int = 0,
         stop_source: str = "SIGINT (Ctrl-C)",
+        link_lost_reason: str | None = None,
     ) -> Command:
         """One tick: take at most one transition of the table, then form the command.
 
@@ -629,9 +631,10 @@ class SafetyMachine:
         overruns : the loop's overrun count so far.
         stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
             it every tick is safe); ``stop_source`` names the latest for the event.
+        link_lost_reason : the backend's word on why its link is lost, for the event (optional).
         """
         tick = _Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
-                     policy_asked=self.phase in POLICY_PHASES)
+                     policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason)
         self._stops_seen = max(self._stops_seen, stop_requests)
         self._track_battery(tick)
         raised: list[Event] = []
@@ -731,7 +734,11 @@ class SafetyMachine:
 
     # conditions of the tick rows: a reason (the row holds) or None
     def _c_link_lost(self, k: _Tick) -> str | None:
-        return None if k.link_alive else "the link is lost: motors off (the firmware would keep the last thrust for 2 s)"
+        if k.link_alive:
+            return None
+        if k.link_lost_reason:
+            return f"the link is lost: {k.link_lost_reason}"
+        return "the link is lost: motors off (the firmware would keep the last thrust for 2 s)"
 
     def _c_stale_telemetry(self, k: _Tick) -> str | None:
         if k.telemetry is None:

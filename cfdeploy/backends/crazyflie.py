@@ -348,6 +348,9 @@ class CrazyflieBackend(Backend):
                     self._on_lost(self.uri, f"send failed: {exc}")
                 self._keepalive_t = now
 
+    def disarm(self, now: float) -> None:
+        """Nothing to send: the motors are off, and ``safe_stop``'s notify-setpoint-stop ends the stream."""
+
     def emergency_stop(self) -> None:
         """Motors off and locked, now (best effort: the link may be gone); the keepalive stops."""
         if self._estopped:

@@ -1,0 +1,287 @@
+"""Flights through real pymavlink against the virtual MAVLink vehicle on 127.0.0.1 (no mocks).
+
+Each test starts its own virtual autopilot (ArduPilot Copter unless it says
+PX4) on a free port and flies it in real time with the shipped TD3, in this
+process, through the CLI's entry point where the user's view (one line, the
+exit code) is the point. Profiles are short; every vehicle stops by itself
+after ``duration_s`` whatever happens to a test.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from pymavlink import mavutil
+
+from cfdeploy.cli import main
+from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight, trained_mass_kg
+from cfdeploy.backends.mavlink import load_mavlink_calibration
+from sim.plants.crazyflie_realistic import load_calibration
+from sim.virtual_crazyflie import LinkFaults
+from sim.virtual_mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
+from sim.virtual_mavlink import HOST, VirtualMavlinkVehicle
+
+CODE = {v: k for k, v in PHASE_CODES.items()}
+
+
+# -- helpers ------------------------------------------------------------------------------------
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((HOST, 0))
+        return sock.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((HOST, 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def vehicle(duration_s: float = 30.0, faults: LinkFaults | None = None, **options):
+    with VirtualMavlinkVehicle(port=0, duration_s=duration_s, faults=faults, **options) as v:
+        yield v
+
+
+def profile_csv(tmp_path: Path, *steps: tuple[float, float]) -> str:
+    path = tmp_path / "profile.csv"
+    path.write_text("time_s,reference\n" + "".join(f"{t},{r}\n" for t, r in steps))
+    return str(path)
+
+
+def read_log(path: Path) -> pd.DataFrame:
+    log = pd.read_csv(path / "log.csv")
+    log.columns = [c.split(" [")[0] for c in log.columns]
+    return log
+
+
+def phases(log: pd.DataFrame) -> list[str]:
+    seen: list[str] = []
+    for code in log["phase"]:
+        name = CODE[int(code)]
+        if not seen or seen[-1] != name:
+            seen.append(name)
+    return seen
+
+
+def cfdeploy(*args) -> subprocess.CompletedProcess:
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = main([str(a) for a in args])
+    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
+    for word in words:
+        assert word.lower() in lines[0].lower(), (word, lines[0])
+
+
+def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) -> np.ndarray:
+    arrivals = np.array(v.setpoint_arrivals)
+    arrivals = arrivals[(arrivals >= t_from) & (arrivals <= t_to)]
+    return np.diff(arrivals) * 1e3
+
+
+# -- the normal flight ------------------------------------------------------------------------------
+def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores_the_autopilot(tmp_path):
+    gcs_port = free_udp_port()
+    with vehicle(gcs=(HOST, gcs_port)) as v:  # it streams to the GCS port, as SITL does: the tool listens there
+        out = tmp_path / "run"
+        config = FlightConfig(policy="td3", profile=profile_csv(tmp_path, (0, 0.4), (1.5, 0.7)), duration_s=3.0,
+                              uri=f"mavlink:udpin:{HOST}:{gcs_port}", out=out)
+        outcome = fly(prepare_flight(config))
+        state = v.state()
+        events = [text for _, text in state.events]
+        periods = setpoint_periods_ms(v, 2.0, state.t_s - 3.0)  # the vehicle's view, while the policy flies
+    assert outcome.exit_code == 0, outcome.metrics["events"]
+    log = read_log(out)
+    assert phases(log) == ["armed", "takeoff", "flying", "landing", "landed", "disarmed"]
+    assert (log["tick"].to_numpy() == np.arange(len(log))).all()
+    # It flew, followed the profile and came back down: the vehicle agrees.
+    flying = log[log["phase"] == PHASE_CODES["flying"]]
+    profile_t = flying["t"] - flying["t"].iloc[0]
+    assert abs(flying["y"][profile_t < 1.5].iloc[-20:].mean() - 0.4) < 0.1
+    assert 0.55 < flying["y"][profile_t > 1.5].max() < 1.0
+    assert not state.armed and state.z_m < 0.02 and state.land_complete
+    assert "armed in GUIDED_NOGPS" in events and "disarmed (commanded)" in events
+    # GUID_OPTIONS: bit 3 set for the flight (raw throttle), then put back, as was the mode.
+    assert "GUID_OPTIONS = 8" in events and state.params["GUID_OPTIONS"] == 0 and state.mode == "STABILIZE"
+    # Thrust is throttle through the calibration, scaled from the 27 g policy to the 450 g vehicle.
+    manifest, metrics = (json.loads((outcome.path / f).read_text()) for f in ("manifest.json", "metrics.json"))
+    calibration = load_mavlink_calibration()
+    assert manifest["calibration"]["thrust_scale"] == pytest.approx(calibration.mass_kg / trained_mass_kg())
+    assert abs(flying["cmd"].median() - calibration.hover_throttle) < 0.05
+    assert abs(flying["thrust"].median() - calibration.weight_n) < 0.1 * calibration.weight_n
+    backend = manifest["backend"]
+    assert backend["autopilot"] == "ArduPilot" and backend["autopilot_version"] == "4.5.7"
+    assert backend["parameters"]["MOT_THST_HOVER"] == pytest.approx(calibration.hover_throttle, abs=0.01)
+    assert backend["parameter_changes"]["GUID_OPTIONS"]["verified"] is True
+    assert backend["message_intervals"]["LOCAL_POSITION_NED"] == {"interval_us": 10000.0, "result": "ACCEPTED"}
+    # The link: every altitude sample arrived, the loop acted on it at once, a setpoint every 10 ms.
+    # (p99s get room: the 2 cores are shared, and a busy neighbour can hold a tick for a period or two.)
+    link = metrics["link"]
+    assert link["telemetry_loss"] < 0.05 and link["telemetry_age_ms_p50"] < 2.0 and link["telemetry_age_ms_p99"] < 25.0
+    assert link["round_trip_ms"] < 20.0
+    assert metrics["timing"]["period_ms_p50"] == pytest.approx(10.0, abs=0.5)
+    assert np.median(periods) == pytest.approx(10.0, abs=0.5) and np.percentile(periods, 99) < 25.0
+    assert any(e["text"].startswith("disarmed on the ground") for e in link["autopilot_events"])
+
+
+def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_floor(tmp_path):
+    with vehicle(autopilot="px4") as v:
+        out = tmp_path / "run"
+        config = FlightConfig(policy="td3", profile=profile_csv(tmp_path, (0, 0.4)), duration_s=1.0, uri=v.uri, out=out)
+        outcome = fly(prepare_flight(config))
+        state = v.state()
+    assert outcome.exit_code == 0, outcome.metrics["events"]
+    assert phases(read_log(out))[-3:] == ["landing", "landed", "disarmed"]
+    events = [text for _, text in state.events]
+    assert "mode ALTCTL -> OFFBOARD (commanded)" in events and "armed in OFFBOARD" in events
+    assert not state.armed and state.z_m < 0.02 and state.mode == "ALTCTL"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["backend"]["autopilot"] == "PX4" and manifest["backend"]["control"]["mode"] == "OFFBOARD"
+
+
+# -- the trap: armable, but no altitude ---------------------------------------------------------------
+def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_armed(tmp_path):
+    with vehicle(origin_at_s=None) as v:  # ArduPilot without an EKF origin: no LOCAL_POSITION_NED, zeros elsewhere
+        t0 = time.monotonic()
+        proc = cfdeploy("fly", "--policy", "td3", "--uri", v.uri, "--connect-timeout", 1.5, "--out", tmp_path / "run")
+        elapsed = time.monotonic() - t0
+        state = v.state()
+    assert_one_line_error(proc, "no altitude", "LOCAL_POSITION_NED", "EKF origin", "refusing to take off")
+    assert elapsed < 4.0
+    assert not state.ever_armed and state.setpoint_count == 0
+    assert state.mode == "STABILIZE" and state.params["GUID_OPTIONS"] == 0  # nothing was changed on it
+    assert not (tmp_path / "run").exists()
+
+
+# -- link loss ------------------------------------------------------------------------------------
+def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_take_over(tmp_path):
+    # GUID_TIMEOUT 1 s (default 3) and the GCS failsafe on (LAND after 4 s without a GCS heartbeat), to keep it short.
+    params = {"GUID_TIMEOUT": 1.0, "FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
+    with vehicle(faults=LinkFaults(mute_at_s=4.0), params=params) as v:
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        # The tool is gone; the vehicle is alone. It holds its altitude, then lands and disarms by itself.
+        assert v.wait_for(lambda s: any(kind == "guided_timeout" for _, kind in s.failsafes), 3.0)
+        holding = v.state()
+        time.sleep(1.0)
+        held = v.state()
+        assert v.wait_for(lambda s: not s.armed, 6.0)
+        final = v.state()
+    assert proc.returncode == 1, proc.stderr
+    assert "stale_telemetry" in proc.stderr or "link_lost" in proc.stderr
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    [stop] = [e for e in metrics["events"] if e["action"] == "emergency_stop"]
+    assert stop["kind"] in ("stale_telemetry", "link_lost")
+    log = read_log(tmp_path / "run")
+    assert CODE[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
+    assert any(e["text"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
+    # Its own failsafe, not a fall: level at the altitude it had, then its own landing.
+    assert holding.armed and holding.mode == "GUIDED_NOGPS" and holding.z_m > 0.25
+    assert abs(held.z_m - holding.z_m) < 0.1 and abs(held.vz_mps) < 0.2
+    assert [kind for _, kind in final.failsafes] == ["guided_timeout", "gcs"]
+    assert final.mode == "LAND" and final.z_m < 0.02
+
+
+# -- refusing to start ----------------------------------------------------------------------------
+@pytest.mark.parametrize("uri, words", [
+    ("mavlink:bogus:xyz", ("not a pymavlink connection", "mavlink:udpin:HOST:PORT")),
+    ("mavlink:udpin:999.1.1.1:14550", ("999.1.1.1", "not an IPv4 address")),
+    ("mavlink:", ("names no connection",)),
+    ("mavlink:udpin:127.0.0.1:70000", ("between 1 and 65535", "70000")),
+    ("mavlink:udpout:127.0.0.1", ("needs HOST:PORT",)),
+    ("mavlink:/dev/ttyNOSUCH0,57600", ("no serial device",)),
+    ("udpin:127.0.0.1:14550", ("starts with mavlink:",)),
+    ("mavlink:udpin:10.254.254.254:14550", ("cannot listen on",)),  # a valid address this machine does not have
+])
+def test_a_bad_connection_string_is_one_line_and_exit_2_within_seconds(tmp_path, uri, words):
+    t0 = time.monotonic()
+    proc = cfdeploy("fly", "--policy", "td3", "--uri", uri, "--out", tmp_path / "run")
+    assert time.monotonic() - t0 < 3.0
+    assert_one_line_error(proc, *words)
+    assert not (tmp_path / "run").exists()
+
+
+def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp_path):
+    for uri, words in ((f"mavlink:udpout:{HOST}:{free_udp_port()}", ("no vehicle answered", "within 1 s")),
+                       (f"mavlink:udpin:{HOST}:{free_udp_port()}", ("no vehicle answered", "HEARTBEAT")),
+                       (f"mavlink:tcp:{HOST}:{free_tcp_port()}", ("cannot reach", "refused"))):
+        t0 = time.monotonic()
+        proc = cfdeploy("fly", "--policy", "td3", "--uri", uri, "--connect-timeout", 1, "--out", tmp_path / "run")
+        assert time.monotonic() - t0 < 3.0
+        assert_one_line_error(proc, *words)
+
+
+@pytest.mark.parametrize("options, words", [
+    ({"readonly_params": ("GUID_OPTIONS",)}, ("GUID_OPTIONS = 8", "climb rate")),
+    ({"params": {"MOT_THST_HOVER": 0.25}}, ("hover throttle", "MOT_THST_HOVER = 0.250")),
+    ({"prearm_failure": "Battery below minimum arming voltage"}, ("refused to arm", "PreArm: Battery below")),
+])
+def test_an_autopilot_that_cannot_fly_thrust_control_is_refused_and_left_as_it_was(tmp_path, options, words):
+    with vehicle(**options) as v:
+        proc = cfdeploy("fly", "--policy", "td3", "--uri", v.uri, "--connect-timeout", 2, "--out", tmp_path / "run")
+        assert v.wait_for(lambda s: s.mode == "STABILIZE" and s.params["GUID_OPTIONS"] == 0, 1.0)
+        state = v.state()
+    assert_one_line_error(proc, *words)
+    assert not state.armed and state.setpoint_count < 40  # at most the zero-thrust setpoints before arming
+
+
+def test_a_calibration_that_cannot_lift_the_vehicle_is_refused_naming_the_field(tmp_path):
+    bad = tmp_path / "heavy.json"
+    bad.write_text(json.dumps({"name": "heavy", "mass_kg": 2.0, "hover_throttle": 0.5, "max_thrust_n": 10.0, "battery_cells": 3}))
+    assert_one_line_error(cfdeploy("fly", "--policy", "td3", "--uri", "mavlink:udpin:127.0.0.1:14550", "--calibration", bad),
+                          "max_thrust_n", "does not lift")
+
+
+# -- the virtual vehicle as ArduPilot is ------------------------------------------------------------
+def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
+    """The same SET_ATTITUDE_TARGET thrust 0.5: a climb rate of 0 (it stays down), or raw throttle over hover (it lifts)."""
+    for guid_options, lifts in ((0, False), (8, True)):
+        with vehicle(duration_s=10, params={"GUID_OPTIONS": guid_options}) as v:
+            conn = mavutil.mavlink_connection(f"udpout:{HOST}:{v.port}", source_system=255, source_component=190, dialect="ardupilotmega")
+            try:
+                conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+                assert conn.wait_heartbeat(timeout=2) is not None
+                conn.mav.command_long_send(1, 1, 176, 0, 1, 20, 0, 0, 0, 0, 0)  # GUIDED_NOGPS
+                conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
+                assert v.wait_for(lambda s: s.armed and s.mode == "GUIDED_NOGPS", 1.0)
+                t_end = time.monotonic() + 1.0
+                while time.monotonic() < t_end:
+                    conn.mav.set_attitude_target_send(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
+                    time.sleep(0.02)
+                z = v.state().z_m
+            finally:
+                conn.close()
+        assert (z > 0.2) is lifts, (guid_options, z)
+
+
+def test_emulate_runs_the_virtual_mavlink_vehicle_and_checks_its_options():
+    proc = cfdeploy("emulate", "--mavlink", "--port", 0, "--gcs-port", free_udp_port(), "--duration", 0.3)
+    assert proc.returncode == 0, proc.stderr
+    assert "mavlink:udpin:127.0.0.1:" in proc.stdout and "mavlink:udpout:127.0.0.1:" in proc.stdout
+    assert "disarmed (never armed)" in proc.stdout
+    assert_one_line_error(cfdeploy("emulate", "--mavlink", "--port", 0, "--loss", 2), "loss")
+    assert_one_line_error(cfdeploy("emulate", "--mavlink", "--port", 0, "--autopilot", "inav"), "autopilot")
+
+
+def test_the_two_calibrations_of_the_virtual_vehicle_agree():
+    """The tool's calibration (quad250_mavlink.json) describes the plant the virtual vehicle flies (quad250_plant.json)."""
+    tool, plant = load_mavlink_calibration(), load_calibration(PLANT_CALIBRATION)
+    assert tool.mass_kg == plant.mass_kg and tool.max_thrust_n == pytest.approx(plant.thrust_full_n)
+    assert tool.hover_throttle == pytest.approx(plant.weight_n / plant.thrust_full_n, abs=0.001)
+    assert tool.throttle(tool.weight_n) == pytest.approx(tool.hover_throttle)
+    assert tool.throttle(tool.max_thrust_n * 2) == 1.0 and tool.throttle(float("nan")) == 0.0
