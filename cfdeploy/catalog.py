@@ -24,6 +24,7 @@ from sim.plants import PLANTS, make_plant
 from sim.scenarios import SCENARIOS
 
 ALGORITHM_ORDER = ("lqi", "ddpg", "td3", "ppo", "tdmpc2")
+PLANNER_SUFFIX = ".planner.onnx"  # a TD-MPC2 planner graph: the companion of a controller, not one itself
 E_SS_LIMIT = 0.02  # fraction of the step
 
 
@@ -99,7 +100,7 @@ def shipped_models(root: Path | None = None) -> dict[str, list[Path]]:
     root = root or trained_models_dir()
     found: dict[str, list[Path]] = {}
     for plant in PLANTS:
-        paths = sorted((root / plant).glob("*.onnx"), key=lambda p: (ALGORITHM_ORDER.index(p.stem) if p.stem in ALGORITHM_ORDER else 99, p.stem))
+        paths = sorted((p for p in (root / plant).glob("*.onnx") if not p.name.endswith(PLANNER_SUFFIX)), key=lambda p: (ALGORITHM_ORDER.index(p.stem) if p.stem in ALGORITHM_ORDER else 99, p.stem))
         if paths:
             found[plant] = paths
     return found

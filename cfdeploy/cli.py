@@ -104,6 +104,7 @@ def sim(
     r_weight: Optional[float] = typer.Option(None, "--R", help="LQI input weight; default: the plant's"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-<plant>-...)"),
     margins: bool = typer.Option(True, "--margins/--no-margins", help="compute gain and delay margins"),
+    plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: run its MPPI planner (--no-plan: the policy prior alone)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
 ) -> None:
     """Run a controller against a software plant and write a run directory."""
@@ -111,7 +112,7 @@ def sim(
 
     config = SimConfig(
         plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
-        realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins,
+        realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan,
         perturb=PerturbationOptions(
             disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
             noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,
@@ -151,7 +152,7 @@ def sim(
 @app.command()
 def train(
     plant: str = typer.Option(..., help="crazyflie, nmp, tms or auv"),
-    algo: str = typer.Option(..., help="ddpg, td3 or ppo"),
+    algo: str = typer.Option(..., help="ddpg, td3, ppo or tdmpc2"),
     steps: int = typer.Option(200_000, help="environment steps"),
     seed: int = typer.Option(0, help="seed of the environment, the networks and the exploration"),
     out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),

@@ -21,7 +21,8 @@ from cfdeploy.backends.plant import PlantBackend
 from cfdeploy.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.controllers.base import Controller
 from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.controllers.onnx_policy import OnnxController, read_card
+from cfdeploy.controllers.onnx_policy import read_card
+from cfdeploy.controllers.planner import load_policy
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
 from cfdeploy.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
@@ -82,6 +83,7 @@ class SimConfig:
     out: Path | None = None
     runs_root: Path = Path("runs")
     margins: bool = True
+    plan: bool = True  # a TD-MPC2 model: run its planner (False: the policy prior alone)
 
 
 @dataclass
@@ -202,7 +204,7 @@ def prepare(config: SimConfig) -> SimRun:
     controller_name = config.controller or "lqi"
     if policy_path is None and controller_name not in CONTROLLERS:
         raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
-    controller: Controller | None = OnnxController(policy_path, spec) if policy_path is not None else None
+    controller: Controller | None = load_policy(policy_path, spec, plan=config.plan, seed=config.seed) if policy_path is not None else None
     if controller is not None:
         model_rate = 1.0 / controller.card.period_s
         if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:
@@ -293,8 +295,10 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
         if nominal.status == "complete":
             names = [f"obs.{o.name}" for o in run.controller.card.observations]
             point = np.array([nominal.array(name)[-1] for name in names])
-            gain = policy_jacobian(run.controller.act, point, observation_steps(run.controller.card.observations, size))
-            note = (f"Jacobian of the policy at the operating point where the nominal step settles (obs = "
+            smooth = getattr(run.controller, "smooth_policy", run.controller)  # a sampling planner: its policy prior
+            gain = policy_jacobian(smooth.act, point, observation_steps(run.controller.card.observations, size))
+            what = "the policy" if smooth is run.controller else "the policy prior (the planner samples; its Jacobian is not defined)"
+            note = (f"Jacobian of {what} at the operating point where the nominal step settles (obs = "
                     f"{np.round(point, 6).tolist()}); " + note)
     if gain is not None:
         model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()

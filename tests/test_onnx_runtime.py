@@ -31,7 +31,8 @@ from sim.plants import PLANTS, make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "trained_models"
-SHIPPED = sorted(MODELS.glob("*/*.onnx"))  # at collection time: models shipped later are covered too
+# At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.
+SHIPPED = sorted(p for p in MODELS.glob("*/*.onnx") if not p.name.endswith(".planner.onnx"))
 EPS32 = float(np.finfo(np.float32).eps)
 
 

@@ -61,6 +61,7 @@ class OnnxController:
         self.path = path
         self.card = card
         self.session = session
+        self.runs: str | None = None  # for the manifest, where what runs is a choice (a TD-MPC2 prior without its planner)
         self._input = np.zeros((1, n_obs), dtype=np.float32)
         self._feed = {inputs[0].name: self._input}
         self._outputs = [outputs[0].name]
@@ -99,5 +100,8 @@ class OnnxController:
         return gain
 
     def describe(self) -> dict[str, Any]:
-        return {"algorithm": self.card.algorithm, "model": self.path.name, "card_sha256": self.card.sha256(),
-                "runtime": f"onnxruntime {ort.__version__}"}
+        described = {"algorithm": self.card.algorithm, "model": self.path.name, "card_sha256": self.card.sha256(),
+                     "runtime": f"onnxruntime {ort.__version__}"}
+        if self.runs is not None:
+            described["runs"] = self.runs
+        return described

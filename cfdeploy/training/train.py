@@ -23,7 +23,7 @@ from cfdeploy import __version__
 from cfdeploy.errors import BadInput
 from cfdeploy.training.config import TRAINING
 
-ALGORITHMS = ("ddpg", "td3", "ppo")
+ALGORITHMS = ("ddpg", "td3", "ppo", "tdmpc2")  # tdmpc2: cfdeploy.training.tdmpc2_train
 
 
 class TrainingFailed(Exception):
@@ -191,6 +191,11 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         raise BadInput(f"unknown algorithm {settings.algo!r}; choose one of {', '.join(ALGORITHMS)}")
     if settings.steps < 1:
         raise BadInput("--steps must be at least 1")
+    if settings.algo == "tdmpc2":
+        from cfdeploy.training.tdmpc2_train import train_tdmpc2
+
+        result = train_tdmpc2(settings, out_dir, progress=progress)
+        return TrainResult(result.onnx_path, result.config_path, result.curve_path, result.wall_time_s, result.parity_error)
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback

@@ -1,0 +1,129 @@
+"""TD-MPC2's planner in the loop: one MPPI planning step per tick, through onnxruntime, reproducible.
+
+A TD-MPC2 controller ships as two graphs: ``tdmpc2.onnx``, the policy prior
+(a controller like any other), and the planner its card names
+(``export.planner.file``). The planner graph has fixed shapes and takes
+every random draw as an input; this runtime draws them each tick from a
+seeded generator (numpy's PCG64), so a run is reproducible from its seed,
+and carries the plan's mean from one tick to the next (the warm start)
+explicitly. ``reset()`` restarts both: a new run plans exactly as the last.
+
+``load_policy`` is what ``sim`` and ``fly`` call for any ONNX controller: a
+model whose card names a planner gets the planner unless ``plan=False``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import onnxruntime as ort
+
+from cfdeploy.card import check_card
+from cfdeploy.controllers.onnx_policy import OnnxController, latency_session_options, read_card
+from cfdeploy.errors import BadInput
+from cfdeploy.onnx_io import card_of, load_model, non_finite_weights
+from sim.plants.base import PlantSpec
+
+NOISE_INPUTS = ("pi_eps", "eps", "term_eps", "gumbel")
+
+
+class PlannerController:
+    """The MPPI planner of a TD-MPC2 model; ``prior`` is the model's policy prior (an :class:`OnnxController`)."""
+
+    def __init__(self, prior: OnnxController, spec: PlantSpec, seed: int = 0):
+        info = prior.card.export.get("planner")
+        if not isinstance(info, dict) or not isinstance(info.get("file"), str):
+            raise BadInput(f"{prior.path.name}: its card names no planner (export.planner.file)")
+        path = prior.path.with_name(Path(info["file"]).name)
+        if not path.is_file():
+            raise BadInput(f"{prior.path.name}: its planner {path.name} is missing beside it (or run with --no-plan)")
+        model = load_model(path)
+        card = check_card(card_of(model, path.name), spec)
+        if card.export.get("role") != "planner" or card.observations != prior.card.observations or card.period_s != prior.card.period_s:
+            raise BadInput(f"{path.name} is not the planner of {prior.path.name} (its card differs: role, observations or period)")
+        bad = non_finite_weights(model)
+        if bad:
+            raise BadInput(f"{path.name}: weight {bad[0]!r} holds NaN or infinity")
+        try:
+            session = ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            raise BadInput(f"{path.name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
+        declared = {name: tuple(shape) for name, shape in info.get("inputs", {}).items()}
+        inputs = {i.name: i for i in session.get_inputs()}
+        outputs = [o.name for o in session.get_outputs()]
+        if outputs != ["planned_action", "planned_mean"]:
+            raise BadInput(f"{path.name}: the planner returns {', '.join(outputs)}; expected planned_action, planned_mean")
+        expected = ("obs", "prev_mean", *NOISE_INPUTS)
+        if set(inputs) != set(expected):
+            raise BadInput(f"{path.name}: the planner takes {', '.join(sorted(inputs))}; expected {', '.join(expected)}")
+        for name in expected:
+            shape = tuple(inputs[name].shape)
+            if any(not isinstance(d, int) for d in shape) or declared.get(name) != shape:
+                raise BadInput(f"{path.name}: input {name} has shape {list(shape)}, its card says {list(declared.get(name, ()))}")
+        if tuple(inputs["obs"].shape) != (1, len(card.observations)):
+            raise BadInput(f"{path.name}: input obs has shape {list(inputs['obs'].shape)}, expected [1, {len(card.observations)}]")
+        self.prior = prior
+        self.card = prior.card
+        self.path = prior.path
+        self.planner_path = path
+        self.session = session
+        self.seed = int(seed)
+        self._buffers = {name: np.zeros(inputs[name].shape, dtype=np.float32) for name in expected}
+        self._obs_row = self._buffers["obs"][0]
+        self._outputs = ["planned_action", "planned_mean"]
+        self._sizes = card.training.get("settings", {}).get("sizes", {})
+        inner = getattr(session, "_sess", None)
+        if inner is not None and hasattr(inner, "run"):
+            run_options = ort.RunOptions()
+            self._run = lambda outputs, feed: inner.run(outputs, feed, run_options)
+        else:
+            self._run = session.run
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._buffers["prev_mean"][:] = 0.0
+
+    def _draw(self) -> None:
+        rng, b = self._rng, self._buffers
+        for name in ("pi_eps", "eps", "term_eps"):
+            rng.standard_normal(dtype=np.float32, out=b[name])
+        u = rng.random(b["gumbel"].shape)
+        b["gumbel"][:] = -np.log(-np.log(np.clip(u, 1e-10, 1.0 - 1e-7)))
+
+    def act(self, obs: Sequence[float]) -> float:
+        self._obs_row[:] = obs
+        self._draw()
+        action, mean = self._run(self._outputs, self._buffers)
+        self._buffers["prev_mean"][:] = mean
+        return float(action[0, 0])
+
+    def linear_gain(self) -> np.ndarray | None:
+        return None
+
+    @property
+    def smooth_policy(self) -> OnnxController:
+        """What a Jacobian can be taken of (the planner samples): the policy prior."""
+        return self.prior
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.prior.describe(), "runs": "planner (MPPI)", "planner": self.planner_path.name, "planner_seed": self.seed,
+                "planner_sizes": {k: self._sizes.get(k) for k in ("latent_dim", "hidden_dim", "horizon", "iterations", "num_samples",
+                                                                     "num_elites", "num_pi_trajs") if k in self._sizes}}
+
+
+def load_policy(path: Path, spec: PlantSpec, plan: bool = True, seed: int = 0) -> OnnxController | PlannerController:
+    """An ONNX controller; one whose card names a planner runs the planner unless ``plan`` is False."""
+    card = read_card(path)
+    if card.export.get("role") == "planner":
+        raise BadInput(f"{Path(path).name} is a planner graph, not a controller: give the model it plans for "
+                       f"({Path(path).name.replace('.planner', '')})")
+    prior = OnnxController(path, spec)
+    if "planner" not in prior.card.export:
+        return prior
+    if not plan:
+        prior.runs = "policy prior only (--no-plan)"
+        return prior
+    return PlannerController(prior, spec, seed=seed)

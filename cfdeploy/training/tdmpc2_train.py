@@ -1,0 +1,294 @@
+"""Train TD-MPC2 on a plant's environment and export it: the policy prior and the MPPI planner, each with its card.
+
+Same environments, reward and observation as the stable-baselines3
+controllers (:mod:`cfdeploy.training.envs`). Data are collected by the
+planner itself (after ``seed_steps`` of uniform random actions), one model
+update per environment step, as in the paper.
+
+Two graphs ship per plant:
+
+- ``tdmpc2.onnx``: the policy prior, a controller like any other
+  (physical observation in, physical command out), which ``--no-plan`` runs;
+- ``tdmpc2.planner.onnx``: one MPPI planning step with fixed shapes, every
+  random draw and the warm start passed in, the plan's mean passed out. Its
+  card names it as the planner of ``tdmpc2.onnx``.
+
+Parity gates: the prior against torch on 10,000 observations, the planner
+against the torch planner on the same inputs and noise, both to 1e-5.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy.card import ActionSpec, ModelCard
+from cfdeploy.onnx_io import OPSET, attach_card, strip_provenance
+
+PARITY_TOLERANCE = 1e-5
+PRIOR_PARITY_SAMPLES = 10_000
+PLANNER_PARITY_SAMPLES = 500
+PLANNER_INPUTS = ("obs", "prev_mean", "pi_eps", "eps", "term_eps", "gumbel")
+PLANNER_OUTPUTS = ("planned_action", "planned_mean")  # not "mean": the exporter names nodes after torch ops
+
+
+def planner_file(prior_path: Path) -> Path:
+    return prior_path.with_name(prior_path.stem + ".planner.onnx")
+
+
+@dataclass
+class TdMpc2Result:
+    onnx_path: Path
+    planner_path: Path
+    config_path: Path
+    curve_path: Path
+    wall_time_s: float
+    parity_error: float
+    planner_parity_error: float
+
+
+def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
+    """The torch modules that are exported: prior and planner, physical units at both ends."""
+    import torch
+    from torch import nn
+
+    model, planner = agent.model, agent.planner
+
+    class Physical(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("scale", torch.as_tensor(obs_scale, dtype=torch.float32).reshape(1, -1))
+            self.register_buffer("low", torch.tensor([[low]], dtype=torch.float32))
+            self.register_buffer("high", torch.tensor([[high]], dtype=torch.float32))
+
+        def unscale(self, a: torch.Tensor) -> torch.Tensor:
+            u = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
+            return torch.minimum(torch.maximum(u, self.low), self.high)
+
+    class Prior(Physical):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            z = self.model.encode(obs / self.scale)
+            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1))
+            return self.unscale(mean)
+
+    class PhysicalPlanner(Physical):
+        def __init__(self) -> None:
+            super().__init__()
+            self.planner = planner
+
+        def forward(self, obs, prev_mean, pi_eps, eps, term_eps, gumbel):
+            a, mean = self.planner(obs / self.scale, prev_mean, pi_eps, eps, term_eps, gumbel)
+            return self.unscale(a), mean
+
+    return Prior().eval(), PhysicalPlanner().eval()
+
+
+def _export(module, args: tuple, input_names, output_names):
+    import onnx
+    import torch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        raw = Path(tmp) / "raw.onnx"
+        torch.onnx.export(module, args, str(raw), input_names=list(input_names), output_names=list(output_names),
+                          opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
+        return strip_provenance(onnx.load(str(raw)))
+
+
+def _session(graph):
+    import onnxruntime as ort
+
+    from cfdeploy.controllers.onnx_policy import latency_session_options
+
+    return ort.InferenceSession(graph.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+
+
+def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: int = 12345) -> tuple[float, float]:
+    """Write ``path`` (the prior) and its planner beside it, both with cards; returns both parity errors."""
+    import onnx
+    import torch
+
+    from cfdeploy.training.export import ExportFailed, parity_observations
+    from cfdeploy.training.tdmpc2 import noise_shapes
+
+    spec = env.plant_spec
+    low, high = spec.u_bounds
+    sizes = agent.sizes
+    obs_scale = np.asarray(env.obs_scale, dtype=np.float64)
+    prior, planner = _modules(agent, obs_scale, low, high)
+    for name, tensor in agent.model.state_dict().items():
+        if tensor.is_floating_point() and not torch.all(torch.isfinite(tensor)):
+            raise ExportFailed(f"the trained network holds non-finite weights ({name})")
+    n_obs = len(env.obs_spec)
+    shapes = noise_shapes(sizes, 1)
+    rng = np.random.default_rng(rng_seed)
+
+    def noise() -> dict[str, np.ndarray]:
+        out = {k: rng.standard_normal(v).astype(np.float32) for k, v in shapes.items() if k != "gumbel"}
+        out["gumbel"] = rng.gumbel(size=shapes["gumbel"]).astype(np.float32)
+        return out
+
+    prior_graph = _export(prior, (torch.zeros(1, n_obs),), ["obs"], ["action"])
+    example = noise()
+    plan_args = (torch.zeros(1, n_obs), torch.zeros(sizes.horizon, 1), *(torch.as_tensor(example[k]) for k in PLANNER_INPUTS[2:]))
+    planner_graph = _export(planner, plan_args, PLANNER_INPUTS, PLANNER_OUTPUTS)
+
+    prior_sess, planner_sess = _session(prior_graph), _session(planner_graph)
+    scale32 = obs_scale.astype(np.float32)
+    low_high = np.array([low, high], dtype=np.float32)
+
+    def act_scaled(scaled_obs: np.ndarray) -> np.ndarray:
+        u = prior_sess.run(None, {"obs": (scaled_obs * scale32).reshape(1, -1).astype(np.float32)})[0][0]
+        return u
+
+    physical = (parity_observations(act_scaled, env, n=PRIOR_PARITY_SAMPLES).astype(np.float64) * obs_scale).astype(np.float32)
+    with torch.no_grad():
+        expected = prior(torch.as_tensor(physical)).numpy().reshape(-1).astype(np.float64)
+    got = np.array([prior_sess.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
+    prior_error = float(np.max(np.abs(got - expected)))
+    if not prior_error < PARITY_TOLERANCE:
+        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} exceeds {PARITY_TOLERANCE:g}")
+
+    # The planner on the same observations, warm starts and noise, in torch and in onnxruntime.
+    picks = rng.choice(len(physical), size=PLANNER_PARITY_SAMPLES, replace=False)
+    planner_error = 0.0
+    for i in picks:
+        feed = {"obs": physical[i:i + 1], "prev_mean": rng.uniform(-1, 1, size=(sizes.horizon, 1)).astype(np.float32), **noise()}
+        with torch.no_grad():
+            a_t, m_t = planner(*(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS))
+        a_o, m_o = planner_sess.run(list(PLANNER_OUTPUTS), feed)
+        planner_error = max(planner_error, float(np.max(np.abs(a_o - a_t.numpy()))) / float(low_high[1] - low_high[0]) * 2.0,
+                            float(np.max(np.abs(m_o - m_t.numpy()))))
+    if not planner_error < PARITY_TOLERANCE:
+        raise ExportFailed(f"ONNX parity error of the planner {planner_error:.3g} exceeds {PARITY_TOLERANCE:g}")
+
+    path = Path(path)
+    plan_path = planner_file(path)
+    common = dict(
+        plant=spec.name, algorithm="tdmpc2", period_s=env.period_s, observations=env.obs_spec,
+        action=ActionSpec(spec.input_name, spec.input_unit, low, high), cost={"Q": list(spec.Q), "R": spec.R}, training=training,
+    )
+    planner_info = {
+        "file": plan_path.name,
+        "inputs": {"obs": [1, n_obs], "prev_mean": [sizes.horizon, 1], **{k: list(v) for k, v in shapes.items()}},
+        "outputs": {"planned_action": [1, 1], "planned_mean": [sizes.horizon, 1]},
+        "noise": "pi_eps, eps, term_eps: standard normal; gumbel: standard Gumbel; drawn per tick by the runtime's seeded generator",
+        "warm_start": "prev_mean: the previous step's planned_mean (zeros at the start of a run), in normalised actions [-1, 1]",
+        "parity_samples": PLANNER_PARITY_SAMPLES,
+        "parity_max_abs_error": planner_error,
+        "parity_note": "action in normalised units and the plan's mean, ONNX against the torch planner on the same inputs and noise",
+    }
+    export_common = {"exporter": f"torch {torch.__version__} onnx.export (dynamo)", "opset": OPSET, "obs_scale": obs_scale.tolist(),
+                     "planner": planner_info}
+    prior_card = ModelCard(**common, export={
+        **export_common, "role": "prior",
+        "inside_graph": "obs / obs_scale -> encoder (SimNorm) -> policy prior mean (tanh) -> unscale to action bounds -> clip",
+        "parity_samples": PRIOR_PARITY_SAMPLES, "parity_max_abs_error": prior_error, "parity_reference": "the torch prior",
+    })
+    planner_card = ModelCard(**common, export={
+        **export_common, "role": "planner",
+        "inside_graph": "obs / obs_scale -> MPPI over the latent model (prior trajectories + Gaussian samples) -> "
+                        "elite drawn by score -> first action unscaled to bounds -> clip",
+        "parity_samples": PLANNER_PARITY_SAMPLES, "parity_max_abs_error": planner_error, "parity_reference": "the torch planner",
+    })
+    attach_card(prior_graph, prior_card)
+    attach_card(planner_graph, planner_card)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(prior_graph, str(path))
+    onnx.save(planner_graph, str(plan_path))
+    return prior_error, planner_error
+
+
+def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
+                 sizes=None, opt=None, log: Callable[[str], None] | None = None) -> TdMpc2Result:
+    """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc)."""
+    import torch
+
+    from cfdeploy.training.envs import EnvOptions, PlantEnv
+    from cfdeploy.training.export import ExportFailed
+    from cfdeploy.training.tdmpc2 import Agent, EpisodeBuffer, TdMpc2Sizes, TdMpc2Training, settings_record
+    from cfdeploy.training.train import TrainingFailed, _plot_curve, code_version
+
+    torch.set_num_threads(1)
+    sizes = sizes or TdMpc2Sizes()
+    opt = opt or TdMpc2Training(seed_steps=min(TdMpc2Training().seed_steps, max(settings.steps // 5, 10)))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = PlantEnv(settings.plant, EnvOptions(**settings.env))
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    n_obs = env.observation_space.shape[0]
+    torch.manual_seed(settings.seed)
+    np_rng = np.random.default_rng(settings.seed)
+    agent = Agent(n_obs, 1, sizes, opt)
+    agent.seed(settings.seed)
+    buffer = EpisodeBuffer(opt.buffer_size, n_obs, 1, sizes.horizon, np_rng)
+    obs, _ = env.reset(seed=settings.seed)
+    first, episode, ep_return = True, 0, 0.0
+    curve_steps: list[int] = []
+    curve_returns: list[float] = []
+    last_losses: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for step in range(settings.steps):
+        if step < opt.seed_steps:
+            a = np_rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
+        else:
+            a = agent.act(obs, first, explore=True).astype(np.float32)
+        first = False
+        u = low + 0.5 * (a + 1.0) * (high - low)
+        next_obs, reward, terminated, truncated, _ = env.step(u)
+        buffer.add(obs, a, reward, next_obs, episode)
+        ep_return += float(reward)
+        obs = next_obs
+        if terminated or truncated:
+            curve_steps.append(step + 1)
+            curve_returns.append(ep_return)
+            if log is not None:
+                log(f"episode {episode} step {step + 1} return {ep_return:.2f} {last_losses}")
+            obs, _ = env.reset()
+            first, episode, ep_return = True, episode + 1, 0.0
+        if step + 1 >= opt.seed_steps and buffer.size > sizes.horizon + 1:
+            updates = opt.seed_steps if step + 1 == opt.seed_steps else 1  # the paper pretrains on the seed data
+            for _ in range(min(updates, 1000)):
+                last_losses = agent.update(*buffer.sample(opt.batch_size))
+        if progress is not None and (step + 1) % 500 == 0:
+            progress(step + 1, settings.steps)
+    wall = time.perf_counter() - t0
+    if progress is not None:
+        progress(settings.steps, settings.steps)
+    curve_path = out_dir / "tdmpc2.curve.png"
+    _plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / tdmpc2: learning curve")
+    training_record = {
+        "algorithm": "tdmpc2",
+        "library": "cfdeploy.training.tdmpc2 (written from the paper)",
+        "torch": torch.__version__,
+        "steps": settings.steps,
+        "seed": settings.seed,
+        "wall_time_s": round(wall, 1),
+        "code_version": code_version(),
+        "settings": {"plant": settings.plant, "env": settings.env, **settings_record(sizes, opt)},
+        "episodes": len(curve_returns),
+        "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
+        "final_losses": last_losses,
+    }
+    torch.save({"model": agent.model.state_dict(), "sizes": asdict(sizes), "opt": asdict(opt)}, out_dir / "tdmpc2.pt")
+    config_path = out_dir / "tdmpc2.train.json"
+    record = {**training_record, "curve": [curve_steps, curve_returns]}
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    onnx_path = out_dir / "tdmpc2.onnx"
+    try:
+        prior_error, planner_error = export_tdmpc2(agent, PlantEnv(settings.plant, EnvOptions(**settings.env)), onnx_path, training_record)
+    except ExportFailed as exc:
+        raise TrainingFailed(f"export of {out_dir / 'tdmpc2.pt'} failed: {exc}") from None
+    record["parity_max_abs_error"] = prior_error
+    record["planner_parity_max_abs_error"] = planner_error
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    return TdMpc2Result(onnx_path, planner_file(onnx_path), config_path, curve_path, wall, prior_error, planner_error)
