@@ -116,8 +116,9 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
     assert 0.55 < flying["y"][profile_t > 1.5].max() < 1.0
     assert not state.armed and state.z_m < 0.02 and state.land_complete
     assert "armed in GUIDED_NOGPS" in events and "disarmed (commanded)" in events
-    # GUID_OPTIONS: bit 3 set for the flight (raw throttle), then put back, as was the mode.
-    assert "GUID_OPTIONS = 8" in events and state.params["GUID_OPTIONS"] == 0 and state.mode == "STABILIZE"
+    # For the flight: GUID_OPTIONS bit 3 (raw throttle) and a 0.5 s setpoint timeout; then all put back, the mode too.
+    assert "GUID_OPTIONS = 8" in events and "GUID_TIMEOUT = 0.5" in events
+    assert state.params["GUID_OPTIONS"] == 0 and state.params["GUID_TIMEOUT"] == 3.0 and state.mode == "STABILIZE"
     # Thrust is throttle through the calibration, scaled from the 27 g policy to the 450 g vehicle.
     manifest, metrics = (json.loads((outcome.path / f).read_text()) for f in ("manifest.json", "metrics.json"))
     calibration = load_mavlink_calibration()
@@ -170,13 +171,13 @@ def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_ar
 
 # -- link loss ------------------------------------------------------------------------------------
 def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_take_over(tmp_path):
-    # GUID_TIMEOUT 1 s (default 3) and the GCS failsafe on (LAND after 4 s without a GCS heartbeat), to keep it short.
-    params = {"GUID_TIMEOUT": 1.0, "FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
+    # The GCS failsafe on: LAND after 4 s without a GCS heartbeat (GUID_TIMEOUT is the tool's 0.5 s for the flight).
+    params = {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
     with vehicle(faults=LinkFaults(mute_at_s=4.0), params=params) as v:
         proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
                         "--uri", v.uri, "--out", tmp_path / "run")
         # The tool is gone; the vehicle is alone. It holds its altitude, then lands and disarms by itself.
-        assert v.wait_for(lambda s: any(kind == "guided_timeout" for _, kind in s.failsafes), 3.0)
+        assert v.wait_for(lambda s: any(kind == "guided_timeout" for _, kind in s.failsafes), 2.0)
         holding = v.state()
         time.sleep(1.0)
         held = v.state()
@@ -234,7 +235,7 @@ def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp
 def test_an_autopilot_that_cannot_fly_thrust_control_is_refused_and_left_as_it_was(tmp_path, options, words):
     with vehicle(**options) as v:
         proc = cfdeploy("fly", "--policy", "td3", "--uri", v.uri, "--connect-timeout", 2, "--out", tmp_path / "run")
-        assert v.wait_for(lambda s: s.mode == "STABILIZE" and s.params["GUID_OPTIONS"] == 0, 1.0)
+        assert v.wait_for(lambda s: s.mode == "STABILIZE" and s.params["GUID_OPTIONS"] == 0 and s.params["GUID_TIMEOUT"] == 3.0, 1.0)
         state = v.state()
     assert_one_line_error(proc, *words)
     assert not state.armed and state.setpoint_count < 40  # at most the zero-thrust setpoints before arming

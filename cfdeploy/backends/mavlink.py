@@ -21,11 +21,13 @@ What it does, in order (docs/mavlink.md has the why of each step):
   arrived, and a vehicle that sends none within the connect timeout (ArduPilot
   sends no LOCAL_POSITION_NED before its EKF origin is set, and zeros in
   GLOBAL_POSITION_INT) is refused with one line, before anything is changed on
-  it. Only then is it set up for thrust control: ArduPilot gets GUID_OPTIONS
-  bit 3 (raw throttle; without it the thrust field means a climb rate),
-  verified by reading it back, and mode GUIDED_NOGPS; then zero-thrust
-  setpoints stream at 20 Hz until the loop takes over (PX4 needs them for a
-  second before OFFBOARD).
+  it. Only then is it set up for thrust control, each parameter verified by
+  reading it back: its setpoint timeout (GUID_TIMEOUT, PX4's COM_OF_LOSS_T)
+  down to 0.5 s for the flight, since until it runs out the autopilot keeps the
+  last throttle of a host that died; ArduPilot gets GUID_OPTIONS bit 3 (raw
+  throttle; without it the thrust field means a climb rate) and mode
+  GUIDED_NOGPS. Then zero-thrust setpoints stream at 20 Hz until the loop takes
+  over (PX4 needs them for a second before OFFBOARD).
 - ``arm`` (before the first tick): PX4 switches to OFFBOARD; both arm with
   MAV_CMD_COMPONENT_ARM_DISARM, confirmed by the autopilot's own HEARTBEAT.
 - ``apply(thrust_n)``: one SET_ATTITUDE_TARGET per tick (type_mask 7: body
@@ -46,8 +48,8 @@ What it does, in order (docs/mavlink.md has the why of each step):
 - ``disarm`` (the machine's DISARMED, on the floor) and ``safe_stop`` (every
   exit): disarm only on the ground, retrying while the autopilot's land detector
   settles; possibly airborne (an exception in the loop), LAND; no link, leave
-  it to the autopilot's failsafe. On the ground, GUID_OPTIONS and the mode are
-  put back as they were.
+  it to the autopilot's failsafe. On the ground and disarmed, the parameters it
+  changed and the mode are put back as they were.
 
 Sends come from the loop's thread (setpoints) and the receive thread
 (heartbeat, time sync, pre-stream) under one lock; nothing the loop calls
@@ -100,6 +102,10 @@ LINK_SILENT_S = 2.5  # no HEARTBEAT for this long: no link to send anything over
 HOVER_TOLERANCE = 0.1  # |calibration's hover throttle - the autopilot's| allowed
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore the body rates: fly the quaternion and the thrust
 GUID_OPTIONS_RAW_THRUST = 8  # ArduPilot's GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is raw throttle
+# The autopilot's setpoint timeout for the flight (GUID_TIMEOUT, COM_OF_LOSS_T; put back after): until it runs out the
+# autopilot keeps the last throttle, so a host that dies mid-climb climbs on for that long (3 s by ArduPilot's default).
+# 0.5 s is 50 missed setpoints at 100 Hz, never jitter; the keepalive's role on a Crazyflie.
+SETPOINT_TIMEOUT_S = 0.5
 FORCE_DISARM = 21196.0  # param2 of MAV_CMD_COMPONENT_ARM_DISARM; never used in the air
 UINT16_MAX = 65535
 
@@ -136,6 +142,7 @@ class AutopilotProfile:
     control_mode: str  # the mode thrust control runs in
     land_mode: str
     hover_param: str  # the autopilot's own hover throttle
+    timeout_param: str  # how long without a setpoint before its own failsafe
     required_params: tuple[str, ...]
     optional_params: tuple[str, ...]
     setpoint_loss: str  # what the autopilot does when the setpoints stop, in words
@@ -160,12 +167,13 @@ _PX4_MODE_NUMBERS = {"OFFBOARD": (6, 0), "AUTO.LAND": (4, 6), "ALTCTL": (2, 0), 
 
 PROFILES = {
     ARDUPILOT: AutopilotProfile(
-        ARDUPILOT, "GUIDED_NOGPS", "LAND", "MOT_THST_HOVER", ("GUID_OPTIONS", "MOT_THST_HOVER"),
-        ("GUID_TIMEOUT", "FS_GCS_ENABLE", "DISARM_DELAY"),
+        ARDUPILOT, "GUIDED_NOGPS", "LAND", "MOT_THST_HOVER", "GUID_TIMEOUT", ("GUID_OPTIONS", "MOT_THST_HOVER", "GUID_TIMEOUT"),
+        ("FS_GCS_ENABLE", "DISARM_DELAY"),
         "after GUID_TIMEOUT without a setpoint it levels and holds altitude (climb rate 0)",
     ),
     PX4: AutopilotProfile(
-        PX4, "OFFBOARD", "AUTO.LAND", "MPC_THR_HOVER", ("MPC_THR_HOVER",), ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_DISARM_LAND"),
+        PX4, "OFFBOARD", "AUTO.LAND", "MPC_THR_HOVER", "COM_OF_LOSS_T", ("MPC_THR_HOVER", "COM_OF_LOSS_T"),
+        ("COM_OBL_RC_ACT", "COM_DISARM_LAND"),
         "after COM_OF_LOSS_T without a setpoint it leaves OFFBOARD for its offboard-loss action (COM_OBL_RC_ACT)",
     ),
 }
@@ -579,6 +587,14 @@ class MavlinkBackend:
             opener.join(max(deadline - time.monotonic(), 0.1))
             if opener.is_alive():
                 raise BadInput(f"no vehicle answered at {self.uri} within {self.connect_timeout_s:g} s (the connection did not open)")
+        if "error" not in result and hasattr(result["conn"], "handle_eof"):
+            # pymavlink's TCP link prints "EOF on TCP socket" and reads empty forever when the peer closes:
+            # make it an error the receive thread reports, once.
+            def peer_closed() -> None:
+                raise ConnectionError("the peer closed the connection")
+
+            result["conn"].handle_eof = peer_closed
+            result["conn"].handle_disconnect = peer_closed
         if "error" in result:
             exc = result["error"]
             what = {"udpin": "cannot listen on", "tcpin": "cannot listen on", "serial": "cannot open"}.get(c.kind, "cannot reach")
@@ -651,28 +667,33 @@ class MavlinkBackend:
         )
 
     def _set_up_thrust_control(self) -> None:
-        if self.profile.name == ARDUPILOT:
-            self._set_guid_options()
-            self._set_mode(self.profile.control_mode)
+        profile = self.profile
+        timeout = self.parameters[profile.timeout_param]
+        if not timeout <= SETPOINT_TIMEOUT_S:
+            self._set_verified(profile.timeout_param, SETPOINT_TIMEOUT_S,
+                               "its own failsafe would keep the last throttle that long after the host stops")
+        if profile.name == ARDUPILOT:
+            old = int(self.parameters["GUID_OPTIONS"])
+            self._set_verified("GUID_OPTIONS", float(old | GUID_OPTIONS_RAW_THRUST),
+                               "without bit 3 its SET_ATTITUDE_TARGET thrust is a climb rate, not a throttle")
+            self._set_mode(profile.control_mode)
         # PX4 switches to OFFBOARD in arm(), after a second of setpoints.
 
-    def _set_guid_options(self) -> None:
-        old = int(self.parameters["GUID_OPTIONS"])
-        new = old | GUID_OPTIONS_RAW_THRUST
-        if new == old:
-            self.parameter_changes["GUID_OPTIONS"] = {"was": old, "set": new, "changed": False}
+    def _set_verified(self, name: str, value: float, why: str) -> None:
+        """PARAM_SET, then read it back; BadInput if it did not take. Put back by ``_undo_setup``."""
+        old = self.parameters[name]
+        if value == old:
+            self.parameter_changes[name] = {"was": old, "set": value, "changed": False}
             return
-        param_type = self._params["GUID_OPTIONS"][1]
-        self._set_param("GUID_OPTIONS", float(new), param_type)
-        readback = self._read_param("GUID_OPTIONS", fresh=True)
-        if readback is None or int(readback) != new:
-            raise BadInput(
-                f"{self._label()} did not take GUID_OPTIONS = {new} (it reads back {readback if readback is None else int(readback)}): "
-                "without bit 3 its SET_ATTITUDE_TARGET thrust is a climb rate, not a throttle; refusing to fly"
-            )
-        self.parameters["GUID_OPTIONS"] = float(new)
-        self.parameter_changes["GUID_OPTIONS"] = {"was": old, "set": new, "changed": True, "verified": True}
-        self._event(f"GUID_OPTIONS {old} -> {new} (bit 3: thrust is raw throttle), read back")
+        self.parameter_changes[name] = {"was": old, "set": value, "changed": True, "verified": False}
+        self._set_param(name, value, self._params[name][1])
+        readback = self._read_param(name, fresh=True)
+        if readback is None or abs(readback - value) > 1e-4 * max(1.0, abs(value)):
+            said = "nothing" if readback is None else f"{readback:g}"
+            raise BadInput(f"{self._label()} did not take {name} = {value:g} (it reads back {said}): {why}; refusing to fly")
+        self.parameters[name] = readback
+        self.parameter_changes[name]["verified"] = True
+        self._event(f"{name} {old:g} -> {value:g}, read back")
 
     def _set_mode(self, mode: str) -> None:
         t0 = self.clock.now()
@@ -1089,17 +1110,17 @@ class MavlinkBackend:
         self._event(f"{why}: {self.profile.land_mode} asked ({said}{self._recent_statustext(t0)}); the autopilot lands and disarms")
 
     def _undo_setup(self) -> None:
-        """On the ground and disarmed: GUID_OPTIONS and the mode back as they were (best effort)."""
+        """On the ground and disarmed: the parameters it changed and the mode back as they were (best effort)."""
         if self.conn is None or self._target is None or not self._link_lives():
             return
         hb = self._hb
         if hb is not None and hb.armed:
             return
-        change = self.parameter_changes.get("GUID_OPTIONS")
-        if change and change.get("changed") and "restored" not in change:
-            readback = self._set_param("GUID_OPTIONS", float(change["was"]), self._params["GUID_OPTIONS"][1])
-            change["restored"] = readback is not None and int(readback) == change["was"]
-            self._event(f"GUID_OPTIONS back to {change['was']}" if change["restored"] else "GUID_OPTIONS could not be put back")
+        for name, change in self.parameter_changes.items():
+            if change.get("changed") and "restored" not in change:
+                readback = self._set_param(name, float(change["was"]), self._params[name][1])
+                change["restored"] = readback is not None and abs(readback - change["was"]) <= 1e-4 * max(1.0, abs(change["was"]))
+                self._event(f"{name} back to {change['was']:g}" if change["restored"] else f"{name} could not be put back")
         first = self._first_hb
         if self._mode_changed_by_us and first is not None:  # (the 1 Hz HEARTBEAT may not show our change yet)
             with self._cond:
