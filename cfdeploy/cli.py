@@ -346,6 +346,97 @@ def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, los
     out.print(serve_in_foreground(vehicle), highlight=False)
 
 
+@app.command()
+def report(
+    runs: Optional[list[Path]] = typer.Argument(None, help="run directories (cfdeploy sim, fly, or an import): one, two side by side, or more", show_default=False),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="FILE.html (one self-contained file, plots embedded) or FILE.md (PNGs beside it); default: runs/reports/<time>-<runs>.html"),
+    import_logs: list[Path] = typer.Option([], "--import", help="a flight log from elsewhere (CSV): import it as a run directory and report it (repeatable)"),
+    columns: Optional[str] = typer.Option(None, help="--import: which column is which, time=COL,y=COL,ref=COL,u=COL (ref=VALUE: a constant reference); default: guessed from the names"),
+    plant: str = typer.Option("crazyflie", help="--import: the plant the log was flown on"),
+    rate: Optional[float] = typer.Option(None, help="--import: the rate its loop aimed for, Hz (default: the plant's)"),
+    u_offset: Optional[float] = typer.Option(None, help="--import: subtract this from the command column (default: for a Crazyflie total thrust in N, the hover thrust; else 0)"),
+    controller: Optional[str] = typer.Option(None, help="--import: a label for the controller that flew it (e.g. td3)"),
+    import_out: Optional[Path] = typer.Option(None, "--import-out", help="--import: the run directory it becomes (default: runs/<time>-import-<name>)"),
+) -> None:
+    """Report runs: metrics, plots and timing; a simulation beside a flight, metric by metric; logs from elsewhere."""
+    from cfdeploy.importer import import_log, parse_columns_option
+    from cfdeploy.report import build_report, default_report_path, load_runs, print_document, write_document
+
+    if not import_logs:
+        used = [name for name, value in (("--columns", columns), ("--rate", rate), ("--u-offset", u_offset),
+                                         ("--controller", controller), ("--import-out", import_out)) if value is not None]
+        if used:
+            raise BadInput(f"{used[0]} applies to --import FILE.csv only")
+    if import_out is not None and len(import_logs) > 1:
+        raise BadInput("--import-out names one run directory: give it with one --import only")
+    mapping = parse_columns_option(columns)
+    paths: list[Path] = []
+    for log in import_logs:
+        outcome = import_log(log, columns=mapping, plant=plant, rate_hz=rate, u_offset=u_offset, controller=controller, out=import_out)
+        err.print(f"imported {log} -> {outcome.path}", highlight=False, markup=False, soft_wrap=True)
+        for note in outcome.notes:
+            err.print(f"  {note}", highlight=False, markup=False, soft_wrap=True)
+        paths.append(outcome.path)
+    paths += list(runs or [])
+    if not paths:
+        raise BadInput("give one or more run directories, or --import FILE.csv")
+    loaded, skipped = [], []
+    for path in paths:
+        try:
+            loaded.extend(load_runs([path]))
+        except BadInput as exc:
+            if len(paths) == 1:
+                raise
+            skipped.append(str(exc))
+    if not loaded:
+        raise BadInput(skipped[0] if len(skipped) == 1 else f"no run could be read ({'; '.join(skipped)})")
+    loaded = load_runs([run.path for run in loaded])  # labels over the whole set; refuses a mix of plants
+    document = build_report(loaded)
+    document.flags[:0] = [f"left out: {reason}" for reason in skipped]
+    for reason in skipped:
+        _error_line(reason, prefix="warning: left out: ")
+    print_document(document, out)
+    target = out_file if out_file is not None else default_report_path(loaded)
+    written = write_document(document, target)
+    err.print(f"report: {written[0]}" + (f" (and {len(written) - 1} PNGs beside it)" if len(written) > 1 else ""),
+              highlight=False, markup=False, soft_wrap=True)
+
+
+@app.command()
+def bench(
+    plant: list[str] = typer.Option([], help="plants to run (repeatable, or comma-separated; default: every plant)"),
+    controllers: Optional[str] = typer.Option(None, help="comma-separated shipped controllers, e.g. lqi,td3 (default: every one)"),
+    seeds: Optional[int] = typer.Option(None, help="seeds of each noisy test (default: 5)"),
+    jobs: Optional[int] = typer.Option(None, help="worker processes (default: 2, both cores of the reference machine)"),
+    test_margins: bool = typer.Option(False, "--test-margins", help="margins of each test's own loop (its delay, actuator limits and dynamics) instead of the nominal plant's; minutes for the AUV's operational test"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="report directory (default: runs/<time>-bench): bench.html, bench.md with its PNGs, bench.json"),
+) -> None:
+    """Reproduce the benchmark study: every shipped controller on every plant's tests; tables and figures."""
+    from cfdeploy.bench import BenchConfig, bench_document, plan, run_bench, write_bench
+    from cfdeploy.report import print_document
+    from cfdeploy.runlog import claim_run_dir, new_run_dir
+
+    names = [name.strip() for item in plant for name in item.split(",") if name.strip()]
+    config = BenchConfig(plants=names or None, controllers=[c.strip() for c in controllers.split(",") if c.strip()] if controllers else None,
+                         test_margins=test_margins)
+    if seeds is not None:
+        config.seeds = seeds
+    if jobs is not None:
+        config.jobs = jobs
+    the_plan = plan(config)  # checks every option before anything is written
+    target = claim_run_dir(out_dir) if out_dir is not None else new_run_dir(Path("runs"), "bench")
+    with Progress(TextColumn("bench"), BarColumn(), TextColumn("{task.completed}/{task.total} jobs"), TextColumn("{task.description}"),
+                  TimeRemainingColumn(), console=err, transient=True) as bar:
+        task = bar.add_task("", total=len(the_plan.jobs))
+        result = run_bench(config, progress=lambda done, total, what: bar.update(task, completed=done, description=what))
+    document = bench_document(result)
+    write_bench(result, target, document)
+    print_document(document, out)
+    err.print(f"bench: {len(the_plan.jobs)} jobs in {result.wall_s:.1f} s on {config.jobs} worker process(es); "
+              f"report: {target / 'bench.html'}, {target / 'bench.md'}, {target / 'bench.json'}", highlight=False, markup=False,
+              soft_wrap=True)
+
+
 def _error_line(message: str, prefix: str = "error: ") -> None:
     """One line on stderr, never wrapped."""
     print(f"cfdeploy: {prefix}{' '.join(message.split())}", file=sys.stderr, flush=True)
