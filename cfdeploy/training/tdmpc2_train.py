@@ -292,3 +292,21 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     record["planner_parity_max_abs_error"] = planner_error
     config_path.write_text(json.dumps(record, indent=1) + "\n")
     return TdMpc2Result(onnx_path, planner_file(onnx_path), config_path, curve_path, wall, prior_error, planner_error)
+
+
+def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options: dict[str, Any] | None = None) -> tuple[float, float]:
+    """Export a saved ``tdmpc2.pt`` again (with the training record beside it, ``tdmpc2.train.json``)."""
+    import torch
+
+    from cfdeploy.training.envs import EnvOptions, PlantEnv
+    from cfdeploy.training.tdmpc2 import Agent, TdMpc2Sizes, TdMpc2Training
+
+    checkpoint = Path(checkpoint)
+    state = torch.load(checkpoint, weights_only=True)
+    record = json.loads(checkpoint.with_suffix(".train.json").read_text())
+    record.pop("curve", None)
+    env = PlantEnv(plant, EnvOptions(**(env_options or {})))
+    agent = Agent(env.observation_space.shape[0], 1, TdMpc2Sizes(**state["sizes"]), TdMpc2Training(**state["opt"]))
+    agent.model.load_state_dict(state["model"])
+    training = {k: v for k, v in record.items() if k not in ("parity_max_abs_error", "planner_parity_max_abs_error")}
+    return export_tdmpc2(agent, env, onnx_path, training)
