@@ -478,6 +478,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
         )
     manifest["status"] = machine.phase.value
     manifest["exit_code"] = machine.exit_code
+    manifest["backend"] = backend.describe()  # again: what the backend changed on the vehicle and put back
     manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     write_json(path / "manifest.json", manifest)
     return FlightOutcome(path, machine.exit_code, metrics)

@@ -19,7 +19,8 @@ What it does, as ArduPilot Copter 4.5 does (``autopilot="ardupilot"``, the defau
 - HEARTBEAT at 1 Hz (type quadrotor, autopilot ArduPilot, the armed flag and
   custom_mode), and on request (MAV_CMD_REQUEST_MESSAGE).
 - Modes STABILIZE (boot; no RC, so zero throttle), ALT_HOLD, GUIDED_NOGPS, LAND
-  through MAV_CMD_DO_SET_MODE or SET_MODE; others are refused.
+  through MAV_CMD_DO_SET_MODE or SET_MODE, and GUIDED once the origin is set
+  (it holds altitude); others are refused.
 - Arming with MAV_CMD_COMPONENT_ARM_DISARM: armable without any altitude; a
   disarm is refused until the land detector says landed (about 1 s of rest on the
   floor at low throttle) unless forced (21196). Disarms itself on landing in

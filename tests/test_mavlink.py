@@ -128,7 +128,10 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
     backend = manifest["backend"]
     assert backend["autopilot"] == "ArduPilot" and backend["autopilot_version"] == "4.5.7"
     assert backend["parameters"]["MOT_THST_HOVER"] == pytest.approx(calibration.hover_throttle, abs=0.01)
-    assert backend["parameter_changes"]["GUID_OPTIONS"]["verified"] is True
+    changes = backend["parameter_changes"]
+    assert changes["GUID_OPTIONS"] == {"was": 0, "set": 8, "changed": True, "verified": True, "restored": True}
+    assert changes["GUID_TIMEOUT"]["set"] == 0.5 and changes["GUID_TIMEOUT"]["restored"] is True
+    assert metrics["link"]["armed_at_end"] is False  # by the autopilot's own HEARTBEAT
     assert backend["message_intervals"]["LOCAL_POSITION_NED"] == {"interval_us": 10000.0, "result": "ACCEPTED"}
     # The link: every altitude sample arrived, the loop acted on it at once, a setpoint every 10 ms.
     # (p99s get room: the 2 cores are shared, and a busy neighbour can hold a tick for a period or two.)

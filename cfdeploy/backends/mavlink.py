@@ -106,7 +106,6 @@ GUID_OPTIONS_RAW_THRUST = 8  # ArduPilot's GUID_OPTIONS bit 3: SET_ATTITUDE_TARG
 # autopilot keeps the last throttle, so a host that dies mid-climb climbs on for that long (3 s by ArduPilot's default).
 # 0.5 s is 50 missed setpoints at 100 Hz, never jitter; the keepalive's role on a Crazyflie.
 SETPOINT_TIMEOUT_S = 0.5
-FORCE_DISARM = 21196.0  # param2 of MAV_CMD_COMPONENT_ARM_DISARM; never used in the air
 UINT16_MAX = 65535
 
 # MAVLink numbers (common.xml), spelled out so checking a URI never imports pymavlink.
@@ -114,7 +113,7 @@ MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_INVALID = 3, 12, 8
 MAV_TYPE_GCS = 6
 MULTIROTOR_TYPES = {2: "quadrotor", 3: "coaxial", 13: "hexarotor", 14: "octorotor", 15: "tricopter", 29: "dodecarotor", 35: "decarotor"}
 MAV_MODE_FLAG_SAFETY_ARMED, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 128, 1
-MAV_CMD_NAV_LAND, MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM = 21, 176, 400
+MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM = 176, 400  # a disarm is never forced (21196): that cuts in the air
 MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE = 511, 512
 MAV_RESULT = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS = 0, 5
@@ -740,7 +739,8 @@ class MavlinkBackend:
                     if name in self._params:
                         return self._params[name][0]
             self._send("param_request_read_send", target[0], target[1], name.encode(), -1)
-            if self._wait(lambda: name in self._params and self._params[name][2] >= asked, time.monotonic() + REPLY_TIMEOUT_S):
+            if self._wait(lambda asked=asked: name in self._params and self._params[name][2] >= asked,
+                          time.monotonic() + REPLY_TIMEOUT_S):
                 return self._params[name][0]
         return None
 
@@ -749,7 +749,8 @@ class MavlinkBackend:
         for _ in range(RETRIES):
             asked = self.clock.now()
             self._send("param_set_send", target[0], target[1], name.encode(), value, param_type)
-            if self._wait(lambda: name in self._params and self._params[name][2] >= asked, time.monotonic() + REPLY_TIMEOUT_S):
+            if self._wait(lambda asked=asked: name in self._params and self._params[name][2] >= asked,
+                          time.monotonic() + REPLY_TIMEOUT_S):
                 return self._params[name][0]
         return None
 
@@ -1172,6 +1173,8 @@ class MavlinkBackend:
             "mavlink_packets_received": getattr(conn, "mav_count", None) if conn is not None else self._final_counts[0],
             "mavlink_sequence_lost": getattr(conn, "mav_loss", None) if conn is not None else self._final_counts[1],
             "global_position_int_received": self._global_count,
+            "landed_state_last_reported": LANDED_STATE.get(self._landed_state) if self._landed_state is not None else None,
+            "armed_at_end": self._hb.armed if self._hb is not None else None,
             "autopilot_events": list(self.events),
             "statustext": [{"t_s": t, "severity": s, "text": text} for t, s, text in list(self._statustext)],
         }
