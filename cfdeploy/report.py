@@ -420,7 +420,7 @@ class RunData:
 def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.ndarray | None, period_s: float | None) -> dict[str, Any]:
     """run_metrics where some columns may be missing: the metrics that need them are left out (None)."""
     measured = run_metrics(t, r if r is not None else np.zeros_like(t), y, u if u is not None else np.zeros_like(t), period_s=period_s)
-    blank = (*METRIC_GROUPS["tracking"], "e_ss") if r is None else ()
+    blank = METRIC_GROUPS["tracking"] if r is None else ()
     blank += METRIC_GROUPS["control signal"] if u is None else ()
     for scope in (measured["overall"], *measured["segments"]):
         for key in blank:
@@ -459,22 +459,23 @@ def load_run(path: Path) -> RunData:
     u = cols["u"][mask] if "u" in cols else np.full(len(t), math.nan)
     has_r = bool(np.isfinite(r).any())
     has_u = bool(np.isfinite(u).any())
-    if not has_r:
+    never_flew = kind == "flight" and len(t) < 2
+    if not has_r and not never_flew:
         notes.append("log.csv has no reference ('r'): the tracking metrics are left out")
-    if not has_u:
+    if not has_u and not never_flew:
         notes.append("log.csv has no command ('u'): the control-signal metrics are left out")
     metrics = dict(run.metrics or {})
-    if "overall" not in metrics:
+    if "overall" not in metrics and not never_flew:
         keep = np.isfinite(t) & np.isfinite(y)
-        if keep.sum() >= 2 and (has_r or has_u):
-            loop = m.get("loop") or {}
-            measured = measure_arrays(t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None,
-                                      number(loop.get("period_s")))
-            metrics.update(measured)
-            if run.metrics is not None:
-                notes.append("metrics.json has no metrics: measured again from log.csv")
-        elif not notes or keep.sum() < 2:
-            raise BadInput(f"{path}: nothing to measure (no metrics.json, and log.csv has fewer than two usable rows)")
+        if keep.sum() < 2:
+            raise BadInput(f"{path / 'log.csv'}: fewer than two rows with a time and an output: nothing to measure")
+        if not (has_r or has_u):
+            raise BadInput(f"{path / 'log.csv'} has neither a reference ('r') nor a command ('u'): nothing to measure")
+        loop = m.get("loop") or {}
+        metrics.update(measure_arrays(t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None,
+                                      number(loop.get("period_s"))))
+        if run.metrics is not None:
+            notes.append("metrics.json has no metrics: they are measured again from log.csv")
     loop = m.get("loop") or {}
     rate = number(loop.get("rate_hz"))
     timing = timing_integrity(cols["t"], rate, cols.get("late"), cols.get("meas_age"))
@@ -496,16 +497,11 @@ def load_runs(paths: Iterable[Path]) -> list[RunData]:
     if len(plants) > 1:
         which = ", ".join(f"{run.path.name} is {run.plant}" for run in runs)
         raise BadInput(f"runs of different plants cannot be put side by side ({which})")
-    counts: dict[str, int] = {}
-    for run in runs:
-        base = f"{run.kind} {run.controller}"
-        counts[base] = counts.get(base, 0) + 1
-        run.label = base if counts[base] == 1 else f"{base} #{counts[base]}"
-    if sum(1 for run in runs if run.label.endswith(" #2")):
-        for run in runs:  # number the first of a repeated label too
-            base = f"{run.kind} {run.controller}"
-            if counts.get(base, 0) > 1 and run.label == base:
-                run.label = f"{base} #1"
+    bases = [f"{run.kind} {run.controller}" for run in runs]
+    seen: dict[str, int] = {}
+    for run, base in zip(runs, bases):
+        seen[base] = seen.get(base, 0) + 1
+        run.label = base if bases.count(base) == 1 else f"{base} #{seen[base]}"  # "sim lqi #1", "sim lqi #2", ...
     return runs
 
 

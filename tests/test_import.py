@@ -7,6 +7,7 @@ table or one BadInput line, never a traceback.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import math
@@ -210,12 +211,17 @@ def test_csv_like_text_is_read_or_refused_in_one_line(tmp_path, header, rows):
     _read_or_bad_input(path)
 
 
+@functools.lru_cache(maxsize=1)
+def _real_flight_table():
+    return read_table(REAL_FLIGHT)
+
+
 @FUZZ
 @given(cut=st.integers(min_value=0, max_value=4000))
 def test_a_log_cut_anywhere_reads_as_its_whole_rows(tmp_path, cut):
     # A killed writer leaves any prefix of the file: what is read is a prefix of its rows, never garbage.
     text = REAL_FLIGHT.read_text()[:4000]
-    full = read_table(REAL_FLIGHT)
+    full = _real_flight_table()
     path = tmp_path / "cut.csv"
     path.write_text(text[:cut])
     result = _read_or_bad_input(path)

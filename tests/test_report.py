@@ -247,7 +247,8 @@ def test_a_killed_run_is_a_flagged_partial_report(runs, tmp_path):
     def kill(path: Path) -> None:
         (path / "metrics.json").unlink()
         text = (path / "log.csv").read_text()
-        (path / "log.csv").write_text(text[: len(text) // 2 - 7])  # cut inside a row, half way
+        half = text.index("\n", len(text) // 2) + 1
+        (path / "log.csv").write_text(text[: half + 5])  # a row cut after 5 characters, half way through the run
 
     path = _broken(tmp_path, runs, "killed", kill)
     proc = cfdeploy("report", path, "--out", tmp_path / "k.html")
