@@ -38,6 +38,7 @@ Driving it, per tick (every time on the measurement's clock)::
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any, Callable, Protocol
@@ -133,7 +134,13 @@ class SafetyLimits:
         "About the rotors' own fastest change (0.44 N over a 0.08 s lag): it costs the vehicle nothing, "
         "but stops a chattering command from slamming the motors tick to tick.",
     )
-    max_overruns: int = _limit(10, "Ten missed 10 ms ticks: 0.1 s without a decision, the same budget as stale telemetry.")
+    max_overruns: int = _limit(
+        10, "More than ten missed 10 ms ticks within overrun_window_s: 0.1 s without a decision, the budget of stale telemetry."
+    )
+    overrun_window_s: float = _limit(
+        1.0, "Overruns count over the last second, not the whole flight: a host that stalls now and then over a long "
+        "flight is not failing; one that misses a tenth of its decisions within a second is."
+    )
     min_battery_v: float = _limit(3.3, "DESIGN.md: land near 3.3 V loaded.")
     low_battery_hold_s: float = _limit(
         0.5, "Thrust transients sag the loaded voltage for tens of ms; a flat battery stays low. 0.5 s tells them apart."
@@ -323,7 +330,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition("geofence_vz", TICK, POLICY_PHASES, "|vz| over {max_abs_vz_m_s:g} m/s", Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("low_battery", TICK, POLICY_PHASES, "vbat under {min_battery_v:g} V in every sample for {low_battery_hold_s:g} s",
                Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("overruns", TICK, POLICY_PHASES, "more than {max_overruns} loop overruns", Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
+    Transition("overruns", TICK, POLICY_PHASES, "more than {max_overruns} loop overruns within {overrun_window_s} s", Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("stop_requested", TICK, (P.TAKEOFF, P.FLYING, P.LANDING), "Ctrl-C or SIGTERM",
                Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("stop_requested", TICK, (P.PREFLIGHT, P.ARMED), "Ctrl-C or SIGTERM before takeoff", Action.DISARM, P.DISARMED, True),
@@ -580,6 +587,8 @@ class SafetyMachine:
         self._last_t_s: float | None = None
         self._last_thrust_n = 0.0
         self._low_battery_since_s: float | None = None
+        self._overrun_history: deque[tuple[float, int]] = deque()  # (t_s, the loop's overrun count then)
+        self._overruns_before_window = 0
         self._armed_t_s: float | None = None
         self._takeoff: tuple[float, float, float, float] | None = None  # t0, z0, r1, duration
         self._fly_t_s: float | None = None
@@ -628,7 +637,7 @@ class SafetyMachine:
         link_alive : the backend's word on its link.
         thrust_n : the controller's total thrust (N), asked with ``reference_m(t_s)``;
             ignored when the policy is not in control, a fault when not finite while it is.
-        overruns : the loop's overrun count so far.
+        overruns : the loop's overrun count so far (the machine counts those within ``overrun_window_s``).
         stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
             it every tick is safe); ``stop_source`` names the latest for the event.
         link_lost_reason : the backend's word on why its link is lost, for the event (optional).
@@ -637,6 +646,7 @@ class SafetyMachine:
                      policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason)
         self._stops_seen = max(self._stops_seen, stop_requests)
         self._track_battery(tick)
+        self._track_overruns(tick)
         raised: list[Event] = []
         for row in _TICK_ROWS[self.phase]:
             reason = _TICK_CONDITIONS[row.kind](self, tick)
@@ -786,9 +796,17 @@ class SafetyMachine:
             return f"battery {k.telemetry.vbat_v:.2f} V under {self.limits.min_battery_v:g} V for {held:.2f} s"
         return None
 
+    def _track_overruns(self, k: _Tick) -> None:
+        history = self._overrun_history
+        history.append((k.t_s, k.overruns))
+        while history and history[0][0] < k.t_s - self.limits.overrun_window_s:
+            self._overruns_before_window = history.popleft()[1]
+
     def _c_overruns(self, k: _Tick) -> str | None:
-        if k.overruns > self.limits.max_overruns:
-            return f"{k.overruns} loop overruns exceed the limit {self.limits.max_overruns}"
+        recent = k.overruns - self._overruns_before_window
+        if recent > self.limits.max_overruns:
+            return (f"{recent} loop overruns within {self.limits.overrun_window_s:g} s exceed the limit {self.limits.max_overruns} "
+                    f"({k.overruns} in the flight)")
         return None
 
     def _c_takeoff(self, k: _Tick) -> str | None:

@@ -368,6 +368,18 @@ def test_overruns_up_to_the_limit_are_tolerated():
     assert [e.kind for e in f.tick(overruns=LIMITS.max_overruns + 1).events] == ["overruns"]
 
 
+def test_overruns_count_over_the_last_second_not_the_whole_flight():
+    f = Flight().to(Phase.FLYING)
+    missed = 0
+    for i in range(int(1.8 / DT)):  # a short stall every 0.25 s, until just before the profile ends
+        missed += 2 if i % 25 == 0 else 0  # 2 every 0.25 s: 16 in the flight, at most 10 within any second
+        assert not f.tick(overruns=missed).events
+    assert f.m.phase is Phase.FLYING
+    burst = missed + LIMITS.max_overruns + 1
+    [event] = f.tick(overruns=burst).events  # then eleven at once: a tenth of a second's decisions lost
+    assert event.kind == "overruns" and "loop overruns within 1 s" in event.reason
+
+
 def test_a_second_stop_during_a_landing_is_the_operators_kill():
     f = Flight().to(Phase.LANDING)
     assert f.tick(stop=True).phase is Phase.FAILSAFE_LANDING  # the first: keep landing

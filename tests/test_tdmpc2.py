@@ -153,18 +153,19 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
     state = torch.load(trained.onnx_path.with_suffix(".pt"), weights_only=True)
     model = WorldModel(n_obs, 1, TdMpc2Sizes(**state["sizes"]))
     model.load_state_dict(state["model"])
-    planner = Planner(model, 0.99).eval()
+    planner = Planner(model, 0.99).double().eval()  # the graph plans in float64 (see tdmpc2_train)
     scale = torch.tensor(controller.card.export["obs_scale"], dtype=torch.float32).reshape(1, -1)
     low, high = controller.card.action.low, controller.card.action.high
     session = ort.InferenceSession(str(trained.planner_path), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     worst = 0.0
-    for _ in range(50):
+    for _ in range(200):
         obs = (rng.normal(size=(1, n_obs)) * scale.numpy()).astype(np.float32)
         feed = {"obs": obs, "prev_mean": rng.uniform(-1, 1, (SIZES.horizon, 1)).astype(np.float32),
                 **{k: v.numpy() for k, v in _noise(SIZES, int(rng.integers(1 << 30))).items()}}
         with torch.no_grad():
-            a, mean = planner(torch.as_tensor(obs) / scale, *(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS[1:]))
+            a, mean = planner((torch.as_tensor(obs) / scale).double(), *(torch.as_tensor(feed[k]).double() for k in PLANNER_INPUTS[1:]))
+            a, mean = a.float(), mean.float()
         u_torch = low + 0.5 * (float(a) + 1.0) * (high - low)
         u_onnx, mean_onnx = session.run(["planned_action", "planned_mean"], feed)
         worst = max(worst, abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))))

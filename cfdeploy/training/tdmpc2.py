@@ -352,7 +352,8 @@ class Planner(nn.Module):
         for i in range(s.iterations):
             sampled = torch.clamp(mean.unsqueeze(1) + std.unsqueeze(1) * eps[i], -1.0, 1.0)  # (H, N-P, A)
             actions = torch.cat([pi_actions_t, sampled], 1)  # (H, N, A)
-            value = torch.nan_to_num(self.value(z, actions, term_eps[i]), nan=0.0).squeeze(1)  # (N,)
+            value = self.value(z, actions, term_eps[i]).squeeze(1)  # (N,)
+            value = torch.where(torch.isnan(value), torch.zeros_like(value), value)  # as the paper's nan_to_num, without its +-inf constants
             elite_value, elite_actions = _elites(value, actions, s.num_elites)
             score = torch.exp(s.temperature * (elite_value - elite_value.max()))
             score = score / score.sum()

@@ -19,6 +19,7 @@ against the torch planner on the same inputs and noise, both to 1e-5.
 
 from __future__ import annotations
 
+import copy
 import json
 import tempfile
 import time
@@ -81,14 +82,20 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
             mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1))
             return self.unscale(mean)
 
+    # The planner computes in float64: after a refit its samples lie close together, their returns
+    # differ in the 7th digit, and float32 rounding (torch's or onnxruntime's) would decide which are
+    # elites. In float64 both runtimes choose the same elites, and the graph plans as torch does.
+    planner64 = copy.deepcopy(planner).double()
+
     class PhysicalPlanner(Physical):
         def __init__(self) -> None:
             super().__init__()
-            self.planner = planner
+            self.planner = planner64
 
         def forward(self, obs, prev_mean, pi_eps, eps, term_eps, gumbel):
-            a, mean = self.planner(obs / self.scale, prev_mean, pi_eps, eps, term_eps, gumbel)
-            return self.unscale(a), mean
+            d = torch.float64
+            a, mean = self.planner((obs / self.scale).to(d), prev_mean.to(d), pi_eps.to(d), eps.to(d), term_eps.to(d), gumbel.to(d))
+            return self.unscale(a.to(torch.float32)), mean.to(torch.float32)
 
     return Prior().eval(), PhysicalPlanner().eval()
 
@@ -208,8 +215,16 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     return prior_error, planner_error
 
 
+def _previous_record(checkpoint: Path) -> dict[str, Any]:
+    record_path = checkpoint.with_suffix(".train.json")
+    if not record_path.is_file():
+        return {}
+    record = json.loads(record_path.read_text())
+    return {k: record.get(k) for k in ("steps", "seed", "wall_time_s", "continued_from")}
+
+
 def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
-                 sizes=None, opt=None, log: Callable[[str], None] | None = None) -> TdMpc2Result:
+                 sizes=None, opt=None, log: Callable[[str], None] | None = None, init: Path | None = None) -> TdMpc2Result:
     """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc)."""
     import torch
 
@@ -230,6 +245,9 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     np_rng = np.random.default_rng(settings.seed)
     agent = Agent(n_obs, 1, sizes, opt)
     agent.seed(settings.seed)
+    if init is not None:  # go on from a saved model: the seed data come from its planner, not random actions
+        state = torch.load(init, weights_only=True)
+        agent.model.load_state_dict(state["model"])
     buffer = EpisodeBuffer(opt.buffer_size, n_obs, 1, sizes.horizon, np_rng)
     obs, _ = env.reset(seed=settings.seed)
     first, episode, ep_return = True, 0, 0.0
@@ -238,7 +256,7 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     last_losses: dict[str, float] = {}
     t0 = time.perf_counter()
     for step in range(settings.steps):
-        if step < opt.seed_steps:
+        if step < opt.seed_steps and init is None:
             a = np_rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
         else:
             a = agent.act(obs, first, explore=True).astype(np.float32)
@@ -275,6 +293,7 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
         "wall_time_s": round(wall, 1),
         "code_version": code_version(),
         "settings": {"plant": settings.plant, "env": settings.env, **settings_record(sizes, opt)},
+        "continued_from": None if init is None else {"checkpoint": Path(init).name, **_previous_record(Path(init))},
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
         "final_losses": last_losses,
