@@ -105,6 +105,7 @@ def sim(
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-<plant>-...)"),
     margins: bool = typer.Option(True, "--margins/--no-margins", help="compute gain and delay margins"),
     plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: run its MPPI planner (--no-plan: the policy prior alone)"),
+    planner_action: str = typer.Option("mean", help="a TD-MPC2 planner applies the first step of its refitted mean (mean) or, as the paper, an elite drawn by its score (elite)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
 ) -> None:
     """Run a controller against a software plant and write a run directory."""
@@ -112,7 +113,7 @@ def sim(
 
     config = SimConfig(
         plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
-        realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan,
+        realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan, planner_action=planner_action,
         perturb=PerturbationOptions(
             disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
             noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,

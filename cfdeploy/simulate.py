@@ -22,7 +22,7 @@ from cfdeploy.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.controllers.base import Controller
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_policy import read_card
-from cfdeploy.controllers.planner import load_policy
+from cfdeploy.controllers.planner import PLANNER_ACTIONS, load_policy
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
 from cfdeploy.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
@@ -84,6 +84,7 @@ class SimConfig:
     runs_root: Path = Path("runs")
     margins: bool = True
     plan: bool = True  # a TD-MPC2 model: run its planner (False: the policy prior alone)
+    planner_action: str = "mean"  # which of the plan's actions is applied: mean or elite (cfdeploy.controllers.planner)
 
 
 @dataclass
@@ -201,10 +202,12 @@ def prepare(config: SimConfig) -> SimRun:
     if config.scenario not in scenarios:
         raise BadInput(f"the {plant_name} plant has no scenario {config.scenario!r}; it has {', '.join(scenarios)}")
     scenario = scenarios[config.scenario]
+    if config.planner_action not in PLANNER_ACTIONS:
+        raise BadInput(f"--planner-action must be one of {', '.join(PLANNER_ACTIONS)}, not {config.planner_action!r}")
     controller_name = config.controller or "lqi"
     if policy_path is None and controller_name not in CONTROLLERS:
         raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
-    controller: Controller | None = load_policy(policy_path, spec, plan=config.plan, seed=config.seed) if policy_path is not None else None
+    controller: Controller | None = load_policy(policy_path, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action) if policy_path is not None else None
     if controller is not None:
         model_rate = 1.0 / controller.card.period_s
         if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:

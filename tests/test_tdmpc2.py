@@ -167,8 +167,10 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
             a, mean = planner((torch.as_tensor(obs) / scale).double(), *(torch.as_tensor(feed[k]).double() for k in PLANNER_INPUTS[1:]))
             a, mean = a.float(), mean.float()
         u_torch = low + 0.5 * (float(a) + 1.0) * (high - low)
-        u_onnx, mean_onnx = session.run(["planned_action", "planned_mean"], feed)
-        worst = max(worst, abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))))
+        u_onnx, mean_onnx, u_mean_onnx = session.run(["planned_action", "planned_mean", "mean_action"], feed)
+        u_mean_torch = low + 0.5 * (float(mean[0, 0]) + 1.0) * (high - low)
+        worst = max(worst, abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))),
+                    abs(float(u_mean_onnx[0, 0]) - u_mean_torch) / (high - low))
     assert worst < PARITY_TOLERANCE
 
 
@@ -189,6 +191,17 @@ def test_the_loop_runs_the_planner_reproducibly_from_its_seed(trained, tmp_path)
     assert manifest["controller"]["planner"] == "tdmpc2.planner.onnx"
     assert np.array_equal(log_a[u].to_numpy(), log_b[u].to_numpy())  # same seed: the same run, tick for tick
     assert not np.array_equal(log_a[u].to_numpy(), log_c[u].to_numpy())  # the planner samples: another seed, another run
+
+
+def test_the_paper_s_elite_draw_is_an_option_and_the_manifest_says_which_action_ran(trained, tmp_path):
+    log_mean, manifest_mean = _sim(trained.onnx_path, tmp_path / "mean")
+    log_elite, manifest_elite = _sim(trained.onnx_path, tmp_path / "elite", "--planner-action", "elite")
+    u = [c for c in log_mean.columns if c.startswith("u ")][0]
+    assert manifest_mean["controller"]["planner_action"].startswith("mean")
+    assert manifest_elite["controller"]["planner_action"].startswith("elite")
+    assert not np.array_equal(log_mean[u].to_numpy(), log_elite[u].to_numpy())
+    proc = cfdeploy("sim", "--plant", "nmp", "--policy", trained.onnx_path, "--planner-action", "best", "--out", tmp_path / "bad")
+    assert proc.returncode == 2 and "--planner-action" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_no_plan_runs_the_prior_alone_and_says_so(trained, tmp_path):

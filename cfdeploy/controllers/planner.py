@@ -27,12 +27,14 @@ from cfdeploy.onnx_io import card_of, load_model, non_finite_weights
 from sim.plants.base import PlantSpec
 
 NOISE_INPUTS = ("pi_eps", "eps", "term_eps", "gumbel")
+# Which of the plan's actions is applied: the refitted mean's first step, or (the paper) an elite drawn by its score.
+PLANNER_ACTIONS = ("mean", "elite")
 
 
 class PlannerController:
     """The MPPI planner of a TD-MPC2 model; ``prior`` is the model's policy prior (an :class:`OnnxController`)."""
 
-    def __init__(self, prior: OnnxController, spec: PlantSpec, seed: int = 0):
+    def __init__(self, prior: OnnxController, spec: PlantSpec, seed: int = 0, action: str = "mean"):
         info = prior.card.export.get("planner")
         if not isinstance(info, dict) or not isinstance(info.get("file"), str):
             raise BadInput(f"{prior.path.name}: its card names no planner (export.planner.file)")
@@ -52,9 +54,11 @@ class PlannerController:
             raise BadInput(f"{path.name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
         declared = {name: tuple(shape) for name, shape in info.get("inputs", {}).items()}
         inputs = {i.name: i for i in session.get_inputs()}
+        if action not in PLANNER_ACTIONS:
+            raise BadInput(f"--planner-action must be one of {', '.join(PLANNER_ACTIONS)}, not {action!r}")
         outputs = [o.name for o in session.get_outputs()]
-        if outputs != ["planned_action", "planned_mean"]:
-            raise BadInput(f"{path.name}: the planner returns {', '.join(outputs)}; expected planned_action, planned_mean")
+        if outputs != ["planned_action", "planned_mean", "mean_action"]:
+            raise BadInput(f"{path.name}: the planner returns {', '.join(outputs)}; expected planned_action, planned_mean, mean_action")
         expected = ("obs", "prev_mean", *NOISE_INPUTS)
         if set(inputs) != set(expected):
             raise BadInput(f"{path.name}: the planner takes {', '.join(sorted(inputs))}; expected {', '.join(expected)}")
@@ -72,7 +76,8 @@ class PlannerController:
         self.seed = int(seed)
         self._buffers = {name: np.zeros(inputs[name].shape, dtype=np.float32) for name in expected}
         self._obs_row = self._buffers["obs"][0]
-        self._outputs = ["planned_action", "planned_mean"]
+        self.action = action
+        self._outputs = ["planned_action" if action == "elite" else "mean_action", "planned_mean"]
         self._sizes = card.training.get("settings", {}).get("sizes", {})
         inner = getattr(session, "_sess", None)
         if inner is not None and hasattr(inner, "run"):
@@ -109,12 +114,14 @@ class PlannerController:
         return self.prior
 
     def describe(self) -> dict[str, Any]:
+        applied = "the refitted mean's first step" if self.action == "mean" else "an elite drawn by its score (the paper)"
         return {**self.prior.describe(), "runs": "planner (MPPI)", "planner": self.planner_path.name, "planner_seed": self.seed,
+                "planner_action": f"{self.action}: {applied}",
                 "planner_sizes": {k: self._sizes.get(k) for k in ("latent_dim", "hidden_dim", "horizon", "iterations", "num_samples",
                                                                      "num_elites", "num_pi_trajs") if k in self._sizes}}
 
 
-def load_policy(path: Path, spec: PlantSpec, plan: bool = True, seed: int = 0) -> OnnxController | PlannerController:
+def load_policy(path: Path, spec: PlantSpec, plan: bool = True, seed: int = 0, planner_action: str = "mean") -> OnnxController | PlannerController:
     """An ONNX controller; one whose card names a planner runs the planner unless ``plan`` is False."""
     card = read_card(path)
     if card.export.get("role") == "planner":
@@ -126,4 +133,4 @@ def load_policy(path: Path, spec: PlantSpec, plan: bool = True, seed: int = 0) -
     if not plan:
         prior.runs = "policy prior only (--no-plan)"
         return prior
-    return PlannerController(prior, spec, seed=seed)
+    return PlannerController(prior, spec, seed=seed, action=planner_action)

@@ -36,7 +36,7 @@ PARITY_TOLERANCE = 1e-5
 PRIOR_PARITY_SAMPLES = 10_000
 PLANNER_PARITY_SAMPLES = 500
 PLANNER_INPUTS = ("obs", "prev_mean", "pi_eps", "eps", "term_eps", "gumbel")
-PLANNER_OUTPUTS = ("planned_action", "planned_mean")  # not "mean": the exporter names nodes after torch ops
+PLANNER_OUTPUTS = ("planned_action", "planned_mean", "mean_action")  # not "mean": the exporter names nodes after torch ops
 
 
 def planner_file(prior_path: Path) -> Path:
@@ -95,7 +95,8 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
         def forward(self, obs, prev_mean, pi_eps, eps, term_eps, gumbel):
             d = torch.float64
             a, mean = self.planner((obs / self.scale).to(d), prev_mean.to(d), pi_eps.to(d), eps.to(d), term_eps.to(d), gumbel.to(d))
-            return self.unscale(a.to(torch.float32)), mean.to(torch.float32)
+            mean32 = mean.to(torch.float32)
+            return self.unscale(a.to(torch.float32)), mean32, self.unscale(mean32[0:1])
 
     return Prior().eval(), PhysicalPlanner().eval()
 
@@ -171,10 +172,11 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     for i in picks:
         feed = {"obs": physical[i:i + 1], "prev_mean": rng.uniform(-1, 1, size=(sizes.horizon, 1)).astype(np.float32), **noise()}
         with torch.no_grad():
-            a_t, m_t = planner(*(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS))
-        a_o, m_o = planner_sess.run(list(PLANNER_OUTPUTS), feed)
-        planner_error = max(planner_error, float(np.max(np.abs(a_o - a_t.numpy()))) / float(low_high[1] - low_high[0]) * 2.0,
-                            float(np.max(np.abs(m_o - m_t.numpy()))))
+            a_t, m_t, u_t = planner(*(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS))
+        a_o, m_o, u_o = planner_sess.run(list(PLANNER_OUTPUTS), feed)
+        half_range = float(low_high[1] - low_high[0]) / 2.0  # actions compared in normalised units, as the mean
+        planner_error = max(planner_error, float(np.max(np.abs(a_o - a_t.numpy()))) / half_range,
+                            float(np.max(np.abs(u_o - u_t.numpy()))) / half_range, float(np.max(np.abs(m_o - m_t.numpy()))))
     if not planner_error < PARITY_TOLERANCE:
         raise ExportFailed(f"ONNX parity error of the planner {planner_error:.3g} exceeds {PARITY_TOLERANCE:g}")
 
@@ -187,7 +189,12 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     planner_info = {
         "file": plan_path.name,
         "inputs": {"obs": [1, n_obs], "prev_mean": [sizes.horizon, 1], **{k: list(v) for k, v in shapes.items()}},
-        "outputs": {"planned_action": [1, 1], "planned_mean": [sizes.horizon, 1]},
+        "outputs": {"planned_action": [1, 1], "planned_mean": [sizes.horizon, 1], "mean_action": [1, 1]},
+        "actions": {
+            "mean_action": "the first step of the refitted mean, in physical units (cfdeploy's default: at 100 Hz a fresh "
+                           "elite drawn every tick chatters the command; the mean of the same plan halves that)",
+            "planned_action": "the first action of an elite drawn by its score, in physical units (the paper's choice)",
+        },
         "noise": "pi_eps, eps, term_eps: standard normal; gumbel: standard Gumbel; drawn per tick by the runtime's seeded generator",
         "warm_start": "prev_mean: the previous step's planned_mean (zeros at the start of a run), in normalised actions [-1, 1]",
         "parity_samples": PLANNER_PARITY_SAMPLES,
