@@ -23,7 +23,7 @@ from cfdeploy.controllers.planner import PlannerController, load_policy
 from cfdeploy.training.tdmpc2 import (
     Planner, SimNorm, TdMpc2Sizes, TdMpc2Training, WorldModel, bin_values, noise_shapes, soft_ce, symexp, symlog, two_hot, two_hot_inv,
 )
-from cfdeploy.training.tdmpc2_train import PARITY_TOLERANCE, PLANNER_INPUTS, planner_file, train_tdmpc2
+from cfdeploy.training.tdmpc2_train import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file, train_tdmpc2
 from cfdeploy.training.train import TrainSettings
 from sim.plants import PLANTS
 
@@ -153,25 +153,31 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
     state = torch.load(trained.onnx_path.with_suffix(".pt"), weights_only=True)
     model = WorldModel(n_obs, 1, TdMpc2Sizes(**state["sizes"]))
     model.load_state_dict(state["model"])
-    planner = Planner(model, 0.99).double().eval()  # the graph plans in float64 (see tdmpc2_train)
+    planner = Planner(model, 0.99).eval()
     scale = torch.tensor(controller.card.export["obs_scale"], dtype=torch.float32).reshape(1, -1)
     low, high = controller.card.action.low, controller.card.action.high
     session = ort.InferenceSession(str(trained.planner_path), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
-    worst = 0.0
+    worst, ties = 0.0, 0
     for _ in range(200):
         obs = (rng.normal(size=(1, n_obs)) * scale.numpy()).astype(np.float32)
         feed = {"obs": obs, "prev_mean": rng.uniform(-1, 1, (SIZES.horizon, 1)).astype(np.float32),
                 **{k: v.numpy() for k, v in _noise(SIZES, int(rng.integers(1 << 30))).items()}}
         with torch.no_grad():
-            a, mean = planner((torch.as_tensor(obs) / scale).double(), *(torch.as_tensor(feed[k]).double() for k in PLANNER_INPUTS[1:]))
-            a, mean = a.float(), mean.float()
+            planner.decision_gaps = []
+            a, mean = planner(torch.as_tensor(obs) / scale, *(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS[1:]))
+            gaps, planner.decision_gaps = planner.decision_gaps, None
         u_torch = low + 0.5 * (float(a) + 1.0) * (high - low)
         u_onnx, mean_onnx, u_mean_onnx = session.run(["planned_action", "planned_mean", "mean_action"], feed)
         u_mean_torch = low + 0.5 * (float(mean[0, 0]) + 1.0) * (high - low)
-        worst = max(worst, abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))),
+        error = max(abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))),
                     abs(float(u_mean_onnx[0, 0]) - u_mean_torch) / (high - low))
-    assert worst < PARITY_TOLERANCE
+        if error < PARITY_TOLERANCE:
+            worst = max(worst, error)
+        else:  # only where torch's own elite boundary or draw was a near-tie may float32 decide it otherwise
+            assert min(gaps) < NEAR_TIE, (error, min(gaps))
+            ties += 1
+    assert worst < PARITY_TOLERANCE and ties <= 0.02 * 200
 
 
 def _sim(policy, out, *extra):

@@ -78,7 +78,7 @@ class PlannerController:
         self._obs_row = self._buffers["obs"][0]
         self.action = action
         self._outputs = ["planned_action" if action == "elite" else "mean_action", "planned_mean"]
-        self._sizes = card.training.get("settings", {}).get("sizes", {})
+        self._sizes = info.get("sizes") or card.training.get("settings", {}).get("sizes", {})
         inner = getattr(session, "_sess", None)
         if inner is not None and hasattr(inner, "run"):
             run_options = ort.RunOptions()

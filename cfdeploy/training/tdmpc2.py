@@ -50,7 +50,7 @@ class TdMpc2Sizes:
     horizon: int = 3  # 3
     iterations: int = 2  # 6
     num_samples: int = 64  # 512
-    num_elites: int = 8  # 64
+    num_elites: int = 16  # 64 (of 512); the shipped models were trained planning with 8 and plan with 16
     num_pi_trajs: int = 8  # 24
     min_std: float = 0.05  # 0.05
     max_std: float = 2.0  # 2
@@ -66,8 +66,9 @@ SIZES_WHY = (
     "Scaled down from the paper (latent 512, MLPs 512, 512 samples, 6 iterations) so that one planning step "
     "fits a 100 Hz loop on 2 CPU cores with room to spare (p99 < 5 ms): these plants have 2 to 4 states and "
     "one input, so a 32-dimensional latent (4 SimNorm groups of 8) and 64-unit MLPs are ample; horizon 3 as "
-    "published; 64 samples with 8 elites and 8 prior trajectories over 2 iterations, warm-started from the "
-    "previous plan. The planner averages Q-heads 0 and 1 (the paper draws 2 at random per step: a fixed pair "
+    "published; 64 samples with 16 elites (a quarter, the paper's 64 of 512 is an eighth: more elites average "
+    "out the sampling noise a 100 Hz command otherwise carries) and 8 prior trajectories over 2 iterations, "
+    "warm-started from the previous plan. The planner averages Q-heads 0 and 1 (the paper draws 2 at random per step: a fixed pair "
     "keeps the exported graph deterministic; the heads are exchangeable)."
 )
 
@@ -145,7 +146,7 @@ class SimNorm(nn.Module):
 
 
 def _mish(x: torch.Tensor) -> torch.Tensor:
-    return x * torch.tanh(F.softplus(x))
+    return F.mish(x)
 
 
 class NormedLinear(nn.Module):
@@ -319,6 +320,8 @@ class Planner(nn.Module):
         self.discount = float(discount)
         s = model.sizes
         self.heads = tuple(range(min(s.planner_q_heads, s.num_q)))
+        # When a list: each discrete decision's margin (elite boundary, elite draw), relative to the values' size.
+        self.decision_gaps: list[float] | None = None
 
     def value(self, z: torch.Tensor, actions: torch.Tensor, term_eps: torch.Tensor) -> torch.Tensor:
         """Model return over the horizon plus the discounted terminal Q; (N, 1)."""
@@ -355,6 +358,10 @@ class Planner(nn.Module):
             value = self.value(z, actions, term_eps[i]).squeeze(1)  # (N,)
             value = torch.where(torch.isnan(value), torch.zeros_like(value), value)  # as the paper's nan_to_num, without its +-inf constants
             elite_value, elite_actions = _elites(value, actions, s.num_elites)
+            if self.decision_gaps is not None:  # parity checks only (never while exporting): how close was the call?
+                ranked = torch.sort(value.detach(), descending=True).values
+                last_in, first_out = float(ranked[s.num_elites - 1]), float(ranked[s.num_elites])
+                self.decision_gaps.append((last_in - first_out) / max(abs(last_in), 1.0))
             score = torch.exp(s.temperature * (elite_value - elite_value.max()))
             score = score / score.sum()
             w = score.reshape(1, -1, 1)
@@ -363,6 +370,9 @@ class Planner(nn.Module):
             std = torch.clamp(std, s.min_std, s.max_std)
         # Draw the elite whose first action is applied, by its score (Gumbel-max).
         choice = torch.argmax(torch.log(score + 1e-20) + gumbel)
+        if self.decision_gaps is not None:
+            drawn = torch.sort((torch.log(score + 1e-20) + gumbel).detach(), descending=True).values
+            self.decision_gaps.append(float(drawn[0] - drawn[1]) / max(abs(float(drawn[0])), 1.0))
         action = elite_actions[0].index_select(0, choice.reshape(1))  # (1, A)
         return torch.clamp(action, -1.0, 1.0), mean
 

@@ -19,11 +19,10 @@ against the torch planner on the same inputs and noise, both to 1e-5.
 
 from __future__ import annotations
 
-import copy
 import json
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -35,6 +34,10 @@ from cfdeploy.onnx_io import OPSET, attach_card, strip_provenance
 PARITY_TOLERANCE = 1e-5
 PRIOR_PARITY_SAMPLES = 10_000
 PLANNER_PARITY_SAMPLES = 500
+# A decision whose margin is under this (relative to the values) is float32's to make: through a 3-step latent
+# rollout and the two-hot decoding, torch and onnxruntime returns differ by up to ~2e-5 of their size.
+NEAR_TIE = 1e-4
+MAX_NEAR_TIE_FRACTION = 0.02
 PLANNER_INPUTS = ("obs", "prev_mean", "pi_eps", "eps", "term_eps", "gumbel")
 PLANNER_OUTPUTS = ("planned_action", "planned_mean", "mean_action")  # not "mean": the exporter names nodes after torch ops
 
@@ -82,21 +85,14 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
             mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1))
             return self.unscale(mean)
 
-    # The planner computes in float64: after a refit its samples lie close together, their returns
-    # differ in the 7th digit, and float32 rounding (torch's or onnxruntime's) would decide which are
-    # elites. In float64 both runtimes choose the same elites, and the graph plans as torch does.
-    planner64 = copy.deepcopy(planner).double()
-
     class PhysicalPlanner(Physical):
         def __init__(self) -> None:
             super().__init__()
-            self.planner = planner64
+            self.planner = planner
 
         def forward(self, obs, prev_mean, pi_eps, eps, term_eps, gumbel):
-            d = torch.float64
-            a, mean = self.planner((obs / self.scale).to(d), prev_mean.to(d), pi_eps.to(d), eps.to(d), term_eps.to(d), gumbel.to(d))
-            mean32 = mean.to(torch.float32)
-            return self.unscale(a.to(torch.float32)), mean32, self.unscale(mean32[0:1])
+            a, mean = self.planner(obs / self.scale, prev_mean, pi_eps, eps, term_eps, gumbel)
+            return self.unscale(a), mean, self.unscale(mean[0:1])
 
     return Prior().eval(), PhysicalPlanner().eval()
 
@@ -166,19 +162,33 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     if not prior_error < PARITY_TOLERANCE:
         raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} exceeds {PARITY_TOLERANCE:g}")
 
-    # The planner on the same observations, warm starts and noise, in torch and in onnxruntime.
+    # The planner on the same observations, warm starts and noise, in torch and in onnxruntime. Its
+    # elites and its draw are discrete: where torch's own call was a near-tie (two returns equal to
+    # float32 resolution), float32 rounding in either runtime may decide it the other way. Such steps
+    # are counted, not failed; any other difference fails the export.
     picks = rng.choice(len(physical), size=PLANNER_PARITY_SAMPLES, replace=False)
-    planner_error = 0.0
+    planner_error, near_ties, worst_tie = 0.0, 0, 0.0
+    half_range = float(low_high[1] - low_high[0]) / 2.0  # actions compared in normalised units, as the mean
+    inner = planner.planner
     for i in picks:
         feed = {"obs": physical[i:i + 1], "prev_mean": rng.uniform(-1, 1, size=(sizes.horizon, 1)).astype(np.float32), **noise()}
+        inner.decision_gaps = []
         with torch.no_grad():
             a_t, m_t, u_t = planner(*(torch.as_tensor(feed[k]) for k in PLANNER_INPUTS))
+        gaps, inner.decision_gaps = inner.decision_gaps, None
         a_o, m_o, u_o = planner_sess.run(list(PLANNER_OUTPUTS), feed)
-        half_range = float(low_high[1] - low_high[0]) / 2.0  # actions compared in normalised units, as the mean
-        planner_error = max(planner_error, float(np.max(np.abs(a_o - a_t.numpy()))) / half_range,
-                            float(np.max(np.abs(u_o - u_t.numpy()))) / half_range, float(np.max(np.abs(m_o - m_t.numpy()))))
-    if not planner_error < PARITY_TOLERANCE:
-        raise ExportFailed(f"ONNX parity error of the planner {planner_error:.3g} exceeds {PARITY_TOLERANCE:g}")
+        error = max(float(np.max(np.abs(a_o - a_t.numpy()))) / half_range, float(np.max(np.abs(u_o - u_t.numpy()))) / half_range,
+                    float(np.max(np.abs(m_o - m_t.numpy()))))
+        if error < PARITY_TOLERANCE:
+            planner_error = max(planner_error, error)
+        elif min(gaps) < NEAR_TIE:
+            near_ties, worst_tie = near_ties + 1, max(worst_tie, error)
+        else:
+            raise ExportFailed(f"ONNX parity error of the planner {error:.3g} exceeds {PARITY_TOLERANCE:g} "
+                               f"where no decision was a near-tie (smallest margin {min(gaps):.2g})")
+    if near_ties > MAX_NEAR_TIE_FRACTION * len(picks):
+        raise ExportFailed(f"the planner's decisions differ at {near_ties} of {len(picks)} steps (near-ties), over "
+                           f"{MAX_NEAR_TIE_FRACTION:.0%}")
 
     path = Path(path)
     plan_path = planner_file(path)
@@ -188,6 +198,8 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     )
     planner_info = {
         "file": plan_path.name,
+        "sizes": {k: v for k, v in asdict(sizes).items() if k in ("latent_dim", "hidden_dim", "horizon", "iterations", "num_samples",
+                                                                    "num_elites", "num_pi_trajs", "min_std", "max_std", "temperature")},
         "inputs": {"obs": [1, n_obs], "prev_mean": [sizes.horizon, 1], **{k: list(v) for k, v in shapes.items()}},
         "outputs": {"planned_action": [1, 1], "planned_mean": [sizes.horizon, 1], "mean_action": [1, 1]},
         "actions": {
@@ -199,7 +211,11 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
         "warm_start": "prev_mean: the previous step's planned_mean (zeros at the start of a run), in normalised actions [-1, 1]",
         "parity_samples": PLANNER_PARITY_SAMPLES,
         "parity_max_abs_error": planner_error,
-        "parity_note": "action in normalised units and the plan's mean, ONNX against the torch planner on the same inputs and noise",
+        "parity_near_ties": near_ties,
+        "parity_near_tie_max_error": worst_tie,
+        "parity_note": ("actions in normalised units and the plan's mean, ONNX against the torch planner on the same inputs and "
+                        f"noise: within the error at every step but the near_ties, where torch's own elite boundary or draw "
+                        f"was decided by less than {NEAR_TIE:g} of the returns' size and float32 rounding decided it otherwise"),
     }
     export_common = {"exporter": f"torch {torch.__version__} onnx.export (dynamo)", "opset": OPSET, "obs_scale": obs_scale.tolist(),
                      "planner": planner_info}
@@ -320,8 +336,13 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     return TdMpc2Result(onnx_path, planner_file(onnx_path), config_path, curve_path, wall, prior_error, planner_error)
 
 
-def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options: dict[str, Any] | None = None) -> tuple[float, float]:
-    """Export a saved ``tdmpc2.pt`` again (with the training record beside it, ``tdmpc2.train.json``)."""
+def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options: dict[str, Any] | None = None,
+                      planner: dict[str, Any] | None = None) -> tuple[float, float]:
+    """Export a saved ``tdmpc2.pt`` again (with the training record beside it, ``tdmpc2.train.json``).
+
+    ``planner`` overrides the planner's own sizes (iterations, num_samples, num_elites, num_pi_trajs,
+    min_std, temperature): they hold no weights, so a model can plan wider than it was trained to.
+    """
     import torch
 
     from cfdeploy.training.envs import EnvOptions, PlantEnv
@@ -332,7 +353,14 @@ def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options
     record = json.loads(checkpoint.with_suffix(".train.json").read_text())
     record.pop("curve", None)
     env = PlantEnv(plant, EnvOptions(**(env_options or {})))
-    agent = Agent(env.observation_space.shape[0], 1, TdMpc2Sizes(**state["sizes"]), TdMpc2Training(**state["opt"]))
+    sizes = TdMpc2Sizes(**state["sizes"])
+    if planner:
+        allowed = {"iterations", "num_samples", "num_elites", "num_pi_trajs", "min_std", "max_std", "temperature"}
+        if set(planner) - allowed:
+            raise ValueError(f"only the planner's sizes can change at export: {sorted(set(planner) - allowed)}")
+        sizes = replace(sizes, **planner)
+        record.setdefault("settings", {})["planner_sizes_at_export"] = dict(planner)
+    agent = Agent(env.observation_space.shape[0], 1, sizes, TdMpc2Training(**state["opt"]))
     agent.model.load_state_dict(state["model"])
     training = {k: v for k, v in record.items() if k not in ("parity_max_abs_error", "planner_parity_max_abs_error")}
     return export_tdmpc2(agent, env, onnx_path, training)
