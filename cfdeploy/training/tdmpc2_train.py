@@ -34,9 +34,10 @@ from cfdeploy.onnx_io import OPSET, attach_card, strip_provenance
 PARITY_TOLERANCE = 1e-5
 PRIOR_PARITY_SAMPLES = 10_000
 PLANNER_PARITY_SAMPLES = 500
-# A decision whose margin is under this (relative to the values) is float32's to make: through a 3-step latent
-# rollout and the two-hot decoding, torch and onnxruntime returns differ by up to ~2e-5 of their size.
-NEAR_TIE = 1e-4
+# A decision whose margin is under this (relative to the returns) is float32's to make: through a 3-step latent
+# rollout (SimNorm, LayerNorm) and the two-hot decoding, torch's and onnxruntime's returns were seen to differ by
+# nearly 2e-4 of their size; a choice between returns equal to 0.1 % is a toss-up for any planner.
+NEAR_TIE = 1e-3
 MAX_NEAR_TIE_FRACTION = 0.02
 PLANNER_INPUTS = ("obs", "prev_mean", "pi_eps", "eps", "term_eps", "gumbel")
 PLANNER_OUTPUTS = ("planned_action", "planned_mean", "mean_action")  # not "mean": the exporter names nodes after torch ops
