@@ -252,6 +252,7 @@ def fly(
     calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json; for mavlink: quad250_mavlink.json)"),
     connect_timeout: float = typer.Option(5.0, help="give up connecting after this many seconds"),
     keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
+    plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: fly its MPPI planner (--no-plan: the policy prior alone)"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
     """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
@@ -262,7 +263,7 @@ def fly(
 
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
-        connect_timeout_s=connect_timeout, keepalive=keepalive,
+        connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,
     ))
     # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
     with Progress(TextColumn("{task.description}"), console=err, transient=True) as bar:

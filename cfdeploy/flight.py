@@ -46,6 +46,7 @@ from cfdeploy.backends.crazyflie import DEFAULT_URI
 from cfdeploy.backends.vehicle import CRAZYFLIE, MAVLINK, FlightBackend, check_vehicle_uri, vehicle_kind
 from cfdeploy.clock import RealTimeClock, realtime_thread
 from cfdeploy.controllers.onnx_policy import OnnxController
+from cfdeploy.controllers.planner import PlannerController, load_policy
 from cfdeploy.errors import BadInput
 from cfdeploy.loop import loop_columns
 from cfdeploy.metrics import run_metrics
@@ -81,13 +82,14 @@ class FlightConfig:
     connect_timeout_s: float = 5.0
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     keepalive: bool = True  # a Crazyflie: feed the firmware's emergency-stop watchdog once armed
+    plan: bool = True  # a TD-MPC2 model: fly its MPPI planner (False: the policy prior alone)
     max_ticks: int | None = None  # a cap on the loop (tests); None: until the machine is done
 
 
 @dataclass
 class Flight:
     config: FlightConfig
-    controller: OnnxController
+    controller: OnnxController | PlannerController
     profile: Profile
     vehicle: Any  # CrazyflieCalibration, or MavlinkCalibration for a MAVLink vehicle
     calibration_path: Path
@@ -112,7 +114,7 @@ def prepare_flight(config: FlightConfig) -> Flight:
     kind = vehicle_kind(config.uri)
     uri = check_vehicle_uri(config.uri)
     spec = PLANTS[PLANT].spec
-    controller = OnnxController(resolve_policy(config.policy, PLANT), spec)
+    controller = load_policy(resolve_policy(config.policy, PLANT), spec, plan=config.plan)
     card = controller.card
     if card.action.unit != "N":
         raise BadInput(f"{controller.path.name}: a flight needs a thrust action in N (the deviation from hover), not {card.action.unit!r}")
