@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cfdeploy.bench import BenchConfig, BenchTest, Job, RealisticVehicle, plan, run_job
-from cfdeploy.catalog import shipped_models
+from cfdeploy.catalog import ALGORITHM_ORDER, shipped_models
 from cfdeploy.cli import main
 from cfdeploy.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
@@ -56,7 +56,9 @@ def test_one_table_per_test_with_a_row_per_controller(nmp_bench):
     perturbed = text.split("**nmp, perturbed, step profile (2 seeds)**")[1]
     rows = [line for line in perturbed.splitlines() if line.startswith("| lqi |") or line.startswith("| td3 |")][:2]
     assert len(rows) == 2 and all("±" in row for row in rows)  # mean and spread over the seeds
-    assert "not shipped: tdmpc2" in text
+    shipped = {path.stem for path in shipped_models()["nmp"]}
+    missing = [a for a in ALGORITHM_ORDER if a not in shipped]
+    assert (f"nmp: not shipped: {', '.join(missing)}" in text) if missing else ("nmp: not shipped" not in text)
 
 
 def test_the_bench_agrees_with_cfdeploy_sim(nmp_bench, tmp_path):
