@@ -234,7 +234,11 @@ def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controller
 
     failed = False
     for model in models:
-        plant = read_card(model).plant
+        card = read_card(model)
+        if card.export.get("role") == "planner":  # a TD-MPC2 planner graph: accepted with the model it plans for
+            out.print(f"{model}: the planner of {model.name.replace('.planner', '')}, checked with it", highlight=False)
+            continue
+        plant = card.plant
         for check in acceptance(model, plant):
             failed |= not check.passed
             mark = "[green]pass[/]" if check.passed else "[bold red]FAIL[/]"
