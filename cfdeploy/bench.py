@@ -258,10 +258,19 @@ def plan(config: BenchConfig) -> Plan:
 # -- one job (in a worker process) ---------------------------------------------------------------------
 
 
-def _sim_run(job: Job, seed: int = 0, margins: bool = False):
+def _sim_run(job: Job, seed: int = 0, margins: bool = False, plan: bool = True):
     test = job.test
-    config = SimConfig(plant=test.plant, policy=job.model, scenario=test.scenario, profile=test.profile, seed=seed, margins=margins)
+    config = SimConfig(plant=test.plant, policy=job.model, scenario=test.scenario, profile=test.profile, seed=seed, margins=margins,
+                       plan=plan)
     return prepare(config)
+
+
+def _has_planner(model: str | None) -> bool:
+    if model is None:
+        return False
+    from cfdeploy.controllers.onnx_policy import read_card
+
+    return "planner" in read_card(Path(model)).export
 
 
 def realistic_margins(run: Any) -> dict[str, Any]:
@@ -308,12 +317,17 @@ def run_job(job: Job) -> dict[str, Any]:
     started = time.perf_counter()
     out: dict[str, Any] = {"kind": job.kind, "test": job.test.key, "controller": job.controller, "seed": job.seed}
     if job.kind == "margins":
+        # A sampling planner's command always chatters a little, which the empirical test reads as a loss of
+        # stability at every gain: the margins of a TD-MPC2 model are those of its policy prior, and say so.
+        plan = not _has_planner(job.model)
         if job.test.vehicle == "realistic":
-            margins = realistic_margins(_sim_run(job))
+            margins = realistic_margins(_sim_run(job, plan=plan))
         else:
             scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))
-            margins = margin_tests(_sim_run(scenario_job))
+            margins = margin_tests(_sim_run(scenario_job, plan=plan))
         out["margins"] = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
+        if not plan:
+            out["margins"]["of"] = "the policy prior (the planner samples; its empirical margins are not defined)"
         out["margins"]["GM_low_dB"] = (margins.get("empirical") or {}).get("GM_low_dB")
         out["margins"]["at_limit"] = {k: (margins.get("empirical") or {}).get(k) for k in ("GM_at_limit", "DM_at_limit")}
     else:
