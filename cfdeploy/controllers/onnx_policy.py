@@ -31,6 +31,29 @@ def latency_session_options() -> ort.SessionOptions:
     return options
 
 
+def latency_session(model, name: str) -> ort.InferenceSession:
+    """A session set for latency on a checked graph: non-finite weights and graphs onnxruntime refuses are one line."""
+    bad = non_finite_weights(model)
+    if bad:
+        raise BadInput(f"{name}: weight {bad[0]!r} holds NaN or infinity")
+    try:
+        return ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime's errors for an invalid graph
+        raise BadInput(f"{name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
+
+
+def direct_run(session: ort.InferenceSession):
+    """``run(outputs, feed)`` without the public wrapper's per-call validation (about 4 us).
+
+    For callers whose inputs are fixed and checked once, before the first call.
+    """
+    inner = getattr(session, "_sess", None)
+    if inner is not None and hasattr(inner, "run"):
+        run_options = ort.RunOptions()
+        return lambda outputs, feed: inner.run(outputs, feed, run_options)
+    return session.run
+
+
 def read_card(path: Path) -> ModelCard:
     """The card of an ONNX file, structurally checked (not yet against a plant)."""
     return card_of(load_model(path), Path(path).name)
@@ -41,13 +64,7 @@ class OnnxController:
         path = Path(path)
         model = load_model(path)
         card = check_card(card_of(model, path.name), spec)
-        bad = non_finite_weights(model)
-        if bad:
-            raise BadInput(f"{path.name}: weight {bad[0]!r} holds NaN or infinity")
-        try:
-            session = ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime's errors for an invalid graph
-            raise BadInput(f"{path.name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
+        session = latency_session(model, path.name)
         inputs, outputs = session.get_inputs(), session.get_outputs()
         n_obs = len(card.observations)
         if len(inputs) != 1 or list(inputs[0].shape) != [1, n_obs]:
@@ -66,14 +83,7 @@ class OnnxController:
         self._feed = {inputs[0].name: self._input}
         self._outputs = [outputs[0].name]
         self._row = self._input[0]
-        # The public run() re-validates its arguments on every call (about 4 us);
-        # the inputs here are fixed and checked above, so call the session directly.
-        inner = getattr(session, "_sess", None)
-        if inner is not None and hasattr(inner, "run"):
-            run_options = ort.RunOptions()
-            self._run = lambda outputs, feed: inner.run(outputs, feed, run_options)
-        else:
-            self._run = session.run
+        self._run = direct_run(session)
 
     def reset(self) -> None:
         pass

@@ -18,12 +18,16 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import onnxruntime as ort
 
 from cfdeploy.card import check_card
-from cfdeploy.controllers.onnx_policy import OnnxController, latency_session_options, read_card
+from cfdeploy.controllers.onnx_policy import (
+    OnnxController,
+    direct_run,
+    latency_session,
+    read_card,
+)
 from cfdeploy.errors import BadInput
-from cfdeploy.onnx_io import card_of, load_model, non_finite_weights
+from cfdeploy.onnx_io import card_of, load_model
 from sim.plants.base import PlantSpec
 
 NOISE_INPUTS = ("pi_eps", "eps", "term_eps", "gumbel")
@@ -45,13 +49,7 @@ class PlannerController:
         card = check_card(card_of(model, path.name), spec)
         if card.export.get("role") != "planner" or card.observations != prior.card.observations or card.period_s != prior.card.period_s:
             raise BadInput(f"{path.name} is not the planner of {prior.path.name} (its card differs: role, observations or period)")
-        bad = non_finite_weights(model)
-        if bad:
-            raise BadInput(f"{path.name}: weight {bad[0]!r} holds NaN or infinity")
-        try:
-            session = ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
-        except Exception as exc:
-            raise BadInput(f"{path.name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
+        session = latency_session(model, path.name)
         declared = {name: tuple(shape) for name, shape in info.get("inputs", {}).items()}
         inputs = {i.name: i for i in session.get_inputs()}
         if action not in PLANNER_ACTIONS:
@@ -79,12 +77,7 @@ class PlannerController:
         self.action = action
         self._outputs = ["planned_action" if action == "elite" else "mean_action", "planned_mean"]
         self._sizes = info.get("sizes") or card.training.get("settings", {}).get("sizes", {})
-        inner = getattr(session, "_sess", None)
-        if inner is not None and hasattr(inner, "run"):
-            run_options = ort.RunOptions()
-            self._run = lambda outputs, feed: inner.run(outputs, feed, run_options)
-        else:
-            self._run = session.run
+        self._run = direct_run(session)
         self.reset()
 
     def reset(self) -> None:
