@@ -37,15 +37,23 @@ class RealTimeClock:
     """Monotonic wall time from the moment the clock was made.
 
     ``sleep_until`` sleeps through most of the wait and spins for the last
-    ``spin_s``, because the OS wakes a sleeping thread up to a few hundred
-    microseconds late.
+    ``spin_s``, because the OS wakes a sleeping thread late: on a 2-core VM
+    by 0.1 ms typically, 0.7 ms at the 99th percentile and 1.4 ms at the
+    99.9th. :meth:`for_rate` picks the spin for a loop rate.
     """
 
     realtime = True
+    SPIN_MAX_S = 0.0015  # covers the 99.9th percentile of wake-up lateness measured here
+    SPIN_SHARE = 0.3  # never spin more than this share of a period
 
     def __init__(self, spin_s: float = 0.0006) -> None:
         self._origin = time.perf_counter()
         self.spin_s = spin_s
+
+    @classmethod
+    def for_rate(cls, rate_hz: float) -> RealTimeClock:
+        """A clock that spins 1.5 ms before each deadline, or 30 % of the period where that is less."""
+        return cls(spin_s=min(cls.SPIN_MAX_S, cls.SPIN_SHARE / rate_hz))
 
     def start(self) -> None:
         """Time zero is now."""

@@ -249,7 +249,7 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
     """One pass of the loop: the plant backend, the run's controller, the given profile."""
     controller = run.controller
     builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
-    clock = RealTimeClock() if realtime else SimulatedClock()
+    clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
     with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
         return run_loop(
             backend, controller, builder, profile, clock, run.rate_hz, "y",
