@@ -226,6 +226,24 @@ def models_table(
     err.print(f"wrote {root / 'README.md'}")
 
 
+@models_app.command("export")
+def models_export(
+    saved: list[Path] = typer.Argument(..., help="saved trainings (<algo>.zip, with <algo>.train.json beside it)"),
+) -> None:
+    """Export saved stable-baselines3 trainings to ONNX again, through the parity gate (needs the train extra)."""
+    try:
+        from cfdeploy.training.train import TrainingFailed, export_saved
+    except ImportError as exc:
+        raise BadInput(f"exporting needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
+    for path in saved:
+        try:
+            result = export_saved(path)
+        except TrainingFailed as exc:
+            _error_line(str(exc))
+            raise typer.Exit(1) from None
+        err.print(f"{result.onnx_path}: ONNX parity error {result.parity_error:.2g}", highlight=False)
+
+
 @models_app.command("accept")
 def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
     """Run the acceptance tests of each model's plant; exit 1 if any fails."""

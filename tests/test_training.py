@@ -263,6 +263,62 @@ def test_same_seed_gives_a_bitwise_identical_policy(trained, tmp_path):
     assert second.parity_error == first.parity_error
 
 
+def test_an_export_missing_the_gate_by_float32_rounding_computes_in_float64(trained, tmp_path, monkeypatch):
+    """A rudder of 20 degrees has a float32 resolution of 2e-6: wide actors miss 1e-5 by rounding alone."""
+    import shutil
+
+    from cfdeploy.training import export
+    from cfdeploy.training.train import export_saved
+
+    _, result, model = trained("td3")
+    float32_error = result.parity_error
+    assert float32_error > 0.0  # float32 graphs and torch round differently: the gate measures something
+    for suffix in (".zip", ".train.json"):
+        shutil.copy(result.onnx_path.with_suffix(suffix), tmp_path / f"td3{suffix}")
+    # A gate this float32 graph misses, by far less than 1e-4 of the action range.
+    monkeypatch.setattr(export, "PARITY_TOLERANCE", float32_error)
+    again = export_saved(tmp_path / "td3.zip")
+    spec = PLANTS["nmp"].spec
+    controller = OnnxController(again.onnx_path, spec)
+    card = controller.card
+    assert card.export["precision"] == "float64"
+    assert card.export["float32_graph_parity_max_abs_error"] == float32_error
+    assert again.parity_error == card.export["parity_max_abs_error"] < float32_error
+    assert card.export["predict_float32_max_abs_deviation"] < 1e-5
+    # It is still the trained policy, run by the same runtime (float32 in): predict() agrees to float32.
+    scale = np.asarray(observation_scale(spec))
+    scaled = np.random.default_rng(11).normal(0.0, 1.0, size=(200, len(scale))).astype(np.float32)
+    expected = model.predict(scaled, deterministic=True)[0].reshape(-1)
+    got = np.array([controller.act(row) for row in scaled.astype(np.float64) * scale])
+    assert np.max(np.abs(got - expected)) < 1e-5
+
+    # A graph that is wrong, not imprecise, still fails: the rounding check is not a back door.
+    monkeypatch.setattr(export, "ROUNDING_SHARE", float32_error / 2 / (spec.u_bounds[1] - spec.u_bounds[0]))
+    proc = cfdeploy("models", "export", tmp_path / "td3.zip")
+    assert proc.returncode == 1 and "parity error" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_models_export_exports_a_saved_training_again(trained, tmp_path):
+    import shutil
+
+    _, result, _ = trained("ppo")
+    for suffix in (".zip", ".train.json"):
+        shutil.copy(result.onnx_path.with_suffix(suffix), tmp_path / f"ppo{suffix}")
+    proc = cfdeploy("models", "export", tmp_path / "ppo.zip")
+    assert proc.returncode == 0, proc.stderr
+    again = OnnxController(tmp_path / "ppo.onnx", PLANTS["nmp"].spec)
+    first = OnnxController(result.onnx_path, PLANTS["nmp"].spec)
+    assert again.card.export["precision"] == "float32"
+    observations = np.random.default_rng(5).normal(0.0, 1.0, size=(100, len(again.card.observations)))
+    assert [again.act(o) for o in observations] == [first.act(o) for o in observations]
+
+    (tmp_path / "broken.zip").write_bytes(b"not a zip")
+    shutil.copy(tmp_path / "ppo.train.json", tmp_path / "broken.train.json")
+    for bad, named in ((tmp_path / "missing.zip", "no such saved training"), (tmp_path / "broken.zip", "cannot load it")):
+        proc = cfdeploy("models", "export", bad)
+        assert proc.returncode == 2 and named in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
 # -- end to end through the CLI ---------------------------------------------------------------------
 
 

@@ -258,3 +258,40 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     record["parity_max_abs_error"] = parity
     config_path.write_text(json.dumps(record, indent=1) + "\n")
     return TrainResult(onnx_path, config_path, curve_path, wall, parity)
+
+
+def export_saved(zip_path: Path) -> TrainResult:
+    """Export a training saved by :func:`train` again (its ``<algo>.zip`` and ``<algo>.train.json``), beside it.
+
+    A training whose export failed keeps its model; this exports it once the
+    cause is mended, with the card the training would have written.
+    """
+    zip_path = Path(zip_path)
+    config_path = zip_path.with_suffix(".train.json")
+    if not zip_path.is_file():
+        raise BadInput(f"{zip_path}: no such saved training")
+    try:
+        record = json.loads(config_path.read_text())
+        algo, settings = record["algorithm"], record["settings"]
+        plant, env = settings["plant"], settings.get("env", {})
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BadInput(f"{config_path}: not the training record of {zip_path.name} ({exc.__class__.__name__}: {exc})") from None
+    if algo not in ALGORITHMS or algo == "tdmpc2":
+        raise BadInput(f"{config_path}: algorithm {algo!r} is not a stable-baselines3 training")
+    from cfdeploy.training.envs import EnvOptions, PlantEnv
+    from cfdeploy.training.export import ExportFailed, export_policy
+
+    try:
+        model = algorithm_class(algo).load(str(zip_path), device="cpu")
+    except Exception as exc:  # a zip that stable-baselines3 cannot read: corrupt, or another library's
+        raise BadInput(f"{zip_path}: stable-baselines3 cannot load it ({exc.__class__.__name__}: {exc})") from None
+    training_record = {k: v for k, v in record.items() if k not in ("curve", "parity_max_abs_error")}
+    onnx_path = zip_path.with_suffix(".onnx")
+    try:
+        parity = export_policy(model, PlantEnv(plant, EnvOptions(**env)), onnx_path, training_record)
+    except ExportFailed as exc:
+        raise TrainingFailed(f"export of {zip_path} failed: {exc}") from None
+    record["parity_max_abs_error"] = parity
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    curve_path = zip_path.with_suffix(".curve.png")
+    return TrainResult(onnx_path, config_path, curve_path, float(record.get("wall_time_s", 0.0)), parity)
