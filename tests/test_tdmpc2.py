@@ -180,6 +180,38 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
     assert worst < PARITY_TOLERANCE and ties <= 0.02 * 200
 
 
+def test_a_prior_missing_the_gate_by_float32_rounding_is_exported_in_float64(trained):
+    """An AUV rudder in degrees misses 1e-5 by float32 rounding alone; the prior is then built in float64."""
+    from cfdeploy.training.envs import EnvOptions, PlantEnv
+    from cfdeploy.training.export import ExportFailed
+    from cfdeploy.training.tdmpc2 import Agent, TdMpc2Sizes, TdMpc2Training
+    from cfdeploy.training.tdmpc2_train import _export, _modules, gate_prior
+
+    state = torch.load(trained.onnx_path.with_suffix(".pt"), weights_only=True)
+    env = PlantEnv("nmp", EnvOptions())
+    agent = Agent(env.observation_space.shape[0], 1, TdMpc2Sizes(**state["sizes"]), TdMpc2Training(**state["opt"]))
+    agent.model.load_state_dict(state["model"])
+    low, high = env.plant_spec.u_bounds
+    scale = np.asarray(env.obs_scale, dtype=np.float64)
+    prior, _ = _modules(agent, scale, low, high)
+    graph = _export(prior, (torch.zeros(1, len(scale)),), ["obs"], ["action"])
+    physical = (np.random.default_rng(2).normal(0.0, 1.0, size=(2000, len(scale))) * scale).astype(np.float32)
+    _, passed = gate_prior(agent, scale, low, high, prior, graph, physical)
+    float32_error = passed["parity_max_abs_error"]
+    assert passed["precision"] == "float32" and 0.0 < float32_error < PARITY_TOLERANCE
+
+    wide_graph, wide = gate_prior(agent, scale, low, high, prior, graph, physical, tolerance=float32_error)
+    assert wide["precision"] == "float64" and wide["float32_graph_parity_max_abs_error"] == float32_error
+    assert wide["parity_max_abs_error"] < float32_error / 100
+    session = ort.InferenceSession(wide_graph.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = np.array([session.run(None, {"obs": row[None]})[0][0, 0] for row in physical[:200]])
+    with torch.no_grad():
+        assert np.max(np.abs(got - prior(torch.as_tensor(physical[:200])).numpy().reshape(-1))) <= 2 * float32_error
+    other, _ = _modules(agent, scale * 2.0, low, high)  # a graph that computes something else is wrong, not imprecise
+    with pytest.raises(ExportFailed, match="parity error of the prior"):
+        gate_prior(agent, scale, low, high, other, graph, physical, tolerance=float32_error)
+
+
 def _sim(policy, out, *extra):
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", policy, "--no-margins", "--duration", "8", "--out", out, *extra)
     assert proc.returncode == 0, proc.stderr

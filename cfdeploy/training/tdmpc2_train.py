@@ -58,8 +58,13 @@ class TdMpc2Result:
     planner_parity_error: float
 
 
-def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
-    """The torch modules that are exported: prior and planner, physical units at both ends."""
+def _modules(agent, obs_scale: np.ndarray, low: float, high: float, wide_prior: bool = False):
+    """The torch modules that are exported: prior and planner, physical units at both ends.
+
+    ``wide_prior``: only the prior, computing in float64 (see cfdeploy.training.export).
+    """
+    import copy
+
     import torch
     from torch import nn
 
@@ -83,8 +88,24 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float):
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
             z = self.model.encode(obs / self.scale)
-            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1))
+            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1, dtype=z.dtype))
             return self.unscale(mean)
+
+    class WidePrior(Physical):
+        """The prior computing in float64 from the float32 quotient on (a copy of the weights), float64 out."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = copy.deepcopy(model).to(torch.float64)
+            self.low, self.high = self.low.to(torch.float64), self.high.to(torch.float64)
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            z = self.model.encode((obs / self.scale).to(torch.float64))
+            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1, dtype=z.dtype))
+            return self.unscale(mean)
+
+    if wide_prior:
+        return WidePrior().eval()
 
     class PhysicalPlanner(Physical):
         def __init__(self) -> None:
@@ -115,6 +136,40 @@ def _session(graph):
     from cfdeploy.controllers.onnx_policy import latency_session_options
 
     return ort.InferenceSession(graph.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+
+
+def gate_prior(agent, obs_scale: np.ndarray, low: float, high: float, prior, prior_graph, physical: np.ndarray,
+               tolerance: float = PARITY_TOLERANCE):
+    """The prior's graph that passes the parity gate on ``physical`` observations, and what the card says of it.
+
+    As for the other controllers (cfdeploy.training.export): a float32 graph
+    that misses ``tolerance`` by rounding alone (an AUV rudder in degrees) is
+    built again computing in float64 and gated against the torch prior in float64.
+    """
+    import torch
+
+    from cfdeploy.training.export import ROUNDING_SHARE, ExportFailed
+
+    def run_each(graph) -> np.ndarray:
+        session = _session(graph)
+        return np.array([session.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
+
+    with torch.no_grad():
+        expected = prior(torch.as_tensor(physical)).numpy().reshape(-1).astype(np.float64)
+    prior_error = float(np.max(np.abs(run_each(prior_graph) - expected)))
+    if prior_error < tolerance:
+        return prior_graph, {"precision": "float32", "parity_max_abs_error": prior_error, "parity_reference": "the torch prior"}
+    if not prior_error < ROUNDING_SHARE * (high - low):
+        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} exceeds {tolerance:g}")
+    wide = _modules(agent, obs_scale, low, high, wide_prior=True)
+    wide_graph = _export(wide, (torch.zeros(1, physical.shape[1]),), ["obs"], ["action"])
+    with torch.no_grad():
+        expected64 = wide(torch.as_tensor(physical)).numpy().reshape(-1)
+    error64 = float(np.max(np.abs(run_each(wide_graph) - expected64)))
+    if not error64 < tolerance:
+        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} (float32) and {error64:.3g} (float64) exceeds {tolerance:g}")
+    return wide_graph, {"precision": "float64", "parity_max_abs_error": error64, "float32_graph_parity_max_abs_error": prior_error,
+                        "parity_reference": "the torch prior in float64 (the trained weights, cast)"}
 
 
 def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: int = 12345) -> tuple[float, float]:
@@ -156,12 +211,8 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
         return u
 
     physical = (parity_observations(act_scaled, env, n=PRIOR_PARITY_SAMPLES).astype(np.float64) * obs_scale).astype(np.float32)
-    with torch.no_grad():
-        expected = prior(torch.as_tensor(physical)).numpy().reshape(-1).astype(np.float64)
-    got = np.array([prior_sess.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
-    prior_error = float(np.max(np.abs(got - expected)))
-    if not prior_error < PARITY_TOLERANCE:
-        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} exceeds {PARITY_TOLERANCE:g}")
+    prior_graph, prior_parity = gate_prior(agent, obs_scale, low, high, prior, prior_graph, physical)
+    prior_error = prior_parity["parity_max_abs_error"]
 
     # The planner on the same observations, warm starts and noise, in torch and in onnxruntime. Its
     # elites and its draw are discrete: where torch's own call was a near-tie (two returns equal to
@@ -223,7 +274,7 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     prior_card = ModelCard(**common, export={
         **export_common, "role": "prior",
         "inside_graph": "obs / obs_scale -> encoder (SimNorm) -> policy prior mean (tanh) -> unscale to action bounds -> clip",
-        "parity_samples": PRIOR_PARITY_SAMPLES, "parity_max_abs_error": prior_error, "parity_reference": "the torch prior",
+        "parity_samples": PRIOR_PARITY_SAMPLES, **prior_parity,
     })
     planner_card = ModelCard(**common, export={
         **export_common, "role": "planner",
