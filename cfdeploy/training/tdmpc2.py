@@ -26,6 +26,7 @@ on the same numbers.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -145,8 +146,34 @@ class SimNorm(nn.Module):
         return F.softmax(x, dim=-1).reshape(shape)
 
 
+def mish_from_exp(x: torch.Tensor) -> torch.Tensor:
+    """Mish from one exponential: x tanh(softplus(x)) = x n / (n + 2), with n = e^x (e^x + 2).
+
+    The same function (float32 rounding apart). onnxruntime runs Mish as
+    Softplus, Tanh and Mul, and its Softplus is slow: in the planner graph it
+    was 40 % of the time. The exported graphs use this form; their parity is
+    checked against torch's own Mish. Above x = 20, n / (n + 2) is 1 in float32.
+    """
+    e = torch.exp(torch.clamp(x, max=20.0))
+    n = e * (e + 2.0)
+    return x * n / (n + 2.0)
+
+
+_MISH = [F.mish]  # what _mish runs: torch's Mish, or mish_from_exp while a graph is exported
+
+
 def _mish(x: torch.Tensor) -> torch.Tensor:
-    return F.mish(x)
+    return _MISH[0](x)
+
+
+@contextlib.contextmanager
+def exported_activations():
+    """Within: the networks compute Mish by :func:`mish_from_exp` (for ``torch.onnx.export``)."""
+    _MISH[0] = mish_from_exp
+    try:
+        yield
+    finally:
+        _MISH[0] = F.mish
 
 
 class NormedLinear(nn.Module):

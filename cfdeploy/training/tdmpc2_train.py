@@ -123,10 +123,13 @@ def _export(module, args: tuple, input_names, output_names):
     import onnx
     import torch
 
+    from cfdeploy.training.tdmpc2 import exported_activations
+
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"
-        torch.onnx.export(module, args, str(raw), input_names=list(input_names), output_names=list(output_names),
-                          opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
+        with exported_activations():  # Mish from one Exp: onnxruntime's Softplus is slow
+            torch.onnx.export(module, args, str(raw), input_names=list(input_names), output_names=list(output_names),
+                              opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
         return strip_provenance(onnx.load(str(raw)))
 
 
@@ -270,6 +273,8 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
                         f"was decided by less than {NEAR_TIE:g} of the returns' size and float32 rounding decided it otherwise"),
     }
     export_common = {"exporter": f"torch {torch.__version__} onnx.export (dynamo)", "opset": OPSET, "obs_scale": obs_scale.tolist(),
+                     "activations": "Mish exported as x n / (n + 2), n = e^x (e^x + 2): one Exp (onnxruntime's Softplus is slow); "
+                                    "parity is against torch's Mish",
                      "planner": planner_info}
     prior_card = ModelCard(**common, export={
         **export_common, "role": "prior",
