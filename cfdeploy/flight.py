@@ -48,7 +48,7 @@ from cfdeploy.clock import RealTimeClock, realtime_thread
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.planner import PlannerController, load_policy
 from cfdeploy.errors import BadInput
-from cfdeploy.loop import loop_columns
+from cfdeploy.loop import Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.metrics import run_metrics
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.plotting import plot_run
@@ -193,20 +193,63 @@ class StopRequests:
 
 
 @dataclass
-class FlightResult:
-    columns: list[str]
-    rows: list[tuple]
-    machine: SafetyMachine
-    overruns: int = 0
+class FlightResult(LoopResult):
+    machine: SafetyMachine | None = None
     fly_t_s: float | None = None  # when the profile began (on the loop's clock, like every row's t)
-
-    def array(self, name: str) -> np.ndarray:
-        i = self.columns.index(name)
-        return np.array([row[i] for row in self.rows], dtype=float)
 
 
 def flight_columns(obs_names: list[str]) -> list[str]:
     return [*loop_columns(obs_names), *FLIGHT_COLUMNS]
+
+
+class SafetySupervisor:
+    """A vehicle's supervisor for the loop: the safety machine decides every tick's reference and command.
+
+    The policy is in control while the machine has a reference (takeoff ramp,
+    profile, landing); its action u (N, for the plant it was trained on) asks
+    for total thrust ``hover + thrust_scale * u`` of this vehicle
+    (``Flight.thrust_scale``), which the machine clamps, rate-limits or
+    replaces. The command goes to the backend as the machine says: thrust,
+    motors off, emergency stop, disarm.
+    """
+
+    columns = FLIGHT_COLUMNS
+
+    def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
+                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None):
+        self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
+        self.hover_n = machine.calibration.hover_thrust_n
+        self.thrust_scale, self.progress = thrust_scale, progress
+
+    def reference(self, tick: Tick) -> float | None:
+        return self.machine.reference_m(tick.start)
+
+    def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: LoopResult) -> Decision:
+        backend, machine, start = self.backend, self.machine, tick.start
+        telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
+        link_alive = backend.link_alive(start)
+        command = machine.step(
+            start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
+            stop_requests=self.stops.count, stop_source=self.stops.source,
+            link_lost_reason=None if link_alive else backend.lost_reason,
+        )
+        if command.emergency_stop:
+            backend.emergency_stop()
+        else:
+            backend.apply(0.0 if command.motors_off else command.thrust_n, self.clock.now())
+            if command.phase is Phase.DISARMED:
+                backend.disarm(self.clock.now())
+        if command.phase is Phase.FLYING and isinstance(result, FlightResult) and result.fly_t_s is None:
+            result.fly_t_s = start
+        z = telemetry.z_m if telemetry is not None else math.nan
+        extras = (
+            PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
+            (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
+            command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
+        )
+        if self.progress is not None and (tick.k % 10 == 0 or command.events):
+            self.progress(command.phase.value, z)
+        return Decision(command.reference_m if command.reference_m is not None else math.nan, z, z, extras, command.done)
 
 
 def run_flight_loop(
@@ -223,85 +266,16 @@ def run_flight_loop(
 ) -> FlightResult:
     """Fly until the machine is done (armed by preflight before this is called). Every tick is one row.
 
-    The policy's action u (N, for the plant it was trained on) asks for total thrust
-    ``hover + thrust_scale * u`` of this vehicle (``Flight.thrust_scale``).
+    The loop is the simulation's (``cfdeploy.loop.run_ticks``), in phase with
+    the vehicle's telemetry, under the safety machine.
     """
-    dt = 1.0 / rate_hz
-    margin = PHASE_MARGIN * dt
     card = controller.card
-    builder = ObservationBuilder(card.observations, "y", dt)
-    n_obs = len(card.observations)
-    nan_obs = (math.nan,) * n_obs
-    columns = flight_columns([o.name for o in card.observations])
-    result = FlightResult(columns, [], machine)
-    rows = result.rows
-    append = sink.append if sink is not None else None
-    hover_n = machine.calibration.hover_thrust_n
-    perf = time.perf_counter
-    policy_started = False
+    builder = ObservationBuilder(card.observations, "y", 1.0 / rate_hz)
+    result = FlightResult(flight_columns([o.name for o in card.observations]), [], machine=machine)
     backend.arm(clock.now())
-    deadline = clock.now()
-    last_seq = -1
-    k = 0
-    while max_ticks is None or k < max_ticks:
-        fresh = backend.wait_for_sample(last_seq, deadline + margin)
-        start = clock.now()
-        if fresh:
-            due = backend.sample.t_s  # in phase: the tick is due when its sample arrives
-            last_seq = backend.sample.seq
-        else:
-            due = deadline + margin
-        late = max(start - due, 0.0)
-        if start - deadline >= dt + margin:  # missed whole periods (a stall): count them, never burst
-            result.overruns += int((start - deadline - margin) // dt)
-        deadline = (due if fresh else deadline) + dt
-        if deadline <= start:
-            deadline = start + dt  # back on a grid from now
-        measurement = backend.read(start)
-        telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
-        link_alive = backend.link_alive(start)
-        reference = machine.reference_m(start)
-        u = math.nan
-        obs: Any = nan_obs
-        compute = 0.0
-        if reference is not None and measurement is not None:
-            if not policy_started:
-                builder.reset()
-                controller.reset()
-                policy_started = True
-            obs = builder.build(measurement.signals, reference, start)
-            c0 = perf()
-            u = controller.act(obs)
-            compute = perf() - c0
-        command = machine.step(
-            start, telemetry, link_alive=link_alive, thrust_n=hover_n + thrust_scale * u, overruns=result.overruns,
-            stop_requests=stops.count, stop_source=stops.source, link_lost_reason=None if link_alive else backend.lost_reason,
-        )
-        if command.emergency_stop:
-            backend.emergency_stop()
-        else:
-            backend.apply(0.0 if command.motors_off else command.thrust_n, clock.now())
-            if command.phase is Phase.DISARMED:
-                backend.disarm(clock.now())
-        if command.phase is Phase.FLYING and result.fly_t_s is None:
-            result.fly_t_s = start
-        z = telemetry.z_m if telemetry is not None else math.nan
-        r = command.reference_m if command.reference_m is not None else math.nan
-        row = (
-            k, start, r, z, z, u, *obs, late * 1e3, compute * 1e3,
-            (start - measurement.t_s) * 1e3 if measurement is not None else math.nan,
-            PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
-            (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
-            command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
-        )
-        rows.append(row)
-        if append is not None:
-            append(row)
-        if progress is not None and (k % 10 == 0 or command.events):
-            progress(command.phase.value, z)
-        k += 1
-        if command.done:
-            break
+    schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
+    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress)
+    run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
     return result
 
 

@@ -1,17 +1,32 @@
 """The one fixed-rate control loop, for every backend and both clocks.
 
-Tick k is due at t0 + k dt on the clock (absolute deadlines: no sleep(dt)
-drift). Each tick reads the measurement, builds the observation from the
-model card, asks the controller, checks the result with the monitor, applies
-the command, and records one row with its timing: how late the tick started,
-how long the controller took, how old the measurement was.
+:func:`run_ticks` is the loop. Each tick waits for its start (a
+:class:`Schedule`), reads the measurement, asks a :class:`Supervisor` for the
+reference (None: the policy is not in control this tick), builds the
+observation from the model card, asks the controller, lets the supervisor
+decide and apply the command, and records one row with its timing: how late
+the tick started, how long the controller took, how old the measurement was.
+Two schedules and two supervisors make every run:
+
+- :class:`DeadlineSchedule`: tick k is due at t0 + k dt on the clock (absolute
+  deadlines: no sleep(dt) drift), on the simulated or the real-time clock.
+- :class:`TelemetrySchedule`: in phase with a vehicle's telemetry (DESIGN.md:
+  the state the loop acts on is fresh). A tick waits for a sample newer than
+  the last one until its deadline plus ``margin`` of a period; a sample
+  re-phases the deadline onto its arrival, and when none comes the tick runs
+  on the deadline grid, so a silent link still gets a decision every period.
+- :class:`ProfileSupervisor` (simulation, :func:`run_loop`): the profile's
+  reference, the monitor's fault policy, the command applied as it is.
+- ``cfdeploy.flight.SafetySupervisor`` (a vehicle): the safety machine's
+  reference and command, every tick.
 
 Overrun policy ("skip, never burst"): a tick that starts a whole period or
 more after its deadline has missed the deadlines in between; those ticks are
 skipped, not run back to back, each is counted as an overrun, and the loop
 goes on on its original time grid (the row's ``tick`` column shows the gap).
 A run may set ``max_overruns``; past it the monitor's fault policy applies
-(the run stops with a fault event).
+(the run stops with a fault event). In flight, the safety machine reads the
+count and lands past its limit.
 """
 
 from __future__ import annotations
@@ -81,6 +96,185 @@ def loop_columns(obs_names: list[str]) -> list[str]:
     return ["tick", "t", "r", "y", "y_meas", "u", *(f"obs.{name}" for name in obs_names), "late", "compute", "meas_age"]
 
 
+@dataclass(frozen=True)
+class Tick:
+    k: int  # the tick's number on its schedule (the simulation's index into the profile)
+    start: float  # when it started, on the clock
+    t: float  # its time in the log (the simulation's: since the run's first deadline; a flight's: the clock's)
+    late: float  # s after it was due
+
+
+class Schedule(Protocol):
+    def begin(self) -> None:
+        """Time zero of the run is now."""
+
+    def next(self, result: LoopResult) -> Tick | None:
+        """Wait for the next tick and return it; None when the schedule is over (overruns counted in ``result``)."""
+
+
+class DeadlineSchedule:
+    """Tick k due at t0 + k dt on ``clock``, for ``n_ticks`` ticks; missed periods are skipped and counted."""
+
+    def __init__(self, clock, rate_hz: float, n_ticks: int, max_overruns: int | None = None):
+        self.clock, self.dt, self.n_ticks, self.max_overruns = clock, 1.0 / rate_hz, n_ticks, max_overruns
+        self.t0 = 0.0
+        self._k = 0
+
+    def begin(self) -> None:
+        self.clock.start()
+        self.t0 = self.clock.now()
+        self._k = 0
+
+    def next(self, result: LoopResult) -> Tick | None:
+        k, dt, t0 = self._k, self.dt, self.t0
+        if k >= self.n_ticks:
+            return None
+        deadline = t0 + k * dt
+        self.clock.sleep_until(deadline)
+        start = self.clock.now()
+        late = start - deadline
+        if late >= dt:  # missed whole periods: skip them, never burst
+            missed = min(int(late // dt), self.n_ticks - k)  # ticks past the profile's end were never due
+            result.overruns += missed
+            k += missed
+            if k >= self.n_ticks:
+                return None
+            late = start - (t0 + k * dt)
+            if self.max_overruns is not None and result.overruns > self.max_overruns:
+                result.events.append(Event(start - t0, "overruns", f"{result.overruns} overruns exceed the limit {self.max_overruns}"))
+                result.status = "fault"
+                return None
+        self._k = k + 1
+        return Tick(k, start, start - t0, late)
+
+
+class TelemetrySchedule:
+    """In phase with ``backend``'s samples (``wait_for_sample``, ``sample.seq``, ``sample.t_s``), on ``clock``."""
+
+    def __init__(self, backend, clock, rate_hz: float, margin: float, max_ticks: int | None = None):
+        self.backend, self.clock, self.dt, self.max_ticks = backend, clock, 1.0 / rate_hz, max_ticks
+        self.margin = margin * self.dt
+        self._deadline = 0.0
+        self._last_seq = -1
+        self._k = 0
+
+    def begin(self) -> None:
+        self._deadline = self.clock.now()
+        self._last_seq = -1
+        self._k = 0
+
+    def next(self, result: LoopResult) -> Tick | None:
+        if self.max_ticks is not None and self._k >= self.max_ticks:
+            return None
+        dt, margin, deadline = self.dt, self.margin, self._deadline
+        fresh = self.backend.wait_for_sample(self._last_seq, deadline + margin)
+        start = self.clock.now()
+        if fresh:
+            sample = self.backend.sample
+            due = sample.t_s  # in phase: the tick is due when its sample arrives
+            self._last_seq = sample.seq
+        else:
+            due = deadline + margin
+        if start - deadline >= dt + margin:  # missed whole periods (a stall): count them, never burst
+            result.overruns += int((start - deadline - margin) // dt)
+        deadline = (due if fresh else deadline) + dt
+        self._deadline = deadline if deadline > start else start + dt  # back on a grid from now
+        tick = Tick(self._k, start, start, max(start - due, 0.0))
+        self._k += 1
+        return tick
+
+
+@dataclass
+class Decision:
+    """What a supervisor made of a tick: the row's reference and outputs, its own columns, and whether the run is over."""
+
+    r: float
+    y: float
+    y_meas: float
+    extras: tuple = ()
+    done: bool = False
+
+
+class Supervisor(Protocol):
+    columns: tuple[str, ...]  # its own columns, after the loop's
+
+    def reference(self, tick: Tick) -> float | None:
+        """The reference for this tick, or None where the policy is not in control."""
+
+    def decide(self, tick: Tick, measurement: Measurement | None, r: float | None, u: float, result: LoopResult) -> Decision:
+        """Apply (or withhold) the command for this tick; events and status go into ``result``."""
+
+
+class ProfileSupervisor:
+    """The simulation's: the profile's references, the monitor's fault policy, the command applied as it is."""
+
+    columns: tuple[str, ...] = ()
+
+    def __init__(self, backend: Backend, clock, profile: Profile, rate_hz: float, n_ticks: int, monitor: Monitor | None = None,
+                 progress: Callable[[float], None] | None = None):
+        dt = 1.0 / rate_hz
+        self.references = [profile.reference(k * dt) for k in range(n_ticks)]
+        self.backend, self.clock, self.n_ticks, self.progress = backend, clock, n_ticks, progress
+        self.check = monitor.check if monitor is not None else None
+
+    def reference(self, tick: Tick) -> float:
+        return self.references[tick.k]
+
+    def decide(self, tick: Tick, measurement: Measurement | None, r: float | None, u: float, result: LoopResult) -> Decision:
+        y_meas = measurement.signals["y"]
+        y_true = self.backend.truth()
+        y = y_meas if y_true is None else y_true
+        event = self.check(tick.t, measurement, y, r, u) if self.check is not None else None
+        if event is None:
+            self.backend.apply(u, self.clock.now())
+        else:
+            result.events.append(event)
+            result.status = STATUS_BY_EVENT.get(event.kind, "fault")
+        if self.progress is not None and ((tick.k + 1) & 255) == 0:
+            self.progress((tick.k + 1) / self.n_ticks)
+        return Decision(r, y, y_meas, done=event is not None)
+
+
+def run_ticks(backend, controller: Controller, builder: ObservationBuilder, schedule: Schedule, supervisor: Supervisor,
+              result: LoopResult, sink: RowSink | None = None) -> LoopResult:
+    """The loop: every tick of ``schedule``, decided by ``supervisor``, one row each into ``result`` (and ``sink``).
+
+    The observation builder and the controller are reset at the first tick the
+    policy is in control. The caller owns the backend's context (and so its safe stop).
+    """
+    perf = time.perf_counter
+    act, build, read = controller.act, builder.build, backend.read
+    decide, reference = supervisor.decide, supervisor.reference
+    rows = result.rows
+    append = sink.append if sink is not None else None
+    nan_obs = (math.nan,) * len(builder.spec)
+    in_control = False
+    schedule.begin()
+    while (tick := schedule.next(result)) is not None:
+        start = tick.start
+        measurement = read(start)
+        r = reference(tick)
+        u, obs, compute = math.nan, nan_obs, 0.0
+        if r is not None and measurement is not None:
+            if not in_control:
+                builder.reset()
+                controller.reset()
+                in_control = True
+            obs = build(measurement.signals, r, tick.t)
+            c0 = perf()
+            u = act(obs)
+            compute = perf() - c0
+        decision = decide(tick, measurement, r, u, result)
+        age = (start - measurement.t_s) * 1e3 if measurement is not None else math.nan
+        row = (tick.k, tick.t, decision.r, decision.y, decision.y_meas, u, *obs, tick.late * 1e3, compute * 1e3, age, *decision.extras)
+        rows.append(row)
+        if append is not None:
+            append(row)
+        if decision.done:
+            break
+    return result
+
+
 def run_loop(
     backend: Backend,
     controller: Controller,
@@ -96,70 +290,17 @@ def run_loop(
 ) -> LoopResult:
     """Run ``profile`` at ``rate_hz`` against an opened ``backend``; return every tick's row.
 
-    The caller owns the backend's context (and so its safe stop).
+    The caller owns the backend's context (and so its safe stop). Ctrl-C ends
+    the run with an "interrupt" event; every row up to it is kept.
     """
-    dt = 1.0 / rate_hz
     n_ticks = int(round(profile.duration_s * rate_hz))
-    references = [profile.reference(k * dt) for k in range(n_ticks)]
-    columns = loop_columns([o.name for o in builder.spec])
-    rows: list[tuple] = []
-    result = LoopResult(columns, rows)
-    builder.reset()
-    controller.reset()
-    perf = time.perf_counter
-    act = controller.act
-    build = builder.build
-    read, apply, truth = backend.read, backend.apply, backend.truth
-    check = monitor.check if monitor is not None else None
-    append = sink.append if sink is not None else None
-    clock.start()
-    t0 = clock.now()
-    k = 0
+    result = LoopResult(loop_columns([o.name for o in builder.spec]), [])
+    schedule = DeadlineSchedule(clock, rate_hz, n_ticks, max_overruns)
+    supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress)
     try:
-        while k < n_ticks:
-            deadline = t0 + k * dt
-            clock.sleep_until(deadline)
-            start = clock.now()
-            late = start - deadline
-            if late >= dt:  # missed whole periods: skip them, never burst
-                missed = min(int(late // dt), n_ticks - k)  # ticks past the profile's end were never due
-                result.overruns += missed
-                k += missed
-                if k >= n_ticks:
-                    break
-                deadline = t0 + k * dt
-                late = start - deadline
-                if max_overruns is not None and result.overruns > max_overruns:
-                    result.events.append(Event(start - t0, "overruns", f"{result.overruns} overruns exceed the limit {max_overruns}"))
-                    result.status = "fault"
-                    break
-            t = start - t0
-            r = references[k]
-            measurement = read(start)
-            signals = measurement.signals
-            y_meas = signals["y"]
-            y_true = truth()
-            y = y_meas if y_true is None else y_true
-            obs = build(signals, r, t)
-            c0 = perf()
-            u = act(obs)
-            compute = perf() - c0
-            row = (k, t, r, y, y_meas, u, *obs, late * 1e3, compute * 1e3, (start - measurement.t_s) * 1e3)
-            event = check(t, measurement, y, r, u) if check is not None else None
-            if event is None:
-                apply(u, clock.now())
-            rows.append(row)
-            if append is not None:
-                append(row)
-            if event is not None:
-                result.events.append(event)
-                result.status = STATUS_BY_EVENT.get(event.kind, "fault")
-                break
-            k += 1
-            if progress is not None and (k & 255) == 0:
-                progress(k / n_ticks)
+        run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
     except KeyboardInterrupt:
-        result.events.append(Event(clock.now() - t0, "interrupt", "interrupted by the user (Ctrl-C)"))
+        result.events.append(Event(clock.now() - schedule.t0, "interrupt", "interrupted by the user (Ctrl-C)"))
         result.status = "interrupted"
     if progress is not None:
         progress(1.0)
