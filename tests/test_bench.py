@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import re
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -14,19 +11,12 @@ import pytest
 
 from cfdeploy.bench import BenchConfig, BenchTest, Job, RealisticVehicle, plan, run_job
 from cfdeploy.catalog import ALGORITHM_ORDER, shipped_models
-from cfdeploy.cli import main
 from cfdeploy.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
+from cli_helpers import cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
 
 
 @pytest.fixture(scope="module")

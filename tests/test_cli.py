@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import subprocess
 import sys
@@ -12,19 +10,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from cfdeploy.cli import main
 from cfdeploy.metrics import METRIC_KEYS
+from cli_helpers import cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING_KEYS = {"late_ms_p50", "late_ms_p99", "late_ms_max", "period_ms_p50", "period_ms_p99", "overruns"}
-
-
-def cfdeploy(*args: str) -> subprocess.CompletedProcess:
-    """Run the CLI in this process (as its entry point does) and capture what it prints."""
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main(list(args))
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
 
 
 def cfdeploy_process(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

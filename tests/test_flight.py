@@ -10,7 +10,6 @@ are short so the file stays fast; every vehicle stops by itself after
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import signal
@@ -27,12 +26,12 @@ import pandas as pd
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from cfdeploy.cli import main
 from cfdeploy.controllers.onnx_policy import read_card
 from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
 from cfdeploy.onnx_io import OPSET, attach_card
 from cfdeploy.safety import SafetyLimits
 from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie
+from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "trained_models" / "crazyflie"
@@ -81,22 +80,6 @@ def assert_every_tick(log: pd.DataFrame) -> None:
     assert len(log) > 0
     assert (log["tick"].to_numpy() == np.arange(len(log))).all()
     assert (np.diff(log["t"].to_numpy()) > 0).all()
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    """The CLI in this process, as its entry point runs it."""
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
-    for word in words:
-        assert word.lower() in lines[0].lower(), (word, lines[0])
 
 
 def free_udp_port() -> int:

@@ -6,12 +6,9 @@ table or one BadInput line, never a traceback.
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import io
 import json
 import math
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -20,28 +17,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cfdeploy.cli import main
 from cfdeploy.errors import BadInput
 from cfdeploy.importer import guess_columns, import_log
 from cfdeploy.runlog import read_log, read_table
+from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_FLIGHT = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
-    assert proc.returncode == 2, (proc.returncode, proc.stdout[-2000:], proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
-    for word in words:
-        assert word in lines[0], (word, lines[0])
 
 
 @pytest.fixture(scope="module")

@@ -10,10 +10,8 @@ after ``duration_s`` whatever happens to a test.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import socket
-import subprocess
 import time
 from pathlib import Path
 
@@ -22,13 +20,13 @@ import pandas as pd
 import pytest
 from pymavlink import mavutil
 
-from cfdeploy.cli import main
 from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight, trained_mass_kg
 from cfdeploy.backends.mavlink import load_mavlink_calibration
 from sim.plants.crazyflie_realistic import load_calibration
 from sim.virtual_crazyflie import LinkFaults
 from sim.virtual_mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
 from sim.virtual_mavlink import HOST, VirtualMavlinkVehicle
+from cli_helpers import assert_one_line_error, cfdeploy
 
 CODE = {v: k for k, v in PHASE_CODES.items()}
 
@@ -71,21 +69,6 @@ def phases(log: pd.DataFrame) -> list[str]:
         if not seen or seen[-1] != name:
             seen.append(name)
     return seen
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
-    for word in words:
-        assert word.lower() in lines[0].lower(), (word, lines[0])
 
 
 def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) -> np.ndarray:

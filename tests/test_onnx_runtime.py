@@ -7,12 +7,9 @@ with one line naming the problem, before the first tick.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import shutil
-import subprocess
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,38 +20,17 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from cfdeploy.catalog import acceptance
-from cfdeploy.cli import main
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_policy import OnnxController, read_card
 from cfdeploy.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
 from sim.plants import PLANTS, make_plant
+from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "trained_models"
 # At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.
 SHIPPED = sorted(p for p in MODELS.glob("*/*.onnx") if not p.name.endswith(".planner.onnx"))
 EPS32 = float(np.finfo(np.float32).eps)
-
-
-def cfdeploy(*args: str) -> subprocess.CompletedProcess:
-    """The CLI in this process, as its entry point runs it: exit code, stdout, stderr."""
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> str:
-    """Exit 2, nothing on stdout, exactly one line on stderr that contains every word (case-insensitive)."""
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    line = lines[0]
-    assert line.startswith("cfdeploy: error: "), line
-    assert "Traceback" not in proc.stderr
-    for word in words:
-        assert word.lower() in line.lower(), f"{word!r} not in {line!r}"
-    return line
 
 
 def nmp_lqi() -> onnx.ModelProto:

@@ -3,45 +3,26 @@
 from __future__ import annotations
 
 import base64
-import contextlib
-import io
 import json
 import re
 import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from cfdeploy.cli import main
 from cfdeploy.compare import align_responses, manifest_differences, metric_difference, tolerances
 from cfdeploy.flight import FlightConfig, fly, prepare_flight
 from cfdeploy.metrics import METRIC_KEYS, run_metrics
 from cfdeploy.report import build_report, load_runs
 from cfdeploy.runlog import RUN_FORMAT, write_json
 from sim.virtual_crazyflie import VirtualCrazyflie
+from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_FLIGHT = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
-    assert proc.returncode == 2, (proc.returncode, proc.stdout[-2000:], proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
-    assert "Traceback" not in proc.stderr
-    for word in words:
-        assert word in lines[0], (word, lines[0])
 
 
 def sim(out: Path, *args: str) -> Path:

@@ -6,11 +6,8 @@ The training here is as short as the code allows: it tests the pipeline, not the
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
-import subprocess
 
 import numpy as np
 import onnxruntime as ort
@@ -18,7 +15,6 @@ import pandas as pd
 import pytest
 import torch
 
-from cfdeploy.cli import main
 from cfdeploy.controllers.planner import PlannerController, load_policy
 from cfdeploy.training.tdmpc2 import (
     Planner, SimNorm, TdMpc2Sizes, TdMpc2Training, WorldModel, bin_values, noise_shapes, soft_ce, symexp, symlog, two_hot, two_hot_inv,
@@ -26,16 +22,10 @@ from cfdeploy.training.tdmpc2 import (
 from cfdeploy.training.tdmpc2_train import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file, train_tdmpc2
 from cfdeploy.training.train import TrainSettings
 from sim.plants import PLANTS
+from cli_helpers import cfdeploy
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")
 SIZES = TdMpc2Sizes()
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
 
 
 # -- the parts ----------------------------------------------------------------------------------------

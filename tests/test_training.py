@@ -6,10 +6,7 @@ the policy), and each is shared by the tests of its algorithm.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import subprocess
 import warnings
 
 import gymnasium
@@ -18,7 +15,6 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from cfdeploy import __version__
-from cfdeploy.cli import main
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
@@ -26,6 +22,7 @@ from cfdeploy.training.envs import ENV_IDS, EnvOptions, PlantEnv
 from cfdeploy.training.export import PARITY_SAMPLES, PARITY_TOLERANCE
 from cfdeploy.training.train import TrainSettings, train
 from sim.plants import PLANTS, make_plant
+from cli_helpers import cfdeploy
 
 # Only advice that does not apply here may pass check_env: the observations are physical errors and
 # states (unbounded) and the actions physical commands (the algorithms rescale them themselves).
@@ -34,13 +31,6 @@ ADVISORY = ("observation space minimum value is -infinity", "observation space m
 # torch's ONNX exporter warns about its own internals (treespec); nothing of ours.
 pytestmark = pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")
 QUIET = EnvOptions(random_references=False, noise=False, delay=False, randomise_parameters=False)
-
-
-def cfdeploy(*args) -> subprocess.CompletedProcess:
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = main([str(a) for a in args])
-    return subprocess.CompletedProcess(["cfdeploy", *args], code, stdout.getvalue(), stderr.getvalue())
 
 
 # -- the environments -------------------------------------------------------------------------------
