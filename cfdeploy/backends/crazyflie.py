@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from cfdeploy.backends.base import Backend, Measurement
+from cfdeploy.backends.vehicle import SampledLink
 from cfdeploy.errors import BadInput
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
@@ -112,7 +113,7 @@ class Sample:
     vbat_v: float
 
 
-class CrazyflieBackend(Backend):
+class CrazyflieBackend(SampledLink, Backend):
     """A Crazyflie through cflib. ``apply(thrust_n, now)`` takes TOTAL thrust in newtons.
 
     Parameters
@@ -279,38 +280,11 @@ class CrazyflieBackend(Backend):
         self._latency_ms.append(float(latency_ms))
 
     # -- what the loop uses --------------------------------------------------------------
-    @property
-    def sample(self) -> Sample | None:
-        return self._sample
-
-    def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
-        """Wait until a sample newer than ``after_seq`` is in (True) or the clock passes ``until_s``."""
-        with self._cond:
-            while True:
-                sample = self._sample
-                if sample is not None and sample.seq > after_seq:
-                    return True
-                if self._lost_reason is not None:
-                    return False
-                remaining = until_s - self.clock.now()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-
     def read(self, now: float) -> Measurement | None:
         sample = self._sample
         if sample is None:
             return None
         return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v})
-
-    def link_alive(self, now: float) -> bool:
-        """False once cflib reports the link lost, or when the newest sample is older than ``watchdog_s``."""
-        sample = self._sample
-        return self._lost_reason is None and sample is not None and now - sample.t_s <= self.watchdog_s
-
-    @property
-    def lost_reason(self) -> str | None:
-        return self._lost_reason
 
     def arm(self, now: float) -> None:
         """Start feeding the emergency-stop watchdog (where cflib has it)."""

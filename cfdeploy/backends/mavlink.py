@@ -73,6 +73,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cfdeploy.backends.base import Measurement
+from cfdeploy.backends.vehicle import SampledLink
 from cfdeploy.errors import BadInput
 from cfdeploy.safety import G0_M_S2, ThrustCalibration
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR
@@ -388,7 +389,7 @@ def _first_line(text: Any) -> str:
     return next((line.strip() for line in str(text).splitlines() if line.strip()), str(type(text).__name__))
 
 
-class MavlinkBackend:
+class MavlinkBackend(SampledLink):
     """A MAVLink multirotor through pymavlink. ``apply(thrust_n, now)`` takes TOTAL thrust in newtons.
 
     Parameters
@@ -922,28 +923,6 @@ class MavlinkBackend:
             self._send_setpoint(0.0, now)
 
     # -- what the loop uses --------------------------------------------------------------------------
-    @property
-    def sample(self) -> AltitudeSample | None:
-        return self._sample
-
-    @property
-    def lost_reason(self) -> str | None:
-        return self._lost_reason
-
-    def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
-        """Wait until an altitude newer than ``after_seq`` is in (True) or the clock passes ``until_s``."""
-        with self._cond:
-            while True:
-                sample = self._sample
-                if sample is not None and sample.seq > after_seq:
-                    return True
-                if self._lost_reason is not None:
-                    return False
-                remaining = until_s - self.clock.now()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-
     def read(self, now: float) -> Measurement | None:
         sample = self._sample
         if sample is None:
@@ -952,10 +931,6 @@ class MavlinkBackend:
         if self._vbat_cell_v is not None:
             signals["vbat"] = self._vbat_cell_v  # per cell: the safety limits are a LiPo cell's
         return Measurement(sample.t_s, signals)
-
-    def link_alive(self, now: float) -> bool:
-        sample = self._sample
-        return self._lost_reason is None and sample is not None and now - sample.t_s <= self.watchdog_s
 
     def arm(self, now: float) -> None:
         """Switch PX4 to OFFBOARD (after a second of setpoints) and arm; BadInput when the autopilot refuses."""
