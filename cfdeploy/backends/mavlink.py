@@ -76,6 +76,7 @@ from cfdeploy.backends.base import Measurement
 from cfdeploy.backends.vehicle import SampledLink
 from cfdeploy.errors import BadInput
 from cfdeploy.safety import G0_M_S2, ThrustCalibration
+from sim.calibration import checked_fields
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR
 
 SCHEME = "mavlink:"
@@ -241,28 +242,9 @@ _CALIBRATION_TEXT = ("name", "notes")
 
 def mavlink_calibration_from_dict(values: Any, source: str = "calibration") -> MavlinkCalibration:
     """A checked calibration from the JSON file's content; ValueError in one line naming the bad field."""
-    if not isinstance(values, dict):
-        raise ValueError(f"{source}: expected a JSON object of parameters, got {type(values).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(MavlinkCalibration)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ValueError(f"{source}: unknown field {unknown[0]!r} for a MAVLink vehicle; the fields are {', '.join(fields)}")
-    missing = [name for name, f in fields.items() if f.default is dataclasses.MISSING and name not in values]
-    if missing:
-        raise ValueError(f"{source}: missing field {missing[0]!r}")
-    checked: dict[str, Any] = {}
-    for name, value in values.items():
-        if name in _CALIBRATION_TEXT:
-            if not isinstance(value, str):
-                raise ValueError(f"{source}: field {name!r} must be a string, not {value!r}")
-            checked[name] = value
-            continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{source}: field {name!r} must be a positive number, not {value!r}")
-        checked[name] = float(value)
-    if checked["battery_cells"] != int(checked["battery_cells"]):
-        raise ValueError(f"{source}: field 'battery_cells' must be a whole number, not {values['battery_cells']!r}")
-    checked["battery_cells"] = int(checked["battery_cells"])
+    numbers = [f.name for f in dataclasses.fields(MavlinkCalibration) if f.name not in _CALIBRATION_TEXT]
+    checked = checked_fields(values, MavlinkCalibration, source, text=_CALIBRATION_TEXT, positive=numbers,
+                             whole=("battery_cells",), kind=" for a MAVLink vehicle")
     if not checked["hover_throttle"] < 1.0:
         raise ValueError(f"{source}: field 'hover_throttle' is normalised throttle, between 0 and 1, not {checked['hover_throttle']!r}")
     calibration = MavlinkCalibration(**checked)

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
+from sim.calibration import checked_fields
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
 
 CMD_FULL = 65535  # the thrust command's full scale (uint16)
@@ -127,32 +128,8 @@ def calibration_from_dict(values: dict[str, Any], source: str = "calibration") -
 
     Raises ``ValueError`` with one line naming the bad field.
     """
-    if not isinstance(values, dict):
-        raise ValueError(f"{source}: expected a JSON object of parameters, got {type(values).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(CrazyflieCalibration)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ValueError(f"{source}: unknown field {unknown[0]!r}; the fields are {', '.join(fields)}")
-    required = [f.name for f in fields.values() if f.default is dataclasses.MISSING]
-    missing = [name for name in required if name not in values]
-    if missing:
-        raise ValueError(f"{source}: missing field {missing[0]!r}")
-    checked: dict[str, Any] = {}
-    for name, value in values.items():
-        if name in _TEXT_FIELDS:
-            if not isinstance(value, str):
-                raise ValueError(f"{source}: field {name!r} must be a string, not {value!r}")
-            checked[name] = value
-            continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ValueError(f"{source}: field {name!r} must be a finite number, not {value!r}")
-        if name in _POSITIVE and not value > 0:
-            raise ValueError(f"{source}: field {name!r} must be > 0, not {value!r}")
-        if name in _NON_NEGATIVE and not value >= 0:
-            raise ValueError(f"{source}: field {name!r} must be >= 0, not {value!r}")
-        checked[name] = int(value) if name == "motor_count" else float(value)
-    if checked["motor_count"] != values["motor_count"]:
-        raise ValueError(f"{source}: field 'motor_count' must be a whole number, not {values['motor_count']!r}")
+    checked = checked_fields(values, CrazyflieCalibration, source, text=_TEXT_FIELDS, positive=_POSITIVE,
+                             non_negative=_NON_NEGATIVE, whole=("motor_count",))
     return CrazyflieCalibration(**checked)
 
 
