@@ -1,15 +1,16 @@
 """Export a stable-baselines3 policy to ONNX: physical observation in, physical command out.
 
 stable-baselines3's own export recipe leaves out what ``predict()`` does
-around the network: here the graph divides the observation by its scale,
-runs the deterministic actor, unscales the action to the actuator's bounds
-(TD3, DDPG: tanh output) and clips it (every algorithm). The export passes
+around the network: here the graph divides the observation by its scale
+(folded into the first layer's weights), runs the deterministic actor,
+unscales the action to the actuator's bounds (TD3, DDPG: tanh output) and
+clips it (every algorithm). The export passes
 only if the ONNX graph matches ``predict()`` on at least 10,000 observations
 from the training distribution to 1e-5 (physical units); the error found is
 recorded in the card.
 
 Where the float32 graph misses 1e-5 only by float32 rounding (an AUV rudder
-of 20 degrees has a float32 resolution of 2e-6, and a 400x300 actor sums
+of 20 degrees has a float32 resolution of 2e-6, and a wide actor sums
 enough roundings to reach 3e-5), the graph is built again computing in
 float64 (float32 in, as every controller; float64 out) and gated against the
 same torch module run in float64, to 1e-5. "Only by rounding" is checked: the
@@ -38,14 +39,23 @@ class ExportFailed(Exception):
     pass
 
 
+def _actor_layers(model) -> list:
+    """The deterministic actor as a sequence of layers, first Linear first (the feature extractor only flattens)."""
+    policy = model.policy
+    if hasattr(model, "actor"):  # TD3 and DDPG: Linear, activation, ..., Linear, Tanh
+        return list(policy.actor.mu)
+    return [*policy.mlp_extractor.policy_net, policy.action_net]  # PPO: the Gaussian's mean
+
+
 def _graph_module(model, obs_scale: np.ndarray, low: float, high: float, dtype: str = "float32"):
     """The exported function as a torch module: float32 observation in, command out.
 
-    ``dtype="float64"`` computes in float64 from the float32 quotient on, on a
-    copy of the actor's weights (the trained model is left as it is), and
-    returns the command in float64. stable-baselines3's feature
-    extractor casts to float32, so the float64 module flattens the
-    observation itself, as the extractor does for a Box observation.
+    On a copy of the actor (the trained model is left as it is): the
+    observation's scale is folded into the first layer's weights, and the
+    unscaling of a tanh actor is one multiply and one add, so the graph has
+    the fewest nodes onnxruntime must step through (each costs about half a
+    microsecond). ``dtype="float64"`` computes in float64 and returns the
+    command in float64.
     """
     import copy
 
@@ -55,27 +65,28 @@ def _graph_module(model, obs_scale: np.ndarray, low: float, high: float, dtype: 
     wide = dtype == "float64"
     dt = torch.float64 if wide else torch.float32
     squash = hasattr(model, "actor")  # TD3 and DDPG: a deterministic tanh actor
-    policy = copy.deepcopy(model.policy).to(dt) if wide else model.policy
+    layers = [copy.deepcopy(layer) for layer in _actor_layers(model)]
+    net = nn.Sequential(*layers).to(dt)
+    first = net[0]
+    if not isinstance(first, nn.Linear) or first.in_features != len(obs_scale):
+        raise ExportFailed(f"the actor does not start with a linear layer over the {len(obs_scale)} observations")
+    with torch.no_grad():
+        first.weight.div_(torch.as_tensor(obs_scale, dtype=dt).reshape(1, -1))
+    half = 0.5 * (high - low)
 
     class Exported(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.register_buffer("scale", torch.as_tensor(obs_scale, dtype=torch.float32).reshape(1, -1))
+            self.net = net
+            self.register_buffer("gain", torch.tensor([[half]], dtype=dt))
+            self.register_buffer("offset", torch.tensor([[low + half]], dtype=dt))
             self.register_buffer("low", torch.tensor([[low]], dtype=dt))
             self.register_buffer("high", torch.tensor([[high]], dtype=dt))
-            self.actor = policy.actor if squash else None
-            self.policy = None if squash else policy
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            x = obs / self.scale  # in float32, as predict() gets it
-            if wide:
-                x = x.to(torch.float64)
-            if self.actor is not None:
-                a = self.actor.mu(torch.flatten(x, 1)) if wide else self.actor(x)  # tanh, in [-1, 1]
-                u = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
-            else:
-                features = torch.flatten(x, 1) if wide else self.policy.extract_features(x, self.policy.pi_features_extractor)
-                u = self.policy.action_net(self.policy.mlp_extractor.forward_actor(features))
+            u = self.net(obs.to(torch.float64) if wide else obs)
+            if squash:
+                u = u * self.gain + self.offset  # tanh in [-1, 1] to [low, high]
             return torch.minimum(torch.maximum(u, self.low), self.high)
 
     return Exported().eval()
@@ -146,8 +157,7 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
 
     # Parity against predict() on observations from the training distribution.
     physical = (parity_observations(act, env).astype(np.float64) * obs_scale).astype(np.float32)
-    # predict() gets exactly what the graph feeds its network: the float32 quotient (IEEE division
-    # is correctly rounded, so numpy's float32 division equals the graph's).
+    # predict() gets the float32 quotient the training environment computes.
     scaled = physical / scale32
     expected, _ = model.predict(scaled, deterministic=True)  # batched: one call
     expected = np.asarray(expected, dtype=np.float64).reshape(-1)
@@ -186,7 +196,7 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
             "exporter": f"torch {torch.__version__} onnx.export (dynamo)",
             "opset": OPSET,
             "obs_scale": obs_scale.tolist(),
-            "inside_graph": "obs / obs_scale -> deterministic actor -> unscale to action bounds -> clip",
+            "inside_graph": "obs / obs_scale (folded into the first layer) -> deterministic actor -> unscale to action bounds -> clip",
             "precision": precision,
             "parity_samples": int(len(physical)),
             **parity,
