@@ -39,8 +39,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from cfdeploy.backends.base import Backend, Measurement
-from cfdeploy.backends.vehicle import SampledLink
+from cfdeploy.backends.base import Backend, Measurement, SampledLink
 from cfdeploy.errors import BadInput
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"

@@ -72,8 +72,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from cfdeploy.backends.base import Measurement
-from cfdeploy.backends.vehicle import SampledLink
+from cfdeploy.backends.base import Measurement, SampledLink
 from cfdeploy.errors import BadInput
 from cfdeploy.safety import G0_M_S2, ThrustCalibration
 from sim.calibration import checked_fields

@@ -34,48 +34,6 @@ class TelemetrySample(Protocol):
     t_s: float
 
 
-class SampledLink:
-    """What both vehicle backends share: the newest sample, why the link is lost, and the loop's waits on them.
-
-    A subclass sets ``clock`` (the loop's), ``watchdog_s``, ``_cond`` (a
-    ``threading.Condition``) and, under it, ``_sample`` (newest first, with
-    ``seq`` and ``t_s``) and ``_lost_reason``, notifying on every change.
-    """
-
-    clock: Any
-    watchdog_s: float
-    _cond: Any
-    _sample: Any
-    _lost_reason: str | None
-
-    @property
-    def sample(self) -> Any:
-        return self._sample
-
-    @property
-    def lost_reason(self) -> str | None:
-        return self._lost_reason
-
-    def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
-        """Wait until a sample newer than ``after_seq`` is in (True), the link is lost, or the clock passes ``until_s``."""
-        with self._cond:
-            while True:
-                sample = self._sample
-                if sample is not None and sample.seq > after_seq:
-                    return True
-                if self._lost_reason is not None:
-                    return False
-                remaining = until_s - self.clock.now()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-
-    def link_alive(self, now: float) -> bool:
-        """False once the link is lost, or when the newest sample is older than ``watchdog_s``."""
-        sample = self._sample
-        return self._lost_reason is None and sample is not None and now - sample.t_s <= self.watchdog_s
-
-
 class FlightBackend(Protocol):
     """Exactly what ``cfdeploy.flight`` calls. ``apply`` takes TOTAL thrust in newtons."""
 

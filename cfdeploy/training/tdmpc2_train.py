@@ -311,7 +311,7 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     from cfdeploy.training.envs import EnvOptions, PlantEnv
     from cfdeploy.training.export import ExportFailed
     from cfdeploy.training.tdmpc2 import Agent, EpisodeBuffer, TdMpc2Sizes, TdMpc2Training, settings_record
-    from cfdeploy.training.train import TrainingFailed, _plot_curve, code_version
+    from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
 
     torch.set_num_threads(1)
     sizes = sizes or TdMpc2Sizes()
@@ -363,7 +363,7 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
     if progress is not None:
         progress(settings.steps, settings.steps)
     curve_path = out_dir / "tdmpc2.curve.png"
-    _plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / tdmpc2: learning curve")
+    plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / tdmpc2: learning curve")
     training_record = {
         "algorithm": "tdmpc2",
         "library": "cfdeploy.training.tdmpc2 (written from the paper)",

@@ -11,7 +11,6 @@ actor/critic rates are set on the optimizers here (and recorded).
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,15 +18,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy import __version__
 from cfdeploy.errors import BadInput
 from cfdeploy.training.config import TRAINING
+from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
 
 ALGORITHMS = ("ddpg", "td3", "ppo", "tdmpc2")  # tdmpc2: cfdeploy.training.tdmpc2_train
-
-
-class TrainingFailed(Exception):
-    """Training ran but its result cannot be shipped (e.g. the export's parity gate failed)."""
 
 
 @dataclass
@@ -53,17 +48,6 @@ class TrainSettings:
 
     def resolved_batch(self) -> int:
         return self.batch_size or (64 if self.algo == "ppo" else 256)
-
-
-def code_version() -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        if rev.returncode == 0 and rev.stdout.strip():
-            return f"{__version__}+g{rev.stdout.strip()}"
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return __version__
 
 
 _CLASSES: dict[str, type] = {}
@@ -161,28 +145,6 @@ class TrainResult:
     parity_error: float
 
 
-def _plot_curve(path: Path, steps: list[int], returns: list[float], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    if returns:
-        ax.plot(steps, returns, ".", color="C0", alpha=0.4, label="episode return")
-        window = max(1, len(returns) // 20)
-        smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
-        ax.plot(steps[window - 1:], smooth, color="C1", label=f"moving mean ({window})")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("return")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None) -> TrainResult:
     """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths."""
     if settings.plant not in TRAINING:
@@ -232,7 +194,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         progress(settings.steps, settings.steps)
     algo = settings.algo
     curve_path = out_dir / f"{algo}.curve.png"
-    _plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / {algo}: learning curve")
+    plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / {algo}: learning curve")
     training_record = {
         "algorithm": algo,
         "library": f"stable-baselines3 {stable_baselines3.__version__}",
