@@ -1,4 +1,4 @@
-"""What is simulated: plant models, perturbations and (later) virtual devices.
+"""What is simulated: the plant models, their perturbations, and the virtual vehicles (a Crazyflie and a MAVLink multirotor on loopback UDP).
 
 This package never imports ``cfdeploy``: it is the world the deployment tool
 acts on, not part of the tool.
