@@ -44,11 +44,12 @@ motors, and if they were running the vehicle is locked until ``reboot()``
 once the emergency-stop watchdog has been fed, it must be fed at least every
 1 s or it stops the motors and locks.
 
-Link faults (``LinkFaults``): packet loss (seeded, each datagram in each
-direction, from ``loss_from_s`` on), added one-way latency and jitter (each
-direction; order kept), going mute at a time (socket open, nothing received or
-sent), dying at a time (socket closed: cflib sees the link fail). Battery sag
-through ``set_battery_sag`` or the param ``sim.vbatSag``.
+Link faults (``LinkFaults``; they and the UDP server are ``sim.virtual_device``'s):
+packet loss (seeded, each datagram in each direction, from ``loss_from_s`` on),
+added one-way latency and jitter (each direction; order kept), going mute at a
+time (socket open, nothing received or sent), dying at a time (socket closed:
+cflib sees the link fail). Battery sag through ``set_battery_sag`` or the param
+``sim.vbatSag``.
 
 The log variable ``supervisor.info`` (uint16) carries the bits cflib's
 ``Supervisor`` decodes: 0 can be armed (not locked), 1 is armed, 2 is auto-armed
@@ -72,13 +73,8 @@ from __future__ import annotations
 import argparse
 import math
 import random
-import select
-import socket
 import struct
 import sys
-import threading
-import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -97,8 +93,8 @@ from sim.crtp import (
     toc_crc,
 )
 from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration, load_calibration
+from sim.virtual_device import HOST, TICK_S, LinkFaults, VirtualDevice, link_faults_from_args  # noqa: F401 - TICK_S stays importable from here
 
-HOST = "127.0.0.1"
 DEFAULT_PORT = 19850
 PROTOCOL_VERSION = 12  # what cflib 0.1.34 knows as current (supervisor port)
 FIRMWARE_VERSION = "2025.12 (virtual)"
@@ -114,7 +110,6 @@ MIN_LOG_PERIOD_S = 0.01
 LOG_MAX_BLOCKS = 16
 LOG_MAX_OPS = 128
 LOG_BLOCK_BYTES = MAX_DATA - 4  # 26: id and the 3-byte timestamp come first
-TICK_S = 0.005  # how often the firmware loop wakes when nothing else is due
 
 # errno values the firmware answers with (cflib maps them to messages).
 ENOENT, E2BIG, ENOMEM, EEXIST, ENOEXEC = 2, 7, 12, 17, 8
@@ -269,41 +264,6 @@ class Firmware:
             self.watchdog = "ok"
 
 
-# -- link faults -----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LinkFaults:
-    """What goes wrong on the link, by the vehicle's clock (s since start).
-
-    loss : probability that a datagram is dropped, each direction.
-    loss_from_s : loss applies from this time on (so a link can connect first).
-    latency_ms, jitter_ms : each datagram, each direction, is delayed by
-        latency + U(-jitter, +jitter) ms (never below 0), in order.
-    mute_at_s : from then on nothing is received or sent; the socket stays open.
-    die_at_s : then the socket closes and the vehicle stops.
-    seed : seed of the loss and jitter draws.
-    """
-
-    loss: float = 0.0
-    loss_from_s: float = 0.0
-    latency_ms: float = 0.0
-    jitter_ms: float = 0.0
-    mute_at_s: float | None = None
-    die_at_s: float | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.loss <= 1.0:
-            raise ValueError(f"packet loss must be between 0 and 1, not {self.loss}")
-        for name in ("loss_from_s", "latency_ms", "jitter_ms"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, not {value}")
-        for name in ("mute_at_s", "die_at_s"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite time >= 0 s, not {value}")
-
-
 @dataclass(frozen=True)
 class VehicleState:
     """A snapshot of the virtual vehicle, for tests and for the command line."""
@@ -390,8 +350,8 @@ PARAM_TOC: tuple[tuple[TocEntry, float], ...] = (
 PM_LOW_POWER_V = 3.2  # pm.state turns 3 (low power) below this loaded voltage
 
 
-class VirtualCrazyflie:
-    """The virtual vehicle: the UDP server, the firmware and the plant, in one thread.
+class VirtualCrazyflie(VirtualDevice):
+    """The virtual vehicle: the firmware and the plant behind CRTP, on a ``VirtualDevice``'s UDP server.
 
     Parameters
     ----------
@@ -404,6 +364,11 @@ class VirtualCrazyflie:
         emergency-stop route by it: >= 12 supervisor port, below localization).
     """
 
+    _noun = "virtual Crazyflie"
+    _thread_prefix = "virtual-crazyflie"
+    _address_format = "udp://{host}:{port}"
+    _recv_bytes = 64
+
     def __init__(
         self,
         port: int = DEFAULT_PORT,
@@ -415,40 +380,20 @@ class VirtualCrazyflie:
         protocol_version: int = PROTOCOL_VERSION,
         plant_step_s: float = 0.001,
     ) -> None:
-        if not 0 <= int(port) <= 65535:
-            raise ValueError(f"a UDP port is between 0 and 65535, not {port}")
-        if not (math.isfinite(duration_s) and duration_s > 0):
-            raise ValueError(f"duration must be a finite number of seconds > 0, not {duration_s}")
+        super().__init__(port, faults=faults, duration_s=duration_s)
         self.calibration = calibration or default_calibration()
-        self.faults = faults or LinkFaults()
-        self.duration_s = float(duration_s)
         self.protocol_version = int(protocol_version)
         self.plant = CrazyflieRealistic(self.calibration, step_s=plant_step_s, seed=seed)
         self.firmware = Firmware()
-        self._requested_port = int(port)
         self._seed = int(seed)
-        self._lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._sock: socket.socket | None = None
-        self.port = int(port)
-        self._t0 = 0.0
         self._plant_time_s = 0.0
-        self._client: tuple[str, int] | None = None
         self._log_blocks: dict[int, _LogBlock] = {}
         self._params = [value for _, value in PARAM_TOC]
         self._log_items = [log_toc_item(entry) for entry in LOG_TOC]
         self._param_items = [param_toc_item(entry) for entry, _ in PARAM_TOC]
         self._log_crc = toc_crc(self._log_items)
         self._param_crc = toc_crc(self._param_items)
-        self._link_rng = random.Random(self.faults.seed)
         self._range_rng = random.Random(self._seed + 1)
-        self._incoming: deque[tuple[float, bytes, tuple[str, int]]] = deque()
-        self._outgoing: deque[tuple[float, bytes, tuple[str, int]]] = deque()
-        self._last_due = {"in": 0.0, "out": 0.0}
-        self._counts = {"in": 0, "out": 0, "dropped_in": 0, "dropped_out": 0}
-        self._muted = False
-        self._dead = False
         self._set_sag(self.calibration.vbat_sag_v)
         self._handlers = {
             Port.LINK: self._link,
@@ -462,54 +407,9 @@ class VirtualCrazyflie:
             Port.SUPERVISOR: self._supervisor,
         }
 
-    # -- lifetime --------------------------------------------------------------------------
     @property
     def uri(self) -> str:
         return f"udp://{HOST}:{self.port}"
-
-    def start(self) -> "VirtualCrazyflie":
-        if self._thread is not None:
-            raise RuntimeError("this virtual Crazyflie was already started")
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((HOST, self._requested_port))
-        except OSError as error:
-            sock.close()
-            raise OSError(f"cannot bind udp://{HOST}:{self._requested_port}: {error.strerror}") from None
-        sock.setblocking(False)
-        self._sock = sock
-        self.port = sock.getsockname()[1]
-        self._t0 = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"virtual-crazyflie-{self.port}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop the vehicle (motors off with it) and close the socket."""
-        self._stop_event.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-        self._close_socket()
-
-    def join(self, timeout_s: float | None = None) -> bool:
-        """Wait until the vehicle stops by itself; True if it has."""
-        if self._thread is None:
-            return True
-        self._thread.join(timeout_s)
-        return not self._thread.is_alive()
-
-    def __enter__(self) -> "VirtualCrazyflie":
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def elapsed_s(self) -> float:
-        return time.monotonic() - self._t0
 
     # -- what tests and the command line use ---------------------------------------------
     def state(self) -> VehicleState:
@@ -538,35 +438,14 @@ class VirtualCrazyflie:
                 setpoint_count=fw.setpoint_count,
                 unsupported_setpoint_count=fw.unsupported_setpoint_count,
                 log_blocks_started=sum(1 for b in self._log_blocks.values() if b.started),
-                packets_in=self._counts["in"],
-                packets_out=self._counts["out"],
-                dropped_in=self._counts["dropped_in"],
-                dropped_out=self._counts["dropped_out"],
-                muted=self._muted,
-                dead=self._dead,
                 socket_open=self._sock is not None,
-                running=self.running,
                 events=tuple(fw.events),
+                **self._link_state(),
             )
-
-    def wait_for(self, predicate, timeout_s: float, poll_s: float = 0.005) -> bool:
-        """Poll ``predicate(state())`` until it holds (True) or ``timeout_s`` passes (False)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if predicate(self.state()):
-                return True
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
 
     def set_battery_sag(self, sag_v: float) -> None:
         with self._lock:
             self._set_sag(sag_v)
-
-    def set_faults(self, **changes: float | None) -> None:
-        """Change link faults while running, e.g. ``set_faults(loss=0.3, loss_from_s=0)``."""
-        with self._lock:
-            self.faults = replace(self.faults, **changes)
 
     def reboot(self) -> None:
         """Power-cycle the firmware (the only way out of the locked state); the plant keeps its state."""
@@ -583,66 +462,21 @@ class VirtualCrazyflie:
         index = next(i for i, (entry, _) in enumerate(PARAM_TOC) if entry.complete_name == "sim.vbatSag")
         self._params[index] = float(sag_v)
 
-    # -- the loop ---------------------------------------------------------------------------
-    def _run(self) -> None:
-        try:
-            self._loop()
-        finally:
-            with self._lock:
-                self._advance_plant(self.elapsed_s())
-            self._close_socket()
+    # -- the loop (VirtualDevice's hooks) -------------------------------------------------------
+    def _serve(self, now: float) -> None:
+        self._advance_plant(now)
+        self._process_incoming(now)
+        self._stream_logs(now)
 
-    def _loop(self) -> None:
-        next_tick = 0.0
-        while not self._stop_event.is_set():
-            now = self.elapsed_s()
-            faults = self.faults
-            if now >= self.duration_s:
-                return
-            if faults.die_at_s is not None and now >= faults.die_at_s:
-                with self._lock:
-                    self._dead = True
-                    self.firmware.events.append((now, "died: socket closed"))
-                return
-            with self._lock:
-                wake = min(next_tick, self._next_due(), self.duration_s)
-            if faults.mute_at_s is not None and not self._muted:  # once mute, the past mute time must not wake it: a busy loop
-                wake = min(wake, max(faults.mute_at_s, now))
-            if faults.die_at_s is not None:
-                wake = min(wake, faults.die_at_s)
-            sock = self._sock
-            if sock is None:
-                return
-            try:
-                readable, _, _ = select.select([sock], [], [], max(0.0, wake - now))
-            except (OSError, ValueError):
-                return
-            with self._lock:
-                now = self.elapsed_s()
-                if faults.mute_at_s is not None and now >= faults.mute_at_s and not self._muted:
-                    self._muted = True
-                    self._incoming.clear()
-                    self._outgoing.clear()
-                    self.firmware.events.append((now, "mute: nothing received or sent from now on"))
-                if readable:
-                    self._receive(sock, now)
-                self._advance_plant(now)
-                self._process_incoming(now)
-                self._stream_logs(now)
-                self._flush_outgoing(sock, now)
-            if now >= next_tick:
-                next_tick = now + TICK_S
+    def _streams_due(self) -> float:
+        return min((block.next_due_s for block in self._log_blocks.values() if block.started), default=math.inf)
 
-    def _next_due(self) -> float:
-        due = math.inf
-        if self._incoming:
-            due = self._incoming[0][0]
-        if self._outgoing:
-            due = min(due, self._outgoing[0][0])
-        for block in self._log_blocks.values():
-            if block.started:
-                due = min(due, block.next_due_s)
-        return due
+    def _note(self, now: float, text: str) -> None:
+        self.firmware.events.append((now, text))
+
+    def _wind_down(self) -> None:
+        with self._lock:
+            self._advance_plant(self.elapsed_s())
 
     def _advance_plant(self, now: float) -> None:
         """Run the plant up to ``now`` with the motors' present command, then the watchdogs."""
@@ -652,69 +486,23 @@ class VirtualCrazyflie:
             self._plant_time_s = now
         self.firmware.update(now)
 
-    def _close_socket(self) -> None:
-        with self._lock:
-            sock, self._sock = self._sock, None
-        if sock is not None:
-            sock.close()
-
     # -- the link ----------------------------------------------------------------------------
-    def _lost(self, now: float) -> bool:
-        faults = self.faults
-        return faults.loss > 0.0 and now >= faults.loss_from_s and self._link_rng.random() < faults.loss
-
-    def _due(self, now: float, direction: str) -> float:
-        faults = self.faults
-        delay = faults.latency_ms
-        if faults.jitter_ms > 0.0:
-            delay += self._link_rng.uniform(-faults.jitter_ms, faults.jitter_ms)
-        due = max(now + max(delay, 0.0) / 1000.0, self._last_due[direction])
-        self._last_due[direction] = due
-        return due
-
-    def _receive(self, sock: socket.socket, now: float) -> None:
-        for _ in range(256):
-            try:
-                datagram, addr = sock.recvfrom(64)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return
-            if self._muted or not datagram:
-                continue
-            self._counts["in"] += 1
-            if self._lost(now):
-                self._counts["dropped_in"] += 1
-                continue
-            self._incoming.append((self._due(now, "in"), datagram, addr))
-
-    def _process_incoming(self, now: float) -> None:
-        while self._incoming and self._incoming[0][0] <= now:
-            _, datagram, addr = self._incoming.popleft()
-            if datagram[0] == NULL_HEADER and len(datagram) == 1:
-                self._send(Packet(0xF, 3), now, addr)  # the scan probe: any answer will do
-                continue
-            self._client = addr
-            for reply in self._dispatch(Packet.decode(datagram), now):
-                self._send(reply, now)
+    def _on_datagram(self, datagram: bytes, addr: tuple[str, int], now: float) -> None:
+        if datagram[0] == NULL_HEADER and len(datagram) == 1:
+            self._send(Packet(0xF, 3), now, addr)  # the scan probe: any answer will do
+            return
+        if len(datagram) > 1 + MAX_DATA:  # no radio carries it: dropped, as the firmware never sees it
+            self.firmware.events.append((now, f"dropped a {len(datagram)}-byte datagram (a CRTP packet is at most {1 + MAX_DATA})"))
+            return
+        self._client = addr
+        for reply in self._dispatch(Packet.decode(datagram), now):
+            self._send(reply, now)
 
     def _send(self, packet: Packet, now: float, addr: tuple[str, int] | None = None) -> None:
-        addr = addr or self._client
-        if addr is None or self._muted:
-            return
-        self._counts["out"] += 1
-        if self._lost(now):
-            self._counts["dropped_out"] += 1
-            return
-        self._outgoing.append((self._due(now, "out"), packet.encode(), addr))
+        self._queue_out(packet, addr or self._client, now)
 
-    def _flush_outgoing(self, sock: socket.socket, now: float) -> None:
-        while self._outgoing and self._outgoing[0][0] <= now:
-            _, datagram, addr = self._outgoing.popleft()
-            try:
-                sock.sendto(datagram, addr)
-            except OSError:
-                pass  # a client that went away; UDP has no one to tell
+    def _encode(self, packet: Packet) -> bytes:
+        return packet.encode()
 
     # -- the services -------------------------------------------------------------------------
     def _dispatch(self, pk: Packet, now: float) -> list[Packet]:
@@ -1051,15 +839,7 @@ def main(argv: list[str] | None = None) -> int:
             if not (math.isfinite(args.sag) and args.sag >= 0):
                 raise ValueError(f"battery sag must be a number >= 0 V, not {args.sag}")
             calibration = replace(calibration, vbat_sag_v=args.sag)
-        faults = LinkFaults(
-            loss=args.loss,
-            loss_from_s=args.loss_from,
-            latency_ms=args.latency_ms,
-            jitter_ms=args.jitter_ms,
-            mute_at_s=args.mute_at,
-            die_at_s=args.die_at,
-            seed=args.seed,
-        )
+        faults = link_faults_from_args(args)
         vcf = VirtualCrazyflie(
             args.port,
             calibration=calibration,
@@ -1079,13 +859,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def serve_in_foreground(vcf: VirtualCrazyflie) -> str:
     """Serve a started vehicle until its duration ends, it dies, or Ctrl-C; stop it; return a summary line."""
-    try:
-        while not vcf.join(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        vcf.stop()
+    vcf.serve_until_done()
     state = vcf.state()
     how = "died" if state.dead else "stopped"
     return (

@@ -47,40 +47,34 @@ normalised, COM_OF_LOSS_T (1 s) without a setpoint: its COM_OBL_RC_ACT (1:
 ALTCTL, 4: AUTO.LAND), MPC_THR_HOVER, disarm COM_DISARM_LAND after landing,
 integer parameters encoded bytewise.
 
-Link faults are the virtual Crazyflie's (``sim.virtual_crazyflie.LinkFaults``):
-loss each datagram each way from ``loss_from_s``, latency and jitter (order
-kept), mute at a time (socket open, nothing in or out), die at a time (socket
-closed). It binds 127.0.0.1 only, stops by itself after ``duration_s``, and
-never imports ``cfdeploy``.
+Link faults and the UDP server are those of every virtual vehicle
+(``sim.virtual_device``; ``LinkFaults``): loss each datagram each way from
+``loss_from_s``, latency and jitter (order kept), mute at a time (socket open,
+nothing in or out), die at a time (socket closed). It binds 127.0.0.1 only,
+stops by itself after ``duration_s``, and never imports ``cfdeploy``.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import random
-import select
-import socket
 import struct
 import sys
-import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, CMD_FULL, CrazyflieCalibration, CrazyflieRealistic, load_calibration
-from sim.virtual_crazyflie import LinkFaults
+from sim.virtual_device import HOST, TICK_S, LinkFaults, VirtualDevice, link_faults_from_args  # noqa: F401 - TICK_S stays importable from here
 
-HOST = "127.0.0.1"
 DEFAULT_PORT = 14555
 DEFAULT_GCS_PORT = 14550
 DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "quad250_plant.json"
 SYSTEM_ID, COMPONENT_ID = 1, 1
-TICK_S = 0.005
 MIN_INTERVAL_S = 0.0025  # 400 Hz: the fastest ArduPilot's main loop streams
 IDLE_THROTTLE = 0.05  # what armed motors make at idle (MOT_SPIN_ARM), as a fraction of full thrust
 LAND_DETECTOR_TRIGGER_S = 1.0  # ArduPilot's LAND_DETECTOR_TRIGGER_SEC
@@ -429,8 +423,8 @@ class _Outbox:
         self.frames.append(bytes(data))
 
 
-class VirtualMavlinkVehicle:
-    """The virtual vehicle: the UDP server, the autopilot and the plant, in one thread.
+class VirtualMavlinkVehicle(VirtualDevice):
+    """The virtual vehicle: the autopilot and the plant behind MAVLink 2, on a ``VirtualDevice``'s UDP server.
 
     Parameters
     ----------
@@ -447,6 +441,11 @@ class VirtualMavlinkVehicle:
     duration_s : it stops by itself this long after ``start``.
     seed : seed of the plant's estimator noise.
     """
+
+    _noun = "virtual vehicle"
+    _thread_prefix = "virtual-mavlink"
+    _address_format = "udp {host}:{port}"
+    _recv_bytes = 4096
 
     def __init__(
         self,
@@ -466,12 +465,9 @@ class VirtualMavlinkVehicle:
         plant_step_s: float = 0.001,
         heading_rad: float = 0.0,
     ) -> None:
-        if not 0 <= int(port) <= 65535:
-            raise ValueError(f"a UDP port is between 0 and 65535, not {port}")
+        super().__init__(port, faults=faults, duration_s=duration_s)
         if gcs is not None and not 1 <= int(gcs[1]) <= 65535:
             raise ValueError(f"a GCS port is between 1 and 65535, not {gcs[1]}")
-        if not (math.isfinite(duration_s) and duration_s > 0):
-            raise ValueError(f"duration must be a finite number of seconds > 0, not {duration_s}")
         if origin_at_s is not None and not (math.isfinite(origin_at_s) and origin_at_s >= 0):
             raise ValueError(f"the EKF origin time must be a finite time >= 0 s (or never), not {origin_at_s}")
         if int(battery_cells) < 1:
@@ -483,36 +479,18 @@ class VirtualMavlinkVehicle:
                                    prearm_failure=prearm_failure)
         self.kind = autopilot
         self.battery_cells = int(battery_cells)
-        self.faults = faults or LinkFaults()
-        self.duration_s = float(duration_s)
         self.heading_rad = float(heading_rad)
         self.gcs = (str(gcs[0]), int(gcs[1])) if gcs is not None else None
-        self._requested_port = int(port)
-        self.port = int(port)
         self._outbox = _Outbox()
         self._mav = mavlink2.MAVLink(self._outbox, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
         self._parser = mavlink2.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
         self._parser.robust_parsing = True
-        self._lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._sock: socket.socket | None = None
-        self._t0 = 0.0
         self._plant_time_s = 0.0
-        self._client: tuple[str, int] | None = None
         self._intervals: dict[int, float | None] = dict(STREAMS)
         self._next_due: dict[int, float] = {msg_id: 0.0 for msg_id in STREAMS}
         self._next_heartbeat = 0.0
-        self._link_rng = random.Random(self.faults.seed)
-        self._incoming: deque[tuple[float, bytes, tuple[str, int]]] = deque()
-        self._outgoing: deque[tuple[float, bytes, tuple[str, int]]] = deque()
-        self._last_due = {"in": 0.0, "out": 0.0}
-        self._counts = {"in": 0, "out": 0, "dropped_in": 0, "dropped_out": 0}
-        self._muted = False
-        self._dead = False
         self.setpoint_arrivals: list[float] = []  # vehicle time of each SET_ATTITUDE_TARGET handled
 
-    # -- lifetime --------------------------------------------------------------------------------
     @property
     def uri(self) -> str:
         """What ``cfdeploy fly --uri`` takes to talk to it (we listen; the tool sends first)."""
@@ -522,48 +500,6 @@ class VirtualMavlinkVehicle:
     def gcs_uri(self) -> str | None:
         """Where it streams on its own, for ``mavlink:udpin`` (None without ``gcs``)."""
         return f"mavlink:udpin:{self.gcs[0]}:{self.gcs[1]}" if self.gcs else None
-
-    def start(self) -> "VirtualMavlinkVehicle":
-        if self._thread is not None:
-            raise RuntimeError("this virtual vehicle was already started")
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((HOST, self._requested_port))
-        except OSError as error:
-            sock.close()
-            raise OSError(f"cannot bind udp {HOST}:{self._requested_port}: {error.strerror}") from None
-        sock.setblocking(False)
-        self._sock = sock
-        self.port = sock.getsockname()[1]
-        self._t0 = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"virtual-mavlink-{self.port}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop_event.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-        self._close_socket()
-
-    def join(self, timeout_s: float | None = None) -> bool:
-        if self._thread is None:
-            return True
-        self._thread.join(timeout_s)
-        return not self._thread.is_alive()
-
-    def __enter__(self) -> "VirtualMavlinkVehicle":
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def elapsed_s(self) -> float:
-        return time.monotonic() - self._t0
 
     # -- what tests and the command line use ---------------------------------------------------------
     def state(self) -> MavlinkVehicleState:
@@ -575,80 +511,21 @@ class VirtualMavlinkVehicle:
                 mode=ap.mode, armed=ap.armed, ever_armed=ap.ever_armed, land_complete=ap.land_complete,
                 origin_set=ap.origin_set, timed_out=ap.timed_out, setpoint_count=ap.setpoint_count,
                 last_thrust=ap.setpoint_thrust, params={k: float(v[0]) for k, v in ap.params.items()},
-                failsafes=tuple(ap.failsafes), packets_in=self._counts["in"], packets_out=self._counts["out"],
-                dropped_in=self._counts["dropped_in"], dropped_out=self._counts["dropped_out"], muted=self._muted,
-                dead=self._dead, running=self.running, events=tuple(ap.events),
+                failsafes=tuple(ap.failsafes), events=tuple(ap.events), **self._link_state(),
             )
 
-    def wait_for(self, predicate, timeout_s: float, poll_s: float = 0.005) -> bool:
-        """Poll ``predicate(state())`` until it holds (True) or ``timeout_s`` passes (False)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if predicate(self.state()):
-                return True
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
+    # -- the loop (VirtualDevice's hooks) ------------------------------------------------------------
+    def _serve(self, now: float) -> None:
+        self._advance_plant(now)
+        self._process_incoming(now)
+        self._update_autopilot(now)
+        self._stream(now)
 
-    def set_faults(self, **changes: float | None) -> None:
-        with self._lock:
-            self.faults = replace(self.faults, **changes)
+    def _note(self, now: float, text: str) -> None:
+        self.autopilot.events.append((now, text))
 
-    # -- the loop ------------------------------------------------------------------------------------
-    def _run(self) -> None:
-        try:
-            self._loop()
-        finally:
-            self._close_socket()
-
-    def _loop(self) -> None:
-        next_tick = 0.0
-        while not self._stop_event.is_set():
-            now = self.elapsed_s()
-            faults = self.faults
-            if now >= self.duration_s:
-                return
-            if faults.die_at_s is not None and now >= faults.die_at_s:
-                with self._lock:
-                    self._dead = True
-                    self.autopilot.events.append((now, "died: socket closed"))
-                return
-            with self._lock:
-                wake = min(next_tick, self._next_wake(), self.duration_s)
-            if faults.mute_at_s is not None and not self._muted:
-                wake = min(wake, max(faults.mute_at_s, now))
-            if faults.die_at_s is not None:
-                wake = min(wake, faults.die_at_s)
-            sock = self._sock
-            if sock is None:
-                return
-            try:
-                readable, _, _ = select.select([sock], [], [], max(0.0, wake - now))
-            except (OSError, ValueError):
-                return
-            with self._lock:
-                now = self.elapsed_s()
-                if faults.mute_at_s is not None and now >= faults.mute_at_s and not self._muted:
-                    self._muted = True
-                    self._incoming.clear()
-                    self._outgoing.clear()
-                    self.autopilot.events.append((now, "mute: nothing received or sent from now on"))
-                if readable:
-                    self._receive(sock, now)
-                self._advance_plant(now)
-                self._process_incoming(now)
-                self._update_autopilot(now)
-                self._stream(now)
-                self._flush_outgoing(sock, now)
-            if now >= next_tick:
-                next_tick = now + TICK_S
-
-    def _next_wake(self) -> float:
+    def _streams_due(self) -> float:
         due = self._next_heartbeat
-        if self._incoming:
-            due = min(due, self._incoming[0][0])
-        if self._outgoing:
-            due = min(due, self._outgoing[0][0])
         for msg_id, interval in self._intervals.items():
             if interval is not None:
                 due = min(due, self._next_due[msg_id])
@@ -668,53 +545,16 @@ class VirtualMavlinkVehicle:
             severity, text = self.autopilot.statustext.popleft()
             self._emit("statustext", severity, text.encode()[:50])
 
-    def _close_socket(self) -> None:
-        with self._lock:
-            sock, self._sock = self._sock, None
-        if sock is not None:
-            sock.close()
-
     # -- the link ------------------------------------------------------------------------------------
-    def _lost(self, now: float) -> bool:
-        faults = self.faults
-        return faults.loss > 0.0 and now >= faults.loss_from_s and self._link_rng.random() < faults.loss
-
-    def _due(self, now: float, direction: str) -> float:
-        faults = self.faults
-        delay = faults.latency_ms
-        if faults.jitter_ms > 0.0:
-            delay += self._link_rng.uniform(-faults.jitter_ms, faults.jitter_ms)
-        due = max(now + max(delay, 0.0) / 1000.0, self._last_due[direction])
-        self._last_due[direction] = due
-        return due
-
-    def _receive(self, sock: socket.socket, now: float) -> None:
-        for _ in range(256):
-            try:
-                datagram, addr = sock.recvfrom(4096)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return
-            if self._muted or not datagram:
-                continue
-            self._counts["in"] += 1
-            if self._lost(now):
-                self._counts["dropped_in"] += 1
-                continue
-            self._incoming.append((self._due(now, "in"), datagram, addr))
-
-    def _process_incoming(self, now: float) -> None:
-        while self._incoming and self._incoming[0][0] <= now:
-            _, datagram, addr = self._incoming.popleft()
-            self._client = addr
-            try:
-                messages = self._parser.parse_buffer(datagram) or []
-            except mavlink2.MAVError:
-                continue
-            for msg in messages:
-                if msg.get_type() != "BAD_DATA":
-                    self._handle(msg, now)
+    def _on_datagram(self, datagram: bytes, addr: tuple[str, int], now: float) -> None:
+        self._client = addr
+        try:
+            messages = self._parser.parse_buffer(datagram) or []
+        except mavlink2.MAVError:
+            return
+        for msg in messages:
+            if msg.get_type() != "BAD_DATA":
+                self._handle(msg, now)
 
     def _emit(self, name: str, *args: Any) -> None:
         """Encode one message (pymavlink's encoder) and queue it as one datagram, through the faults."""
@@ -723,21 +563,7 @@ class VirtualMavlinkVehicle:
         addr = self._client or self.gcs
         now = self.elapsed_s()
         for frame in frames:
-            if addr is None or self._muted:
-                continue
-            self._counts["out"] += 1
-            if self._lost(now):
-                self._counts["dropped_out"] += 1
-                continue
-            self._outgoing.append((self._due(now, "out"), frame, addr))
-
-    def _flush_outgoing(self, sock: socket.socket, now: float) -> None:
-        while self._outgoing and self._outgoing[0][0] <= now:
-            _, datagram, addr = self._outgoing.popleft()
-            try:
-                sock.sendto(datagram, addr)
-            except OSError:
-                pass  # nobody listens there (yet): UDP has no one to tell
+            self._queue_out(frame, addr, now)
 
     # -- the messages it sends -----------------------------------------------------------------------
     def _boot_ms(self, now: float) -> int:
@@ -892,13 +718,7 @@ class VirtualMavlinkVehicle:
 # -- the command line ---------------------------------------------------------------------------------
 def serve_in_foreground(vehicle: VirtualMavlinkVehicle) -> str:
     """Serve a started vehicle until its duration ends, it dies, or Ctrl-C; stop it; return a summary line."""
-    try:
-        while not vehicle.join(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        vehicle.stop()
+    vehicle.serve_until_done()
     s = vehicle.state()
     how = "died" if s.dead else "stopped"
     failsafes = ", ".join(kind for _, kind in s.failsafes) or "none"
@@ -933,8 +753,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         calibration = load_calibration(args.calibration) if args.calibration else None
-        faults = LinkFaults(loss=args.loss, loss_from_s=args.loss_from, latency_ms=args.latency_ms, jitter_ms=args.jitter_ms,
-                            mute_at_s=args.mute_at, die_at_s=args.die_at, seed=args.seed)
+        faults = link_faults_from_args(args)
         vehicle = VirtualMavlinkVehicle(args.port, gcs=(HOST, args.gcs_port), autopilot=args.autopilot, calibration=calibration,
                                         origin_at_s=None if args.no_origin else args.origin_at, faults=faults,
                                         duration_s=args.duration, seed=args.seed)

@@ -418,6 +418,16 @@ def test_the_command_line_runs_answers_a_scan_probe_and_stops_by_itself():
             process.wait(2.0)
 
 
+def test_a_datagram_longer_than_a_crtp_packet_is_dropped_and_the_vehicle_answers_on():
+    with VirtualCrazyflie(port=0) as vcf, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as host:
+        host.settimeout(1.0)
+        host.sendto(bytes([0xF0]) + b"x" * 40, ("127.0.0.1", vcf.port))  # an echo request no radio could carry
+        host.sendto(b"\xff", ("127.0.0.1", vcf.port))  # then the scan probe
+        assert host.recv(64)
+        assert vcf.running
+        assert any("41-byte datagram" in text for _, text in vcf.firmware.events)
+
+
 def test_the_command_line_refuses_bad_faults_in_one_line():
     result = subprocess.run(
         [sys.executable, "-m", "sim.virtual_crazyflie", "--port", "0", "--loss", "2", "--duration", "1"],
