@@ -222,10 +222,10 @@ class SafetySupervisor:
         self.thrust_scale, self.progress = thrust_scale, progress
 
     def reference(self, tick: Tick) -> float | None:
-        return self.machine.reference_m(tick.start)
+        return self.machine.reference_m(tick[1])
 
     def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: LoopResult) -> Decision:
-        backend, machine, start = self.backend, self.machine, tick.start
+        backend, machine, start = self.backend, self.machine, tick[1]
         telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
         link_alive = backend.link_alive(start)
         command = machine.step(
@@ -247,9 +247,9 @@ class SafetySupervisor:
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
             command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
         )
-        if self.progress is not None and (tick.k % 10 == 0 or command.events):
+        if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)
-        return Decision(command.reference_m if command.reference_m is not None else math.nan, z, z, extras, command.done)
+        return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done
 
 
 def run_flight_loop(

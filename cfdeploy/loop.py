@@ -96,12 +96,11 @@ def loop_columns(obs_names: list[str]) -> list[str]:
     return ["tick", "t", "r", "y", "y_meas", "u", *(f"obs.{name}" for name in obs_names), "late", "compute", "meas_age"]
 
 
-@dataclass(frozen=True)
-class Tick:
-    k: int  # the tick's number on its schedule (the simulation's index into the profile)
-    start: float  # when it started, on the clock
-    t: float  # its time in the log (the simulation's: since the run's first deadline; a flight's: the clock's)
-    late: float  # s after it was due
+# A tick, as a plain tuple (made every tick: a named tuple costs half a microsecond more, a dataclass more still):
+# (k, start, t, late) = its number on its schedule (the simulation's index into the profile), when it
+# started on the clock, its time in the log (the simulation's: since the run's first deadline; a flight's:
+# the clock's), and how many seconds after it was due.
+Tick = tuple[int, float, float, float]
 
 
 class Schedule(Protocol):
@@ -145,7 +144,7 @@ class DeadlineSchedule:
                 result.status = "fault"
                 return None
         self._k = k + 1
-        return Tick(k, start, start - t0, late)
+        return (k, start, start - t0, late)
 
 
 class TelemetrySchedule:
@@ -179,20 +178,14 @@ class TelemetrySchedule:
             result.overruns += int((start - deadline - margin) // dt)
         deadline = (due if fresh else deadline) + dt
         self._deadline = deadline if deadline > start else start + dt  # back on a grid from now
-        tick = Tick(self._k, start, start, max(start - due, 0.0))
+        tick = (self._k, start, start, max(start - due, 0.0))
         self._k += 1
         return tick
 
 
-@dataclass
-class Decision:
-    """What a supervisor made of a tick: the row's reference and outputs, its own columns, and whether the run is over."""
-
-    r: float
-    y: float
-    y_meas: float
-    extras: tuple = ()
-    done: bool = False
+# What a supervisor made of a tick, as a plain tuple: (r, y, y_meas, extras, done) = the row's reference and
+# outputs, its own columns' values, and whether the run is over.
+Decision = tuple[float, float, float, tuple, bool]
 
 
 class Supervisor(Protocol):
@@ -214,25 +207,26 @@ class ProfileSupervisor:
                  progress: Callable[[float], None] | None = None):
         dt = 1.0 / rate_hz
         self.references = [profile.reference(k * dt) for k in range(n_ticks)]
-        self.backend, self.clock, self.n_ticks, self.progress = backend, clock, n_ticks, progress
+        self.n_ticks, self.progress = n_ticks, progress
         self.check = monitor.check if monitor is not None else None
+        self._truth, self._apply, self._now = backend.truth, backend.apply, clock.now  # bound once: they run every tick
 
     def reference(self, tick: Tick) -> float:
-        return self.references[tick.k]
+        return self.references[tick[0]]
 
     def decide(self, tick: Tick, measurement: Measurement | None, r: float | None, u: float, result: LoopResult) -> Decision:
         y_meas = measurement.signals["y"]
-        y_true = self.backend.truth()
+        y_true = self._truth()
         y = y_meas if y_true is None else y_true
-        event = self.check(tick.t, measurement, y, r, u) if self.check is not None else None
+        event = self.check(tick[2], measurement, y, r, u) if self.check is not None else None
         if event is None:
-            self.backend.apply(u, self.clock.now())
+            self._apply(u, self._now())
         else:
             result.events.append(event)
             result.status = STATUS_BY_EVENT.get(event.kind, "fault")
-        if self.progress is not None and ((tick.k + 1) & 255) == 0:
-            self.progress((tick.k + 1) / self.n_ticks)
-        return Decision(r, y, y_meas, done=event is not None)
+        if self.progress is not None and ((tick[0] + 1) & 255) == 0:
+            self.progress((tick[0] + 1) / self.n_ticks)
+        return r, y, y_meas, (), event is not None
 
 
 def run_ticks(backend, controller: Controller, builder: ObservationBuilder, schedule: Schedule, supervisor: Supervisor,
@@ -250,8 +244,9 @@ def run_ticks(backend, controller: Controller, builder: ObservationBuilder, sche
     nan_obs = (math.nan,) * len(builder.spec)
     in_control = False
     schedule.begin()
-    while (tick := schedule.next(result)) is not None:
-        start = tick.start
+    next_tick = schedule.next
+    while (tick := next_tick(result)) is not None:
+        k, start, t, late = tick
         measurement = read(start)
         r = reference(tick)
         u, obs, compute = math.nan, nan_obs, 0.0
@@ -260,17 +255,17 @@ def run_ticks(backend, controller: Controller, builder: ObservationBuilder, sche
                 builder.reset()
                 controller.reset()
                 in_control = True
-            obs = build(measurement.signals, r, tick.t)
+            obs = build(measurement.signals, r, t)
             c0 = perf()
             u = act(obs)
             compute = perf() - c0
-        decision = decide(tick, measurement, r, u, result)
+        r_row, y, y_meas, extras, done = decide(tick, measurement, r, u, result)
         age = (start - measurement.t_s) * 1e3 if measurement is not None else math.nan
-        row = (tick.k, tick.t, decision.r, decision.y, decision.y_meas, u, *obs, tick.late * 1e3, compute * 1e3, age, *decision.extras)
+        row = (k, t, r_row, y, y_meas, u, *obs, late * 1e3, compute * 1e3, age, *extras)
         rows.append(row)
         if append is not None:
             append(row)
-        if decision.done:
+        if done:
             break
     return result
 
