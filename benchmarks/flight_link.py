@@ -96,7 +96,12 @@ def fly_once(folder: Path, name: str, seconds: float, mute_at_s: float | None = 
         outcome = fly(prepare_flight(config))
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(10)
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:  # a starved machine: the figures of this flight are lost, not the run
+            server.kill()
+            server.wait(5)
+            raise SystemExit("the virtual Crazyflie did not stop within 10 s of SIGINT (a stalled machine?); run the benchmark again") from None
     dumped = json.loads(dump_file.read_text())
     columns, _ = read_log(outcome.path / "log.csv")
     return outcome, columns, np.array(dumped["setpoint_times_s"]), dumped["realtime"]
