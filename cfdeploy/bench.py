@@ -45,78 +45,18 @@ import numpy as np
 from cfdeploy.catalog import ALGORITHM_ORDER, shipped_models
 from cfdeploy.compare import spread
 from cfdeploy.errors import BadInput
-from cfdeploy.margins import empirical_margins
-from cfdeploy.metrics import METRIC_KEYS, SETTLING_BAND, oscillation_growing
-from cfdeploy.profiles import Profile, builtin_profile
+from cfdeploy.metrics import METRIC_KEYS
 from cfdeploy.runlog import write_json
-from cfdeploy.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare
-from sim.perturbations import InputDelay, InputGain, MeasurementNoise, PlantWrapper, compose
+from cfdeploy.realistic import RealisticVehicle
+from cfdeploy.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare, realistic_margins
+from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
-from sim.plants.base import LinearModel, PlantSpec
-from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
+from sim.plants.crazyflie_realistic import default_calibration
 from sim.scenarios import SCENARIOS
 
-MIN_CMD, MAX_CMD = 1000, 60000  # the firmware: a command below 1000 is 0, above 60000 is 60000
 DEFAULT_SEEDS = 5
 DEFAULT_JOBS = 2
 TRACE_POINTS = 1500  # samples kept of each seed-0 run for the figures
-# The realistic vehicle's RK4 substep: 2.5 ms is 1/32 of its thrust lag, divides the control period and the
-# default estimate delay (25 ms) exactly, and runs 2.5 times as fast as its 1 ms default (the virtual Crazyflie's).
-REALISTIC_STEP_S = 0.0025
-
-
-# -- the realistic vehicle ---------------------------------------------------------------------------
-
-
-class RealisticVehicle(PlantWrapper):
-    """The realistic Crazyflie (``sim.plants.crazyflie_realistic``) driven the way a flight drives it.
-
-    The controller commands the thrust deviation from hover in newtons, as on
-    the reduced model; the flight's thrust law turns it into the firmware's
-    command: total = hover thrust (the vehicle's weight) + deviation, command
-    = total / newtons per unit, rounded and clipped to [0, 60000], and the
-    firmware sets a command below 1000 to 0.
-    """
-
-    def __init__(self, calibration: CrazyflieCalibration | None = None, seed: int = 0, step_s: float = REALISTIC_STEP_S):
-        vehicle = CrazyflieRealistic(calibration or default_calibration(), step_s=step_s, seed=seed)
-        super().__init__(vehicle)
-        cal = vehicle.params
-        self.hover_thrust_n = float(cal.weight_n)
-        self.newtons_per_cmd = float(cal.newtons_per_cmd)
-        reduced = PLANTS["crazyflie"].spec
-        self._spec = replace(reduced, name="crazyflie_realistic", title=vehicle.spec.title, states=vehicle.spec.states,
-                             units={**vehicle.spec.units, "thrust": "N"})
-
-    @property
-    def spec(self) -> PlantSpec:  # type: ignore[override]
-        return self._spec
-
-    def command(self, deviation_n: float) -> float:
-        """The firmware command for a thrust deviation from hover (N)."""
-        total = self.hover_thrust_n + deviation_n
-        if not math.isfinite(total) or total <= 0.0:
-            return 0.0
-        cmd = min(round(total / self.newtons_per_cmd), MAX_CMD)
-        return 0.0 if cmd < MIN_CMD else float(cmd)
-
-    def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:
-        self.plant.advance(self.command(u), duration_s, d)
-
-    def linearize(self) -> LinearModel:
-        """The vehicle's linearisation about hover, with the input in newtons of deviation."""
-        model = self.plant.linearize()
-        return dataclasses.replace(model, B=model.B / self.newtons_per_cmd)
-
-    def describe_self(self) -> dict[str, Any]:
-        return {"kind": "flight_thrust_law", "hover_thrust_n": self.hover_thrust_n, "newtons_per_cmd": self.newtons_per_cmd,
-                "law": "cmd = round((hover + u) / newtons_per_cmd), clipped to [0, 60000]; below 1000 is 0"}
-
-
-def noise_free(calibration: CrazyflieCalibration) -> CrazyflieCalibration:
-    return dataclasses.replace(calibration, estimate_noise_z_m=0.0, estimate_noise_vz_mps=0.0)
-
-
 # -- what runs -----------------------------------------------------------------------------------------
 
 
@@ -271,39 +211,6 @@ def _has_planner(model: str | None) -> bool:
     from cfdeploy.controllers.onnx_policy import read_card
 
     return "planner" in read_card(Path(model)).export
-
-
-def realistic_margins(run: Any) -> dict[str, Any]:
-    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
-
-    The same test as ``cfdeploy.simulate.margin_tests``: a gain, then an input
-    delay, bisected at the plant input on the 1 m step from the floor, twice
-    its usual length; stable while neither the error's nor the command's
-    swing stops shrinking.
-    """
-    spec = run.spec
-    step = builtin_profile("step", spec)
-    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
-    size = abs(test.references[0]) or 1.0
-    calibration = noise_free(default_calibration())
-
-    def stable_with(gain: float, delay_s: float) -> bool:
-        extra: list[Any] = [(InputGain, {"gain": gain})]
-        if delay_s > 0:
-            extra.append((InputDelay, {"delay_s": delay_s}))
-        result = closed_loop(run, compose(RealisticVehicle(calibration), extra), test)
-        if result.status != "complete":
-            return False
-        t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
-        return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
-                    or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
-
-    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
-    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
-    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
-    margins["GM_low_dB"] = None
-    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
-            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
 
 
 def _trace(result: Any) -> dict[str, list[float]]:

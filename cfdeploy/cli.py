@@ -106,6 +106,8 @@ def sim(
     margins: bool = typer.Option(True, "--margins/--no-margins", help="compute gain and delay margins"),
     plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: run its MPPI planner (--no-plan: the policy prior alone)"),
     planner_action: str = typer.Option("mean", help="a TD-MPC2 planner applies the first step of its refitted mean (mean) or, as the paper, an elite drawn by its score (elite)"),
+    vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic: thrust map and lag, drag, ground effect, the floor, a delayed noisy estimate; the dry run of cfdeploy fly)"),
+    calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
 ) -> None:
     """Run a controller against a software plant and write a run directory."""
@@ -114,6 +116,7 @@ def sim(
     config = SimConfig(
         plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
         realtime=realtime, seed=seed, Q=_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan, planner_action=planner_action,
+        vehicle=vehicle, calibration=calibration,
         perturb=PerturbationOptions(
             disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
             noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,
@@ -133,7 +136,7 @@ def sim(
     else:
         metrics = outcome.metrics
         if "overall" in metrics:
-            out.print(metrics_table(metrics, f"{run.spec.name} / {run.controller_label} / {run.scenario.name} / {run.profile.name}"))
+            out.print(metrics_table(metrics, run.title))
         timing = metrics["timing"]
         out.print(
             f"timing: period p50 {_fmt(timing['period_ms_p50'])} ms, late p99 {_fmt(timing['late_ms_p99'])} ms, "

@@ -42,7 +42,9 @@ from sim.perturbations import (
     compose,
 )
 from sim.plants import PLANTS, make_plant
+from cfdeploy.realistic import VEHICLES, RealisticVehicle, noise_free
 from sim.plants.base import Plant, PlantSpec
+from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, default_calibration, load_calibration
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
@@ -85,6 +87,8 @@ class SimConfig:
     margins: bool = True
     plan: bool = True  # a TD-MPC2 model: run its planner (False: the policy prior alone)
     planner_action: str = "mean"  # which of the plan's actions is applied: mean or elite (cfdeploy.controllers.planner)
+    vehicle: str = "reduced"  # the Crazyflie: the paper's reduced model, or "realistic" (the dry run of a flight)
+    calibration: Path | None = None  # the realistic vehicle's calibration JSON (default: the Crazyflie 2.1+'s)
 
 
 @dataclass
@@ -98,6 +102,13 @@ class SimRun:
     controller: Controller
     rate_hz: float
     controller_label: str = "lqi"
+    vehicle_calibration: CrazyflieCalibration | None = None  # set where the plant is the realistic vehicle
+
+    @property
+    def title(self) -> str:
+        """plant / controller / scenario / profile, as the table, the plot and the run directory's name say it."""
+        plant = f"{self.spec.name} (realistic: {self.vehicle_calibration.name})" if self.vehicle_calibration is not None else self.spec.name
+        return f"{plant} / {self.controller_label} / {self.scenario.name} / {self.profile.name}"
 
 
 def controller_label(config: SimConfig, policy_path: Path | None) -> str:
@@ -228,13 +239,40 @@ def prepare(config: SimConfig) -> SimRun:
     if profile.duration_s * rate_hz < 2:
         raise BadInput(f"a run of {profile.duration_s:g} s at {rate_hz:g} Hz has fewer than two ticks")
     perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
-    plant = _build_plant(spec, config.perturb.scale, perturbations)
+    calibration = _vehicle_calibration(config)
+    if calibration is not None:
+        try:
+            plant = compose(RealisticVehicle(calibration, seed=config.seed), perturbations)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+    else:
+        plant = _build_plant(spec, config.perturb.scale, perturbations)
     if controller is None:
         # Designed on the nominal model: parameter scaling is a perturbation it does not know of.
         controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
     elif config.Q is not None or config.R is not None:
         raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
-    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path))
+    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path),
+                  vehicle_calibration=calibration)
+
+
+def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
+    """The realistic vehicle's calibration where the run asks for it (None: the plant's own model)."""
+    if config.vehicle not in VEHICLES:
+        raise BadInput(f"--vehicle must be one of {', '.join(VEHICLES)}, not {config.vehicle!r}")
+    if config.vehicle == "reduced":
+        if config.calibration is not None:
+            raise BadInput("--calibration is the realistic vehicle's: give it with --vehicle realistic")
+        return None
+    if config.plant != "crazyflie":
+        raise BadInput(f"--vehicle realistic is the Crazyflie's; the {config.plant} plant has one model")
+    if config.perturb.scale:
+        raise BadInput("--scale changes the reduced model; the realistic vehicle's parameters are its --calibration (e.g. mass_kg)")
+    path = Path(config.calibration) if config.calibration is not None else DEFAULT_CALIBRATION
+    try:
+        return load_calibration(path)
+    except ValueError as exc:
+        raise BadInput(f"--calibration: {exc}") from None
 
 
 def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
@@ -257,14 +295,51 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
         )
 
 
+def realistic_margins(run: SimRun) -> dict[str, Any]:
+    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
+
+    The same test as ``margin_tests``: a gain, then an input
+    delay, bisected at the plant input on the 1 m step from the floor, twice
+    its usual length; stable while neither the error's nor the command's
+    swing stops shrinking.
+    """
+    spec = run.spec
+    step = builtin_profile("step", spec)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+    calibration = noise_free(run.vehicle_calibration or default_calibration())
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Any] = [(InputGain, {"gain": gain})]
+        if delay_s > 0:
+            extra.append((InputDelay, {"delay_s": delay_s}))
+        result = closed_loop(run, compose(RealisticVehicle(calibration), extra), test)
+        if result.status != "complete":
+            return False
+        t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
+        return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
+                    or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+
+    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
+    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
+    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
+    margins["GM_low_dB"] = None
+    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
+            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
+
+
 def margin_tests(run: SimRun) -> dict[str, Any]:
     """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
+
+    On the realistic vehicle: its empirical margins (``realistic_margins``).
 
     The empirical test runs the plant's step (the scenario's reference) for
     twice its usual length on the plant with the run's structural
     perturbations (delay, actuator limits and dynamics, parameter scaling),
     without its disturbances and noise.
     """
+    if run.vehicle_calibration is not None:
+        return realistic_margins(run)
     spec = run.spec
     structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
     base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
@@ -374,7 +449,8 @@ class RunOutcome:
 def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
     """Run the loop and write the run directory; the log is on disk whatever happens to the run."""
     cfg = run.config
-    label = f"{run.spec.name}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
+    plant = f"{run.spec.name}_realistic" if run.vehicle_calibration is not None else run.spec.name
+    label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
     path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
     backend_info = PlantBackend(run.plant).describe()
     manifest = _manifest(run, backend_info, "running")
@@ -388,7 +464,7 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
         plot_run(
             path / "plot.png", t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
-            f"{run.spec.name} / {run.controller_label} / {run.scenario.name} / {run.profile.name}"
+            run.title
             + ("" if metrics["stable"] else "  (UNSTABLE)"),
             y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=metrics["events"],
         )

@@ -128,6 +128,11 @@ def test_a_profile_file_is_followed(tmp_path):
         (["--profile", "nowhere.csv"], ["nowhere.csv"]),
         (["--no-such-option"], ["--no-such-option"]),
         (["--duration", "abc"], ["--duration"]),
+        (["--vehicle", "boat"], ["--vehicle", "boat"]),
+        (["--plant", "nmp", "--vehicle", "realistic"], ["realistic", "nmp"]),
+        (["--vehicle", "realistic", "--calibration", "nowhere.json"], ["--calibration", "nowhere.json"]),
+        (["--vehicle", "realistic", "--scale", "m=1.2"], ["--scale", "mass_kg"]),
+        (["--calibration", "nowhere.json"], ["--calibration", "--vehicle realistic"]),
     ],
 )
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path, args, words):
@@ -162,6 +167,33 @@ def test_malformed_profile_file_names_the_problem(tmp_path, content, words):
     assert "\n" not in line
     for word in words:
         assert word in line
+
+
+def test_the_dry_run_of_a_flight_flies_the_realistic_vehicle_with_its_calibration(tmp_path):
+    """cfdeploy sim --vehicle realistic: the thrust map, lag, ground effect and a noisy estimate, as cfdeploy fly meets them."""
+    heavy = json.loads((ROOT / "sim" / "plants" / "calibrations" / "cf21plus_default.json").read_text())
+    heavy["mass_kg"] *= 1.2
+    calibration = tmp_path / "heavy.json"
+    calibration.write_text(json.dumps(heavy))
+    runs = {}
+    for name, extra in (("reduced", []), ("realistic", ["--vehicle", "realistic"]),
+                        ("heavy", ["--vehicle", "realistic", "--calibration", str(calibration)])):
+        out = tmp_path / name
+        proc = cfdeploy("sim", "--policy", "td3.onnx", "--profile", "multistep", "--no-margins", *extra, "--out", str(out))
+        assert proc.returncode == 0, proc.stderr
+        runs[name] = (json.loads((out / "manifest.json").read_text()), json.loads((out / "metrics.json").read_text()),
+                      pd.read_csv(out / "log.csv"))
+    manifest, metrics, log = runs["realistic"]
+    assert manifest["plant"]["name"] == "crazyflie_realistic" and manifest["plant"]["calibration"] == "cf21plus_default"
+    assert metrics["status"] == "complete" and metrics["stable"]
+    assert [round(s["r_to"], 3) for s in metrics["segments"]] == [0.5, 1.0, 0.5]
+    assert runs["reduced"][0]["plant"]["name"] == "crazyflie"
+    # The realistic vehicle measures through a delayed, noisy estimate: what the policy saw is not the truth.
+    y, y_meas = log.filter(like="y [").iloc[:, 0], log.filter(like="y_meas").iloc[:, 0]
+    assert (y - y_meas).abs().max() > 1e-3
+    heavy_manifest, heavy_metrics, _ = runs["heavy"]
+    assert heavy_manifest["plant"]["parameters"]["mass_kg"] == pytest.approx(heavy["mass_kg"])
+    assert heavy_metrics["overall"]["ISE"] != metrics["overall"]["ISE"]
 
 
 def test_existing_run_is_never_overwritten(tmp_path):

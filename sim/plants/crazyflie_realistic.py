@@ -142,6 +142,8 @@ def load_calibration(path: str | Path = DEFAULT_CALIBRATION) -> CrazyflieCalibra
         raise ValueError(f"no calibration file at {path}") from None
     except json.JSONDecodeError as error:
         raise ValueError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path}: cannot read it as a calibration ({getattr(error, 'strerror', None) or error})") from None
     return calibration_from_dict(values, source=str(path))
 
 
