@@ -152,9 +152,14 @@ def catalog_markdown(root: Path | None = None) -> str:
             checks = acceptance(path, plant)
             verdict = "pass" if all(c.passed for c in checks) else "FAIL: " + "; ".join(f"{c.name}: {c.reason}" for c in checks if not c.passed)
             training = card.training
+            steps, seed, wall = (training.get(k, "-") for k in ("steps", "seed", "wall_time_s"))
+            before = training.get("continued_from") or {}
+            if before.get("steps") is not None:  # a training that went on from a saved model: both parts
+                steps = f"{before['steps']} + {steps}"
+                seed = f"{before.get('seed', '-')}, then {seed}"
+                wall = f"{before.get('wall_time_s', '-')} + {wall}"
             lines.append(
-                f"| {path.stem} | {verdict} | {training.get('steps', '-')} | {training.get('seed', '-')} | "
-                f"{training.get('wall_time_s', '-')} | {_fmt(card.export.get('parity_max_abs_error'))} | "
+                f"| {path.stem} | {verdict} | {steps} | {seed} | {wall} | {_fmt(card.export.get('parity_max_abs_error'))} | "
                 f"{training.get('library', training.get('method', '-'))} |"
             )
     return "\n".join(lines) + "\n"
