@@ -177,6 +177,17 @@ def test_wrong_action_size_is_refused(tmp_path):
     assert "[1, 2]" in line
 
 
+def test_an_integer_action_is_refused(tmp_path):
+    model = nmp_lqi()
+    final = model.graph.output[0].name
+    model.graph.node[-1].output[0] = "real_action"
+    model.graph.node.append(helper.make_node("Cast", ["real_action"], [final], to=TensorProto.INT64))
+    model.graph.output[0].type.tensor_type.elem_type = TensorProto.INT64
+    onnx.checker.check_model(model)
+    path = save(model, tmp_path / "int.onnx")
+    assert_one_line_error(cfdeploy("sim", "--policy", path), "int.onnx", "tensor(int64)", "tensor(double)")
+
+
 def test_non_finite_weight_is_refused(tmp_path):
     model = nmp_lqi()
     gain = model.graph.initializer[[i.name for i in model.graph.initializer].index("gain")]
