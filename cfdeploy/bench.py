@@ -4,7 +4,7 @@ What runs (``bench_tests``), per plant:
 
 - crazyflie: the multi-step profile (0 -> 0.5 -> 1.0 -> 0.5 m) nominal and
   perturbed on the reduced model, and nominal on the realistic vehicle
-  (``RealisticVehicle``: thrust lag, drag, ground effect, floor, a noisy and
+  (``cfdeploy.realistic.RealisticVehicle``: thrust lag, drag, ground effect, floor, a noisy and
   delayed estimate, the battery, behind the same thrust law a flight uses);
 - nmp, tms: the unit step, nominal and perturbed;
 - auv: the step, nominal, perturbed and the operational test.
@@ -47,8 +47,7 @@ from cfdeploy.compare import spread
 from cfdeploy.errors import BadInput
 from cfdeploy.metrics import METRIC_KEYS
 from cfdeploy.runlog import write_json
-from cfdeploy.realistic import RealisticVehicle
-from cfdeploy.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare, realistic_margins
+from cfdeploy.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration
@@ -201,7 +200,7 @@ def plan(config: BenchConfig) -> Plan:
 def _sim_run(job: Job, seed: int = 0, margins: bool = False, plan: bool = True):
     test = job.test
     config = SimConfig(plant=test.plant, policy=job.model, scenario=test.scenario, profile=test.profile, seed=seed, margins=margins,
-                       plan=plan)
+                       plan=plan, vehicle=test.vehicle)
     return prepare(config)
 
 
@@ -227,11 +226,8 @@ def run_job(job: Job) -> dict[str, Any]:
         # A sampling planner's command always chatters a little, which the empirical test reads as a loss of
         # stability at every gain: the margins of a TD-MPC2 model are those of its policy prior, and say so.
         plan = not _has_planner(job.model)
-        if job.test.vehicle == "realistic":
-            margins = realistic_margins(_sim_run(job, plan=plan))
-        else:
-            scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))
-            margins = margin_tests(_sim_run(scenario_job, plan=plan))
+        scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))
+        margins = margin_tests(_sim_run(scenario_job, plan=plan))  # the realistic vehicle's own, on it
         out["margins"] = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
         if not plan:
             out["margins"]["of"] = "the policy prior (the planner samples; its empirical margins are not defined)"
@@ -239,8 +235,7 @@ def run_job(job: Job) -> dict[str, Any]:
         out["margins"]["at_limit"] = {k: (margins.get("empirical") or {}).get(k) for k in ("GM_at_limit", "DM_at_limit")}
     else:
         run = _sim_run(job, seed=job.seed)
-        plant = RealisticVehicle(seed=job.seed) if job.test.vehicle == "realistic" else run.plant
-        result = closed_loop(run, plant, run.profile)
+        result = closed_loop(run, run.plant, run.profile)
         metrics = measure(run, result, margins=False)
         out.update({"status": metrics["status"], "stable": metrics["stable"], "overall": metrics.get("overall"),
                     "segments": metrics.get("segments")})
@@ -405,5 +400,5 @@ def write_bench(result: BenchResult, out_dir: Path, doc: Any = None) -> list[Pat
     return [*written, out_dir / "bench.json"]
 
 
-__all__ = ["BenchConfig", "BenchResult", "BenchTest", "RealisticVehicle", "bench_document", "bench_tests", "plan",
+__all__ = ["BenchConfig", "BenchResult", "BenchTest", "bench_document", "bench_tests", "plan",
            "run_bench", "run_job", "summarise", "write_bench"]

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cfdeploy.bench import BenchConfig, BenchTest, Job, RealisticVehicle, plan, run_job
+from cfdeploy.bench import BenchConfig, BenchTest, Job, plan, run_job
+from cfdeploy.realistic import RealisticVehicle
 from cfdeploy.catalog import ALGORITHM_ORDER, shipped_models
 from cfdeploy.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
