@@ -18,9 +18,9 @@ from sim.perturbations import PlantWrapper
 from sim.plants import PLANTS
 from sim.plants.base import LinearModel, PlantSpec
 from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
+from sim.virtual_crazyflie import MAX_THRUST, MIN_THRUST  # the firmware's: below 1000 is 0, above 60000 is 60000
 
 VEHICLES = ("reduced", "realistic")  # what cfdeploy sim --vehicle takes (the Crazyflie)
-MIN_CMD, MAX_CMD = 1000, 60000  # the firmware: a command below 1000 is 0, above 60000 is 60000
 # The realistic vehicle's RK4 substep: 2.5 ms is 1/32 of its thrust lag, divides the control period and the
 # default estimate delay (25 ms) exactly, and runs 2.5 times as fast as its 1 ms default (the virtual Crazyflie's).
 REALISTIC_STEP_S = 0.0025
@@ -55,8 +55,8 @@ class RealisticVehicle(PlantWrapper):
         total = self.hover_thrust_n + deviation_n
         if not math.isfinite(total) or total <= 0.0:
             return 0.0
-        cmd = min(round(total / self.newtons_per_cmd), MAX_CMD)
-        return 0.0 if cmd < MIN_CMD else float(cmd)
+        cmd = min(round(total / self.newtons_per_cmd), MAX_THRUST)
+        return 0.0 if cmd < MIN_THRUST else float(cmd)
 
     def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:
         self.plant.advance(self.command(u), duration_s, d)
@@ -72,6 +72,7 @@ class RealisticVehicle(PlantWrapper):
 
 
 def noise_free(calibration: CrazyflieCalibration) -> CrazyflieCalibration:
+    """The same vehicle with a perfect state estimate (still delayed): what the margin tests run on."""
     return dataclasses.replace(calibration, estimate_noise_z_m=0.0, estimate_noise_vz_mps=0.0)
 
 

@@ -295,6 +295,19 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
         )
 
 
+def _holds(result: LoopResult, spec: PlantSpec, size: float) -> bool:
+    """The empirical margin tests' verdict on one loop: it ran to the end and neither e nor u keeps swinging.
+
+    An oscillation the plant filters out of y (a command chattering at the
+    Nyquist rate) is still a loss of stability: u is looked at too.
+    """
+    if result.status != "complete":
+        return False
+    t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
+    return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
+                or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+
+
 def realistic_margins(run: SimRun) -> dict[str, Any]:
     """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
 
@@ -313,12 +326,7 @@ def realistic_margins(run: SimRun) -> dict[str, Any]:
         extra: list[Any] = [(InputGain, {"gain": gain})]
         if delay_s > 0:
             extra.append((InputDelay, {"delay_s": delay_s}))
-        result = closed_loop(run, compose(RealisticVehicle(calibration), extra), test)
-        if result.status != "complete":
-            return False
-        t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
-        return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
-                    or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+        return _holds(closed_loop(run, compose(RealisticVehicle(calibration), extra), test), spec, size)
 
     # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
     # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
@@ -353,16 +361,7 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
         if base_delay + delay_s > 0:
             extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
         plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
-        result = closed_loop(run, plant, test)
-        if result.status != "complete":
-            return False
-        t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
-        # An oscillation the plant filters out of y (a command chattering at
-        # the Nyquist rate) is still a loss of stability: look at u too.
-        return not (
-            oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
-            or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0]))
-        )
+        return _holds(closed_loop(run, plant, test), spec, size)
 
     margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
     gain = run.controller.linear_gain()
