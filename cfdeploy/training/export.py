@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -92,27 +92,69 @@ def _graph_module(model, obs_scale: np.ndarray, low: float, high: float, dtype: 
     return Exported().eval()
 
 
-def _onnx_graph(module, n_obs: int):
+def onnx_graph(module, args: tuple, input_names=("obs",), output_names=("action",)):
+    """``module`` exported by torch's dynamo exporter, provenance stripped (no paths of this machine)."""
     import onnx
     import torch
 
-    dummy = torch.zeros(1, n_obs, dtype=torch.float32)
     with tempfile.TemporaryDirectory() as tmp:
         raw_path = Path(tmp) / "raw.onnx"
-        torch.onnx.export(module, (dummy,), str(raw_path), input_names=["obs"], output_names=["action"],
+        torch.onnx.export(module, args, str(raw_path), input_names=list(input_names), output_names=list(output_names),
                           opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
         return strip_provenance(onnx.load(str(raw_path)))
 
 
-def _session(graph):
+def parity_session(graph):
+    """A session on ``graph`` set as the runtime sets one (cfdeploy.controllers.onnx_policy)."""
     import onnxruntime as ort
 
-    return ort.InferenceSession(graph.SerializeToString(), providers=["CPUExecutionProvider"])
+    from cfdeploy.controllers.onnx_policy import latency_session_options
+
+    return ort.InferenceSession(graph.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
 
 
-def _run_each(session, physical: np.ndarray) -> np.ndarray:
+def _run_each(graph, physical: np.ndarray) -> np.ndarray:
     """The graph on each observation alone, as the loop runs it."""
+    session = parity_session(graph)
     return np.array([session.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
+
+
+def parity_gate(graph, expected: np.ndarray, physical: np.ndarray, action_range: float, build_wide: Callable[[], tuple],
+                reference: str, wide_reference: str, what: str = "", deviation_key: str | None = None,
+                tolerance: float | None = None) -> tuple[Any, dict[str, Any]]:
+    """The graph that passes the parity gate on ``physical`` observations, and what its card says of the gate.
+
+    ``graph`` must match ``expected`` (the reference's commands) within
+    ``tolerance`` (default ``PARITY_TOLERANCE``). Where it misses by float32
+    rounding alone (within ``ROUNDING_SHARE`` of ``action_range``),
+    ``build_wide()`` gives the float64 graph and the torch module it was
+    exported from, and that graph must match the module within the tolerance.
+    ``deviation_key``: where the card also keeps the float64 graph's distance
+    from ``expected``. ``what`` names the graph in the error (" of the prior").
+    """
+    import torch
+
+    tolerance = PARITY_TOLERANCE if tolerance is None else tolerance
+    n = len(physical)
+    got = _run_each(graph, physical)
+    error = float(np.max(np.abs(got - expected)))
+    if error < tolerance:
+        return graph, {"precision": "float32", "parity_max_abs_error": error, "parity_reference": reference}
+    if not error < ROUNDING_SHARE * action_range:
+        raise ExportFailed(f"ONNX parity error{what} {error:.3g} exceeds {tolerance:g} on {n} observations")
+    wide_graph, wide = build_wide()
+    with torch.no_grad():
+        expected64 = wide(torch.from_numpy(physical)).numpy().reshape(-1)
+    got64 = _run_each(wide_graph, physical)
+    error64 = float(np.max(np.abs(got64 - expected64)))
+    if not error64 < tolerance:
+        raise ExportFailed(f"ONNX parity error{what} {error:.3g} (float32) and {error64:.3g} (float64) exceed {tolerance:g} "
+                           f"on {n} observations")
+    parity = {"precision": "float64", "parity_max_abs_error": error64, "float32_graph_parity_max_abs_error": error,
+              "parity_reference": wide_reference}
+    if deviation_key is not None:
+        parity[deviation_key] = float(np.max(np.abs(got64 - expected)))
+    return wide_graph, parity
 
 
 def parity_observations(act, env, n: int = PARITY_SAMPLES, seed: int = 12345) -> np.ndarray:
@@ -148,8 +190,9 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
         if not torch.all(torch.isfinite(tensor)):
             raise ExportFailed(f"the trained network holds non-finite weights ({name})")
     n_obs = len(env.obs_spec)
-    graph = _onnx_graph(module, n_obs)
-    session = _session(graph)
+    dummy = (torch.zeros(1, n_obs, dtype=torch.float32),)
+    graph = onnx_graph(module, dummy)
+    session = parity_session(graph)
     scale32 = obs_scale.astype(np.float32)
 
     def act(scaled_obs: np.ndarray) -> np.ndarray:
@@ -161,29 +204,16 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
     scaled = physical / scale32
     expected, _ = model.predict(scaled, deterministic=True)  # batched: one call
     expected = np.asarray(expected, dtype=np.float64).reshape(-1)
-    error = float(np.max(np.abs(_run_each(session, physical) - expected)))
-    precision, reference = "float32", "stable-baselines3 predict(deterministic=True)"
-    parity = {"parity_max_abs_error": error}
-    if not error < PARITY_TOLERANCE:
-        if not error < ROUNDING_SHARE * (high - low):
-            raise ExportFailed(f"ONNX parity error {error:.3g} exceeds {PARITY_TOLERANCE:g} on {len(physical)} observations")
+
+    def build_wide() -> tuple:
         wide = _graph_module(model, obs_scale, low, high, dtype="float64")
-        graph = _onnx_graph(wide, n_obs)
-        with torch.no_grad():
-            expected64 = wide(torch.from_numpy(physical)).numpy().reshape(-1)
-        got = _run_each(_session(graph), physical)
-        error64 = float(np.max(np.abs(got - expected64)))
-        if not error64 < PARITY_TOLERANCE:
-            raise ExportFailed(
-                f"ONNX parity error {error:.3g} (float32) and {error64:.3g} (float64) exceed {PARITY_TOLERANCE:g} on {len(physical)} observations"
-            )
-        precision, reference = "float64", "the same torch module in float64 (the trained weights, cast)"
-        parity = {
-            "parity_max_abs_error": error64,
-            "float32_graph_parity_max_abs_error": error,
-            "predict_float32_max_abs_deviation": float(np.max(np.abs(got - expected))),
-        }
-        error = error64
+        return onnx_graph(wide, dummy), wide
+
+    graph, parity = parity_gate(graph, expected, physical, high - low, build_wide,
+                                reference="stable-baselines3 predict(deterministic=True)",
+                                wide_reference="the same torch module in float64 (the trained weights, cast)",
+                                deviation_key="predict_float32_max_abs_deviation")
+    error = parity["parity_max_abs_error"]
     card = ModelCard(
         plant=spec.name,
         algorithm=training["algorithm"],
@@ -197,10 +227,8 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
             "opset": OPSET,
             "obs_scale": obs_scale.tolist(),
             "inside_graph": "obs / obs_scale (folded into the first layer) -> deterministic actor -> unscale to action bounds -> clip",
-            "precision": precision,
             "parity_samples": int(len(physical)),
             **parity,
-            "parity_reference": reference,
         },
     )
     attach_card(graph, card)
@@ -210,4 +238,4 @@ def export_policy(model, env, path: Path, training: dict[str, Any]) -> float:
     return error
 
 
-__all__ = ["BadInput", "ExportFailed", "export_policy", "parity_observations"]
+__all__ = ["BadInput", "ExportFailed", "export_policy", "onnx_graph", "parity_gate", "parity_observations", "parity_session"]

@@ -20,7 +20,6 @@ against the torch planner on the same inputs and noise, both to 1e-5.
 from __future__ import annotations
 
 import json
-import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -29,9 +28,9 @@ from typing import Any, Callable
 import numpy as np
 
 from cfdeploy.card import ActionSpec, ModelCard
-from cfdeploy.onnx_io import OPSET, attach_card, strip_provenance
+from cfdeploy.onnx_io import OPSET, attach_card
+from cfdeploy.training.export import PARITY_TOLERANCE, onnx_graph, parity_gate, parity_session
 
-PARITY_TOLERANCE = 1e-5
 PRIOR_PARITY_SAMPLES = 10_000
 PLANNER_PARITY_SAMPLES = 500
 # A decision whose margin is under this (relative to the returns) is float32's to make: through a 3-step latent
@@ -82,30 +81,23 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float, wide_prior: 
             return torch.minimum(torch.maximum(u, self.low), self.high)
 
     class Prior(Physical):
-        def __init__(self) -> None:
+        """The policy prior's mean; ``wide``: computing in float64 from the float32 quotient on (on a copy of the weights)."""
+
+        def __init__(self, wide: bool = False) -> None:
             super().__init__()
-            self.model = model
+            self.wide = wide
+            self.model = copy.deepcopy(model).to(torch.float64) if wide else model
+            if wide:
+                self.low, self.high = self.low.to(torch.float64), self.high.to(torch.float64)
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            z = self.model.encode(obs / self.scale)
-            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1, dtype=z.dtype))
-            return self.unscale(mean)
-
-    class WidePrior(Physical):
-        """The prior computing in float64 from the float32 quotient on (a copy of the weights), float64 out."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.model = copy.deepcopy(model).to(torch.float64)
-            self.low, self.high = self.low.to(torch.float64), self.high.to(torch.float64)
-
-        def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            z = self.model.encode((obs / self.scale).to(torch.float64))
+            x = obs / self.scale
+            z = self.model.encode(x.to(torch.float64) if self.wide else x)
             mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1, dtype=z.dtype))
             return self.unscale(mean)
 
     if wide_prior:
-        return WidePrior().eval()
+        return Prior(wide=True).eval()
 
     class PhysicalPlanner(Physical):
         def __init__(self) -> None:
@@ -120,59 +112,32 @@ def _modules(agent, obs_scale: np.ndarray, low: float, high: float, wide_prior: 
 
 
 def _export(module, args: tuple, input_names, output_names):
-    import onnx
-    import torch
-
     from cfdeploy.training.tdmpc2 import exported_activations
 
-    with tempfile.TemporaryDirectory() as tmp:
-        raw = Path(tmp) / "raw.onnx"
-        with exported_activations():  # Mish from one Exp: onnxruntime's Softplus is slow
-            torch.onnx.export(module, args, str(raw), input_names=list(input_names), output_names=list(output_names),
-                              opset_version=OPSET, dynamo=True, external_data=False, verbose=False)
-        return strip_provenance(onnx.load(str(raw)))
-
-
-def _session(graph):
-    import onnxruntime as ort
-
-    from cfdeploy.controllers.onnx_policy import latency_session_options
-
-    return ort.InferenceSession(graph.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+    with exported_activations():  # Mish from one Exp: onnxruntime's Softplus is slow
+        return onnx_graph(module, args, input_names, output_names)
 
 
 def gate_prior(agent, obs_scale: np.ndarray, low: float, high: float, prior, prior_graph, physical: np.ndarray,
-               tolerance: float = PARITY_TOLERANCE):
+               tolerance: float | None = None):
     """The prior's graph that passes the parity gate on ``physical`` observations, and what the card says of it.
 
-    As for the other controllers (cfdeploy.training.export): a float32 graph
-    that misses ``tolerance`` by rounding alone (an AUV rudder in degrees) is
+    The gate of every controller (``cfdeploy.training.export.parity_gate``): a
+    float32 graph that misses by rounding alone (an AUV rudder in degrees) is
     built again computing in float64 and gated against the torch prior in float64.
     """
     import torch
 
-    from cfdeploy.training.export import ROUNDING_SHARE, ExportFailed
-
-    def run_each(graph) -> np.ndarray:
-        session = _session(graph)
-        return np.array([session.run(None, {"obs": physical[i:i + 1]})[0][0, 0] for i in range(len(physical))], dtype=np.float64)
-
     with torch.no_grad():
         expected = prior(torch.as_tensor(physical)).numpy().reshape(-1).astype(np.float64)
-    prior_error = float(np.max(np.abs(run_each(prior_graph) - expected)))
-    if prior_error < tolerance:
-        return prior_graph, {"precision": "float32", "parity_max_abs_error": prior_error, "parity_reference": "the torch prior"}
-    if not prior_error < ROUNDING_SHARE * (high - low):
-        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} exceeds {tolerance:g}")
-    wide = _modules(agent, obs_scale, low, high, wide_prior=True)
-    wide_graph = _export(wide, (torch.zeros(1, physical.shape[1]),), ["obs"], ["action"])
-    with torch.no_grad():
-        expected64 = wide(torch.as_tensor(physical)).numpy().reshape(-1)
-    error64 = float(np.max(np.abs(run_each(wide_graph) - expected64)))
-    if not error64 < tolerance:
-        raise ExportFailed(f"ONNX parity error of the prior {prior_error:.3g} (float32) and {error64:.3g} (float64) exceeds {tolerance:g}")
-    return wide_graph, {"precision": "float64", "parity_max_abs_error": error64, "float32_graph_parity_max_abs_error": prior_error,
-                        "parity_reference": "the torch prior in float64 (the trained weights, cast)"}
+
+    def build_wide() -> tuple:
+        wide = _modules(agent, obs_scale, low, high, wide_prior=True)
+        return _export(wide, (torch.zeros(1, physical.shape[1]),), ["obs"], ["action"]), wide
+
+    return parity_gate(prior_graph, expected, physical, high - low, build_wide, reference="the torch prior",
+                       wide_reference="the torch prior in float64 (the trained weights, cast)", what=" of the prior",
+                       tolerance=tolerance)
 
 
 def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: int = 12345) -> tuple[float, float]:
@@ -205,7 +170,7 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     plan_args = (torch.zeros(1, n_obs), torch.zeros(sizes.horizon, 1), *(torch.as_tensor(example[k]) for k in PLANNER_INPUTS[2:]))
     planner_graph = _export(planner, plan_args, PLANNER_INPUTS, PLANNER_OUTPUTS)
 
-    prior_sess, planner_sess = _session(prior_graph), _session(planner_graph)
+    prior_sess, planner_sess = parity_session(prior_graph), parity_session(planner_graph)
     scale32 = obs_scale.astype(np.float32)
     low_high = np.array([low, high], dtype=np.float32)
 
