@@ -213,8 +213,6 @@ class SafetySupervisor:
     motors off, emergency stop, disarm.
     """
 
-    columns = FLIGHT_COLUMNS
-
     def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
                  thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None):
         self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
@@ -224,7 +222,7 @@ class SafetySupervisor:
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
 
-    def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: LoopResult) -> Decision:
+    def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: FlightResult) -> Decision:
         backend, machine, start = self.backend, self.machine, tick[1]
         telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
         link_alive = backend.link_alive(start)
@@ -239,7 +237,7 @@ class SafetySupervisor:
             backend.apply(0.0 if command.motors_off else command.thrust_n, self.clock.now())
             if command.phase is Phase.DISARMED:
                 backend.disarm(self.clock.now())
-        if command.phase is Phase.FLYING and isinstance(result, FlightResult) and result.fly_t_s is None:
+        if command.phase is Phase.FLYING and result.fly_t_s is None:
             result.fly_t_s = start
         z = telemetry.z_m if telemetry is not None else math.nan
         extras = (

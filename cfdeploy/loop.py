@@ -189,7 +189,7 @@ Decision = tuple[float, float, float, tuple, bool]
 
 
 class Supervisor(Protocol):
-    columns: tuple[str, ...]  # its own columns, after the loop's
+    """What becomes of each tick; the values of its own columns (after the loop's) come back in ``Decision.extras``."""
 
     def reference(self, tick: Tick) -> float | None:
         """The reference for this tick, or None where the policy is not in control."""
@@ -200,8 +200,6 @@ class Supervisor(Protocol):
 
 class ProfileSupervisor:
     """The simulation's: the profile's references, the monitor's fault policy, the command applied as it is."""
-
-    columns: tuple[str, ...] = ()
 
     def __init__(self, backend: Backend, clock, profile: Profile, rate_hz: float, n_ticks: int, monitor: Monitor | None = None,
                  progress: Callable[[float], None] | None = None):
