@@ -30,9 +30,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from cfdeploy.runlog import read_log
-from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
+from cfdeploy.record.runlog import read_log
+from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 
 
 class TimedVirtualCrazyflie(VirtualCrazyflie):

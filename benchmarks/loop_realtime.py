@@ -18,8 +18,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.profiles import Profile
-from cfdeploy.simulate import SimConfig, closed_loop, prepare
+from cfdeploy.runtime.profiles import Profile
+from cfdeploy.session.simulate import SimConfig, closed_loop, prepare
 
 
 def steal_ms() -> float | None:

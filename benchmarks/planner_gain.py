@@ -15,9 +15,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.catalog import shipped_models
+from cfdeploy.study.catalog import shipped_models
 from cfdeploy.controllers.onnx_policy import read_card
-from cfdeploy.simulate import SimConfig, closed_loop, measure, prepare
+from cfdeploy.session.simulate import SimConfig, closed_loop, measure, prepare
 from sim.scenarios import SCENARIOS
 
 KEYS = ("t_r", "M_p", "t_s", "e_ss", "ISE", "ITAE", "IACE", "IACER")

@@ -18,9 +18,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.loop import loop_columns
-from cfdeploy.runlog import LogWriter
-from cfdeploy.simulate import SimConfig, _units, closed_loop, prepare
+from cfdeploy.runtime.loop import loop_columns
+from cfdeploy.record.runlog import LogWriter
+from cfdeploy.session.simulate import SimConfig, _units, closed_loop, prepare
 from sim.plants import PLANTS
 
 

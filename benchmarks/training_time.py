@@ -1,7 +1,7 @@
 """Training throughput per algorithm: the study's settings against stable-baselines3's defaults.
 
 Times a short training (``--steps``, after the warm-up of learning_starts) of
-each algorithm on one plant, with the settings cfdeploy ships (PLANTS.md) and
+each algorithm on one plant, with the settings cfdeploy ships (docs/study.md) and
 with stable-baselines3's defaults, and projects the wall time of 200k steps.
 The shipped models' own wall times are in their cards (trained_models/README.md).
 
@@ -34,7 +34,7 @@ def main() -> None:
         table.add_column(column, justify="right")
     defaults = {"ddpg": DDPG, "td3": TD3, "ppo": PPO}
     for algo in ("ddpg", "td3", "ppo"):
-        for label in ("cfdeploy (PLANTS.md)", "stable-baselines3 defaults"):
+        for label in ("cfdeploy (docs/study.md)", "stable-baselines3 defaults"):
             env = PlantEnv(args.plant)
             if label.startswith("cfdeploy"):
                 model = _make_model(TrainSettings(plant=args.plant, algo=algo, learning_starts=100), env)

@@ -1,3 +1,3 @@
-from cfdeploy.cli import entry
+from cfdeploy.cli.app import entry
 
 entry()

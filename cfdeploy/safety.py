@@ -43,9 +43,9 @@ from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any, Callable, Protocol
 
-from cfdeploy.backends.base import Measurement
-from cfdeploy.errors import BadInput
-from cfdeploy.events import Event
+from cfdeploy.runtime.backend import Measurement
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.events import Event
 
 G0_M_S2 = 9.81  # the mass the landing controller uses is hover_thrust_n / G0_M_S2
 
@@ -95,7 +95,7 @@ def _limit(default: float | int, why: str) -> Any:
 class SafetyLimits:
     """Every threshold of the safety layer, units in the names. ``why`` of each is in its metadata.
 
-    Defaults are for a Crazyflie 2.1+ (29 g, DESIGN.md "The real Crazyflie")
+    Defaults are for a Crazyflie 2.1+ (29 g, docs/crazyflie.md)
     flying the study's profiles (references 0 to 1 m) indoors.
     """
 
@@ -141,7 +141,7 @@ class SafetyLimits:
         1.0, "Overruns count over the last second, not the whole flight: a host that stalls now and then over a long "
         "flight is not failing; one that misses a tenth of its decisions within a second is."
     )
-    min_battery_v: float = _limit(3.3, "DESIGN.md: land near 3.3 V loaded.")
+    min_battery_v: float = _limit(3.3, "A Crazyflie lands near 3.3 V loaded (docs/crazyflie.md).")
     low_battery_hold_s: float = _limit(
         0.5, "Thrust transients sag the loaded voltage for tens of ms; a flat battery stays low. 0.5 s tells them apart."
     )
@@ -255,7 +255,7 @@ class Telemetry:
 
 
 class ReferenceProfile(Protocol):
-    """What the machine needs of a profile (``cfdeploy.profiles.Profile`` is one)."""
+    """What the machine needs of a profile (``cfdeploy.runtime.profiles.Profile`` is one)."""
 
     duration_s: float
 

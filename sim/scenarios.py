@@ -1,7 +1,7 @@
 """The named test scenarios of the benchmark, per plant.
 
 A scenario is a list of perturbations (wrapper class and its arguments) and,
-where the test needs one, a reference. Values come from PLANTS.md; where it
+where the test needs one, a reference. Values come from the study (docs/study.md); where it
 says "choose", the value chosen here is the one documented in docs/plants/.
 """
 
@@ -32,7 +32,7 @@ SCENARIOS: dict[str, dict[str, Scenario]] = {
         "nominal": NOMINAL,
         "perturbed": Scenario(
             "perturbed",
-            "input step disturbance 0.20 from t = 15 s; measurement noise sigma 0.20 from t = 20 s (PLANTS.md)",
+            "input step disturbance 0.20 from t = 15 s; measurement noise sigma 0.20 from t = 20 s (the study's)",
             (
                 (StepDisturbance, {"size": 0.20, "t_on_s": 15.0, "entry": "input"}),
                 (MeasurementNoise, {"sigma": 0.20, "t_on_s": 20.0}),
@@ -63,7 +63,7 @@ SCENARIOS: dict[str, dict[str, Scenario]] = {
         "operational": Scenario(
             "operational",
             "reference 10 deg; |rudder| <= 20 deg, rate <= 30 deg/s; Gu(s) = 225/(s^2+12s+225) in series; "
-            "step disturbance 2 deg at t = 15 s; noise sigma 0.05 deg from t = 20 s (PLANTS.md)",
+            "step disturbance 2 deg at t = 15 s; noise sigma 0.05 deg from t = 20 s (the study's)",
             (
                 (ActuatorLimits, {"amplitude": 20.0, "rate_per_s": 30.0}),
                 (InputDynamics, {}),

@@ -6,7 +6,7 @@ import contextlib
 import io
 import subprocess
 
-from cfdeploy.cli import main
+from cfdeploy.cli.app import main
 
 
 def cfdeploy(*args) -> subprocess.CompletedProcess:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cfdeploy.bench import BenchConfig, BenchTest, Job, plan, run_job
-from cfdeploy.realistic import RealisticVehicle
-from cfdeploy.catalog import ALGORITHM_ORDER, shipped_models
-from cfdeploy.simulate import SimConfig, execute, prepare
+from cfdeploy.study.bench import BenchConfig, BenchTest, Job, plan, run_job
+from sim.plants.realistic_vehicle import RealisticVehicle
+from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
+from cfdeploy.session.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
 from cli_helpers import cfdeploy
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from cfdeploy.metrics import METRIC_KEYS
+from cfdeploy.analysis.metrics import METRIC_KEYS
 from cli_helpers import cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,7 +1,7 @@
 """Flights through the real cflib against the virtual Crazyflie on 127.0.0.1 (no mocks).
 
 Each test starts its own virtual vehicle on a free port (``port=0``) and flies
-it in real time, in this process (``cfdeploy.flight.fly``) or, where signals
+it in real time, in this process (``cfdeploy.session.flight.fly``) or, where signals
 and SIGKILL matter, as ``python -m cfdeploy fly`` in a subprocess. Profiles
 are short so the file stays fast; every vehicle stops by itself after
 ``duration_s`` whatever happens to a test.
@@ -27,10 +27,10 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from cfdeploy.controllers.onnx_policy import read_card
-from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from cfdeploy.onnx_io import OPSET, attach_card
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
+from cfdeploy.controllers.onnx_io import OPSET, attach_card
 from cfdeploy.safety import SafetyLimits
-from sim.virtual_crazyflie import LinkFaults, VirtualCrazyflie
+from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

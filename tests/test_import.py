@@ -17,9 +17,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cfdeploy.errors import BadInput
-from cfdeploy.importer import guess_columns, import_log
-from cfdeploy.runlog import read_log, read_table
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.session.importer import guess_columns, import_log
+from cfdeploy.record.runlog import read_log, read_table
 from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

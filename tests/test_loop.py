@@ -13,13 +13,13 @@ import time
 import numpy as np
 import pytest
 
-from cfdeploy.backends.plant import PlantBackend
-from cfdeploy.card import ActionSpec, ModelCard, ObservationSpec
-from cfdeploy.clock import RealTimeClock, SimulatedClock
+from cfdeploy.vehicles.plant import PlantBackend
+from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
+from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock
 from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.loop import DivergenceMonitor, LoopResult, run_loop
-from cfdeploy.observation import ObservationBuilder
-from cfdeploy.profiles import Profile, load_profile
+from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, run_loop
+from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.runtime.profiles import Profile, load_profile
 from sim.plants import make_plant, plant_spec
 
 SPEC = plant_spec("crazyflie")

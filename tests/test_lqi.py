@@ -1,6 +1,6 @@
-"""The LQI baseline: designed as PLANTS.md says, and it tracks the step on every plant.
+"""The LQI baseline: designed as docs/study.md says, and it tracks the step on every plant.
 
-The design models are written here again from PLANTS.md (transfer functions
+The design models are written here again from docs/study.md (transfer functions
 and equations), never taken from the plants' own ``linearize()``.
 """
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.errors import BadInput
-from cfdeploy.metrics import run_metrics
-from cfdeploy.simulate import SimConfig, closed_loop, prepare
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.session.simulate import SimConfig, closed_loop, prepare
 from sim.plants import make_plant
 
 NMP_NUM, NMP_DEN = [-1.135, 3.199], [1.0, 4.719, 5.47]

@@ -13,15 +13,15 @@ import control
 import numpy as np
 import pytest
 
-from cfdeploy.backends.plant import PlantBackend
-from cfdeploy.card import ActionSpec, ModelCard, ObservationSpec
-from cfdeploy.clock import SimulatedClock
-from cfdeploy.loop import DivergenceMonitor, run_loop
-from cfdeploy.margins import empirical_margins, linear_margins
-from cfdeploy.metrics import oscillation_growing
-from cfdeploy.observation import ObservationBuilder
-from cfdeploy.profiles import Profile
-from cfdeploy.simulate import SimConfig, margin_tests, prepare
+from cfdeploy.vehicles.plant import PlantBackend
+from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
+from cfdeploy.runtime.clock import SimulatedClock
+from cfdeploy.runtime.loop import DivergenceMonitor, run_loop
+from cfdeploy.analysis.margins import empirical_margins, linear_margins
+from cfdeploy.analysis.metrics import oscillation_growing
+from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.runtime.profiles import Profile
+from cfdeploy.session.simulate import SimConfig, margin_tests, prepare
 from sim.perturbations import InputDelay, InputGain, compose
 from sim.plants.base import LinearModel, LinearPlant, PlantSpec, signal_rows
 
@@ -82,7 +82,7 @@ def test_loop_unstable_at_gain_one_is_reported_unstable_with_zero_margins() -> N
     assert calls == [(1.0, 0.0)]  # nothing to bisect
 
 
-# --- the Crazyflie's LQI: the loop rebuilt by hand from PLANTS.md
+# --- the Crazyflie's LQI: the loop rebuilt by hand from docs/study.md
 
 
 M_CF = 0.027
@@ -262,7 +262,7 @@ def test_empirical_margins_of_a_loop_with_known_margins() -> None:
 def test_a_learned_policy_gets_linear_margins_from_its_jacobian():
     # The shipped Crazyflie TD3 is nonlinear (tanh); near its operating point it is close to linear,
     # so the Jacobian's loop margins must agree with the black-box bisection.
-    from cfdeploy.simulate import SimConfig, margin_tests, prepare
+    from cfdeploy.session.simulate import SimConfig, margin_tests, prepare
 
     run = prepare(SimConfig(policy="td3.onnx", plant="crazyflie"))
     margins = margin_tests(run)
@@ -273,7 +273,7 @@ def test_a_learned_policy_gets_linear_margins_from_its_jacobian():
 
 
 def test_policy_jacobian_of_a_linear_map_is_its_gain():
-    from cfdeploy.margins import policy_jacobian
+    from cfdeploy.analysis.margins import policy_jacobian
 
     gain = np.array([0.5, -2.0, 3.0])
     jac = policy_jacobian(lambda obs: float(gain @ np.asarray(obs)), np.array([1.0, 2.0, -1.0]), np.full(3, 1e-3))

@@ -20,12 +20,12 @@ import pandas as pd
 import pytest
 from pymavlink import mavutil
 
-from cfdeploy.flight import PHASE_CODES, FlightConfig, fly, prepare_flight, trained_mass_kg
-from cfdeploy.backends.mavlink import load_mavlink_calibration
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight, trained_mass_kg
+from cfdeploy.vehicles.mavlink import load_mavlink_calibration
 from sim.plants.crazyflie_realistic import load_calibration
-from sim.virtual_crazyflie import LinkFaults
-from sim.virtual_mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
-from sim.virtual_mavlink import HOST, VirtualMavlinkVehicle
+from sim.devices.crazyflie import LinkFaults
+from sim.devices.mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
+from sim.devices.mavlink import HOST, VirtualMavlinkVehicle
 from cli_helpers import assert_one_line_error, cfdeploy
 
 CODE = {v: k for k, v in PHASE_CODES.items()}

@@ -1,4 +1,4 @@
-"""The control metrics equal their analytic values (PLANTS.md, "Metrics").
+"""The control metrics equal their analytic values (docs/study.md, "Metrics").
 
 Every expected value here comes from a closed form or from python-control,
 never from cfdeploy's own output.
@@ -13,7 +13,7 @@ import control
 import numpy as np
 import pytest
 
-from cfdeploy.metrics import json_safe, oscillation_growing, run_metrics, segment_bounds, step_info
+from cfdeploy.analysis.metrics import json_safe, oscillation_growing, run_metrics, segment_bounds, step_info
 
 
 def test_first_order_rise_time_is_tau_ln9() -> None:

@@ -98,7 +98,7 @@ def test_plant_entry_pushes_body_two_of_the_two_mass_spring() -> None:
     assert abs(x1) < abs(x2)
     x1, x2, v1, v2 = input_side.x
     assert v1 == pytest.approx(0.02, rel=1e-2) and abs(v2) < 1e-4
-    # Over longer times: exactly the response of x2'' = (k x1 - k x2 + d) / m2 from PLANTS.md.
+    # Over longer times: exactly the response of x2'' = (k x1 - k x2 + d) / m2 from docs/study.md.
     pushed = StepDisturbance(make_plant("tms"), size=0.2, entry="plant")
     A = [[0, 0, 1, 0], [0, 0, 0, 1], [-1, 1, 0, 0], [1, -1, 0, 0]]
     force_on_body_2 = control.ss(A, [[0], [0], [0], [1]], [[0, 1, 0, 0]], [[0]])

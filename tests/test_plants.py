@@ -1,7 +1,7 @@
-"""The plant models behave as their equations (PLANTS.md) say.
+"""The plant models behave as their equations (docs/study.md) say.
 
 Reference responses are built here, independently, from the transfer
-functions and equations of PLANTS.md with python-control, never from the
+functions and equations of docs/study.md with python-control, never from the
 plant's own ``linearize()``.
 """
 
@@ -16,7 +16,7 @@ import pytest
 from sim.plants import make_plant, plant_spec
 from sim.plants.auv import Auv
 
-# The models of PLANTS.md, written out again on purpose.
+# The models of docs/study.md, written out again on purpose.
 M_CF = 0.027  # kg
 CRAZYFLIE = control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0 / M_CF]], [[1.0, 0.0]], [[0.0]])  # m z'' = dT
 NMP = control.tf([-1.135, 3.199], [1.0, 4.719, 5.47])

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from cfdeploy.errors import BadInput
-from cfdeploy.profiles import load_profile
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.profiles import load_profile
 from sim.plants import plant_spec
 
 CRAZYFLIE = plant_spec("crazyflie")

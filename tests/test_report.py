@@ -12,12 +12,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cfdeploy.compare import align_responses, manifest_differences, metric_difference, tolerances
-from cfdeploy.flight import FlightConfig, fly, prepare_flight
-from cfdeploy.metrics import METRIC_KEYS, run_metrics
-from cfdeploy.report import build_report, load_runs
-from cfdeploy.runlog import RUN_FORMAT, write_json
-from sim.virtual_crazyflie import VirtualCrazyflie
+from cfdeploy.analysis.compare import align_responses, manifest_differences, metric_difference, tolerances
+from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
+from cfdeploy.analysis.metrics import METRIC_KEYS, run_metrics
+from cfdeploy.reporting.report import build_report, load_runs
+from cfdeploy.record.runlog import RUN_FORMAT, write_json
+from sim.devices.crazyflie import VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

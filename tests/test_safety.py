@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cfdeploy.backends.base import Measurement
-from cfdeploy.card import ActionSpec, ModelCard, ObservationSpec
-from cfdeploy.errors import BadInput
-from cfdeploy.profiles import Profile
+from cfdeploy.runtime.backend import Measurement
+from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.profiles import Profile
 from cfdeploy.safety import (
     AIRBORNE,
     COMMAND,

@@ -16,7 +16,7 @@ from gymnasium.utils.env_checker import check_env
 
 from cfdeploy import __version__
 from cfdeploy.controllers.onnx_policy import OnnxController
-from cfdeploy.observation import ObservationBuilder
+from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
 from cfdeploy.training.envs import ENV_IDS, EnvOptions, PlantEnv
 from cfdeploy.training.export import PARITY_SAMPLES, PARITY_TOLERANCE

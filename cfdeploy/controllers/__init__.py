@@ -1,6 +1,1 @@
-"""Controllers behind one contract (``Controller``): the LQI baseline here, learned policies through ONNX."""
-
-from cfdeploy.controllers.base import Controller
-from cfdeploy.controllers.lqi import LqiController, design_lqi
-
-__all__ = ["Controller", "LqiController", "design_lqi"]
+"""Controllers behind one contract (``cfdeploy.runtime.controller.Controller``): the LQI baseline, learned policies through ONNX, the TD-MPC2 planner, and the one function that loads any of them (``load``)."""

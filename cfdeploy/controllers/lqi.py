@@ -17,8 +17,8 @@ from typing import Any
 import control
 import numpy as np
 
-from cfdeploy.card import ActionSpec, ModelCard, ObservationSpec
-from cfdeploy.errors import BadInput
+from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
+from cfdeploy.runtime.errors import BadInput
 from sim.plants.base import Plant
 
 

@@ -14,9 +14,9 @@ from typing import Any, Sequence
 import numpy as np
 import onnxruntime as ort
 
-from cfdeploy.card import ModelCard, check_card
-from cfdeploy.errors import BadInput
-from cfdeploy.onnx_io import card_of, load_model, non_finite_weights
+from cfdeploy.runtime.card import ModelCard, check_card
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.controllers.onnx_io import card_of, load_model, non_finite_weights
 from sim.plants.base import PlantSpec
 
 

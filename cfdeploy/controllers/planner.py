@@ -19,15 +19,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cfdeploy.card import check_card
+from cfdeploy.runtime.card import check_card
 from cfdeploy.controllers.onnx_policy import (
     OnnxController,
     direct_run,
     latency_session,
     read_card,
 )
-from cfdeploy.errors import BadInput
-from cfdeploy.onnx_io import card_of, load_model
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.controllers.onnx_io import card_of, load_model
 from sim.plants.base import PlantSpec
 
 NOISE_INPUTS = ("pi_eps", "eps", "term_eps", "gumbel")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from cfdeploy.card import ObservationSpec
+from cfdeploy.runtime.card import ObservationSpec
 from sim.plants import PLANTS
 from sim.plants.base import PlantSpec
 

@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cfdeploy.observation import ObservationBuilder
+from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
 from sim.perturbations import InputDelay, MeasurementNoise, compose
 from sim.plants import PLANTS, make_plant

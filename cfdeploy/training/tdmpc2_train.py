@@ -27,8 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.card import ActionSpec, ModelCard
-from cfdeploy.onnx_io import OPSET, attach_card
+from cfdeploy.runtime.card import ActionSpec, ModelCard
+from cfdeploy.controllers.onnx_io import OPSET, attach_card
 from cfdeploy.training.export import PARITY_TOLERANCE, onnx_graph, parity_gate, parity_session
 
 PRIOR_PARITY_SAMPLES = 10_000

@@ -1,6 +1,6 @@
 """Train DDPG, TD3 or PPO (stable-baselines3) on a plant's environment, then export it to ONNX with its card.
 
-Defaults are the study's settings (PLANTS.md): 200k steps, batch 256 (PPO
+Defaults are the study's settings (docs/study.md): 200k steps, batch 256 (PPO
 64), discount 0.99, tau 0.005, actor/critic learning rates 1e-4/1e-3, [64, 64]
 ReLU networks with a tanh output, OU noise for DDPG, Gaussian for TD3 with
 policy noise 0.2, clip 0.5 and delay 2, a 100k buffer, PPO clip 0.2.
@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.errors import BadInput
+from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.config import TRAINING
 from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
 
@@ -57,7 +57,7 @@ def algorithm_class(algo: str) -> type:
     """The stable-baselines3 class cfdeploy trains ``algo`` with: actor and critic at their own rates.
 
     stable-baselines3 has one learning rate per algorithm; these subclasses
-    keep the two rates of PLANTS.md (class attributes ``actor_lr`` and
+    keep the two rates of docs/study.md (class attributes ``actor_lr`` and
     ``critic_lr``, saved with the model). ``algorithm_class("ppo").load(zip)``
     loads what ``train`` saved.
     """

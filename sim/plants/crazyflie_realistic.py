@@ -30,7 +30,7 @@ Model, with T the lagged rotor thrust (N), x = [z, vz, T]::
 
 All parameters come from a calibration, one JSON file per vehicle
 (``sim/plants/calibrations/cf21plus_default.json`` holds the defaults of
-DESIGN.md); docs/plants/crazyflie_realistic.md says where each comes from.
+docs/crazyflie.md); docs/plants/crazyflie_realistic.md says where each comes from.
 This plant is not in the ``PLANTS`` registry: it is what the virtual
 Crazyflie flies, and what a dry run of a flight can be simulated against.
 """
@@ -48,14 +48,14 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from sim.calibration import checked_fields
+from sim.plants.calibration import checked_fields
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
 
 CMD_FULL = 65535  # the thrust command's full scale (uint16)
 CALIBRATIONS_DIR = Path(__file__).resolve().parent / "calibrations"
 DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "cf21plus_default.json"
 
-# The three ground-effect points of DESIGN.md: height (m) -> extra thrust fraction.
+# The three ground-effect points of docs/crazyflie.md: height (m) -> extra thrust fraction.
 DESIGN_GROUND_EFFECT = ((0.04, 0.27), (0.10, 0.04), (0.20, 0.01))
 
 

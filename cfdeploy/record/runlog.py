@@ -1,0 +1,357 @@
+"""The run directory: log.csv, manifest.json, metrics.json and plot.png.
+
+``log.csv`` has one row per tick and a header whose cells carry their units,
+``name [unit]`` (e.g. ``y [m]``, ``late [ms]``), so it opens as is in pandas
+and PlotJuggler. It is flushed as it goes (at least every ``flush_s`` of wall
+time), so a killed process loses at most the last 0.1 s. JSON files are
+written atomically (temporary file, then rename): a file that exists is whole.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import re
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.analysis.metrics import json_safe
+
+RUN_FORMAT = 1
+_HEADER_CELL = re.compile(r"^(?P<name>[^\[\]]+?)\s*(?:\[(?P<unit>[^\]]*)\])?$")
+# Many loggers write units in parentheses, "Altitude (m)": read as a unit when nothing else is.
+_PAREN_UNIT = re.compile(r"^(?P<name>.+?)\s*\((?P<unit>[^()]{1,12})\)$")
+
+
+class LogWriter:
+    """Appends tick rows to log.csv, flushing at least every ``flush_s`` seconds of wall time."""
+
+    def __init__(self, path: Path, columns: list[str], units: dict[str, str], flush_s: float = 0.05):
+        self.path = Path(path)
+        self.columns = columns
+        self.flush_s = flush_s
+        self._handle = self.path.open("w", newline="", buffering=1 << 16)
+        header = [name if name == "tick" else f"{name} [{units.get(name, '-')}]" for name in columns]
+        self._handle.write(",".join(header) + "\n")
+        self._handle.flush()
+        self._pending: list[tuple] = []
+        self._row_format = "%d" + ",%.10g" * (len(columns) - 1)
+        self._last_flush = time.monotonic()
+
+    def append(self, row: tuple) -> None:
+        self._pending.append(row)
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_s:
+            self.flush()
+            self._last_flush = now
+
+    def flush(self) -> None:
+        if self._pending:
+            fmt = self._row_format
+            self._handle.write("\n".join([fmt % row for row in self._pending]) + "\n")
+            self._pending.clear()
+        self._handle.flush()
+
+    def close(self) -> None:
+        if not self._handle.closed:
+            self.flush()
+            self._handle.close()
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically; NaN becomes null, infinity "inf"."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def parse_header(cells: list[str]) -> tuple[list[str], dict[str, str]]:
+    names, units = [], {}
+    for cell in cells:
+        match = _HEADER_CELL.match(cell.strip())
+        name = match.group("name").strip() if match else cell.strip()
+        unit = match.group("unit") if match else None
+        if unit is None:
+            paren = _PAREN_UNIT.match(name)
+            if paren:
+                name, unit = paren.group("name").strip(), paren.group("unit").strip()
+        names.append(name)
+        if unit is not None:
+            units[name] = unit
+    return names, units
+
+
+@dataclass
+class LogTable:
+    """A CSV log read by ``read_table``: numeric columns by name, their units, and what was odd about it."""
+
+    path: Path
+    names: list[str]  # every column, in the file's order
+    columns: dict[str, np.ndarray]  # the numeric ones
+    units: dict[str, str]
+    text_columns: list[str] = field(default_factory=list)  # left out: not numbers (only with allow_text)
+    notes: list[str] = field(default_factory=list)
+    first_text: dict[str, tuple[int, str]] = field(default_factory=dict)  # text column -> (line, cell) of its first text
+
+    def not_a_number(self, name: str) -> BadInput:
+        """The one-line error for using text column ``name`` as numbers."""
+        line_no, cell = self.first_text.get(name, (0, "?"))
+        shown = cell if len(cell) <= 24 else cell[:21] + "..."
+        return BadInput(f"{self.path}, line {line_no}: {shown!r} in column {name!r} is not a number")
+
+    @property
+    def rows(self) -> int:
+        return len(next(iter(self.columns.values()))) if self.columns else 0
+
+
+def _delimiter(header_line: str) -> str:
+    counts = {d: header_line.count(d) for d in (",", ";", "\t")}
+    return max(counts, key=lambda d: (counts[d], d == ","))
+
+
+def read_table(path: Path, allow_text: bool = False) -> LogTable:
+    """Read a CSV log (ours or anyone's); anything wrong with it is a one-line ``BadInput`` naming the file.
+
+    - The header's cells may carry units, ``name [unit]`` (ours) or ``name (unit)``
+      (many loggers'). Leading blank and ``#`` comment lines are skipped; the
+      delimiter is the header's most frequent of comma, semicolon and tab.
+    - The last row may be cut short (a writer killed mid-line): it is left out,
+      with a note. A short or malformed row anywhere else is corruption.
+    - An empty cell is a missing value (NaN). With ``allow_text`` a column
+      holding text is left out (with a note) instead of being an error.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"{path} is a directory, not a log")
+    if not path.is_file():
+        raise BadInput(f"no log at {path}")
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            text = handle.read()
+    except UnicodeDecodeError:
+        raise BadInput(f"{path} is not a text CSV file") from None
+    except OSError as exc:
+        raise BadInput(f"cannot read {path}: {exc.strerror}") from None
+    if "\x00" in text:
+        raise BadInput(f"{path} is not a text CSV file (it holds NUL bytes)")
+    lines = text.splitlines()
+    first = 0
+    while first < len(lines) and (not lines[first].strip() or lines[first].lstrip().startswith("#")):
+        first += 1
+    if first >= len(lines):
+        raise BadInput(f"{path}: the log is empty")
+    delimiter = _delimiter(lines[first])
+    try:
+        reader = csv.reader(lines[first:], delimiter=delimiter)
+        records = [(first + reader.line_num, row) for row in reader]
+    except csv.Error as exc:
+        raise BadInput(f"{path} is not a readable CSV file ({exc})") from None
+    header = [cell.strip() for cell in records[0][1]]
+    names, units = parse_header(header)
+    notes: list[str] = []
+    seen: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if not name:
+            name = f"column {i + 1}"
+        if name in seen:
+            seen[name] += 1
+            renamed = f"{name} ({seen[name]})"
+            notes.append(f"column {i + 1} repeats the name {name!r}: read as {renamed!r}")
+            if name in units:
+                units[renamed] = units[name]
+            name = renamed
+        else:
+            seen[name] = 1
+        names[i] = name
+    body = [(line_no, row) for line_no, row in records[1:] if any(cell.strip() for cell in row)]
+    width = len(names)
+    values: list[list[float]] = [[] for _ in names]
+    text_cells: dict[int, tuple[int, str]] = {}  # column -> its first text cell (line, cell)
+
+    def parse(line_no: int, row: list[str], last: bool) -> list[float] | None:
+        """The row's numbers; None for a torn last row; raises for corruption."""
+        if len(row) != width:
+            if last:
+                return None
+            raise BadInput(f"{path}, line {line_no}: {len(row)} values where the header has {width}; the log is corrupt")
+        parsed: list[float] = []
+        for j, cell in enumerate(row):
+            cell = cell.strip()
+            try:
+                parsed.append(float(cell) if cell else math.nan)
+                continue
+            except ValueError:
+                parsed.append(math.nan)
+            if last and j not in text_cells:
+                return None  # a number cut in half
+            if allow_text:
+                text_cells.setdefault(j, (line_no, cell))
+                continue
+            shown = cell if len(cell) <= 24 else cell[:21] + "..."
+            raise BadInput(f"{path}, line {line_no}: {shown!r} in column {names[j]!r} is not a number")
+        return parsed
+
+    for position, (line_no, row) in enumerate(body):
+        parsed = parse(line_no, row, last=position == len(body) - 1 and position > 0)
+        if parsed is None:
+            notes.append(f"the last line ({line_no}) was cut short and is left out")
+            break
+        for j, value in enumerate(parsed):
+            values[j].append(value)
+    if not values or not values[0]:
+        raise BadInput(f"{path} has a header but no rows of data")
+    columns: dict[str, np.ndarray] = {}
+    text_columns: list[str] = []
+    first_text: dict[str, tuple[int, str]] = {}
+    for j, name in enumerate(names):
+        if j in text_cells:
+            text_columns.append(name)
+            first_text[name] = text_cells[j]
+            line_no, cell = text_cells[j]
+            notes.append(f"column {name!r} holds text (line {line_no}: {cell[:24]!r}) and is left out")
+            continue
+        columns[name] = np.array(values[j], dtype=float)
+    return LogTable(path, names, columns, units, text_columns, notes, first_text)
+
+
+def read_log(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Columns of a log.csv by name (units stripped from the header), and their units.
+
+    A row cut short by a killed writer (the last line only) is left out; any
+    other problem is a ``BadInput`` naming the file (``read_table``).
+    """
+    table = read_table(path)
+    return table.columns, table.units
+
+
+@dataclass
+class RunDirectory:
+    """What a run directory holds, read back (``read_run``)."""
+
+    path: Path
+    manifest: dict
+    metrics: dict | None  # None when metrics.json is missing or unreadable (see notes)
+    log: LogTable
+    notes: list[str] = field(default_factory=list)
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise BadInput(f"{path}: the {what} is not text") from None
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"{path}: the {what} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except OSError as exc:
+        raise BadInput(f"cannot read {path}: {exc.strerror}") from None
+
+
+def check_format(value: Any, where: Path) -> None:
+    """A run file's ``format`` must be one this version reads."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise BadInput(f"{where}: no run format number (\"format\"); not a cfdeploy run file")
+    if value > RUN_FORMAT:
+        raise BadInput(
+            f"{where} was written by a newer cfdeploy (run format {value}; this one reads format {RUN_FORMAT} "
+            f"and older): upgrade cfdeploy to read it"
+        )
+
+
+def read_run(path: Path) -> RunDirectory:
+    """Read a run directory back: manifest.json (required), metrics.json (if whole), log.csv (required).
+
+    Raises ``BadInput`` with one line naming the file for a missing or
+    corrupt manifest or log and for a run written by a newer format; a
+    missing or corrupt metrics.json is a note (the log can be measured again).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise BadInput(f"no run directory at {path}")
+    if not path.is_dir():
+        raise BadInput(f"{path} is a file, not a run directory (a log from elsewhere? cfdeploy report --import {path})")
+    manifest_path = path / "manifest.json"
+    if not manifest_path.is_file():
+        raise BadInput(f"{path} is not a run directory: it has no manifest.json")
+    manifest = _read_json(manifest_path, "manifest")
+    if not isinstance(manifest, dict):
+        raise BadInput(f"{manifest_path}: the manifest is not a JSON object")
+    check_format(manifest.get("format"), manifest_path)
+    notes: list[str] = []
+    metrics = None
+    metrics_path = path / "metrics.json"
+    if metrics_path.is_file():
+        try:
+            metrics = _read_json(metrics_path, "metrics file")
+            if not isinstance(metrics, dict):
+                raise BadInput(f"{metrics_path}: not a JSON object")
+        except BadInput as exc:
+            notes.append(f"{exc}: the metrics are measured again from log.csv")
+            metrics = None
+        if metrics is not None:
+            check_format(metrics.get("format"), metrics_path)
+    else:
+        notes.append("no metrics.json (the run did not finish?): the metrics are measured from log.csv")
+    log = read_table(path / "log.csv")
+    notes.extend(f"log.csv: {note}" for note in log.notes)
+    return RunDirectory(path, manifest, metrics, log, notes)
+
+
+def manifest_header(kind: str, status: str) -> dict:
+    """What every manifest.json starts with, whatever ran (a simulation, a flight)."""
+    from cfdeploy import __version__
+
+    return {
+        "format": RUN_FORMAT,
+        "kind": kind,
+        "status": status,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cfdeploy_version": __version__,
+        "command": sys.argv[1:],
+        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
+    }
+
+
+def new_run_dir(root: Path, label: str) -> Path:
+    """A fresh directory ``root/<UTC time>-<label>``, never an existing one."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{stamp}-{label}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    path.mkdir(parents=True)
+    return path
+
+
+def claim_run_dir(path: Path) -> Path:
+    """Use ``path`` for a run: create it, or accept it if empty; never overwrite a run."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise BadInput(f"--out {path} exists and is not a directory")
+        if any(path.iterdir()):
+            raise BadInput(f"--out {path} is not empty; a run is never written over another")
+    else:
+        try:
+            path.mkdir(parents=True)
+        except OSError as exc:
+            raise BadInput(f"cannot create run directory {path}: {exc.strerror}") from None
+    return path

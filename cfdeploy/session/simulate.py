@@ -1,0 +1,475 @@
+"""A simulated run, start to finish: resolve and check everything, run the loop, write the run directory.
+
+``prepare`` turns a ``SimConfig`` into a ``SimRun`` (plant with its
+perturbations, controller, profile) and raises ``BadInput`` before anything
+is written. ``execute`` runs it through the one loop and writes log.csv,
+manifest.json, metrics.json and plot.png.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy.vehicles.plant import PlantBackend
+from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
+from cfdeploy.runtime.controller import Controller
+from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.controllers.onnx_policy import read_card
+from cfdeploy.controllers.planner import PLANNER_ACTIONS, load_policy
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
+from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
+from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing, run_metrics
+from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.reporting.figures import plot_run
+from cfdeploy.runtime.profiles import Profile, builtin_profile, load_profile
+from cfdeploy.record.runlog import RUN_FORMAT, LogWriter, claim_run_dir, manifest_header, new_run_dir, write_json
+from sim.perturbations import (
+    ActuatorLimits,
+    InputDelay,
+    InputDynamics,
+    InputGain,
+    MeasurementNoise,
+    PlantWrapper,
+    StepDisturbance,
+    compose,
+)
+from sim.plants import PLANTS, make_plant
+from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle, noise_free
+from sim.plants.base import Plant, PlantSpec
+from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, default_calibration, load_calibration
+from sim.scenarios import SCENARIOS, Perturbation, Scenario
+
+CONTROLLERS = ("lqi",)
+OVERRUN_POLICY = "skip missed deadlines (never burst), count each as an overrun"
+STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
+
+
+@dataclass
+class PerturbationOptions:
+    """Perturbations asked for on the command line; each replaces the scenario's of its kind."""
+
+    disturbance: float | None = None
+    disturbance_time_s: float | None = None
+    disturbance_entry: str = "input"
+    noise_sigma: float | None = None
+    noise_time_s: float | None = None
+    delay_s: float | None = None
+    saturation: float | None = None
+    rate_limit: float | None = None
+    unmodelled: bool = False
+    scale: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SimConfig:
+    plant: str | None = None  # None: crazyflie, or the plant of the --policy model's card
+    controller: str | None = None  # None: lqi, unless a policy is given
+    policy: str | None = None  # an ONNX model: a path, or a bare name in trained_models/<plant>/
+    scenario: str = "nominal"
+    profile: str | None = None  # None: the plant's benchmark test (multistep for the Crazyflie, step otherwise)
+    duration_s: float | None = None
+    rate_hz: float | None = None
+    realtime: bool = False
+    seed: int = 0
+    perturb: PerturbationOptions = field(default_factory=PerturbationOptions)
+    Q: list[float] | None = None
+    R: float | None = None
+    out: Path | None = None
+    runs_root: Path = Path("runs")
+    margins: bool = True
+    plan: bool = True  # a TD-MPC2 model: run its planner (False: the policy prior alone)
+    planner_action: str = "mean"  # which of the plan's actions is applied: mean or elite (cfdeploy.controllers.planner)
+    vehicle: str = "reduced"  # the Crazyflie: the paper's reduced model, or "realistic" (the dry run of a flight)
+    calibration: Path | None = None  # the realistic vehicle's calibration JSON (default: the Crazyflie 2.1+'s)
+
+
+@dataclass
+class SimRun:
+    config: SimConfig
+    spec: PlantSpec
+    scenario: Scenario
+    profile: Profile
+    perturbations: list[Perturbation]
+    plant: Plant
+    controller: Controller
+    rate_hz: float
+    controller_label: str = "lqi"
+    vehicle_calibration: CrazyflieCalibration | None = None  # set where the plant is the realistic vehicle
+
+    @property
+    def title(self) -> str:
+        """plant / controller / scenario / profile, as the table, the plot and the run directory's name say it."""
+        plant = f"{self.spec.name} (realistic: {self.vehicle_calibration.name})" if self.vehicle_calibration is not None else self.spec.name
+        return f"{plant} / {self.controller_label} / {self.scenario.name} / {self.profile.name}"
+
+
+def controller_label(config: SimConfig, policy_path: Path | None) -> str:
+    return policy_path.stem if policy_path is not None else (config.controller or "lqi")
+
+
+def trained_models_dir() -> Path:
+    """trained_models/ of the source tree this package runs from, else of the working directory."""
+    beside = Path(__file__).resolve().parents[2] / "trained_models"
+    return beside if beside.is_dir() else Path("trained_models")
+
+
+def resolve_policy(policy: str, plant: str | None) -> Path:
+    """A bare name (``td3`` or ``td3.onnx``) is trained_models/<plant>/td3.onnx; a path is used as is."""
+    path = Path(policy)
+    if len(path.parts) == 1 and not path.exists():
+        name = path.name if path.suffix == ".onnx" else f"{path.name}.onnx"
+        path = trained_models_dir() / (plant or "crazyflie") / name
+        if not path.is_file():
+            raise BadInput(f"no shipped model {name!r} for the {plant or 'crazyflie'} plant (looked in {path.parent})")
+    elif not path.is_file():
+        raise BadInput(f"no model file at {path}")
+    return path
+
+
+def default_profile(plant: str) -> str:
+    return "multistep" if plant == "crazyflie" else "step"
+
+
+def _perturbations(spec: PlantSpec, scenario: Scenario, options: PerturbationOptions, seed: int) -> list[Perturbation]:
+    """The scenario's perturbations with the command line's put over them, kind by kind."""
+    items: list[Perturbation] = [(cls, dict(kwargs)) for cls, kwargs in scenario.perturbations]
+
+    def replace(cls: type[PlantWrapper], kwargs: dict[str, Any] | None) -> None:
+        nonlocal items
+        items = [item for item in items if item[0] is not cls]
+        if kwargs is not None:
+            items.append((cls, kwargs))
+
+    def existing(cls: type[PlantWrapper]) -> dict[str, Any]:
+        return next((dict(kwargs) for c, kwargs in items if c is cls), {})
+
+    if options.disturbance is not None:
+        replace(StepDisturbance, {"size": options.disturbance, "t_on_s": options.disturbance_time_s or 0.0, "entry": options.disturbance_entry})
+    elif options.disturbance_time_s is not None:
+        raise BadInput("--disturbance-time needs --disturbance SIZE")
+    if options.noise_sigma is not None:
+        replace(MeasurementNoise, {"sigma": options.noise_sigma, "t_on_s": options.noise_time_s or 0.0})
+    elif options.noise_time_s is not None:
+        noise = existing(MeasurementNoise)
+        if not noise:
+            raise BadInput("--noise-time needs --noise SIGMA")
+        replace(MeasurementNoise, {**noise, "t_on_s": options.noise_time_s})
+    if options.delay_s is not None:
+        if options.delay_s < 0 or not math.isfinite(options.delay_s):
+            raise BadInput(f"--delay must be a finite number of seconds >= 0, not {options.delay_s:g}")
+        replace(InputDelay, {"delay_s": options.delay_s} if options.delay_s > 0 else None)
+    if options.saturation is not None or options.rate_limit is not None:
+        limits = existing(ActuatorLimits)
+        if options.saturation is not None:
+            limits["amplitude"] = options.saturation
+        if options.rate_limit is not None:
+            limits["rate_per_s"] = options.rate_limit
+        replace(ActuatorLimits, limits)
+    if options.unmodelled:
+        replace(InputDynamics, {})
+    for cls, kwargs in items:
+        if cls is MeasurementNoise:
+            kwargs["seed"] = seed
+    return items
+
+
+def _build_plant(spec: PlantSpec, scale: dict[str, float], perturbations: list[Perturbation]) -> Plant:
+    try:
+        plant = make_plant(spec.name, scale=scale)
+    except KeyError as exc:
+        raise BadInput(f"--scale: {exc.args[0]}") from None
+    try:
+        return compose(plant, perturbations)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def prepare(config: SimConfig) -> SimRun:
+    """Resolve and check a simulated run; raises BadInput naming the first problem."""
+    policy_path = None
+    plant_name = config.plant
+    if config.policy is not None:
+        if config.controller is not None:
+            raise BadInput("give either --controller or --policy, not both")
+        policy_path = resolve_policy(config.policy, config.plant)
+        card = read_card(policy_path)
+        plant_name = plant_name or card.plant
+        if card.plant not in PLANTS:
+            raise BadInput(f"{policy_path.name}: its card names an unknown plant {card.plant!r}")
+    plant_name = plant_name or "crazyflie"
+    if plant_name not in PLANTS:
+        raise BadInput(f"unknown plant {plant_name!r}; choose one of {', '.join(PLANTS)}")
+    config = replace(config, plant=plant_name)
+    spec = PLANTS[plant_name].spec
+    scenarios = SCENARIOS[plant_name]
+    if config.scenario not in scenarios:
+        raise BadInput(f"the {plant_name} plant has no scenario {config.scenario!r}; it has {', '.join(scenarios)}")
+    scenario = scenarios[config.scenario]
+    if config.planner_action not in PLANNER_ACTIONS:
+        raise BadInput(f"--planner-action must be one of {', '.join(PLANNER_ACTIONS)}, not {config.planner_action!r}")
+    controller_name = config.controller or "lqi"
+    if policy_path is None and controller_name not in CONTROLLERS:
+        raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
+    controller: Controller | None = load_policy(policy_path, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action) if policy_path is not None else None
+    if controller is not None:
+        model_rate = 1.0 / controller.card.period_s
+        if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:
+            raise BadInput(
+                f"--rate {config.rate_hz:g} Hz does not match {policy_path.name}'s control period "
+                f"{controller.card.period_s:g} s ({model_rate:g} Hz)"
+            )
+        config = replace(config, rate_hz=model_rate)
+    rate_hz = config.rate_hz if config.rate_hz is not None else 1.0 / spec.period_s
+    if not (rate_hz > 0 and math.isfinite(rate_hz)) or rate_hz > 10000:
+        raise BadInput(f"--rate must be a number of Hz in (0, 10000], not {rate_hz:g}")
+    for name, factor in config.perturb.scale.items():
+        if not (factor > 0 and math.isfinite(factor)):
+            raise BadInput(f"--scale {name}={factor:g}: a factor must be a finite number > 0")
+    if config.perturb.disturbance_entry not in StepDisturbance.ENTRIES:
+        raise BadInput(f"--disturbance-at must be one of {', '.join(StepDisturbance.ENTRIES)}, not {config.perturb.disturbance_entry!r}")
+    profile = load_profile(config.profile or default_profile(config.plant), spec, config.duration_s, scenario.step_reference)
+    if profile.duration_s * rate_hz < 2:
+        raise BadInput(f"a run of {profile.duration_s:g} s at {rate_hz:g} Hz has fewer than two ticks")
+    perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
+    calibration = _vehicle_calibration(config)
+    if calibration is not None:
+        try:
+            plant = compose(RealisticVehicle(calibration, seed=config.seed), perturbations)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+    else:
+        plant = _build_plant(spec, config.perturb.scale, perturbations)
+    if controller is None:
+        # Designed on the nominal model: parameter scaling is a perturbation it does not know of.
+        controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
+    elif config.Q is not None or config.R is not None:
+        raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
+    return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path),
+                  vehicle_calibration=calibration)
+
+
+def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
+    """The realistic vehicle's calibration where the run asks for it (None: the plant's own model)."""
+    if config.vehicle not in VEHICLES:
+        raise BadInput(f"--vehicle must be one of {', '.join(VEHICLES)}, not {config.vehicle!r}")
+    if config.vehicle == "reduced":
+        if config.calibration is not None:
+            raise BadInput("--calibration is the realistic vehicle's: give it with --vehicle realistic")
+        return None
+    if config.plant != "crazyflie":
+        raise BadInput(f"--vehicle realistic is the Crazyflie's; the {config.plant} plant has one model")
+    if config.perturb.scale:
+        raise BadInput("--scale changes the reduced model; the realistic vehicle's parameters are its --calibration (e.g. mass_kg)")
+    path = Path(config.calibration) if config.calibration is not None else DEFAULT_CALIBRATION
+    try:
+        return load_calibration(path)
+    except ValueError as exc:
+        raise BadInput(f"--calibration: {exc}") from None
+
+
+def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
+    units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit, "u": spec.input_unit,
+             "late": "ms", "compute": "ms", "meas_age": "ms"}
+    for obs in controller.card.observations:
+        units[f"obs.{obs.name}"] = obs.unit
+    return units
+
+
+def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False) -> LoopResult:
+    """One pass of the loop: the plant backend, the run's controller, the given profile."""
+    controller = run.controller
+    builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
+    clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
+    with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
+        return run_loop(
+            backend, controller, builder, profile, clock, run.rate_hz, "y",
+            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
+        )
+
+
+def _holds(result: LoopResult, spec: PlantSpec, size: float) -> bool:
+    """The empirical margin tests' verdict on one loop: it ran to the end and neither e nor u keeps swinging.
+
+    An oscillation the plant filters out of y (a command chattering at the
+    Nyquist rate) is still a loss of stability: u is looked at too.
+    """
+    if result.status != "complete":
+        return False
+    t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
+    return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
+                or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+
+
+def realistic_margins(run: SimRun) -> dict[str, Any]:
+    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
+
+    The same test as ``margin_tests``: a gain, then an input
+    delay, bisected at the plant input on the 1 m step from the floor, twice
+    its usual length; stable while neither the error's nor the command's
+    swing stops shrinking.
+    """
+    spec = run.spec
+    step = builtin_profile("step", spec)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+    calibration = noise_free(run.vehicle_calibration or default_calibration())
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Any] = [(InputGain, {"gain": gain})]
+        if delay_s > 0:
+            extra.append((InputDelay, {"delay_s": delay_s}))
+        return _holds(closed_loop(run, compose(RealisticVehicle(calibration), extra), test), spec, size)
+
+    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
+    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
+    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
+    margins["GM_low_dB"] = None
+    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
+            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
+
+
+def margin_tests(run: SimRun) -> dict[str, Any]:
+    """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
+
+    On the realistic vehicle: its empirical margins (``realistic_margins``).
+
+    The empirical test runs the plant's step (the scenario's reference) for
+    twice its usual length on the plant with the run's structural
+    perturbations (delay, actuator limits and dynamics, parameter scaling),
+    without its disturbances and noise.
+    """
+    if run.vehicle_calibration is not None:
+        return realistic_margins(run)
+    spec = run.spec
+    structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
+    base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
+    structural = [(cls, kwargs) for cls, kwargs in structural if cls is not InputDelay]
+    step = builtin_profile("step", spec, run.scenario.step_reference)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
+        if base_delay + delay_s > 0:
+            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
+        plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
+        return _holds(closed_loop(run, plant, test), spec, size)
+
+    margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
+    gain = run.controller.linear_gain()
+    note = "of the linear model; input delay, actuator limits and dynamics are not in it"
+    if gain is None:
+        # Any other controller: its Jacobian at the operating point the nominal step settles at.
+        nominal = closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test)
+        if nominal.status == "complete":
+            names = [f"obs.{o.name}" for o in run.controller.card.observations]
+            point = np.array([nominal.array(name)[-1] for name in names])
+            smooth = getattr(run.controller, "smooth_policy", run.controller)  # a sampling planner: its policy prior
+            gain = policy_jacobian(smooth.act, point, observation_steps(run.controller.card.observations, size))
+            what = "the policy" if smooth is run.controller else "the policy prior (the planner samples; its Jacobian is not defined)"
+            note = (f"Jacobian of {what} at the operating point where the nominal step settles (obs = "
+                    f"{np.round(point, 6).tolist()}); " + note)
+    if gain is not None:
+        model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
+        margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
+        margins["linear"]["note"] = note
+    margins["GM_dB"] = margins["empirical"]["GM_dB"]
+    margins["DM_s"] = margins["empirical"]["DM_s"]
+    margins["headline"] = "empirical"
+    return margins
+
+
+def timing_figures(result: LoopResult, rate_hz: float) -> dict[str, Any]:
+    late = result.array("late")
+    compute = result.array("compute")
+    t = result.array("t")
+    period_ms = np.diff(t) * 1e3 if len(t) > 1 else np.array([1e3 / rate_hz])
+
+    def pct(values: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(values, q)) if len(values) else None
+
+    return {
+        "ticks": len(result.rows),
+        "late_ms_p50": pct(late, 50), "late_ms_p99": pct(late, 99), "late_ms_max": float(np.max(late)) if len(late) else None,
+        "period_ms_p50": pct(period_ms, 50), "period_ms_p99": pct(period_ms, 99),
+        "compute_ms_p50": pct(compute, 50), "compute_ms_p99": pct(compute, 99),
+        "overruns": result.overruns,
+        "overrun_policy": OVERRUN_POLICY,
+    }
+
+
+def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[str, Any]:
+    cfg = run.config
+    return {
+        **manifest_header("sim", status),
+        "plant": run.plant.describe(),
+        "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
+        "controller": {**run.controller.describe(), "card": run.controller.card.to_dict()},
+        "profile": run.profile.describe(),
+        "loop": {"rate_hz": run.rate_hz, "period_s": 1.0 / run.rate_hz, "clock": "realtime" if cfg.realtime else "simulated",
+                 "overrun_policy": OVERRUN_POLICY},
+        "backend": backend_info,
+        "seed": cfg.seed,
+    }
+
+
+def measure(run: SimRun, result: LoopResult, margins: bool = True) -> dict[str, Any]:
+    """metrics.json's content for a finished loop: metrics, margins, timing and events."""
+    status = result.status
+    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": status}
+    if result.rows:
+        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
+        loop_margins = margin_tests(run) if margins and status != "interrupted" else None
+        measured = run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=loop_margins)
+        stable = measured.pop("stable") and status != "unstable"
+        metrics.update({"stable": stable, **measured, "margins": loop_margins})
+    else:
+        metrics["stable"] = status != "unstable"
+    metrics["timing"] = timing_figures(result, run.rate_hz)
+    metrics["events"] = [e.to_dict() for e in result.events]
+    return metrics
+
+
+@dataclass
+class RunOutcome:
+    path: Path
+    status: str
+    metrics: dict[str, Any]
+
+
+def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
+    """Run the loop and write the run directory; the log is on disk whatever happens to the run."""
+    cfg = run.config
+    plant = f"{run.spec.name}_realistic" if run.vehicle_calibration is not None else run.spec.name
+    label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
+    path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
+    backend_info = PlantBackend(run.plant).describe()
+    manifest = _manifest(run, backend_info, "running")
+    write_json(path / "manifest.json", manifest)
+    columns_units = _units(run.spec, run.controller)
+    columns = loop_columns([o.name for o in run.controller.card.observations])
+    with LogWriter(path / "log.csv", columns, columns_units) as log:
+        result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
+    metrics = measure(run, result, margins=cfg.margins)
+    if result.rows:
+        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
+        plot_run(
+            path / "plot.png", t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
+            run.title
+            + ("" if metrics["stable"] else "  (UNSTABLE)"),
+            y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=metrics["events"],
+        )
+    status = result.status
+    write_json(path / "metrics.json", metrics)
+    manifest["status"] = status
+    manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    write_json(path / "manifest.json", manifest)
+    return RunOutcome(path, status, metrics)

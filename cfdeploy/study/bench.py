@@ -1,0 +1,404 @@
+"""The benchmark study in one command: every shipped controller, every plant's tests, tables like a paper's.
+
+What runs (``bench_tests``), per plant:
+
+- crazyflie: the multi-step profile (0 -> 0.5 -> 1.0 -> 0.5 m) nominal and
+  perturbed on the reduced model, and nominal on the realistic vehicle
+  (``sim.plants.realistic_vehicle.RealisticVehicle``: thrust lag, drag, ground effect, floor, a noisy and
+  delayed estimate, the battery, behind the same thrust law a flight uses);
+- nmp, tms: the unit step, nominal and perturbed;
+- auv: the step, nominal, perturbed and the operational test.
+
+Every shipped controller (trained_models/<plant>/*.onnx: LQI, DDPG, TD3, PPO,
+TD-MPC2, as far as each is shipped) runs every test of its plant through the
+one loop (``cfdeploy.session.simulate``). A test with noise (measurement noise, or
+the realistic vehicle's estimator) runs once per seed and is reported as mean
+and sample standard deviation; a noise-free test runs once.
+
+GM_dB and DM_s are the empirical margins (``cfdeploy.analysis.margins``), computed once
+per controller and plant: on the nominal reduced model (exactly what
+``cfdeploy sim`` and trained_models/README.md report) and on the noise-free
+realistic vehicle. They are the loop's, not the test's, so every table of a
+plant repeats them; ``test_margins`` computes them per test instead, with the
+test's structural perturbations (its delay, actuator limits and dynamics),
+which costs minutes for the AUV's operational test.
+
+Jobs run in a process pool (``jobs`` workers, both cores by default), the
+longest first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import math
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
+from cfdeploy.analysis.compare import spread
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.analysis.metrics import METRIC_KEYS
+from cfdeploy.record.runlog import write_json
+from cfdeploy.session.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare
+from sim.perturbations import MeasurementNoise
+from sim.plants import PLANTS
+from sim.plants.crazyflie_realistic import default_calibration
+from sim.scenarios import SCENARIOS
+
+DEFAULT_SEEDS = 5
+DEFAULT_JOBS = 2
+TRACE_POINTS = 1500  # samples kept of each seed-0 run for the figures
+# -- what runs -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchTest:
+    plant: str
+    scenario: str
+    profile: str
+    vehicle: str = "reduced"  # "realistic": the Crazyflie's realistic vehicle (RealisticVehicle)
+
+    @property
+    def key(self) -> str:
+        return f"{self.plant}/{self.scenario}/{self.profile}" + ("/realistic" if self.vehicle == "realistic" else "")
+
+    @property
+    def noisy(self) -> bool:
+        if self.vehicle == "realistic":
+            return True  # the estimator's noise
+        return any(cls is MeasurementNoise for cls, _ in SCENARIOS[self.plant][self.scenario].perturbations)
+
+    @property
+    def title(self) -> str:
+        where = "realistic vehicle" if self.vehicle == "realistic" else ("reduced model" if self.plant == "crazyflie" else "")
+        return f"{self.scenario}, {self.profile} profile" + (f", {where}" if where else "")
+
+    @property
+    def description(self) -> str:
+        if self.vehicle == "realistic":
+            cal = default_calibration()
+            return (f"the realistic vehicle {cal.name} ({cal.mass_kg * 1e3:g} g, thrust lag {cal.thrust_tau_s:g} s, drag, "
+                    f"ground effect, the floor, estimate noise {cal.estimate_noise_z_m:g} m and delay "
+                    f"{cal.estimate_delay_s * 1e3:g} ms) behind the flight's thrust law; take-off from the floor")
+        return SCENARIOS[self.plant][self.scenario].description
+
+    @property
+    def margin_key(self) -> tuple[str, str]:
+        return (self.plant, "realistic" if self.vehicle == "realistic" else "reduced")
+
+
+def bench_tests(plant: str) -> list[BenchTest]:
+    """The benchmark's tests of a plant, in the order of its tables."""
+    profile = default_profile(plant)
+    tests = [BenchTest(plant, scenario, profile) for scenario in SCENARIOS[plant]]
+    if plant == "crazyflie":
+        tests.append(BenchTest(plant, "nominal", profile, vehicle="realistic"))
+    return tests
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str  # "run" or "margins"
+    test: BenchTest
+    controller: str
+    model: str  # the ONNX file
+    seed: int = 0
+    trace: bool = False
+    per_test: bool = False  # margins with the test's structural perturbations
+    cost: float = 1.0  # a rough estimate of its seconds, to start the longest first
+
+
+def _estimated_cost(job: Job) -> float:
+    operational = job.test.scenario == "operational"
+    realistic = job.test.vehicle == "realistic"
+    if job.kind == "margins":
+        if operational and job.per_test:
+            return 120.0
+        return 15.0 if realistic else (3.0 if job.test.plant in ("crazyflie", "auv") else 1.2)
+    if operational:
+        return 4.0 if job.controller == "lqi" else 1.5
+    return 0.6 if realistic else 0.15
+
+
+@dataclass
+class BenchConfig:
+    plants: list[str] | None = None  # None: every plant with a shipped controller
+    controllers: list[str] | None = None  # None: every shipped controller
+    seeds: int = DEFAULT_SEEDS
+    jobs: int = DEFAULT_JOBS
+    test_margins: bool = False
+    models_root: Path | None = None
+
+
+@dataclass
+class Plan:
+    tests: list[BenchTest]
+    controllers: dict[str, list[tuple[str, str]]]  # plant -> [(controller, model path)]
+    jobs: list[Job]
+    notes: list[str] = field(default_factory=list)
+
+
+def plan(config: BenchConfig) -> Plan:
+    """Every job of the bench; ``BadInput`` for an unknown plant or controller, or nothing to run."""
+    if config.seeds < 1:
+        raise BadInput(f"--seeds must be 1 or more, not {config.seeds}")
+    if config.jobs < 1:
+        raise BadInput(f"--jobs must be 1 or more, not {config.jobs}")
+    shipped = shipped_models(config.models_root)
+    plants = config.plants or list(PLANTS)
+    for plant in plants:
+        if plant not in PLANTS:
+            raise BadInput(f"unknown plant {plant!r}; choose one of {', '.join(PLANTS)}")
+    known = sorted({p.stem for paths in shipped.values() for p in paths}, key=lambda s: (ALGORITHM_ORDER.index(s) if s in ALGORITHM_ORDER else 99, s))
+    if config.controllers:
+        for name in config.controllers:
+            if name not in known:
+                raise BadInput(f"no shipped controller {name!r}; the shipped ones are {', '.join(known)}")
+    notes: list[str] = []
+    tests: list[BenchTest] = []
+    controllers: dict[str, list[tuple[str, str]]] = {}
+    jobs: list[Job] = []
+    for plant in plants:
+        paths = [p for p in shipped.get(plant, []) if not config.controllers or p.stem in config.controllers]
+        missing = [a for a in ALGORITHM_ORDER if a not in {p.stem for p in shipped.get(plant, [])}]
+        if missing:
+            notes.append(f"{plant}: not shipped: {', '.join(missing)}")
+        if not paths:
+            notes.append(f"{plant}: none of the controllers asked for is shipped; left out")
+            continue
+        controllers[plant] = [(p.stem, str(p)) for p in paths]
+        plant_tests = bench_tests(plant)
+        tests += plant_tests
+        for name, model in controllers[plant]:
+            margin_done: set[tuple] = set()
+            for test in plant_tests:
+                seeds = range(config.seeds) if test.noisy else range(1)
+                for seed in seeds:
+                    jobs.append(Job("run", test, name, model, seed, trace=seed == 0))
+                key = (test.key,) if config.test_margins else test.margin_key
+                if key not in margin_done:
+                    margin_done.add(key)
+                    jobs.append(Job("margins", test, name, model, per_test=config.test_margins))
+    if not jobs:
+        raise BadInput("nothing to run: " + "; ".join(notes))
+    jobs = [replace(job, cost=_estimated_cost(job)) for job in jobs]
+    jobs.sort(key=lambda job: -job.cost)
+    return Plan(tests, controllers, jobs, notes)
+
+
+# -- one job (in a worker process) ---------------------------------------------------------------------
+
+
+def _sim_run(job: Job, seed: int = 0, margins: bool = False, plan: bool = True):
+    test = job.test
+    config = SimConfig(plant=test.plant, policy=job.model, scenario=test.scenario, profile=test.profile, seed=seed, margins=margins,
+                       plan=plan, vehicle=test.vehicle)
+    return prepare(config)
+
+
+def _has_planner(model: str | None) -> bool:
+    if model is None:
+        return False
+    from cfdeploy.controllers.onnx_policy import read_card
+
+    return "planner" in read_card(Path(model)).export
+
+
+def _trace(result: Any) -> dict[str, list[float]]:
+    t = result.array("t")
+    step = max(1, int(math.ceil(len(t) / TRACE_POINTS)))
+    return {name: result.array(name)[::step].tolist() for name in ("t", "r", "y", "u")}
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Run one job; what it measured (plain data, so it crosses processes)."""
+    started = time.perf_counter()
+    out: dict[str, Any] = {"kind": job.kind, "test": job.test.key, "controller": job.controller, "seed": job.seed}
+    if job.kind == "margins":
+        # A sampling planner's command always chatters a little, which the empirical test reads as a loss of
+        # stability at every gain: the margins of a TD-MPC2 model are those of its policy prior, and say so.
+        plan = not _has_planner(job.model)
+        scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))
+        margins = margin_tests(_sim_run(scenario_job, plan=plan))  # the realistic vehicle's own, on it
+        out["margins"] = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
+        if not plan:
+            out["margins"]["of"] = "the policy prior (the planner samples; its empirical margins are not defined)"
+        out["margins"]["GM_low_dB"] = (margins.get("empirical") or {}).get("GM_low_dB")
+        out["margins"]["at_limit"] = {k: (margins.get("empirical") or {}).get(k) for k in ("GM_at_limit", "DM_at_limit")}
+    else:
+        run = _sim_run(job, seed=job.seed)
+        result = closed_loop(run, run.plant, run.profile)
+        metrics = measure(run, result, margins=False)
+        out.update({"status": metrics["status"], "stable": metrics["stable"], "overall": metrics.get("overall"),
+                    "segments": metrics.get("segments")})
+        if job.trace:
+            out["trace"] = _trace(result)
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+# -- the whole bench -----------------------------------------------------------------------------------
+
+
+@dataclass
+class BenchResult:
+    config: BenchConfig
+    plan: Plan
+    results: list[dict[str, Any]]
+    wall_s: float
+    started_utc: str
+
+
+def run_bench(config: BenchConfig, progress: Callable[[int, int, str], None] | None = None) -> BenchResult:
+    """Run every job of the plan, in ``config.jobs`` worker processes (in this one for jobs = 1)."""
+    the_plan = plan(config)
+    started = time.perf_counter()
+    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    results: list[dict[str, Any]] = []
+    total = len(the_plan.jobs)
+    if config.jobs == 1:
+        for job in the_plan.jobs:
+            results.append(run_job(job))
+            if progress:
+                progress(len(results), total, f"{job.test.key} {job.controller}")
+    else:
+        with ProcessPoolExecutor(max_workers=config.jobs) as pool:
+            futures = {pool.submit(run_job, job): job for job in the_plan.jobs}
+            for future in as_completed(futures):
+                job = futures[future]
+                results.append(future.result())
+                if progress:
+                    progress(len(results), total, f"{job.test.key} {job.controller}")
+    return BenchResult(config, the_plan, results, time.perf_counter() - started, stamp)
+
+
+def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
+    """test key -> controller -> {metric: Spread, "stable": (k, n), "margins": ...}."""
+    runs: dict[tuple[str, str], list[dict]] = {}
+    margins: dict[tuple, dict] = {}
+    for item in result.results:
+        if item["kind"] == "run":
+            runs.setdefault((item["test"], item["controller"]), []).append(item)
+        else:
+            margins[(item["test"], item["controller"])] = item["margins"]
+    tests = {t.key: t for t in result.plan.tests}
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for test in result.plan.tests:
+        for controller, _ in result.plan.controllers.get(test.plant, []):
+            items = sorted(runs.get((test.key, controller), []), key=lambda i: i["seed"])
+            if not items:
+                continue
+            if result.config.test_margins:
+                m = margins.get((test.key, controller))
+            else:
+                m = next((v for (k, c), v in margins.items() if c == controller and tests[k].margin_key == test.margin_key), None)
+            row: dict[str, Any] = {}
+            for key in METRIC_KEYS:
+                if key in ("GM_dB", "DM_s"):
+                    row[key] = spread([m.get(key) if m else None])
+                else:
+                    row[key] = spread((i.get("overall") or {}).get(key) for i in items)
+            row["stable"] = (sum(1 for i in items if i.get("stable")), len(items))
+            row["margins"] = m
+            row["seeds"] = len(items)
+            table.setdefault(test.key, {})[controller] = row
+    return table
+
+
+def _figure(test: BenchTest, result: BenchResult) -> bytes | None:
+    from cfdeploy.reporting.report import Trace, overlay_png
+
+    traces, reference = [], None
+    for controller, _ in result.plan.controllers.get(test.plant, []):
+        item = next((i for i in result.results if i["kind"] == "run" and i["test"] == test.key and i["controller"] == controller
+                     and "trace" in i), None)
+        if item is None:
+            continue
+        tr = {k: np.asarray(v) for k, v in item["trace"].items()}
+        traces.append(Trace(controller, tr["t"], tr["y"], tr["u"]))
+        reference = reference or (tr["t"], tr["r"])
+    if not traces:
+        return None
+    spec = PLANTS[test.plant].spec
+    seed = " (seed 0)" if test.noisy else ""
+    return overlay_png(traces, reference, f"{test.plant}: {test.title}{seed}", spec.output_unit, spec.input_name, spec.input_unit)
+
+
+def bench_document(result: BenchResult) -> Any:
+    """The report: one table per plant and test (a row per controller), and a figure of each."""
+    from cfdeploy import __version__
+    from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table
+
+    config = result.config
+    summary = summarise(result)
+    doc = Document("Benchmark study", subtitle=(
+        f"cfdeploy {__version__}, {result.started_utc}, {platform.node()} ({os.cpu_count()} CPUs); {len(result.plan.jobs)} runs "
+        f"and margin tests in {result.wall_s:.1f} s on {config.jobs} worker process{'es' if config.jobs > 1 else ''}; "
+        f"noisy tests over {config.seeds} seed{'s' if config.seeds > 1 else ''}."
+    ))
+    margins_text = ("GM_dB and DM_s: the empirical margins of each test's own loop (its structural perturbations included)."
+                    if config.test_margins else
+                    "GM_dB and DM_s: the empirical margins of the controller's loop on the nominal plant (the reduced model, "
+                    "or the noise-free realistic vehicle for its table); one value per controller, repeated in each test.")
+    setup = [Paragraph(margins_text),
+             Paragraph("A noisy test (measurement noise, or the realistic vehicle's estimator) is run once per seed: a cell is "
+                       "the mean ± the sample standard deviation over the seeds, and (k/n) says the metric exists in only k of "
+                       "the n seeds (a step that did not settle has no t_s). 'stable' counts the stable runs.")]
+    setup += [Paragraph(note) for note in result.plan.notes]
+    doc.sections.append(Section("Setup", setup))
+    for plant in PLANTS:
+        tests = [t for t in result.plan.tests if t.plant == plant]
+        if not tests:
+            continue
+        doc.sections.append(Section(f"{plant}: {PLANTS[plant].spec.title}"))
+        section = doc.sections[-1]
+        for test in tests:
+            rows = []
+            for controller, row in summary.get(test.key, {}).items():
+                k, n = row["stable"]
+                rows.append([controller, *[row[key].text() for key in METRIC_KEYS], f"{k}/{n}" if n > 1 else ("yes" if k else "NO")])
+            seeds = f"{config.seeds} seeds" if test.noisy else "noise-free: one run"
+            section.blocks.append(Table(f"{plant}, {test.title} ({seeds})", ["controller", *METRIC_KEYS, "stable"], rows,
+                                        test.description))
+            png = _figure(test, result)
+            if png is not None:
+                section.blocks.append(Figure(png, f"{plant}, {test.title}: every controller's output and command",
+                                             test.key.replace("/", "-")))
+    doc.data["summary"] = {test: {c: {k: (dataclasses.asdict(v) if hasattr(v, "mean") else v) for k, v in row.items()}
+                                  for c, row in rows.items()} for test, rows in summary.items()}
+    return doc
+
+
+def write_bench(result: BenchResult, out_dir: Path, doc: Any = None) -> list[Path]:
+    """bench.html (self-contained), bench.md with its PNGs, and bench.json (every run's numbers) in ``out_dir``."""
+    from cfdeploy.reporting.report import write_document
+
+    doc = doc if doc is not None else bench_document(result)
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create {out_dir}: {exc.strerror}") from None
+    written = write_document(doc, out_dir / "bench.html")
+    written += write_document(doc, out_dir / "bench.md")
+    config = dataclasses.asdict(result.config)
+    config["models_root"] = str(config["models_root"]) if config["models_root"] else None
+    data = {
+        "config": config, "started_utc": result.started_utc, "wall_s": result.wall_s, "notes": result.plan.notes,
+        "summary": doc.data["summary"],
+        "results": [{k: v for k, v in item.items() if k != "trace"} for item in result.results],
+    }
+    write_json(out_dir / "bench.json", data)
+    return [*written, out_dir / "bench.json"]
+
+
+__all__ = ["BenchConfig", "BenchResult", "BenchTest", "bench_document", "bench_tests", "plan",
+           "run_bench", "run_job", "summarise", "write_bench"]

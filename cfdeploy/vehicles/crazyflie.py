@@ -1,0 +1,423 @@
+"""The cflib backend: a Crazyflie (real, over radio://, or virtual, over udp://) as a Backend.
+
+It owns the link and nothing else: the flight loop (``cfdeploy.session.flight``) owns
+time and the safety machine owns every decision. What it adds to cflib
+(docs/crazyflie.md):
+
+- its own connect timeout: cflib's ``open_link`` can wait forever (its UDP
+  driver never resends), so the link is opened on a thread and the backend
+  waits for "fully connected" or "connection failed" under a deadline;
+- one log block (``stateEstimate.z``, ``stateEstimate.vz``, ``pm.vbat`` at
+  10 ms), each sample stamped on the loop's clock when it arrives, so the
+  loop can act on it at once and knows how old it is;
+- its own watchdog on the age of the newest sample: cflib notices a dead
+  link only through socket errors and never notices a mute one;
+- thrust in newtons turned into the firmware's command units through the
+  vehicle's calibration (``newtons_per_cmd``), with the firmware's 60000 clip
+  applied here and the unlock setpoint (thrust 0) sent by the safety machine's
+  ARMED phase;
+- the firmware's emergency-stop keepalive, fed from the loop's own thread once
+  armed, so a host that stops deciding (a killed process, a hung loop) cuts
+  the motors within 1 s instead of leaving the last thrust on for 2 s;
+- the emergency stop, and notify-setpoint-stop at the end; ``safe_stop`` and
+  ``close`` may be called any number of times, from any path;
+- link errors handled off the sending thread. cflib reports a failed send
+  (a dead peer: "connection refused") by calling its link-error handler from
+  inside ``Crazyflie.send_packet`` while it holds the send lock; the handler
+  joins the ping thread, which waits for that lock: the caller (our loop)
+  deadlocks forever. The backend hands every link error to a thread of its
+  own, once, and no send of the loop's can raise into the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
+from cfdeploy.runtime.errors import BadInput
+
+DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
+LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
+MAX_CMD = 60000  # the firmware clips the legacy thrust here
+KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
+FIRMWARE_INFO_TIMEOUT_S = 0.3
+
+_RADIO_URI = re.compile(r"^radio://(?P<dev>\d+|\*)/(?P<channel>\d+)(?:/(?P<rate>250K|1M|2M))?(?:/(?P<address>[0-9A-Fa-f]{1,10}))?(?:\?.*)?$")
+_UDP_URI = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-]+):(?P<port>\d+)$")
+
+
+def check_uri(uri: str) -> str:
+    """``uri`` if cflib can open it (radio:// or udp://), else BadInput naming the problem."""
+    uri = str(uri).strip()
+    match = _RADIO_URI.match(uri)
+    if match:
+        if int(match["channel"]) > 125:
+            raise BadInput(f"--uri {uri}: a radio channel is between 0 and 125, not {match['channel']}")
+        return uri
+    match = _UDP_URI.match(uri)
+    if match:
+        if not 1 <= int(match["port"]) <= 65535:
+            raise BadInput(f"--uri {uri}: a UDP port is between 1 and 65535, not {match['port']}")
+        return uri
+    raise BadInput(
+        f"--uri {uri!r} is not a Crazyflie URI; expected radio://DONGLE/CHANNEL/RATE/ADDRESS "
+        f"(e.g. {DEFAULT_URI}) or udp://HOST:PORT (e.g. udp://127.0.0.1:19850)"
+    )
+
+
+def deferred_link_errors(handler: Callable[[str], None]) -> Callable[[str], None]:
+    """``handler`` run on its own thread for the first link error; later ones are dropped (the link is gone)."""
+    taken = threading.Lock()
+
+    def on_error(message: str) -> None:
+        if taken.acquire(blocking=False):
+            threading.Thread(target=handler, args=(message,), name="cflib-link-error", daemon=True).start()
+
+    return on_error
+
+
+def init_drivers_once() -> None:
+    """cflib.crtp.init_drivers() appends its drivers on every call: call it once per process."""
+    import cflib.crtp
+    from cflib.crtp.udpdriver import UdpDriver
+
+    if not any(cls is UdpDriver for cls in cflib.crtp.CLASSES):
+        cflib.crtp.init_drivers()
+
+
+def quiet_cflib() -> None:
+    """cflib logs link errors with tracebacks through Python's last-resort handler (stderr); the
+    backend reports every one of them itself, in one line, so cflib's own go nowhere."""
+    log = logging.getLogger("cflib")
+    if not any(isinstance(h, logging.NullHandler) for h in log.handlers):
+        log.addHandler(logging.NullHandler())
+    log.propagate = False
+
+
+@dataclass
+class Sample:
+    """One log sample: values, the vehicle's timestamp (ms) and when it arrived on the loop's clock."""
+
+    seq: int
+    t_s: float  # arrival, on the loop's clock
+    vehicle_ms: int
+    z_m: float
+    vz_m_s: float
+    vbat_v: float
+
+
+class CrazyflieBackend(SampledLink, Backend):
+    """A Crazyflie through cflib. ``apply(thrust_n, now)`` takes TOTAL thrust in newtons.
+
+    Parameters
+    ----------
+    uri : radio://... or udp://... (checked before anything is opened).
+    newtons_per_cmd : the vehicle calibration's slope (N per thrust command unit).
+    clock : the loop's clock (``now()`` in seconds); samples are stamped on it.
+    connect_timeout_s : give up connecting after this long.
+    log_period_ms : the log block's period (10 ms: the firmware's fastest).
+    watchdog_s : ``link_alive`` turns False when the newest sample is older than this.
+    keepalive : feed the firmware's emergency-stop watchdog once armed.
+    """
+
+    name = "crazyflie"
+    paced_by_telemetry = True
+
+    def __init__(
+        self,
+        uri: str,
+        newtons_per_cmd: float,
+        clock: Any,
+        *,
+        connect_timeout_s: float = 5.0,
+        log_period_ms: int = 10,
+        watchdog_s: float = 0.1,
+        keepalive: bool = True,
+    ) -> None:
+        self.uri = check_uri(uri)
+        if not (newtons_per_cmd > 0 and math.isfinite(newtons_per_cmd)):
+            raise BadInput(f"the calibration's newtons per command unit must be > 0, not {newtons_per_cmd!r}")
+        if not (connect_timeout_s > 0 and math.isfinite(connect_timeout_s)):
+            raise BadInput(f"--connect-timeout must be a number of seconds > 0, not {connect_timeout_s!r}")
+        if log_period_ms % 10 or not 10 <= log_period_ms <= 2540:
+            raise BadInput(f"the Crazyflie logs in steps of 10 ms (10 to 2540 ms), not every {log_period_ms} ms")
+        self.newtons_per_cmd = float(newtons_per_cmd)
+        self.clock = clock
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.log_period_ms = int(log_period_ms)
+        self.watchdog_s = float(watchdog_s)
+        self.keepalive = keepalive
+        self.cf = None
+        self.protocol_version: int | None = None
+        self.firmware: dict[str, str] = {}
+        self._cond = threading.Condition()
+        self._sample: Sample | None = None
+        self._first_vehicle_ms: int | None = None
+        self._received = 0
+        self._vehicle_span_ms = 0  # unwrapped vehicle time from the first sample to the newest
+        self._lost_reason: str | None = None
+        self._latency_ms: list[float] = []
+        self._log_config = None
+        self._opened = False
+        self._armed = False
+        self._keepalive_t: float | None = None
+        self._stopped = False
+        self._estopped = False
+        self._closed = False
+        self.last_cmd = 0
+        self.setpoints_sent = 0
+
+    # -- connecting ----------------------------------------------------------------------
+    def open(self) -> None:
+        init_drivers_once()
+        quiet_cflib()
+        from cflib.crazyflie import Crazyflie
+
+        cf = Crazyflie(rw_cache=None)
+        cf._link_error_cb = deferred_link_errors(cf._link_error_cb)  # before open_link hands it to the driver
+        self.cf = cf
+        fully, failed = threading.Event(), threading.Event()
+        why: list[str] = []
+
+        def on_failed(uri: str, message: str) -> None:
+            why.append(str(message))
+            failed.set()
+
+        cf.fully_connected.add_callback(lambda uri: fully.set())
+        cf.connection_failed.add_callback(on_failed)
+        cf.connection_lost.add_callback(self._on_lost)
+        cf.disconnected_link_error.add_callback(self._on_lost)
+        cf.link_statistics.latency_updated.add_callback(self._on_latency)
+        opener = threading.Thread(target=cf.open_link, args=(self.uri,), name="cflib-open-link", daemon=True)
+        opener.start()
+        deadline = time.monotonic() + self.connect_timeout_s
+        while not (fully.is_set() or failed.is_set()) and time.monotonic() < deadline:
+            fully.wait(0.01)
+        if not fully.is_set():
+            self._close_in_background()
+            if failed.is_set():
+                first = next((line.strip() for line in why[0].splitlines() if line.strip()), "no reason given") if why else ""
+                raise BadInput(f"no vehicle answered at {self.uri}: {first}")
+            raise BadInput(f"no vehicle answered at {self.uri} within {self.connect_timeout_s:g} s")
+        self._opened = True
+        self.protocol_version = int(cf.platform.get_protocol_version())
+        self._read_firmware_info()
+        self._start_log(deadline)
+
+    def _read_firmware_info(self) -> None:
+        """Firmware version and device type: cflib fetches neither, the platform port answers both."""
+        from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
+
+        got = threading.Event()
+        names = {1: "firmware_version", 2: "device_type"}
+
+        def on_platform(pk) -> None:
+            if pk.channel == 1 and pk.data and pk.data[0] in names:
+                self.firmware[names[pk.data[0]]] = bytes(pk.data[1:]).split(b"\0")[0].decode("utf-8", "replace")
+                if len(self.firmware) == len(names):
+                    got.set()
+
+        self.cf.add_port_callback(CRTPPort.PLATFORM, on_platform)
+        try:
+            for cmd in names:
+                pk = CRTPPacket()
+                pk.set_header(CRTPPort.PLATFORM, 1)
+                pk.data = (cmd,)
+                self.cf.send_packet(pk)
+            got.wait(FIRMWARE_INFO_TIMEOUT_S)  # older firmware does not answer: the manifest says "unknown"
+        finally:
+            self.cf.remove_port_callback(CRTPPort.PLATFORM, on_platform)
+
+    def _start_log(self, deadline: float) -> None:
+        from cflib.crazyflie.log import LogConfig
+
+        config = LogConfig(name="cfdeploy", period_in_ms=self.log_period_ms)
+        for name in LOG_VARIABLES:
+            config.add_variable(name, "float")
+        try:
+            self.cf.log.add_config(config)
+        except (KeyError, AttributeError) as exc:
+            self.close()
+            raise BadInput(f"{self.uri}: the vehicle cannot log {', '.join(LOG_VARIABLES)} ({exc})") from None
+        config.data_received_cb.add_callback(self._on_sample)
+        self._log_config = config
+        config.start()
+        # The first sample within the rest of the connect budget (at least half a second).
+        if not self.wait_for_sample(-1, self.clock.now() + max(deadline - time.monotonic(), 0.5)):
+            self.close()
+            raise BadInput(f"{self.uri} connected but sent no telemetry within {self.connect_timeout_s:g} s")
+
+    # -- callbacks (cflib's threads) -------------------------------------------------------
+    def _on_sample(self, timestamp: int, data: dict[str, float], config: Any) -> None:
+        now = self.clock.now()
+        with self._cond:
+            previous = self._sample
+            if previous is None:
+                self._first_vehicle_ms = int(timestamp)
+            else:
+                self._vehicle_span_ms += (int(timestamp) - previous.vehicle_ms) & 0xFFFFFF  # 24-bit ms counter
+            self._received += 1
+            self._sample = Sample(
+                0 if previous is None else previous.seq + 1, now, int(timestamp),
+                float(data["stateEstimate.z"]), float(data["stateEstimate.vz"]), float(data["pm.vbat"]),
+            )
+            self._cond.notify_all()
+
+    def _on_lost(self, uri: str, message: str) -> None:
+        first = next((line.strip() for line in str(message).splitlines() if line.strip()), "link error")
+        with self._cond:
+            self._lost_reason = self._lost_reason or first
+            self._cond.notify_all()
+
+    def _on_latency(self, latency_ms: float) -> None:
+        self._latency_ms.append(float(latency_ms))
+
+    # -- what the loop uses --------------------------------------------------------------
+    def read(self, now: float) -> Measurement | None:
+        sample = self._sample
+        if sample is None:
+            return None
+        return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v})
+
+    def arm(self, now: float) -> None:
+        """Start feeding the emergency-stop watchdog (where cflib has it)."""
+        self._armed = True
+        self._feed_keepalive(now, force=True)
+
+    def thrust_cmd(self, thrust_n: float) -> int:
+        """Total thrust (N) in the firmware's command units, within [0, 60000]."""
+        if not math.isfinite(thrust_n) or thrust_n <= 0:
+            return 0
+        return int(min(round(thrust_n / self.newtons_per_cmd), MAX_CMD))
+
+    def apply(self, u: float, now: float) -> None:
+        """Send total thrust ``u`` (N) as one legacy setpoint (thrust 0 is the unlock setpoint)."""
+        cmd = self.thrust_cmd(u)
+        self.last_cmd = cmd
+        if self._estopped or self.cf is None or self.cf.link is None:
+            return
+        try:
+            self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
+            self.setpoints_sent += 1
+            self._feed_keepalive(now)
+        except Exception as exc:  # the link went away between the check and the send
+            self._on_lost(self.uri, f"send failed: {exc}")
+
+    def _feed_keepalive(self, now: float, force: bool = False) -> None:
+        if not (self.keepalive and self._armed) or self._estopped or self.cf is None or self.cf.link is None:
+            return
+        if force or self._keepalive_t is None or now - self._keepalive_t >= KEEPALIVE_PERIOD_S:
+            supervisor = getattr(self.cf, "supervisor", None)
+            if supervisor is not None and hasattr(supervisor, "send_emergency_stop_watchdog"):
+                try:
+                    supervisor.send_emergency_stop_watchdog()
+                except Exception as exc:
+                    self._on_lost(self.uri, f"send failed: {exc}")
+                self._keepalive_t = now
+
+    def disarm(self, now: float) -> None:
+        """Nothing to send: the motors are off, and ``safe_stop``'s notify-setpoint-stop ends the stream."""
+
+    def emergency_stop(self) -> None:
+        """Motors off and locked, now (best effort: the link may be gone); the keepalive stops."""
+        if self._estopped:
+            return
+        self._estopped = True
+        cf = self.cf
+        if cf is None or cf.link is None:
+            return
+        try:
+            cf.supervisor.send_emergency_stop()
+            cf.commander.send_setpoint(0.0, 0.0, 0.0, 0)
+        except Exception:  # the link died under us: nothing more can be sent
+            pass
+
+    # -- leaving ---------------------------------------------------------------------------
+    def safe_stop(self) -> None:
+        """Thrust 0, then notify-setpoint-stop (the firmware's end of a setpoint stream). Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        cf = self.cf
+        if cf is None or cf.link is None:
+            return
+        try:
+            if not self._estopped:
+                cf.commander.send_setpoint(0.0, 0.0, 0.0, 0)
+            cf.commander.send_notify_setpoint_stop()
+        except Exception:
+            pass
+
+    def close(self, timeout_s: float = 1.5) -> None:
+        """Stop logging and close the link; never blocks longer than ``timeout_s``. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        cf = self.cf
+        if cf is None:
+            return
+        if self._log_config is not None and cf.link is not None:
+            try:
+                self._log_config.stop()
+            except Exception:
+                pass
+        closer = self._close_in_background()
+        closer.join(timeout_s)
+
+    def _close_in_background(self) -> threading.Thread:
+        cf = self.cf
+
+        def close() -> None:
+            try:
+                cf.close_link()
+            except Exception:
+                pass
+
+        closer = threading.Thread(target=close, name="cflib-close-link", daemon=True)
+        closer.start()
+        return closer
+
+    # -- figures ---------------------------------------------------------------------------
+    def link_figures(self) -> dict[str, Any]:
+        """Telemetry packets received and lost (from the gaps in the vehicle's timestamps), round trip."""
+        with self._cond:
+            received, span = self._received, self._vehicle_span_ms
+        expected = span / self.log_period_ms + 1 if received else 0
+        latency = self._latency_ms
+        return {
+            "telemetry_received": received,
+            "telemetry_expected": round(expected) if received else 0,
+            "telemetry_loss": (max(0.0, 1.0 - received / expected) if expected else None),
+            "round_trip_ms": (float(sorted(latency)[len(latency) // 2]) if latency else None),
+            "round_trip_note": "cflib's link statistics (a 95th percentile of its echo pings, every 0.1 s), median over the flight",
+            "setpoints_sent": self.setpoints_sent,
+            "link_lost_reason": self._lost_reason,
+        }
+
+    def describe(self) -> dict[str, Any]:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            cflib_version = version("cflib")
+        except PackageNotFoundError:
+            cflib_version = "unknown"
+        return {
+            "name": self.name,
+            "uri": self.uri,
+            "cflib": cflib_version,
+            "protocol_version": self.protocol_version,
+            "firmware_version": self.firmware.get("firmware_version", "unknown"),
+            "device_type": self.firmware.get("device_type", "unknown"),
+            "log_block": {"variables": list(LOG_VARIABLES), "period_ms": self.log_period_ms},
+            "newtons_per_cmd": self.newtons_per_cmd,
+            "max_cmd": MAX_CMD,
+            "watchdog_s": self.watchdog_s,
+            "emergency_stop_keepalive": self.keepalive,
+        }
+
