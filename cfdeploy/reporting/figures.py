@@ -1,8 +1,15 @@
-"""Plots people would rather look at than tables: reference, output and command against time."""
+"""Plots people would rather look at than tables: reference, output and command against time.
+
+``plot_run`` draws one run's plot to a file; ``overlay_png`` draws several traces on
+one figure, as PNG bytes for a report.
+"""
 
 from __future__ import annotations
 
+import io
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -48,3 +55,40 @@ def plot_run(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+@dataclass
+class Trace:
+    label: str
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray | None
+
+
+def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | None, title: str, y_unit: str,
+                u_name: str, u_unit: str) -> bytes:
+    """Reference and every trace's output above, every trace's command below, against time."""
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=(3, 2))
+    if reference is not None:
+        ax_y.step(reference[0], reference[1], where="post", color="k", ls="--", lw=1.2, label="reference")
+    for i, trace in enumerate(traces):
+        color = f"C{i % 10}"
+        ax_y.plot(trace.t, trace.y, color=color, lw=1.4, label=trace.label)
+        if trace.u is not None and np.isfinite(trace.u).any():
+            ax_u.step(trace.t, trace.u, where="post", color=color, lw=1.0, label=trace.label)
+    ax_y.set_ylabel(f"output [{y_unit}]")
+    ax_y.set_title(title, fontsize=10)
+    ax_y.grid(alpha=0.3)
+    ax_y.legend(loc="best", fontsize=8)
+    ax_u.set_ylabel(f"{u_name} [{u_unit}]")
+    ax_u.set_xlabel("time [s]")
+    ax_u.grid(alpha=0.3)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _png(fig: Any) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    plt.close(fig)
+    return buffer.getvalue()
