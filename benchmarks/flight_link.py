@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from cfdeploy.record.runlog import read_log
+from cfdeploy.record import read_log
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 
 

@@ -19,7 +19,8 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.runtime.profiles import Profile
-from cfdeploy.session.simulate import SimConfig, closed_loop, prepare
+from cfdeploy.session.closed_loop import closed_loop
+from cfdeploy.session.simulate import SimConfig, prepare
 
 
 def steal_ms() -> float | None:

@@ -16,8 +16,9 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.study.catalog import shipped_models
-from cfdeploy.controllers.onnx_policy import read_card
-from cfdeploy.session.simulate import SimConfig, closed_loop, measure, prepare
+from cfdeploy.controllers.load import read_card
+from cfdeploy.session.closed_loop import closed_loop
+from cfdeploy.session.simulate import SimConfig, measure, prepare
 from sim.scenarios import SCENARIOS
 
 KEYS = ("t_r", "M_p", "t_s", "e_ss", "ISE", "ITAE", "IACE", "IACER")

@@ -21,7 +21,8 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.study.catalog import shipped_models
-from cfdeploy.controllers.planner import PlannerController, load_policy
+from cfdeploy.controllers.load import load_policy
+from cfdeploy.controllers.planner import PlannerController
 from sim.plants import PLANTS
 
 

@@ -19,8 +19,9 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.runtime.loop import loop_columns
-from cfdeploy.record.runlog import LogWriter
-from cfdeploy.session.simulate import SimConfig, _units, closed_loop, prepare
+from cfdeploy.record import LogWriter
+from cfdeploy.session.closed_loop import closed_loop
+from cfdeploy.session.simulate import SimConfig, _units, prepare
 from sim.plants import PLANTS
 
 

@@ -26,7 +26,7 @@ import pandas as pd
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from cfdeploy.controllers.onnx_policy import read_card
+from cfdeploy.controllers.load import read_card
 from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
 from cfdeploy.controllers.onnx_io import OPSET, attach_card
 from cfdeploy.safety import SafetyLimits

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.importer import guess_columns, import_log
-from cfdeploy.record.runlog import read_log, read_table
+from cfdeploy.record import read_log, read_table
 from cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

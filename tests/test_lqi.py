@@ -13,7 +13,8 @@ import pytest
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import run_metrics
-from cfdeploy.session.simulate import SimConfig, closed_loop, prepare
+from cfdeploy.session.closed_loop import closed_loop
+from cfdeploy.session.simulate import SimConfig, prepare
 from sim.plants import make_plant
 
 NMP_NUM, NMP_DEN = [-1.135, 3.199], [1.0, 4.719, 5.47]

@@ -21,7 +21,8 @@ from cfdeploy.analysis.margins import empirical_margins, linear_margins
 from cfdeploy.analysis.metrics import oscillation_growing
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile
-from cfdeploy.session.simulate import SimConfig, margin_tests, prepare
+from cfdeploy.session.closed_loop import margin_tests
+from cfdeploy.session.simulate import SimConfig, prepare
 from sim.perturbations import InputDelay, InputGain, compose
 from sim.plants.base import LinearModel, LinearPlant, PlantSpec, signal_rows
 
@@ -262,7 +263,8 @@ def test_empirical_margins_of_a_loop_with_known_margins() -> None:
 def test_a_learned_policy_gets_linear_margins_from_its_jacobian():
     # The shipped Crazyflie TD3 is nonlinear (tanh); near its operating point it is close to linear,
     # so the Jacobian's loop margins must agree with the black-box bisection.
-    from cfdeploy.session.simulate import SimConfig, margin_tests, prepare
+    from cfdeploy.session.closed_loop import margin_tests
+    from cfdeploy.session.simulate import SimConfig, prepare
 
     run = prepare(SimConfig(policy="td3.onnx", plant="crazyflie"))
     margins = margin_tests(run)

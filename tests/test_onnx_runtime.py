@@ -21,7 +21,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from cfdeploy.study.catalog import acceptance
 from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.controllers.onnx_policy import OnnxController, read_card
+from cfdeploy.controllers.load import read_card
+from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
 from sim.plants import PLANTS, make_plant
 from cli_helpers import assert_one_line_error, cfdeploy

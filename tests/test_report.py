@@ -16,7 +16,7 @@ from cfdeploy.analysis.compare import align_responses, manifest_differences, met
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 from cfdeploy.analysis.metrics import METRIC_KEYS, run_metrics
 from cfdeploy.reporting.report import build_report, load_runs
-from cfdeploy.record.runlog import RUN_FORMAT, write_json
+from cfdeploy.record import RUN_FORMAT, write_json
 from sim.devices.crazyflie import VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
 
@@ -239,7 +239,7 @@ def test_a_killed_run_is_a_flagged_partial_report(runs, tmp_path):
     html = (tmp_path / "k.html").read_text()
     assert "Partial report" in html and "cut short" in html
     run = load_runs([path])[0]
-    assert run.metrics["overall"]["t_r"] is not None and len(run.metrics["segments"]) == 2  # half of the multi-step
+    assert run.metrics.overall["t_r"] is not None and len(run.metrics.segments) == 2  # half of the multi-step
 
 
 def test_a_log_without_the_command_reports_the_rest(runs, tmp_path):
@@ -252,7 +252,7 @@ def test_a_log_without_the_command_reports_the_rest(runs, tmp_path):
     proc = cfdeploy("report", path, "--out", tmp_path / "u.html")
     assert proc.returncode == 0, proc.stderr
     assert "control-signal metrics are left out" in " ".join(proc.stdout.split())
-    overall = load_runs([path])[0].metrics["overall"]
+    overall = load_runs([path])[0].metrics.overall
     assert overall["IACE"] is None and overall["u_max"] is None and overall["ISE"] > 0
     assert set(overall) == set(METRIC_KEYS)
 

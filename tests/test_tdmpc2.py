@@ -15,7 +15,8 @@ import pandas as pd
 import pytest
 import torch
 
-from cfdeploy.controllers.planner import PlannerController, load_policy
+from cfdeploy.controllers.load import load_policy
+from cfdeploy.controllers.planner import PlannerController
 from cfdeploy.training.tdmpc2 import (
     Planner, SimNorm, TdMpc2Sizes, TdMpc2Training, WorldModel, bin_values, noise_shapes, soft_ce, symexp, symlog, two_hot, two_hot_inv,
 )

@@ -187,7 +187,7 @@ def train(
 @app.command()
 def inspect(model: Path = typer.Argument(..., help="an ONNX controller")) -> None:
     """Print a model's card: plant, algorithm, period, observations, action, cost, training, export."""
-    from cfdeploy.controllers.onnx_policy import read_card
+    from cfdeploy.controllers.load import read_card
 
     card = read_card(model)
     out.print_json(json.dumps(card.to_dict()))
@@ -204,7 +204,7 @@ def models_lqi(
 ) -> None:
     """Export each plant's LQI baseline as a linear ONNX graph (trained_models/<plant>/lqi.onnx)."""
     from cfdeploy.study.catalog import export_lqi
-    from cfdeploy.session.simulate import trained_models_dir
+    from cfdeploy.controllers.load import trained_models_dir
     from sim.plants import PLANTS
 
     for name in plant or list(PLANTS):
@@ -221,7 +221,7 @@ def models_table(
 ) -> None:
     """Evaluate every shipped controller and write trained_models/README.md."""
     from cfdeploy.study.catalog import catalog_markdown
-    from cfdeploy.session.simulate import trained_models_dir
+    from cfdeploy.controllers.load import trained_models_dir
 
     root = root or trained_models_dir()
     text = catalog_markdown(root)
@@ -251,7 +251,7 @@ def models_export(
 def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
     """Run the acceptance tests of each model's plant; exit 1 if any fails."""
     from cfdeploy.study.catalog import acceptance
-    from cfdeploy.controllers.onnx_policy import read_card
+    from cfdeploy.controllers.load import read_card
 
     failed = False
     for model in models:
@@ -441,7 +441,7 @@ def bench(
     """Reproduce the benchmark study: every shipped controller on every plant's tests; tables and figures."""
     from cfdeploy.study.bench import BenchConfig, bench_document, plan, run_bench, write_bench
     from cfdeploy.reporting.report import print_document
-    from cfdeploy.record.runlog import claim_run_dir, new_run_dir
+    from cfdeploy.record import claim_run_dir, new_run_dir
 
     names = [name.strip() for item in plant for name in item.split(",") if name.strip()]
     config = BenchConfig(plants=names or None, controllers=[c.strip() for c in controllers.split(",") if c.strip()] if controllers else None,

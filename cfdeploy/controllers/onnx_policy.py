@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 
-from cfdeploy.runtime.card import ModelCard, check_card
+from cfdeploy.runtime.card import check_card
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.controllers.onnx_io import card_of, load_model, non_finite_weights
 from sim.plants.base import PlantSpec
@@ -76,15 +77,16 @@ def bound_run(session: ort.InferenceSession, inputs: dict[str, np.ndarray], outp
     return lambda: session.run_with_iobinding(binding)
 
 
-def read_card(path: Path) -> ModelCard:
-    """The card of an ONNX file, structurally checked (not yet against a plant)."""
-    return card_of(load_model(path), Path(path).name)
-
-
 class OnnxController:
-    def __init__(self, path: Path, spec: PlantSpec):
+    """One ONNX graph as a controller: its card checked against ``spec``, its session set for latency.
+
+    ``model`` is the file already parsed (``cfdeploy.controllers.load.open_model``); without it the file is read here.
+    """
+
+    def __init__(self, path: Path, spec: PlantSpec, model: onnx.ModelProto | None = None):
         path = Path(path)
-        model = load_model(path)
+        if model is None:
+            model = load_model(path)
         card = check_card(card_of(model, path.name), spec)
         session = latency_session(model, path.name)
         inputs, outputs = session.get_inputs(), session.get_outputs()

@@ -8,8 +8,8 @@ seeded generator (numpy's PCG64), so a run is reproducible from its seed,
 and carries the plan's mean from one tick to the next (the warm start)
 explicitly. ``reset()`` restarts both: a new run plans exactly as the last.
 
-``load_policy`` is what ``sim`` and ``fly`` call for any ONNX controller: a
-model whose card names a planner gets the planner unless ``plan=False``.
+``cfdeploy.controllers.load.load_policy`` gives a model whose card names a
+planner its planner, unless ``plan=False``.
 """
 
 from __future__ import annotations
@@ -20,12 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cfdeploy.runtime.card import check_card
-from cfdeploy.controllers.onnx_policy import (
-    OnnxController,
-    direct_run,
-    latency_session,
-    read_card,
-)
+from cfdeploy.controllers.onnx_policy import OnnxController, direct_run, latency_session
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.controllers.onnx_io import card_of, load_model
 from sim.plants.base import PlantSpec
@@ -112,18 +107,3 @@ class PlannerController:
                 "planner_action": f"{self.action}: {applied}",
                 "planner_sizes": {k: self._sizes.get(k) for k in ("latent_dim", "hidden_dim", "horizon", "iterations", "num_samples",
                                                                      "num_elites", "num_pi_trajs") if k in self._sizes}}
-
-
-def load_policy(path: Path, spec: PlantSpec, plan: bool = True, seed: int = 0, planner_action: str = "mean") -> OnnxController | PlannerController:
-    """An ONNX controller; one whose card names a planner runs the planner unless ``plan`` is False."""
-    card = read_card(path)
-    if card.export.get("role") == "planner":
-        raise BadInput(f"{Path(path).name} is a planner graph, not a controller: give the model it plans for "
-                       f"({Path(path).name.replace('.planner', '')})")
-    prior = OnnxController(path, spec)
-    if "planner" not in prior.card.export:
-        return prior
-    if not plan:
-        prior.runs = "policy prior only (--no-plan)"
-        return prior
-    return PlannerController(prior, spec, seed=seed, action=planner_action)

@@ -26,14 +26,14 @@ from cfdeploy.analysis.compare import (
 from cfdeploy.reporting.document import MATTERS_MARK, Cell, Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
-from cfdeploy.reporting.rundata import RunData
-from cfdeploy.reporting.tables import TIMING_NOTE, events_table, group_row, runs_table, timing_rows
+from cfdeploy.record.run_data import RunData
+from cfdeploy.reporting.tables import TIMING_NOTE, events_table, group_row, profile_text, runs_table, timing_rows
 from sim.plants import PLANTS
 
 
 def _step_size(runs: list[RunData]) -> float:
     sizes = [abs(number(s.get("r_to")) - number(s.get("r_from")))
-             for run in runs for s in (run.metrics.get("segments") or [])
+             for run in runs for s in (run.metrics.segments)
              if number(s.get("r_to")) is not None and number(s.get("r_from")) is not None]
     return max(sizes) if sizes else 1.0
 
@@ -71,7 +71,7 @@ def max_lag_for(runs: list[RunData]) -> float:
     lag = 0.25 * min(spans) if spans else 1.0
     for run in runs:
         steps = [t for t, _ in run.profile_steps]
-        holds = np.diff([*steps, (run.manifest.get("profile") or {}).get("duration_s") or (steps[-1] if steps else 0)])
+        holds = np.diff([*steps, run.manifest.profile.get("duration_s") or (steps[-1] if steps else 0)])
         holds = holds[holds > 0]
         if len(holds):
             lag = min(lag, 0.45 * float(np.min(holds)))
@@ -82,7 +82,7 @@ def _first_moves(a: RunData, b: RunData) -> float | None:
     """B's 10 % time of its first step minus A's (both from their profile's start)."""
     times = []
     for run in (a, b):
-        segments = run.metrics.get("segments") or []
+        segments = run.metrics.segments
         if not segments or not run.has_r:
             return None
         first = segments[0]
@@ -103,9 +103,9 @@ def comparison_report(a: RunData, b: RunData) -> Document:
     doc.sections.append(Section("Runs", [runs_table([a, b])]))
     warnings = []
     if not _profiles_match(a, b):
-        warnings.append(f"the profiles differ ({a.profile_text} vs {b.profile_text}): the step metrics are not like for like")
-    hash_a = (a.manifest.get("controller") or {}).get("card_sha256")
-    hash_b = (b.manifest.get("controller") or {}).get("card_sha256")
+        warnings.append(f"the profiles differ ({profile_text(a)} vs {profile_text(b)}): the step metrics are not like for like")
+    hash_a = a.manifest.controller.get("card_sha256")
+    hash_b = b.manifest.controller.get("card_sha256")
     if hash_a and hash_b and hash_a != hash_b:
         warnings.append(f"the controllers differ ({a.controller} vs {b.controller}: their model cards' hashes differ)")
     elif not (hash_a and hash_b):
@@ -116,7 +116,7 @@ def comparison_report(a: RunData, b: RunData) -> Document:
         doc.sections[-1].blocks.append(Paragraph(w, flag=True))
 
     tol = tolerances(_step_size([a, b]), max(a.period_s, b.period_s), _u_range(a.plant))
-    oa, ob = a.metrics.get("overall") or {}, b.metrics.get("overall") or {}
+    oa, ob = a.metrics.overall or {}, b.metrics.overall or {}
     rows: list[list[Any]] = []
     for group, keys in METRIC_GROUPS.items():
         rows.append(group_row(group, 6))
@@ -128,15 +128,15 @@ def comparison_report(a: RunData, b: RunData) -> Document:
     if len(a.t) > 3 and len(b.t) > 3:
         alignment = align_responses(a.t, a.y, b.t, b.y, max_lag_s=max_lag_for([a, b]))
         rms = aligned_rms(a.t, a.y, b.t, b.y, alignment.offset_s)
-    rows.append(["stable", fmt(a.metrics.get("stable")), fmt(b.metrics.get("stable")),
-                 Cell("-" if a.metrics.get("stable") == b.metrics.get("stable") else "differs",
-                      a.metrics.get("stable") != b.metrics.get("stable")), "", ""])
+    rows.append(["stable", fmt(a.metrics.stable), fmt(b.metrics.stable),
+                 Cell("-" if a.metrics.stable == b.metrics.stable else "differs",
+                      a.metrics.stable != b.metrics.stable), "", ""])
     note = (f"B - A and (B - A) / |A|. A difference matters (marked {MATTERS_MARK}) when it is beyond the metric's "
             f"tolerance and, except for GM_dB, beyond 20 % of |A| (docs/reports.md): here t_r {tol['t_r']:.3g} s, "
             f"t_s {tol['t_s']:.3g} s, M_p and M_u 2 points, e_ss {tol['e_ss']:.3g}, u_max {tol['u_max']:.3g}, GM 3 dB, "
             f"DM {tol['DM_s']:.3g} s; the integrals by the 20 % alone.")
     blocks: list[Any] = [Table("overall", ["metric", f"A: {a.label}", f"B: {b.label}", "B - A", "relative", "matters"], rows, note)]
-    sa, sb = a.metrics.get("segments") or [], b.metrics.get("segments") or []
+    sa, sb = a.metrics.segments, b.metrics.segments
     if len(sa) > 1 and len(sa) == len(sb):
         for i, (x, y) in enumerate(zip(sa, sb)):
             seg_rows = [_diff_rows(key, key, x.get(key), y.get(key), tol) for key in (*METRIC_GROUPS["tracking"], *METRIC_GROUPS["control signal"])]
@@ -178,7 +178,7 @@ def comparison_report(a: RunData, b: RunData) -> Document:
         if events is not None:
             timing.append(events)
     doc.sections.append(Section("Timing integrity", timing))
-    diffs = manifest_differences(a.manifest, b.manifest)
+    diffs = manifest_differences(a.manifest.to_dict(), b.manifest.to_dict())
     doc.sections.append(Section("What differs in the manifests", [
         Table("", ["field", "A", "B"], [list(d) for d in diffs]) if diffs else Paragraph("Nothing that says what ran differs.")
     ]))

@@ -3,9 +3,9 @@
 ``build_report`` picks the report the runs make and returns a ``Document``;
 the parts live beside it in ``cfdeploy.reporting``:
 
-- ``rundata``: ``load_run``/``load_runs`` read run directories into
-  ``RunData`` (the profile part of the log, its metrics, its timing integrity
-  and its events);
+- the runs come from ``cfdeploy.record.run_data`` (``load_run``/``load_runs``:
+  the profile part of the log, its typed metrics, its timing integrity and
+  its events), each read once;
 - ``single``: one run: its metrics (tracking, control signal, robustness; per
   step for a multi-step profile), its plot, and its timing integrity;
 - ``comparison``: two runs (a simulation and a flight, say): every metric side
@@ -38,7 +38,7 @@ from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
 from cfdeploy.reporting.html import html_document
 from cfdeploy.reporting.markdown import markdown_document
-from cfdeploy.reporting.rundata import RunData, load_run, load_runs, timing_integrity
+from cfdeploy.record.run_data import RunData, load_run, load_runs
 from cfdeploy.reporting.several import several_report
 from cfdeploy.reporting.single import single_report
 from cfdeploy.reporting.terminal import print_document
@@ -75,6 +75,6 @@ def default_report_path(runs: list[RunData], root: Path = Path("runs")) -> Path:
 __all__ = [
     "Cell", "Document", "Figure", "Paragraph", "RunData", "Section", "Spread", "Table", "Trace", "build_report",
     "comparison_report", "default_report_path", "fmt", "html_document", "load_run", "load_runs", "markdown_document",
-    "order_for_comparison", "overlay_png", "print_document", "several_report", "single_report", "timing_integrity",
+    "order_for_comparison", "overlay_png", "print_document", "several_report", "single_report",
     "write_document",
 ]

@@ -9,7 +9,7 @@ from cfdeploy.analysis.metrics import METRIC_KEYS
 from cfdeploy.reporting.document import Document, Figure, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
-from cfdeploy.reporting.rundata import RunData
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.tables import TIMING_NOTE, groups_rows, runs_table, timing_rows
 from sim.plants import PLANTS
 
@@ -30,13 +30,13 @@ def several_report(runs: list[RunData]) -> Document:
         summaries.append((name, group))
     values: dict[str, list[Any]] = {}
     for key in METRIC_KEYS:
-        row = [fmt((r.metrics.get("overall") or {}).get(key)) for r in runs]
+        row = [fmt((r.metrics.overall or {}).get(key)) for r in runs]
         for _, group in summaries:
-            row.append(spread((g.metrics.get("overall") or {}).get(key) for g in group).text())
+            row.append(spread((g.metrics.overall or {}).get(key) for g in group).text())
         values[key] = row
     rows = groups_rows(values)
-    rows.append(["stable", *[fmt(r.metrics.get("stable")) for r in runs],
-                 *[f"{sum(1 for g in group if g.metrics.get('stable'))}/{len(group)}" for _, group in summaries]])
+    rows.append(["stable", *[fmt(r.metrics.stable) for r in runs],
+                 *[f"{sum(1 for g in group if g.metrics.stable)}/{len(group)}" for _, group in summaries]])
     note = ("Runs repeat one another when they share kind (simulated or real), controller, scenario and profile; "
             "sd is the sample standard deviation; (k/n): the metric exists in k of the n runs.") if summaries else ""
     doc.sections.append(Section("Metrics", [Table("overall", columns, rows, note)]))

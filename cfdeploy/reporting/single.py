@@ -6,7 +6,7 @@ from typing import Any
 
 from cfdeploy.reporting.document import Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
-from cfdeploy.reporting.rundata import RunData
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.tables import TIMING_NOTE, events_table, metrics_table, runs_table, timing_rows
 from sim.plants import PLANTS
 
@@ -16,12 +16,12 @@ def single_report(run: RunData) -> Document:
     doc = Document(f"Run report: {run.label}", subtitle=f"{run.path}", flags=list(run.notes))
     doc.sections.append(Section("Run", [runs_table([run])]))
     if run.kind == "import":
-        source = run.manifest.get("source") or {}
+        source = run.manifest.sections.get("source") or {}
         doc.sections[-1].blocks.append(Paragraph("Imported: " + "; ".join(str(n) for n in source.get("notes", []))))
     blocks: list[Any] = []
-    if run.metrics.get("overall"):
+    if run.metrics.overall:
         blocks.append(metrics_table(run))
-        scope = run.metrics.get("scope")
+        scope = run.metrics.sections.get("scope")
         if scope:
             blocks.append(Paragraph(f"Scope: {scope}."))
     else:

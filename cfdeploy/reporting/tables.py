@@ -8,7 +8,7 @@ from cfdeploy.analysis.compare import METRIC_GROUPS
 from cfdeploy.analysis.metrics import METRIC_KEYS
 from cfdeploy.reporting.document import Table
 from cfdeploy.reporting.format import fmt
-from cfdeploy.reporting.rundata import RunData
+from cfdeploy.record.run_data import RunData
 
 # A flight's events that are its normal sequence, not a fault or a failsafe.
 NORMAL_ACTIONS = ("arm", "take_off", "fly_profile", "land", "motors_off", "disarm")
@@ -31,7 +31,7 @@ def groups_rows(values: dict[str, list[Any]]) -> list[list[Any]]:
 
 
 def _margin_note(run: RunData) -> str:
-    margins = run.metrics.get("margins")
+    margins = run.metrics.margins
     if isinstance(margins, dict) and margins.get("headline"):
         return f"GM_dB and DM_s: the {margins['headline']} margins of the simulated loop."
     if run.real:
@@ -41,13 +41,13 @@ def _margin_note(run: RunData) -> str:
 
 def metrics_table(run: RunData) -> Table:
     """One run's metrics: overall, and per step for a multi-step profile."""
-    overall = run.metrics.get("overall") or {}
-    segments = run.metrics.get("segments") or []
+    overall = run.metrics.overall or {}
+    segments = run.metrics.segments
     columns = ["metric", "overall"]
     if len(segments) > 1:
         columns += [f"step {i + 1}: {fmt(s.get('r_from'))} -> {fmt(s.get('r_to'))}" for i, s in enumerate(segments)]
     values = {key: [fmt(overall.get(key)), *([fmt(s.get(key)) for s in segments] if len(segments) > 1 else [])] for key in METRIC_KEYS}
-    stable = run.metrics.get("stable")
+    stable = run.metrics.stable
     note = _margin_note(run) + (f" Stable: {fmt(stable)}." if stable is not None else "")
     return Table("metrics", columns, groups_rows(values), note)
 
@@ -62,7 +62,7 @@ def timing_rows(runs: list[RunData]) -> list[list[Any]]:
         nominal, effective = run.timing.get("rate_hz_nominal"), run.timing.get("rate_hz_effective")
         return f"{fmt(effective)} (aims for {fmt(nominal)})"
 
-    events = lambda run: str(len([e for e in run.events if e.get("action") not in NORMAL_ACTIONS]))  # noqa: E731
+    events = lambda run: str(len([e for e in run.events if e.action not in NORMAL_ACTIONS]))  # noqa: E731
     rows = [
         ["ticks logged", *[fmt(get(r, "ticks")) for r in runs]],
         ["rate, Hz", *[rate(r) for r in runs]],
@@ -92,7 +92,7 @@ TIMING_NOTE = ("From the log's own time stamps (every row, takeoff and landing i
 
 def events_table(run: RunData) -> Table | None:
     """A run's events (None when it has none)."""
-    rows = [[fmt(e.get("t_s")), str(e.get("kind", "")), str(e.get("action", "")), str(e.get("reason", ""))] for e in run.events]
+    rows = [[fmt(e.t_s), e.kind, e.action, e.reason] for e in run.events]
     if not rows:
         return None
     return Table(f"events: {run.label}", ["t, s", "kind", "action", "reason"], rows)
@@ -101,20 +101,25 @@ def events_table(run: RunData) -> Table | None:
 def runs_table(runs: list[RunData]) -> Table:
     """What each run is: directory, kind, plant, controller, scenario, profile."""
     def created(run: RunData) -> str:
-        return str(run.manifest.get("created_utc", "-"))
+        return run.manifest.created_utc or "-"
 
     rows = [
         ["directory", *[r.path.name for r in runs]],
         ["kind", *[r.kind for r in runs]],
-        ["status", *[str(r.metrics.get("status") or r.manifest.get("status") or "-") for r in runs]],
+        ["status", *[r.metrics.status or r.manifest.status or "-" for r in runs]],
         ["plant", *[r.plant for r in runs]],
         ["controller", *[r.controller for r in runs]],
-        ["card sha256", *[str((r.manifest.get("controller") or {}).get("card_sha256") or "-")[:12] for r in runs]],
+        ["card sha256", *[str(r.manifest.controller.get("card_sha256") or "-")[:12] for r in runs]],
         ["scenario", *[r.scenario for r in runs]],
-        ["profile", *[r.profile_text for r in runs]],
+        ["profile", *[profile_text(r) for r in runs]],
         ["created (UTC)", *[created(r) for r in runs]],
     ]
     if any(r.kind == "import" for r in runs):
-        rows.append(["source", *[str((r.manifest.get("source") or {}).get("file", "-")) for r in runs]])
+        rows.append(["source", *[str((r.manifest.sections.get("source") or {}).get("file", "-")) for r in runs]])
     return Table("", ["", *[r.label for r in runs]], rows)
 
+
+def profile_text(run: RunData) -> str:
+    """A run's profile in words: its name, its steps and its length."""
+    steps = ", ".join(f"{r:g} at {t:g} s" for t, r in run.profile_steps) or "?"
+    return f"{run.manifest.profile.get('name', '?')} ({steps}; {fmt(run.manifest.profile.get('duration_s'))} s)"

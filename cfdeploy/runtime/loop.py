@@ -44,6 +44,10 @@ from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile
 
+# The overrun policy of every schedule, as manifests state it (the module's docstring says why).
+OVERRUN_POLICY = ("skip, never burst: a tick that starts a whole period or more after its deadline skips the ticks it "
+                  "missed, counts each as an overrun, and the loop goes on on its time grid")
+
 
 class Monitor(Protocol):
     def check(self, t: float, measurement: Measurement, y: float, r: float, u: float) -> Event | None:

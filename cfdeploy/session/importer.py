@@ -1,6 +1,6 @@
 """Logs from elsewhere: a foreign flight log (CSV) turned into a run directory and measured like any run.
 
-``import_log`` reads the CSV (``cfdeploy.record.runlog.read_table``: units in the
+``import_log`` reads the CSV (``cfdeploy.record.log.read_table``: units in the
 header as ``name [unit]`` or ``name (unit)``), decides which column is time,
 output, reference and command (``guess_columns``, or the user's
 ``--columns``), and writes log.csv, manifest.json, metrics.json and plot.png
@@ -27,7 +27,8 @@ import numpy as np
 
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import run_metrics, segment_bounds
-from cfdeploy.record.runlog import RUN_FORMAT, LogTable, LogWriter, claim_run_dir, manifest_header, new_run_dir, read_table, write_json
+from cfdeploy.record import LogTable, Manifest, Metrics, read_table
+from cfdeploy.session.run_session import RunSession
 from sim.plants import PLANTS, make_plant
 
 ROLES = ("time", "y", "ref", "u")
@@ -169,7 +170,7 @@ def import_log(
     controller : a label for the controller that flew (e.g. td3).
     """
     from cfdeploy.reporting.figures import plot_run
-    from cfdeploy.reporting.report import timing_integrity
+    from cfdeploy.analysis.timing import timing_integrity
 
     path = Path(path)
     if plant not in PLANTS:
@@ -286,7 +287,6 @@ def import_log(
     steps = [[float(t[i0]), float(r[i0])] for i0, _ in bounds]
     duration = float(t[-1] + period)
 
-    run_dir = claim_run_dir(out) if out is not None else new_run_dir(runs_root, f"import-{_slug(path.stem)}")
     extra = [n for n in table.names if n in table.columns and n not in mapping.values()]
     extra_names = {}
     for name in extra:
@@ -294,35 +294,37 @@ def import_log(
         while slug in extra_names.values():
             slug += "_"
         extra_names[name] = slug
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    manifest = Manifest(
+        kind="import", status="imported", plant={"name": plant},
+        controller={"algorithm": controller, "model": None, "card_sha256": None},
+        profile={"name": "imported", "steps": steps, "duration_s": duration},
+        loop={"rate_hz": nominal, "rate_hz_effective": timing["rate_hz_effective"], "clock": "unknown (a log from elsewhere)"},
+        sections={"source": {
+            "file": path.name, "sha256": digest, "rows": table.rows, "rows_used": len(t),
+            "columns": mapping, "columns_how": how, "u_offset": u_offset, "time_unit": time_unit, "t0_in_file_s": t0_file,
+            "extra_columns": extra_names, "notes": notes,
+        }},
+    )
+    session = RunSession.claim(manifest, out, runs_root, f"import-{_slug(path.stem)}")
     log_columns = ["tick", "t", "r", "y", "y_meas", "u", *extra_names.values()]
     units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit,
              "u": spec.input_unit if has_u else "-"}
     for name, slug in extra_names.items():
         units[slug] = table.units.get(name, "-")
     extra_values = [table.columns[name][index] for name in extra]
-    with LogWriter(run_dir / "log.csv", log_columns, units) as log:
+    with session.log(log_columns, units) as log:
         for k in range(len(t)):
             log.append((k, t[k], r[k], y[k], y[k], u[k], *(v[k] for v in extra_values)))
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    manifest = {
-        **manifest_header("import", "imported"),
-        "plant": {"name": plant},
-        "source": {
-            "file": path.name, "sha256": digest, "rows": table.rows, "rows_used": len(t),
-            "columns": mapping, "columns_how": how, "u_offset": u_offset, "time_unit": time_unit, "t0_in_file_s": t0_file,
-            "extra_columns": extra_names, "notes": notes,
-        },
-        "controller": {"algorithm": controller, "model": None, "card_sha256": None},
-        "profile": {"name": "imported", "steps": steps, "duration_s": duration},
-        "loop": {"rate_hz": nominal, "rate_hz_effective": timing["rate_hz_effective"], "clock": "unknown (a log from elsewhere)"},
-    }
-    metrics = {
-        "format": RUN_FORMAT, "status": "imported", "stable": stable, **measured, "timing": timing, "events": [],
-        "scope": "every row of the log; t from its first row" + (f"; {offset_note}" if offset_note else ""),
-    }
-    write_json(run_dir / "manifest.json", manifest)
-    write_json(run_dir / "metrics.json", metrics)
+    metrics = Metrics(status="imported", stable=stable, timing=timing, has_margins_key=False,
+                      sections={"scope": "every row of the log; t from its first row" + (f"; {offset_note}" if offset_note else "")})
+    metrics.with_measurement(measured)
     label = controller or path.stem
-    plot_run(run_dir / "plot.png", t, r, y, u if has_u else np.zeros_like(t), spec.output_unit, spec.input_name,
-             spec.input_unit, f"imported / {label} / {path.name}")
-    return ImportOutcome(run_dir, mapping, notes, metrics)
+
+    def plot(plot_path: Path) -> None:
+        plot_run(plot_path, t, r, y, u if has_u else np.zeros_like(t), spec.output_unit, spec.input_name,
+                 spec.input_unit, f"imported / {label} / {path.name}")
+
+    session.finish(metrics, "imported", plot=plot)
+    return ImportOutcome(session.path, mapping, notes, metrics.to_dict())
+

@@ -8,48 +8,42 @@ manifest.json, metrics.json and plot.png.
 
 from __future__ import annotations
 
-import contextlib
-import datetime as _dt
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
 from cfdeploy.vehicles.plant import PlantBackend
-from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.controllers.onnx_policy import read_card
-from cfdeploy.controllers.planner import PLANNER_ACTIONS, load_policy
+from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
+from cfdeploy.controllers.planner import PLANNER_ACTIONS
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, loop_columns, run_loop
-from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
-from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing, run_metrics
-from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult, loop_columns
+from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.analysis.timing import loop_timing
 from cfdeploy.reporting.figures import plot_run
-from cfdeploy.runtime.profiles import Profile, builtin_profile, load_profile
-from cfdeploy.record.runlog import RUN_FORMAT, LogWriter, claim_run_dir, manifest_header, new_run_dir, write_json
+from cfdeploy.runtime.profiles import Profile, load_profile
+from cfdeploy.record import Manifest, Metrics
+from cfdeploy.session.closed_loop import closed_loop, margin_tests
+from cfdeploy.session.run_session import RunSession
 from sim.perturbations import (
     ActuatorLimits,
     InputDelay,
     InputDynamics,
-    InputGain,
     MeasurementNoise,
     PlantWrapper,
     StepDisturbance,
     compose,
 )
 from sim.plants import PLANTS, make_plant
-from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle, noise_free
+from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle
 from sim.plants.base import Plant, PlantSpec
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, default_calibration, load_calibration
+from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
-OVERRUN_POLICY = "skip missed deadlines (never burst), count each as an overrun"
-STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
 
 
 @dataclass
@@ -115,25 +109,6 @@ def controller_label(config: SimConfig, policy_path: Path | None) -> str:
     return policy_path.stem if policy_path is not None else (config.controller or "lqi")
 
 
-def trained_models_dir() -> Path:
-    """trained_models/ of the source tree this package runs from, else of the working directory."""
-    beside = Path(__file__).resolve().parents[2] / "trained_models"
-    return beside if beside.is_dir() else Path("trained_models")
-
-
-def resolve_policy(policy: str, plant: str | None) -> Path:
-    """A bare name (``td3`` or ``td3.onnx``) is trained_models/<plant>/td3.onnx; a path is used as is."""
-    path = Path(policy)
-    if len(path.parts) == 1 and not path.exists():
-        name = path.name if path.suffix == ".onnx" else f"{path.name}.onnx"
-        path = trained_models_dir() / (plant or "crazyflie") / name
-        if not path.is_file():
-            raise BadInput(f"no shipped model {name!r} for the {plant or 'crazyflie'} plant (looked in {path.parent})")
-    elif not path.is_file():
-        raise BadInput(f"no model file at {path}")
-    return path
-
-
 def default_profile(plant: str) -> str:
     return "multistep" if plant == "crazyflie" else "step"
 
@@ -195,12 +170,14 @@ def _build_plant(spec: PlantSpec, scale: dict[str, float], perturbations: list[P
 def prepare(config: SimConfig) -> SimRun:
     """Resolve and check a simulated run; raises BadInput naming the first problem."""
     policy_path = None
+    model_file = None
     plant_name = config.plant
     if config.policy is not None:
         if config.controller is not None:
             raise BadInput("give either --controller or --policy, not both")
         policy_path = resolve_policy(config.policy, config.plant)
-        card = read_card(policy_path)
+        model_file = open_model(policy_path)  # the one parse of the file: its card names the plant, then it is run
+        card = model_file.card
         plant_name = plant_name or card.plant
         if card.plant not in PLANTS:
             raise BadInput(f"{policy_path.name}: its card names an unknown plant {card.plant!r}")
@@ -218,7 +195,7 @@ def prepare(config: SimConfig) -> SimRun:
     controller_name = config.controller or "lqi"
     if policy_path is None and controller_name not in CONTROLLERS:
         raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
-    controller: Controller | None = load_policy(policy_path, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action) if policy_path is not None else None
+    controller: Controller | None = load_policy(model_file, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action) if model_file is not None else None
     if controller is not None:
         model_rate = 1.0 / controller.card.period_s
         if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:
@@ -283,159 +260,38 @@ def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
     return units
 
 
-def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False) -> LoopResult:
-    """One pass of the loop: the plant backend, the run's controller, the given profile."""
-    controller = run.controller
-    builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
-    clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
-    with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
-        return run_loop(
-            backend, controller, builder, profile, clock, run.rate_hz, "y",
-            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
-        )
-
-
-def _holds(result: LoopResult, spec: PlantSpec, size: float) -> bool:
-    """The empirical margin tests' verdict on one loop: it ran to the end and neither e nor u keeps swinging.
-
-    An oscillation the plant filters out of y (a command chattering at the
-    Nyquist rate) is still a loss of stability: u is looked at too.
-    """
-    if result.status != "complete":
-        return False
-    t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
-    return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
-                or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
-
-
-def realistic_margins(run: SimRun) -> dict[str, Any]:
-    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
-
-    The same test as ``margin_tests``: a gain, then an input
-    delay, bisected at the plant input on the 1 m step from the floor, twice
-    its usual length; stable while neither the error's nor the command's
-    swing stops shrinking.
-    """
-    spec = run.spec
-    step = builtin_profile("step", spec)
-    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
-    size = abs(test.references[0]) or 1.0
-    calibration = noise_free(run.vehicle_calibration or default_calibration())
-
-    def stable_with(gain: float, delay_s: float) -> bool:
-        extra: list[Any] = [(InputGain, {"gain": gain})]
-        if delay_s > 0:
-            extra.append((InputDelay, {"delay_s": delay_s}))
-        return _holds(closed_loop(run, compose(RealisticVehicle(calibration), extra), test), spec, size)
-
-    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
-    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
-    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
-    margins["GM_low_dB"] = None
-    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
-            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
-
-
-def margin_tests(run: SimRun) -> dict[str, Any]:
-    """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
-
-    On the realistic vehicle: its empirical margins (``realistic_margins``).
-
-    The empirical test runs the plant's step (the scenario's reference) for
-    twice its usual length on the plant with the run's structural
-    perturbations (delay, actuator limits and dynamics, parameter scaling),
-    without its disturbances and noise.
-    """
-    if run.vehicle_calibration is not None:
-        return realistic_margins(run)
-    spec = run.spec
-    structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
-    base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
-    structural = [(cls, kwargs) for cls, kwargs in structural if cls is not InputDelay]
-    step = builtin_profile("step", spec, run.scenario.step_reference)
-    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
-    size = abs(test.references[0]) or 1.0
-
-    def stable_with(gain: float, delay_s: float) -> bool:
-        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
-        if base_delay + delay_s > 0:
-            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
-        plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
-        return _holds(closed_loop(run, plant, test), spec, size)
-
-    margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
-    gain = run.controller.linear_gain()
-    note = "of the linear model; input delay, actuator limits and dynamics are not in it"
-    if gain is None:
-        # Any other controller: its Jacobian at the operating point the nominal step settles at.
-        nominal = closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test)
-        if nominal.status == "complete":
-            names = [f"obs.{o.name}" for o in run.controller.card.observations]
-            point = np.array([nominal.array(name)[-1] for name in names])
-            smooth = getattr(run.controller, "smooth_policy", run.controller)  # a sampling planner: its policy prior
-            gain = policy_jacobian(smooth.act, point, observation_steps(run.controller.card.observations, size))
-            what = "the policy" if smooth is run.controller else "the policy prior (the planner samples; its Jacobian is not defined)"
-            note = (f"Jacobian of {what} at the operating point where the nominal step settles (obs = "
-                    f"{np.round(point, 6).tolist()}); " + note)
-    if gain is not None:
-        model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
-        margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
-        margins["linear"]["note"] = note
-    margins["GM_dB"] = margins["empirical"]["GM_dB"]
-    margins["DM_s"] = margins["empirical"]["DM_s"]
-    margins["headline"] = "empirical"
-    return margins
-
-
-def timing_figures(result: LoopResult, rate_hz: float) -> dict[str, Any]:
-    late = result.array("late")
-    compute = result.array("compute")
-    t = result.array("t")
-    period_ms = np.diff(t) * 1e3 if len(t) > 1 else np.array([1e3 / rate_hz])
-
-    def pct(values: np.ndarray, q: float) -> float | None:
-        return float(np.percentile(values, q)) if len(values) else None
-
-    return {
-        "ticks": len(result.rows),
-        "late_ms_p50": pct(late, 50), "late_ms_p99": pct(late, 99), "late_ms_max": float(np.max(late)) if len(late) else None,
-        "period_ms_p50": pct(period_ms, 50), "period_ms_p99": pct(period_ms, 99),
-        "compute_ms_p50": pct(compute, 50), "compute_ms_p99": pct(compute, 99),
-        "overruns": result.overruns,
-        "overrun_policy": OVERRUN_POLICY,
-    }
-
-
-def _manifest(run: SimRun, backend_info: dict[str, Any], status: str) -> dict[str, Any]:
+def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
     cfg = run.config
-    return {
-        **manifest_header("sim", status),
-        "plant": run.plant.describe(),
-        "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
-        "controller": {**run.controller.describe(), "card": run.controller.card.to_dict()},
-        "profile": run.profile.describe(),
-        "loop": {"rate_hz": run.rate_hz, "period_s": 1.0 / run.rate_hz, "clock": "realtime" if cfg.realtime else "simulated",
-                 "overrun_policy": OVERRUN_POLICY},
-        "backend": backend_info,
-        "seed": cfg.seed,
-    }
+    return Manifest(
+        kind="sim", status="running", plant=run.plant.describe(),
+        controller={**run.controller.describe(), "card": run.controller.card.to_dict()},
+        profile=run.profile.describe(),
+        loop={"rate_hz": run.rate_hz, "period_s": 1.0 / run.rate_hz, "clock": "realtime" if cfg.realtime else "simulated",
+              "overrun_policy": OVERRUN_POLICY},
+        sections={
+            "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
+            "backend": backend_info, "seed": cfg.seed,
+        },
+    )
+
+
+def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metrics:
+    """The metrics of a finished loop: metrics, margins, timing and events."""
+    status = result.status
+    metrics = Metrics(status=status, stable=status != "unstable")
+    if result.rows:
+        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
+        metrics.margins = margin_tests(run) if margins and status != "interrupted" else None
+        metrics.with_measurement(run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=metrics.margins))
+    metrics.timing = loop_timing(result.array("t"), result.array("late"), result.array("compute"), result.overruns,
+                                 OVERRUN_POLICY, run.rate_hz)
+    metrics.events = list(result.events)
+    return metrics
 
 
 def measure(run: SimRun, result: LoopResult, margins: bool = True) -> dict[str, Any]:
-    """metrics.json's content for a finished loop: metrics, margins, timing and events."""
-    status = result.status
-    metrics: dict[str, Any] = {"format": RUN_FORMAT, "status": status}
-    if result.rows:
-        t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
-        loop_margins = margin_tests(run) if margins and status != "interrupted" else None
-        measured = run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=loop_margins)
-        stable = measured.pop("stable") and status != "unstable"
-        metrics.update({"stable": stable, **measured, "margins": loop_margins})
-    else:
-        metrics["stable"] = status != "unstable"
-    metrics["timing"] = timing_figures(result, run.rate_hz)
-    metrics["events"] = [e.to_dict() for e in result.events]
-    return metrics
+    """metrics.json's content for a finished loop (``measure_run``, as a dict)."""
+    return measure_run(run, result, margins).to_dict()
 
 
 @dataclass
@@ -446,30 +302,21 @@ class RunOutcome:
 
 
 def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
-    """Run the loop and write the run directory; the log is on disk whatever happens to the run."""
+    """Run the loop and write the run directory (``RunSession``); the log is on disk whatever happens to the run."""
     cfg = run.config
     plant = f"{run.spec.name}_realistic" if run.vehicle_calibration is not None else run.spec.name
     label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
-    path = claim_run_dir(cfg.out) if cfg.out is not None else new_run_dir(cfg.runs_root, label)
-    backend_info = PlantBackend(run.plant).describe()
-    manifest = _manifest(run, backend_info, "running")
-    write_json(path / "manifest.json", manifest)
-    columns_units = _units(run.spec, run.controller)
+    session = RunSession.claim(_manifest(run, PlantBackend(run.plant).describe()), cfg.out, cfg.runs_root, label)
     columns = loop_columns([o.name for o in run.controller.card.observations])
-    with LogWriter(path / "log.csv", columns, columns_units) as log:
+    with session.log(columns, _units(run.spec, run.controller)) as log:
         result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
-    metrics = measure(run, result, margins=cfg.margins)
-    if result.rows:
+    metrics = measure_run(run, result, margins=cfg.margins)
+
+    def plot(path: Path) -> None:
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
-        plot_run(
-            path / "plot.png", t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
-            run.title
-            + ("" if metrics["stable"] else "  (UNSTABLE)"),
-            y_meas=result.array("y_meas"), u_bounds=run.spec.u_bounds, events=metrics["events"],
-        )
-    status = result.status
-    write_json(path / "metrics.json", metrics)
-    manifest["status"] = status
-    manifest["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    write_json(path / "manifest.json", manifest)
-    return RunOutcome(path, status, metrics)
+        plot_run(path, t, r, y, u, run.spec.output_unit, run.spec.input_name, run.spec.input_unit,
+                 run.title + ("" if metrics.stable else "  (UNSTABLE)"), y_meas=result.array("y_meas"),
+                 u_bounds=run.spec.u_bounds, events=[e.to_dict() for e in metrics.events])
+
+    session.finish(metrics, result.status, plot=plot if result.rows else None)
+    return RunOutcome(session.path, result.status, metrics.to_dict())

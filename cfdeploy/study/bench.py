@@ -46,8 +46,9 @@ from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
 from cfdeploy.analysis.compare import spread
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import METRIC_KEYS
-from cfdeploy.record.runlog import write_json
-from cfdeploy.session.simulate import SimConfig, closed_loop, default_profile, margin_tests, measure, prepare
+from cfdeploy.record import write_json
+from cfdeploy.session.closed_loop import closed_loop, margin_tests
+from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration
@@ -207,7 +208,7 @@ def _sim_run(job: Job, seed: int = 0, margins: bool = False, plan: bool = True):
 def _has_planner(model: str | None) -> bool:
     if model is None:
         return False
-    from cfdeploy.controllers.onnx_policy import read_card
+    from cfdeploy.controllers.load import read_card
 
     return "planner" in read_card(Path(model)).export
 

@@ -19,7 +19,8 @@ import numpy as np
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.analysis.metrics import METRIC_KEYS
 from cfdeploy.controllers.onnx_io import linear_policy_graph
-from cfdeploy.session.simulate import PerturbationOptions, SimConfig, closed_loop, default_profile, measure, prepare, trained_models_dir
+from cfdeploy.controllers.load import trained_models_dir
+from cfdeploy.session.simulate import PerturbationOptions, SimConfig, closed_loop, default_profile, measure, prepare
 from sim.plants import PLANTS, make_plant
 from sim.scenarios import SCENARIOS
 
@@ -116,7 +117,7 @@ def _fmt(value: Any) -> str:
 
 def catalog_markdown(root: Path | None = None) -> str:
     """trained_models/README.md: every shipped controller's metrics per plant and test, and how it was trained."""
-    from cfdeploy.controllers.onnx_policy import read_card
+    from cfdeploy.controllers.load import read_card
 
     root = root or trained_models_dir()
     lines = [

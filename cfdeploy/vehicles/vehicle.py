@@ -11,20 +11,25 @@ applies the command, nothing more. Two implement it:
   ``mavlink:<pymavlink connection string>``; PX4 or ArduPilot, thrust as
   normalised throttle.
 
-``vehicle_kind`` picks one by the URI's scheme; ``check_vehicle_uri`` checks a
-URI of either kind without importing or opening anything.
+Each kind of vehicle also supplies a ``VehicleKind`` (its calibration, thrust
+law, URI check and backend), so the flight itself has no switch on the kind.
+``vehicle_for_uri`` picks one by the URI's scheme; ``check_vehicle_uri``
+checks a URI of any kind without opening anything.
 """
 
 from __future__ import annotations
 
+import importlib
+from abc import ABC, abstractmethod
+from pathlib import Path
 from typing import Any, Protocol
 
 from cfdeploy.runtime.backend import Measurement
-from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.card import ModelCard
+from cfdeploy.safety import ThrustCalibration
 
 CRAZYFLIE = "crazyflie"
 MAVLINK = "mavlink"
-_PYMAVLINK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:", "serial:")
 
 
 class TelemetrySample(Protocol):
@@ -80,25 +85,61 @@ class FlightBackend(Protocol):
     def describe(self) -> dict[str, Any]: ...
 
 
+class VehicleKind(ABC):
+    """What a kind of vehicle supplies to a flight: everything ``cfdeploy.session.flight`` must not switch on.
+
+    One instance per kind, ``VEHICLE`` in the kind's package (see
+    ``KINDS``). Adding a kind of vehicle is one new package with a
+    ``FlightBackend`` and a ``VehicleKind``, and one line in ``KINDS``.
+    """
+
+    name: str  # the manifest's backend name, e.g. "crazyflie"
+    command_unit: str  # log.csv's "cmd": the unit the backend sends thrust in
+    vbat_unit: str  # log.csv's "vbat"
+    default_calibration: Path
+
+    def check_uri(self, uri: str) -> str:
+        """``uri`` if this kind can fly it, else BadInput naming the problem. Opens nothing."""
+        return uri
+
+    def check_controller(self, card: ModelCard, model_name: str) -> None:
+        """BadInput where this kind cannot fly the controller (e.g. a control period its telemetry cannot pace)."""
+
+    @abstractmethod
+    def load_calibration(self, path: Path) -> Any:
+        """The vehicle's calibration from its JSON file; ValueError naming the bad field."""
+
+    @abstractmethod
+    def thrust_calibration(self, vehicle: Any) -> ThrustCalibration:
+        """Hover and maximum thrust (N) and the backend's unit, for the safety machine."""
+
+    def thrust_scale(self, vehicle: Any, trained_mass_kg: float) -> float:
+        """Newtons of this vehicle per newton of the policy's action (1: the vehicle it was trained for)."""
+        return 1.0
+
+    @abstractmethod
+    def manifest_sections(self, vehicle: Any, calibration_path: Path, thrust_scale: float, trained_mass_kg: float) -> dict[str, Any]:
+        """The manifest's "calibration" and "thrust_law": what turned the policy's action into commands."""
+
+    @abstractmethod
+    def backend(self, uri: str, vehicle: Any, clock: Any, config: Any, limits: Any, rate_hz: float) -> FlightBackend:
+        """The backend for this flight, not yet opened (``config`` is the ``FlightConfig``)."""
+
+
+# The kinds of vehicle, by name: the package that holds each kind's VEHICLE (imported only when a flight needs it).
+KINDS = {CRAZYFLIE: "cfdeploy.vehicles.crazyflie", MAVLINK: "cfdeploy.vehicles.mavlink_kind"}
+
+
 def vehicle_kind(uri: str) -> str:
     """``"mavlink"`` for ``mavlink:...``, else ``"crazyflie"`` (radio://, udp://, or a mistake its check names)."""
     return MAVLINK if str(uri).strip().startswith("mavlink:") else CRAZYFLIE
 
 
+def vehicle_for_uri(uri: str) -> VehicleKind:
+    """The kind of vehicle a URI names (its scheme picks it)."""
+    return importlib.import_module(KINDS[vehicle_kind(uri)]).VEHICLE
+
+
 def check_vehicle_uri(uri: str) -> str:
     """``uri`` if it is a vehicle URI of either kind, else BadInput naming the problem. Opens nothing."""
-    if vehicle_kind(uri) == MAVLINK:
-        from cfdeploy.vehicles.mavlink import check_connection_string
-
-        return check_connection_string(uri)
-    from cfdeploy.vehicles.crazyflie import check_uri
-
-    try:
-        return check_uri(uri)
-    except BadInput as exc:
-        text = str(uri).strip()
-        if text.startswith(_PYMAVLINK_PREFIXES) and "://" not in text:
-            raise BadInput(f"--uri {text!r}: a MAVLink connection starts with mavlink: (mavlink:{text})") from None
-        if "not a Crazyflie URI" in str(exc):
-            raise BadInput(f"{exc}, or mavlink:CONNECTION for a MAVLink vehicle (e.g. mavlink:udpin:127.0.0.1:14550)") from None
-        raise
+    return vehicle_for_uri(uri).check_uri(uri)

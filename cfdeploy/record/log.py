@@ -1,34 +1,24 @@
-"""The run directory: log.csv, manifest.json, metrics.json and plot.png.
+"""A run's log.csv, written and read, and any CSV log from elsewhere read the same way.
 
 ``log.csv`` has one row per tick and a header whose cells carry their units,
 ``name [unit]`` (e.g. ``y [m]``, ``late [ms]``), so it opens as is in pandas
 and PlotJuggler. It is flushed as it goes (at least every ``flush_s`` of wall
-time), so a killed process loses at most the last 0.1 s. JSON files are
-written atomically (temporary file, then rename): a file that exists is whole.
+time), so a killed process loses at most the last 0.1 s.
 """
 
 from __future__ import annotations
 
 import csv
-import datetime as _dt
-import json
 import math
-import os
-import platform
 import re
-import socket
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.analysis.metrics import json_safe
 
-RUN_FORMAT = 1
 _HEADER_CELL = re.compile(r"^(?P<name>[^\[\]]+?)\s*(?:\[(?P<unit>[^\]]*)\])?$")
 # Many loggers write units in parentheses, "Altitude (m)": read as a unit when nothing else is.
 _PAREN_UNIT = re.compile(r"^(?P<name>.+?)\s*\((?P<unit>[^()]{1,12})\)$")
@@ -73,14 +63,6 @@ class LogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically; NaN becomes null, infinity "inf"."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
 
 
 def parse_header(cells: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -240,118 +222,3 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """
     table = read_table(path)
     return table.columns, table.units
-
-
-@dataclass
-class RunDirectory:
-    """What a run directory holds, read back (``read_run``)."""
-
-    path: Path
-    manifest: dict
-    metrics: dict | None  # None when metrics.json is missing or unreadable (see notes)
-    log: LogTable
-    notes: list[str] = field(default_factory=list)
-
-
-def _read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise BadInput(f"{path}: the {what} is not text") from None
-    except json.JSONDecodeError as exc:
-        raise BadInput(f"{path}: the {what} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
-    except OSError as exc:
-        raise BadInput(f"cannot read {path}: {exc.strerror}") from None
-
-
-def check_format(value: Any, where: Path) -> None:
-    """A run file's ``format`` must be one this version reads."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise BadInput(f"{where}: no run format number (\"format\"); not a cfdeploy run file")
-    if value > RUN_FORMAT:
-        raise BadInput(
-            f"{where} was written by a newer cfdeploy (run format {value}; this one reads format {RUN_FORMAT} "
-            f"and older): upgrade cfdeploy to read it"
-        )
-
-
-def read_run(path: Path) -> RunDirectory:
-    """Read a run directory back: manifest.json (required), metrics.json (if whole), log.csv (required).
-
-    Raises ``BadInput`` with one line naming the file for a missing or
-    corrupt manifest or log and for a run written by a newer format; a
-    missing or corrupt metrics.json is a note (the log can be measured again).
-    """
-    path = Path(path)
-    if not path.exists():
-        raise BadInput(f"no run directory at {path}")
-    if not path.is_dir():
-        raise BadInput(f"{path} is a file, not a run directory (a log from elsewhere? cfdeploy report --import {path})")
-    manifest_path = path / "manifest.json"
-    if not manifest_path.is_file():
-        raise BadInput(f"{path} is not a run directory: it has no manifest.json")
-    manifest = _read_json(manifest_path, "manifest")
-    if not isinstance(manifest, dict):
-        raise BadInput(f"{manifest_path}: the manifest is not a JSON object")
-    check_format(manifest.get("format"), manifest_path)
-    notes: list[str] = []
-    metrics = None
-    metrics_path = path / "metrics.json"
-    if metrics_path.is_file():
-        try:
-            metrics = _read_json(metrics_path, "metrics file")
-            if not isinstance(metrics, dict):
-                raise BadInput(f"{metrics_path}: not a JSON object")
-        except BadInput as exc:
-            notes.append(f"{exc}: the metrics are measured again from log.csv")
-            metrics = None
-        if metrics is not None:
-            check_format(metrics.get("format"), metrics_path)
-    else:
-        notes.append("no metrics.json (the run did not finish?): the metrics are measured from log.csv")
-    log = read_table(path / "log.csv")
-    notes.extend(f"log.csv: {note}" for note in log.notes)
-    return RunDirectory(path, manifest, metrics, log, notes)
-
-
-def manifest_header(kind: str, status: str) -> dict:
-    """What every manifest.json starts with, whatever ran (a simulation, a flight)."""
-    from cfdeploy import __version__
-
-    return {
-        "format": RUN_FORMAT,
-        "kind": kind,
-        "status": status,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "cfdeploy_version": __version__,
-        "command": sys.argv[1:],
-        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "python": platform.python_version()},
-    }
-
-
-def new_run_dir(root: Path, label: str) -> Path:
-    """A fresh directory ``root/<UTC time>-<label>``, never an existing one."""
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{stamp}-{label}"
-    path, n = base, 1
-    while path.exists():
-        n += 1
-        path = base.with_name(f"{base.name}-{n}")
-    path.mkdir(parents=True)
-    return path
-
-
-def claim_run_dir(path: Path) -> Path:
-    """Use ``path`` for a run: create it, or accept it if empty; never overwrite a run."""
-    path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise BadInput(f"--out {path} exists and is not a directory")
-        if any(path.iterdir()):
-            raise BadInput(f"--out {path} is not empty; a run is never written over another")
-    else:
-        try:
-            path.mkdir(parents=True)
-        except OSError as exc:
-            raise BadInput(f"cannot create run directory {path}: {exc.strerror}") from None
-    return path

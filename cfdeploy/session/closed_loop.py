@@ -1,0 +1,138 @@
+"""Closed loops of a prepared simulation: one pass of the loop, and the margin tests that run it again and again.
+
+``closed_loop`` runs a ``SimRun``'s controller on a given plant and profile
+(the run itself, an acceptance test, a margin probe). ``margin_tests`` gives
+both kinds of margin for the run's loop: linear where the controller is
+linear (or its Jacobian at the operating point), empirical always, by
+bisection on loops with a gain or an input delay put in (docs/metrics.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
+from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing
+from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
+from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, run_loop
+from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.runtime.profiles import Profile, builtin_profile
+from cfdeploy.vehicles.plant import PlantBackend
+from sim.perturbations import ActuatorLimits, InputDelay, InputDynamics, InputGain, compose
+from sim.plants import make_plant
+from sim.plants.base import Plant, PlantSpec
+from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.realistic_vehicle import RealisticVehicle, noise_free
+from sim.scenarios import Perturbation
+
+if TYPE_CHECKING:
+    from cfdeploy.session.simulate import SimRun
+
+STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
+
+
+def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False) -> LoopResult:
+    """One pass of the loop: the plant backend, the run's controller, the given profile."""
+    controller = run.controller
+    builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
+    clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
+    with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
+        return run_loop(
+            backend, controller, builder, profile, clock, run.rate_hz, "y",
+            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
+        )
+
+
+def _holds(result: LoopResult, spec: PlantSpec, size: float) -> bool:
+    """The empirical margin tests' verdict on one loop: it ran to the end and neither e nor u keeps swinging.
+
+    An oscillation the plant filters out of y (a command chattering at the
+    Nyquist rate) is still a loss of stability: u is looked at too.
+    """
+    if result.status != "complete":
+        return False
+    t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
+    return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
+                or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+
+
+def realistic_margins(run: SimRun) -> dict[str, Any]:
+    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
+
+    The same test as ``margin_tests``: a gain, then an input
+    delay, bisected at the plant input on the 1 m step from the floor, twice
+    its usual length; stable while neither the error's nor the command's
+    swing stops shrinking.
+    """
+    spec = run.spec
+    step = builtin_profile("step", spec)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+    calibration = noise_free(run.vehicle_calibration or default_calibration())
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Any] = [(InputGain, {"gain": gain})]
+        if delay_s > 0:
+            extra.append((InputDelay, {"delay_s": delay_s}))
+        return _holds(closed_loop(run, compose(RealisticVehicle(calibration), extra), test), spec, size)
+
+    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
+    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
+    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
+    margins["GM_low_dB"] = None
+    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
+            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
+
+
+def margin_tests(run: SimRun) -> dict[str, Any]:
+    """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
+
+    On the realistic vehicle: its empirical margins (``realistic_margins``).
+
+    The empirical test runs the plant's step (the scenario's reference) for
+    twice its usual length on the plant with the run's structural
+    perturbations (delay, actuator limits and dynamics, parameter scaling),
+    without its disturbances and noise.
+    """
+    if run.vehicle_calibration is not None:
+        return realistic_margins(run)
+    spec = run.spec
+    structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
+    base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
+    structural = [(cls, kwargs) for cls, kwargs in structural if cls is not InputDelay]
+    step = builtin_profile("step", spec, run.scenario.step_reference)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    size = abs(test.references[0]) or 1.0
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
+        if base_delay + delay_s > 0:
+            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
+        plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
+        return _holds(closed_loop(run, plant, test), spec, size)
+
+    margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
+    gain = run.controller.linear_gain()
+    note = "of the linear model; input delay, actuator limits and dynamics are not in it"
+    if gain is None:
+        # Any other controller: its Jacobian at the operating point the nominal step settles at.
+        nominal = closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test)
+        if nominal.status == "complete":
+            names = [f"obs.{o.name}" for o in run.controller.card.observations]
+            point = np.array([nominal.array(name)[-1] for name in names])
+            smooth = getattr(run.controller, "smooth_policy", run.controller)  # a sampling planner: its policy prior
+            gain = policy_jacobian(smooth.act, point, observation_steps(run.controller.card.observations, size))
+            what = "the policy" if smooth is run.controller else "the policy prior (the planner samples; its Jacobian is not defined)"
+            note = (f"Jacobian of {what} at the operating point where the nominal step settles (obs = "
+                    f"{np.round(point, 6).tolist()}); " + note)
+    if gain is not None:
+        model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
+        margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
+        margins["linear"]["note"] = note
+    margins["GM_dB"] = margins["empirical"]["GM_dB"]
+    margins["DM_s"] = margins["empirical"]["DM_s"]
+    margins["headline"] = "empirical"
+    return margins

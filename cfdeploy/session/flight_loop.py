@@ -1,0 +1,191 @@
+"""The flight loop: the one loop, in phase with a vehicle's telemetry, under the safety machine; and what it measured.
+
+- in phase with telemetry: each tick acts on the sample that just arrived. It
+  waits for a sample newer than the last one until the tick's deadline plus
+  ``PHASE_MARGIN`` of a period; a sample re-phases the deadline onto its
+  arrival, and when none comes the tick runs on the absolute deadline grid of
+  the monotonic clock (tick k+1 due one period after tick k's deadline), so a
+  silent link still gets a decision every period and the watchdog sees it.
+- the safety machine decides every tick (``cfdeploy.safety``): preflight, the
+  unlock setpoints, the takeoff ramp, the profile with the policy in control
+  (observations from the card through ``ObservationBuilder``), landing, motors
+  off, disarm. SIGINT and SIGTERM are counted, never raised (``StopRequests``):
+  the machine lands on the first, and cuts on the second during a failsafe landing.
+- ``profile_metrics`` and ``link_and_timing_figures`` measure a finished
+  flight the way a simulation is measured, over its FLYING phase.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
+from cfdeploy.runtime.clock import RealTimeClock
+from cfdeploy.runtime.controller import Controller
+from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
+from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.safety import Phase, SafetyMachine, Telemetry
+from cfdeploy.vehicles.vehicle import FlightBackend
+
+PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
+PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
+FLIGHT_COLUMNS = ("phase", "vz", "vbat", "thrust", "cmd", "link")
+FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "thrust": "N", "cmd": "units", "link": "alive"}
+AIRBORNE = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)
+
+
+class StopRequests:
+    """Counts SIGINT and SIGTERM while installed (main thread only); the safety machine reads the count."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.source = "SIGINT (Ctrl-C)"
+        self.times: list[float] = []
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.count += 1
+        self.source = "SIGINT (Ctrl-C)" if signum == signal.SIGINT else "SIGTERM"
+        self.times.append(time.monotonic())
+
+    def __enter__(self) -> "StopRequests":
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+
+# -- the flight loop ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FlightResult(LoopResult):
+    machine: SafetyMachine | None = None
+    fly_t_s: float | None = None  # when the profile began (on the loop's clock, like every row's t)
+
+
+def flight_columns(obs_names: list[str]) -> list[str]:
+    return [*loop_columns(obs_names), *FLIGHT_COLUMNS]
+
+
+class SafetySupervisor:
+    """A vehicle's supervisor for the loop: the safety machine decides every tick's reference and command.
+
+    The policy is in control while the machine has a reference (takeoff ramp,
+    profile, landing); its action u (N, for the plant it was trained on) asks
+    for total thrust ``hover + thrust_scale * u`` of this vehicle
+    (``Flight.thrust_scale``), which the machine clamps, rate-limits or
+    replaces. The command goes to the backend as the machine says: thrust,
+    motors off, emergency stop, disarm.
+    """
+
+    def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
+                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None):
+        self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
+        self.hover_n = machine.calibration.hover_thrust_n
+        self.thrust_scale, self.progress = thrust_scale, progress
+
+    def reference(self, tick: Tick) -> float | None:
+        return self.machine.reference_m(tick[1])
+
+    def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: FlightResult) -> Decision:
+        backend, machine, start = self.backend, self.machine, tick[1]
+        telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
+        link_alive = backend.link_alive(start)
+        command = machine.step(
+            start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
+            stop_requests=self.stops.count, stop_source=self.stops.source,
+            link_lost_reason=None if link_alive else backend.lost_reason,
+        )
+        if command.emergency_stop:
+            backend.emergency_stop()
+        else:
+            backend.apply(0.0 if command.motors_off else command.thrust_n, self.clock.now())
+            if command.phase is Phase.DISARMED:
+                backend.disarm(self.clock.now())
+        if command.phase is Phase.FLYING and result.fly_t_s is None:
+            result.fly_t_s = start
+        z = telemetry.z_m if telemetry is not None else math.nan
+        extras = (
+            PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
+            (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
+            command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
+        )
+        if self.progress is not None and (tick[0] % 10 == 0 or command.events):
+            self.progress(command.phase.value, z)
+        return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done
+
+
+def run_flight_loop(
+    backend: FlightBackend,
+    controller: Controller,
+    machine: SafetyMachine,
+    clock: RealTimeClock,
+    rate_hz: float,
+    stops: StopRequests,
+    sink: Any = None,
+    max_ticks: int | None = None,
+    progress: Callable[[str, float], None] | None = None,
+    thrust_scale: float = 1.0,
+) -> FlightResult:
+    """Fly until the machine is done (armed by preflight before this is called). Every tick is one row.
+
+    The loop is the simulation's (``cfdeploy.runtime.loop.run_ticks``), in phase with
+    the vehicle's telemetry, under the safety machine.
+    """
+    card = controller.card
+    builder = ObservationBuilder(card.observations, "y", 1.0 / rate_hz)
+    result = FlightResult(flight_columns([o.name for o in card.observations]), [], machine=machine)
+    backend.arm(clock.now())
+    schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
+    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress)
+    run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
+    return result
+
+
+# -- what it measured --------------------------------------------------------------------------------------------
+
+
+def link_and_timing_figures(result: FlightResult, backend: FlightBackend, rate_hz: float) -> dict[str, Any]:
+    """metrics.json's "timing" and "link" of a flight: the loop's timing, the telemetry's age, the backend's link figures."""
+    t, age, late, compute = (result.array(c) for c in ("t", "meas_age", "late", "compute"))
+    airborne = np.isin(result.array("phase"), [PHASE_CODES[p.value] for p in AIRBORNE])
+    timing = loop_timing(t, late, compute, result.overruns, OVERRUN_POLICY, rate_hz, late_max=False)
+    return {
+        "timing": {"ticks": timing.pop("ticks"), "rate_hz": rate_hz, **timing},
+        "link": {
+            "telemetry_age_ms_p50": percentile(age, 50), "telemetry_age_ms_p99": percentile(age, 99),
+            "telemetry_age_ms_max_airborne": finite_max(age[airborne]) if airborne.any() else None,
+            "telemetry_age_note": "host side: tick start minus the sample's arrival (the vehicle's own estimate delay is not in it)",
+            **backend.link_figures(),
+        },
+    }
+
+
+def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | None:
+    """The sim metrics (run_metrics) over the FLYING phase, time from the profile's start."""
+    phase = result.array("phase")
+    flying = phase == PHASE_CODES[Phase.FLYING.value]
+    if flying.sum() < 2 or result.fly_t_s is None:
+        return None
+    t = result.array("t")[flying] - result.fly_t_s
+    r, y, u = (result.array(c)[flying] for c in ("r", "y", "u"))
+    keep = np.isfinite(r) & np.isfinite(y) & np.isfinite(u)
+    if keep.sum() < 2:
+        return None
+    measured = run_metrics(t[keep], r[keep], y[keep], u[keep], period_s=1.0 / rate_hz)
+    measured["scope"] = "the profile phase (FLYING) only; t from the profile's start; u is the policy's thrust deviation (N)"
+    return measured
