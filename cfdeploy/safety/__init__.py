@@ -924,7 +924,3 @@ def state_diagram_mermaid() -> str:
         lines.append(f"    {a} --> {b}: {', '.join(kinds)}")
     lines += ["    DISARMED --> [*]", "    EMERGENCY_STOP --> [*]"]
     return "\n".join(lines)
-
-
-if __name__ == "__main__":  # python -m cfdeploy.safety: the blocks docs/safety.md copies
-    print(state_diagram_mermaid(), transition_table_markdown(), limits_table_markdown(), sep="\n\n")
