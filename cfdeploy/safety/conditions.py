@@ -1,0 +1,273 @@
+"""Detection: the code that decides whether each row of the table holds.
+
+Three kinds, by when they are decided (``table.py`` binds each row to one):
+
+- preflight checks, ``(PreflightInputs) -> reason or None``: a reason refuses the start;
+- tick conditions, ``(FlightState, Tick) -> reason or None``: a reason takes the row;
+- command limits, ``(FlightState, Tick, thrust_n) -> (thrust_n, acted)``: the thrust after the limit.
+
+Each function is named after the kind of the row it decides. They decide
+only: which phase change follows, and which row wins when several hold, is
+the table's and the machine's. The reasons carry the measured value and the
+limit; they are what the events and the user read.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
+from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
+from cfdeploy.safety.phases import POLICY_PHASES, Phase
+
+PreflightCheck = Callable[[PreflightInputs], "str | None"]
+TickCondition = Callable[["FlightState", Tick], "str | None"]
+CommandLimit = Callable[["FlightState", Tick, float], "tuple[float, bool]"]
+
+
+@dataclass
+class FlightState:
+    """What the tick conditions and the command limits read besides the tick: one flight's memory.
+
+    The phase clocks are set by the machine when it takes a row; the
+    trackers by ``track_battery`` and ``track_overruns`` every tick, before
+    the rows are decided; the last command by the machine after each tick.
+    """
+
+    profile: ReferenceProfile
+    calibration: ThrustCalibration | None
+    limits: SafetyLimits
+    # the phase clocks
+    armed_t_s: float | None = None
+    takeoff: tuple[float, float, float, float] | None = None  # t0, z0, r1, duration
+    fly_t_s: float | None = None
+    landing_deadline_s: float = math.inf
+    # the trackers
+    low_battery_since_s: float | None = None
+    overrun_history: deque[tuple[float, int]] = field(default_factory=deque)  # (t_s, the loop's overrun count then)
+    overruns_before_window: int = 0
+    # the last command (the rate limit's)
+    last_t_s: float | None = None
+    last_thrust_n: float = 0.0
+
+
+# -- the trackers --------------------------------------------------------------------------------
+
+
+def track_battery(s: FlightState, phase: Phase, k: Tick) -> None:
+    """Low battery must hold in every sample for low_battery_hold_s; a missing sample neither starts nor resets it."""
+    if phase not in POLICY_PHASES:
+        s.low_battery_since_s = None
+        return
+    vbat = None if k.telemetry is None else k.telemetry.vbat_v
+    if vbat is None or not math.isfinite(vbat):
+        return
+    if vbat < s.limits.min_battery_v:
+        if s.low_battery_since_s is None:
+            s.low_battery_since_s = k.telemetry.t_s
+    else:
+        s.low_battery_since_s = None
+
+
+def track_overruns(s: FlightState, k: Tick) -> None:
+    """Keep the overrun count as it was ``overrun_window_s`` ago, so the condition counts the last window only."""
+    history = s.overrun_history
+    history.append((k.t_s, k.overruns))
+    while history and history[0][0] < k.t_s - s.limits.overrun_window_s:
+        s.overruns_before_window = history.popleft()[1]
+
+
+# -- preflight checks ------------------------------------------------------------------------------
+
+
+def preflight_link(p: PreflightInputs) -> str | None:
+    return None if p.link_alive else "the link is not up"
+
+
+def preflight_telemetry(p: PreflightInputs) -> str | None:
+    if p.telemetry is None:
+        return "no telemetry received yet"
+    age = age_s(p.t_s, p.telemetry)
+    if not age <= p.limits.stale_telemetry_s:
+        return f"the newest telemetry is {age * 1e3:.0f} ms old (limit {p.limits.stale_telemetry_s * 1e3:.0f} ms)"
+    return None
+
+
+def preflight_battery(p: PreflightInputs) -> str | None:
+    vbat = None if p.telemetry is None else p.telemetry.vbat_v
+    if vbat is None or not math.isfinite(vbat):
+        return "no battery voltage in the telemetry"
+    if vbat < p.limits.min_preflight_battery_v:
+        return f"battery {vbat:.2f} V is under {p.limits.min_preflight_battery_v:g} V: charge or swap it"
+    return None
+
+
+def preflight_estimator(p: PreflightInputs) -> str | None:
+    if p.telemetry is None:
+        return "no state estimate received yet"
+    limits = p.limits
+    z, vz, var = p.telemetry.z_m, p.telemetry.vz_m_s, p.telemetry.var_z_m2
+    if not (math.isfinite(z) and math.isfinite(vz)):
+        return f"the state estimate is not finite (z = {z!r}, vz = {vz!r})"
+    if not limits.min_rest_z_m <= z <= limits.max_rest_z_m:
+        return f"estimated z = {z:.3f} m at rest, outside [{limits.min_rest_z_m:g}, {limits.max_rest_z_m:g}] m"
+    if abs(vz) > limits.max_rest_abs_vz_m_s:
+        return f"estimated |vz| = {abs(vz):.3f} m/s at rest, over {limits.max_rest_abs_vz_m_s:g} m/s"
+    if var is not None and not var <= limits.max_var_z_m2:
+        return f"the estimator's z variance {var:.3g} m^2 is over {limits.max_var_z_m2:g} m^2 (not converged)"
+    return None
+
+
+def preflight_card(p: PreflightInputs) -> str | None:
+    if p.card is None:
+        return "no model card"
+    if getattr(p.card, "plant", None) != p.plant:
+        return f"the model card was made for plant {getattr(p.card, 'plant', None)!r}, not {p.plant!r}"
+    return None
+
+
+def preflight_calibration(p: PreflightInputs) -> str | None:
+    calibration = p.calibration
+    if calibration is None:
+        return "no vehicle calibration (hover thrust, newtons per unit)"
+    problems = calibration.problems()
+    return f"vehicle calibration {calibration.name or '(unnamed)'}: {'; '.join(problems)}" if problems else None
+
+
+# -- tick conditions -------------------------------------------------------------------------------
+
+
+def link_lost(s: FlightState, k: Tick) -> str | None:
+    if k.link_alive:
+        return None
+    if k.link_lost_reason:
+        return f"the link is lost: {k.link_lost_reason}"
+    return "the link is lost: motors off (the firmware would keep the last thrust for 2 s)"
+
+
+def stale_telemetry(s: FlightState, k: Tick) -> str | None:
+    if k.telemetry is None:
+        return "no telemetry received"
+    age = k.age_s
+    if not age <= s.limits.stale_telemetry_s:
+        return f"the newest telemetry is {age * 1e3:.0f} ms old (limit {s.limits.stale_telemetry_s * 1e3:.0f} ms)"
+    return None
+
+
+def estimate_not_finite(s: FlightState, k: Tick) -> str | None:
+    if math.isfinite(k.z) and math.isfinite(k.vz):
+        return None
+    return f"the state estimate is not finite (z = {k.z!r}, vz = {k.vz!r}): nothing to land on"
+
+
+def geofence_floor(s: FlightState, k: Tick) -> str | None:
+    if k.z < s.limits.min_z_m:
+        return f"estimated z = {k.z:.3f} m is under the floor limit {s.limits.min_z_m:g} m: the estimator is wrong"
+    return None
+
+
+def ceiling(s: FlightState, k: Tick) -> str | None:
+    if k.z > s.limits.ceiling_z_m:
+        return f"z = {k.z:.3f} m is over the ceiling {s.limits.ceiling_z_m:g} m"
+    return None
+
+
+def stop_requested(s: FlightState, k: Tick) -> str | None:
+    return f"{k.stop_source} received" if k.new_stop else None
+
+
+def non_finite_action(s: FlightState, k: Tick) -> str | None:
+    return None if math.isfinite(k.thrust_n) else f"the controller returned thrust {k.thrust_n!r}"
+
+
+def geofence_z(s: FlightState, k: Tick) -> str | None:
+    return f"z = {k.z:.3f} m is over the geofence {s.limits.max_z_m:g} m" if k.z > s.limits.max_z_m else None
+
+
+def geofence_vz(s: FlightState, k: Tick) -> str | None:
+    if abs(k.vz) > s.limits.max_abs_vz_m_s:
+        return f"|vz| = {abs(k.vz):.3f} m/s is over the limit {s.limits.max_abs_vz_m_s:g} m/s"
+    return None
+
+
+def low_battery(s: FlightState, k: Tick) -> str | None:
+    since = s.low_battery_since_s
+    if since is None or k.telemetry is None:
+        return None
+    held = k.telemetry.t_s - since
+    if held >= s.limits.low_battery_hold_s - 1e-9:
+        return f"battery {k.telemetry.vbat_v:.2f} V under {s.limits.min_battery_v:g} V for {held:.2f} s"
+    return None
+
+
+def overruns(s: FlightState, k: Tick) -> str | None:
+    recent = k.overruns - s.overruns_before_window
+    if recent > s.limits.max_overruns:
+        return (f"{recent} loop overruns within {s.limits.overrun_window_s:g} s exceed the limit {s.limits.max_overruns} "
+                f"({k.overruns} in the flight)")
+    return None
+
+
+def takeoff(s: FlightState, k: Tick) -> str | None:
+    if s.armed_t_s is not None and k.t_s - s.armed_t_s >= s.limits.arm_s - 1e-9:
+        return f"unlocked (zero thrust for {k.t_s - s.armed_t_s:.2f} s); taking off from z = {k.z:.3f} m"
+    return None
+
+
+def takeoff_done(s: FlightState, k: Tick) -> str | None:
+    t0, _, r1, duration = s.takeoff
+    return f"reached the first reference {r1:g} m" if k.t_s - t0 >= duration - 1e-9 else None
+
+
+def profile_done(s: FlightState, k: Tick) -> str | None:
+    if k.t_s - s.fly_t_s >= s.profile.duration_s - 1e-9:
+        return f"the profile ended after {s.profile.duration_s:g} s"
+    return None
+
+
+def touchdown(s: FlightState, k: Tick) -> str | None:
+    lim = s.limits
+    if not k.z < lim.touchdown_z_m:
+        return None
+    if abs(k.vz) < lim.touchdown_vz_m_s:
+        return f"on the floor (z = {k.z:.3f} m, vz = {k.vz:.3f} m/s)"
+    if k.t_s >= s.landing_deadline_s:
+        return f"on the floor (z = {k.z:.3f} m) past the landing timeout, |vz| = {abs(k.vz):.3f} m/s"
+    return None
+
+
+def disarm(s: FlightState, k: Tick) -> str | None:
+    return "motors off on the floor"
+
+
+# -- command limits --------------------------------------------------------------------------------
+
+
+def thrust_clamp(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+    lo, hi = s.calibration.min_thrust_n, s.calibration.max_thrust_n
+    clamped = min(max(thrust_n, lo), hi)
+    return clamped, clamped != thrust_n
+
+
+def thrust_rate_limit(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+    dt = 0.0 if s.last_t_s is None else max(k.t_s - s.last_t_s, 0.0)
+    max_step = s.limits.max_thrust_rate_n_s * dt
+    delta = thrust_n - s.last_thrust_n
+    if abs(delta) <= max_step + 1e-12:
+        return thrust_n, False
+    return s.last_thrust_n + math.copysign(max_step, delta), True
+
+
+#: Every condition written above, by when it is decided. table.py checks on import that each is
+#: bound to a row of that kind and that every row is bound to one of these: none is left over.
+PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
+    preflight_link, preflight_telemetry, preflight_battery, preflight_estimator, preflight_card, preflight_calibration,
+)
+TICK_CONDITIONS: tuple[TickCondition, ...] = (
+    link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,
+    geofence_z, geofence_vz, low_battery, overruns, takeoff, takeoff_done, profile_done, touchdown, disarm,
+)
+COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit)

@@ -1,0 +1,163 @@
+"""The limits of the safety layer: every threshold with the reason it is what it is, and the thrust calibration.
+
+``SafetyLimits`` holds the thresholds the conditions compare against (units
+in the names, the reason in each field's metadata: docs/safety.md renders
+them as a table); ``ThrustCalibration`` holds what the machine needs of the
+vehicle (hover and maximum thrust, the backend's command unit).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from cfdeploy.runtime.errors import BadInput
+
+G0_M_S2 = 9.81  # the mass the landing controller uses is hover_thrust_n / G0_M_S2
+
+
+def _limit(default: float | int, why: str) -> Any:
+    return field(default=default, metadata={"why": why})
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Every threshold of the safety layer, units in the names. ``why`` of each is in its metadata.
+
+    Defaults are for a Crazyflie 2.1+ (29 g, docs/crazyflie.md)
+    flying the study's profiles (references 0 to 1 m) indoors.
+    """
+
+    # preflight
+    stale_telemetry_s: float = _limit(
+        0.1,
+        "Telemetry streams at 100 Hz: 100 ms is ten missed samples, never jitter; the issue asks for the "
+        "failsafe within 150 ms of the last packet, which this leaves one 10 ms tick and the link's latency.",
+    )
+    min_preflight_battery_v: float = _limit(
+        3.7,
+        "Unloaded LiPo: 4.2 V full, about 3.7 V nominal. The default calibration sags about 0.3 V at hover, "
+        "so a start under 3.7 V would meet the in-flight limit (3.3 V loaded) within a few minutes.",
+    )
+    min_rest_z_m: float = _limit(-0.05, "At rest the estimate reads about 0; 5 cm under the floor is more than its noise (2 mm).")
+    max_rest_z_m: float = _limit(0.3, "Allows a low stand; higher at rest means the estimator has not converged or the vehicle is elsewhere.")
+    max_rest_abs_vz_m_s: float = _limit(0.1, "A vehicle at rest; ten times the estimate's vz noise (10 mm/s).")
+    max_var_z_m2: float = _limit(
+        1e-3, "Bitcraze's wait-for-the-estimator examples call a Kalman variance within 0.001 converged."
+    )
+    # in flight
+    max_z_m: float = _limit(2.0, "The geofence: above the profiles' 1 m top level with room for overshoot, under an indoor ceiling.")
+    min_z_m: float = _limit(
+        -0.1,
+        "An estimate this far under the floor is a broken estimator: no landing can tell when it touches down, and "
+        "the policy would climb chasing the error.",
+    )
+    ceiling_z_m: float = _limit(
+        2.5,
+        "A landing that cannot stop a climb is a flyaway: cut. 0.5 m over max_z_m is more than a 1.5 m/s climb "
+        "coasts after thrust goes to zero (v^2 / 2g = 0.11 m).",
+    )
+    max_abs_vz_m_s: float = _limit(1.5, "The profiles never need 1 m/s; from 1.5 m/s the landing controller stops within about 0.15 m.")
+    max_thrust_rate_n_s: float = _limit(
+        5.0,
+        "About the rotors' own fastest change (0.44 N over a 0.08 s lag): it costs the vehicle nothing, "
+        "but stops a chattering command from slamming the motors tick to tick.",
+    )
+    max_overruns: int = _limit(
+        10, "More than ten missed 10 ms ticks within overrun_window_s: 0.1 s without a decision, the budget of stale telemetry."
+    )
+    overrun_window_s: float = _limit(
+        1.0, "Overruns count over the last second, not the whole flight: a host that stalls now and then over a long "
+        "flight is not failing; one that misses a tenth of its decisions within a second is."
+    )
+    min_battery_v: float = _limit(3.3, "A Crazyflie lands near 3.3 V loaded (docs/crazyflie.md).")
+    low_battery_hold_s: float = _limit(
+        0.5, "Thrust transients sag the loaded voltage for tens of ms; a flat battery stays low. 0.5 s tells them apart."
+    )
+    # phases
+    arm_s: float = _limit(
+        0.1,
+        "The legacy setpoint stays locked until a zero-thrust setpoint arrives: ten of them at 100 Hz, so one lost "
+        "packet does not leave it locked.",
+    )
+    takeoff_rate_m_s: float = _limit(
+        0.25, "The reference ramps to the first level (0.5 m in 2 s) instead of stepping a policy trained near hover from the floor."
+    )
+    landing_rate_m_s: float = _limit(0.3, "1 m in about 3.3 s; touching down at 0.3 m/s is gentle for the frame.")
+    landing_omega_rad_s: float = _limit(
+        3.0,
+        "The landing controller is a critically damped PD on z (gains omega^2 and 2 omega), well under the rotor "
+        "lag (1 / 0.08 s = 12.5 rad/s) and the estimate's 15 to 40 ms delay, so neither costs it much phase.",
+    )
+    touchdown_z_m: float = _limit(0.03, "On the floor the estimate reads about 0; motors go off only under 3 cm, never in the air.")
+    touchdown_vz_m_s: float = _limit(0.1, "At rest |vz| is noise (10 mm/s); descending it is the landing rate (0.3 m/s).")
+    landing_timeout_margin_s: float = _limit(
+        3.0,
+        "After the expected descent (start height / landing rate) plus this margin, touchdown needs z under "
+        "touchdown_z_m only: noise or the ground cushion can keep |vz| up while the vehicle sits on the floor. "
+        "The z condition is never dropped.",
+    )
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise BadInput(f"safety limits: {f.name} must be a finite number, not {value!r}")
+            if f.name not in ("min_rest_z_m", "min_z_m") and value < 0:
+                raise BadInput(f"safety limits: {f.name} must be >= 0, not {value!r}")
+        for name in ("takeoff_rate_m_s", "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m"):
+            if getattr(self, name) <= 0:
+                raise BadInput(f"safety limits: {name} must be > 0")
+        if not self.min_z_m < self.touchdown_z_m < self.max_z_m < self.ceiling_z_m:
+            raise BadInput("safety limits: need min_z_m < touchdown_z_m < max_z_m < ceiling_z_m")
+        if not self.min_rest_z_m < self.max_rest_z_m:
+            raise BadInput("safety limits: need min_rest_z_m < max_rest_z_m")
+
+
+@dataclass(frozen=True)
+class ThrustCalibration:
+    """What the safety layer needs from the vehicle's calibration (total thrust, newtons).
+
+    ``newtons_per_unit`` is the slope of the backend's command unit (a
+    Crazyflie: N per thrust cmd; MAVLink: N per normalised thrust 1.0); the
+    machine never uses it, the backend does (``units``), and preflight checks
+    that it is there.
+    """
+
+    hover_thrust_n: float  # holds the vehicle out of ground effect
+    max_thrust_n: float  # the most the vehicle may be commanded (a Crazyflie: the firmware's 60000 clip)
+    newtons_per_unit: float
+    min_thrust_n: float = 0.0
+    name: str = ""
+
+    def problems(self) -> list[str]:
+        """What is missing or wrong, in words (empty when usable)."""
+        out = []
+        for name in ("hover_thrust_n", "max_thrust_n", "newtons_per_unit"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                out.append(f"{name} must be a positive number, not {value!r}")
+        if not out and not 0.0 <= self.min_thrust_n < self.hover_thrust_n < self.max_thrust_n:
+            out.append(
+                f"need 0 <= min_thrust_n < hover_thrust_n < max_thrust_n, got {self.min_thrust_n:g}, "
+                f"{self.hover_thrust_n:g}, {self.max_thrust_n:g} N"
+            )
+        return out
+
+    @property
+    def mass_kg(self) -> float:
+        return self.hover_thrust_n / G0_M_S2
+
+    def units(self, thrust_n: float) -> float:
+        """``thrust_n`` in the backend's command unit."""
+        return thrust_n / self.newtons_per_unit
+
+
+def crazyflie_thrust_calibration(vehicle: Any, max_cmd: float = 60000.0) -> ThrustCalibration:
+    """From a vehicle calibration with ``weight_n``, ``newtons_per_cmd`` and ``name``
+    (``sim.plants.crazyflie_realistic.CrazyflieCalibration``); ``max_cmd`` is the firmware's clip."""
+    per_cmd = float(vehicle.newtons_per_cmd)
+    return ThrustCalibration(
+        hover_thrust_n=float(vehicle.weight_n), max_thrust_n=max_cmd * per_cmd, newtons_per_unit=per_cmd, name=str(vehicle.name)
+    )

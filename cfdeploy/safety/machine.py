@@ -1,0 +1,281 @@
+"""Mechanism: the safety machine, which evaluates the table (table.py) tick by tick and forms the command.
+
+What it owns: the phase, the precedence of the rows (preflight runs every
+check and refuses with all that hold; a tick takes at most one phase change,
+the first row in table order that holds from the phase; the command limits
+act after, in table order), what each phase sends (zero thrust to unlock,
+the policy's thrust, the landing controller's, motors off, the emergency
+stop), the phase clocks the conditions read, and the exit code. Which
+condition triggers what is the table's; whether a condition holds is
+conditions.py's. The package docstring (``cfdeploy.safety``) shows how to
+drive it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from cfdeploy.runtime.events import Event
+from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns
+from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
+from cfdeploy.safety.landing import LandingController
+from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
+from cfdeploy.safety.phases import AIRBORNE, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
+from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
+
+# The rows each phase evaluates, in table order (the order is the precedence).
+_PREFLIGHT_ROWS = tuple(r for r in TRANSITIONS if r.when == PREFLIGHT and r.action is Action.REFUSE)
+_TICK_ROWS = {phase: tuple(r for r in TRANSITIONS if r.when == TICK and phase in r.sources) for phase in Phase}
+_COMMAND_ROWS = {phase: tuple(r for r in TRANSITIONS if r.when == COMMAND and phase in r.sources) for phase in Phase}
+
+
+# -- preflight --------------------------------------------------------------------------------
+
+
+def preflight_refusals(
+    t_s: float,
+    telemetry: Telemetry | None,
+    link_alive: bool,
+    card: HasPlant | None,
+    calibration: ThrustCalibration | None,
+    limits: SafetyLimits,
+    plant: str = "crazyflie",
+) -> tuple[Event, ...]:
+    """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely."""
+    inputs = PreflightInputs(t_s, telemetry, link_alive, card, calibration, limits, plant)
+    out = []
+    for row in _PREFLIGHT_ROWS:
+        reason = row.check(inputs)
+        if reason is not None:
+            out.append(Event(t_s, row.kind, reason, row.action.value))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class PreflightResult:
+    refusals: tuple[Event, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.refusals
+
+    def message(self) -> str:
+        """One line for the user."""
+        return "preflight refused: " + "; ".join(e.reason for e in self.refusals) if self.refusals else "preflight passed"
+
+
+# -- the machine --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Command:
+    """What to send this tick, and why.
+
+    ``thrust_n`` is what to send (total thrust, N; 0 when ``motors_off``).
+    ``emergency_stop``: send the vehicle's emergency stop (and stop any
+    keepalive), best effort, since the link may be gone. ``source``: "policy",
+    "landing" or "none". ``requested_thrust_n``: what the source asked for,
+    before the limits (NaN where it is not finite, or none). ``limited``: the
+    limit rows that changed it.
+    """
+
+    t_s: float
+    phase: Phase
+    thrust_n: float
+    motors_off: bool
+    emergency_stop: bool
+    source: str
+    reference_m: float | None
+    requested_thrust_n: float
+    limited: tuple[str, ...] = ()
+    events: tuple[Event, ...] = ()
+
+    @property
+    def done(self) -> bool:
+        """The flight is over: stop the loop (after a normal end, send notify-stop and close)."""
+        return self.phase in TERMINAL
+
+    @property
+    def policy_in_control(self) -> bool:
+        return self.source == "policy"
+
+
+class SafetyMachine:
+    """The safety layer of one flight. See the package docstring (``cfdeploy.safety``) for how to drive it.
+
+    Parameters
+    ----------
+    profile : the reference profile (``reference(t)``, ``duration_s``); its
+        time starts when the takeoff ramp ends.
+    calibration : the vehicle's thrust calibration, or None (preflight refuses).
+    limits : the thresholds (default ``SafetyLimits()``).
+    plant : the plant the model card must be made for.
+    """
+
+    def __init__(
+        self,
+        profile: ReferenceProfile,
+        calibration: ThrustCalibration | None,
+        limits: SafetyLimits | None = None,
+        plant: str = "crazyflie",
+    ):
+        self._state = FlightState(profile, calibration, limits or SafetyLimits())
+        self.plant = plant
+        self.phase = Phase.PREFLIGHT
+        self.events: list[Event] = []
+        self.failsafe = False
+        self.refused = False
+        self.limit_ticks = {row.kind: 0 for row in TRANSITIONS if row.when == COMMAND}
+        self.limit_first_t_s: dict[str, float] = {}
+        self._stops_seen = 0
+        self._landing: LandingController | None = None
+
+    @property
+    def profile(self) -> ReferenceProfile:
+        return self._state.profile
+
+    @property
+    def calibration(self) -> ThrustCalibration | None:
+        return self._state.calibration
+
+    @property
+    def limits(self) -> SafetyLimits:
+        return self._state.limits
+
+    # -- preflight ----------------------------------------------------------------------------
+    def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None) -> PreflightResult:
+        """Run every preflight check; arm if all pass. Refusals are recorded (exit code 2)."""
+        if self.phase is not Phase.PREFLIGHT:
+            raise RuntimeError(f"preflight() in phase {self.phase.value}: it runs once, before arming")
+        refusals = preflight_refusals(t_s, telemetry, link_alive, card, self.calibration, self.limits, self.plant)
+        self.events.extend(refusals)
+        self.refused = bool(refusals)
+        if not refusals:
+            self._take(row_for("armed", Phase.PREFLIGHT), t_s, math.nan, "every preflight check passed")
+        return PreflightResult(refusals)
+
+    # -- the tick -----------------------------------------------------------------------------
+    def reference_m(self, t_s: float) -> float | None:
+        """The reference for the policy this tick, or None when the policy is not in control."""
+        s = self._state
+        if self.phase is Phase.TAKEOFF and s.takeoff is not None:
+            t0, z0, r1, duration = s.takeoff
+            if duration <= 0:
+                return r1
+            return z0 + (r1 - z0) * min(max((t_s - t0) / duration, 0.0), 1.0)
+        if self.phase is Phase.FLYING and s.fly_t_s is not None:
+            return float(self.profile.reference(t_s - s.fly_t_s))
+        return None
+
+    def step(
+        self,
+        t_s: float,
+        telemetry: Telemetry | None,
+        *,
+        link_alive: bool,
+        thrust_n: float = math.nan,
+        overruns: int = 0,
+        stop_requests: int = 0,
+        stop_source: str = "SIGINT (Ctrl-C)",
+        link_lost_reason: str | None = None,
+    ) -> Command:
+        """One tick: take at most one transition of the table, then form the command.
+
+        telemetry : the newest sample (None: none yet); its age is ``t_s - telemetry.t_s``.
+        link_alive : the backend's word on its link.
+        thrust_n : the controller's total thrust (N), asked with ``reference_m(t_s)``;
+            ignored when the policy is not in control, a fault when not finite while it is.
+        overruns : the loop's overrun count so far (the machine counts those within ``overrun_window_s``).
+        stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
+            it every tick is safe); ``stop_source`` names the latest for the event.
+        link_lost_reason : the backend's word on why its link is lost, for the event (optional).
+        """
+        tick = Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
+                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason)
+        self._stops_seen = max(self._stops_seen, stop_requests)
+        track_battery(self._state, self.phase, tick)
+        track_overruns(self._state, tick)
+        raised: list[Event] = []
+        for row in _TICK_ROWS[self.phase]:
+            reason = row.check(self._state, tick)
+            if reason is not None:
+                raised.append(self._take(row, t_s, tick.z, reason))
+                break
+        command = self._command(tick, tuple(raised))
+        self._state.last_t_s, self._state.last_thrust_n = t_s, command.thrust_n
+        return command
+
+    # -- results ------------------------------------------------------------------------------
+    @property
+    def exit_code(self) -> int:
+        """0 after a normal flight, 1 after any failsafe (or a flight not finished), 2 after a refused preflight."""
+        if self.failsafe:
+            return 1
+        if self.phase is Phase.DISARMED:
+            return 0
+        return 2 if self.refused else 1
+
+    @property
+    def must_exit_nonzero(self) -> bool:
+        return self.exit_code != 0
+
+    def failsafe_events(self) -> list[Event]:
+        failsafe_kinds = {(row.kind, row.action.value) for row in TRANSITIONS if row.failsafe}
+        return [e for e in self.events if (e.kind, e.action) in failsafe_kinds]
+
+    def summary(self) -> dict[str, Any]:
+        """For metrics.json: the end, every event, and how often each limit acted."""
+        return {
+            "phase": self.phase.value,
+            "exit_code": self.exit_code,
+            "failsafe": self.failsafe,
+            "events": [e.to_dict() for e in self.events],
+            "limits": {k: {"ticks": n, "first_t_s": self.limit_first_t_s.get(k)} for k, n in self.limit_ticks.items()},
+        }
+
+    # -- internals ----------------------------------------------------------------------------
+    def _take(self, row: Transition, t_s: float, z: float, reason: str) -> Event:
+        event = Event(t_s, row.kind, reason, row.action.value)
+        self.events.append(event)
+        self.failsafe = self.failsafe or row.failsafe
+        previous, self.phase = self.phase, row.target
+        s = self._state
+        if self.phase is Phase.TAKEOFF:
+            r1 = float(self.profile.reference(0.0))
+            s.takeoff = (t_s, z, r1, abs(r1 - z) / self.limits.takeoff_rate_m_s)
+        elif self.phase is Phase.FLYING:
+            s.fly_t_s = t_s
+        elif self.phase in LANDING_PHASES and previous not in LANDING_PHASES:
+            lim = self.limits
+            self._landing = LandingController(self.calibration.hover_thrust_n, lim.landing_rate_m_s, lim.landing_omega_rad_s)
+            self._landing.start(t_s, z)
+            s.landing_deadline_s = t_s + max(z, 0.0) / lim.landing_rate_m_s + lim.landing_timeout_margin_s
+        return event
+
+    def _command(self, tick: Tick, events: tuple[Event, ...]) -> Command:
+        phase = self.phase
+        if phase is Phase.ARMED:
+            s = self._state
+            s.armed_t_s = tick.t_s if s.armed_t_s is None else s.armed_t_s
+            return Command(tick.t_s, phase, 0.0, False, False, "none", None, math.nan, (), events)
+        if phase not in AIRBORNE:
+            return Command(tick.t_s, phase, 0.0, True, phase is Phase.EMERGENCY_STOP, "none", None, math.nan, (), events)
+        if phase in POLICY_PHASES and not tick.policy_asked:
+            # Entered TAKEOFF this tick: the policy was not asked (reference_m was None), so its
+            # thrust_n means nothing; one more unlock setpoint, and the policy flies from the next tick.
+            return Command(tick.t_s, phase, 0.0, False, False, "none", self.reference_m(tick.t_s), math.nan, (), events)
+        if phase in POLICY_PHASES:
+            source, requested, reference = "policy", tick.thrust_n, self.reference_m(tick.t_s)
+        else:
+            source, reference = "landing", self._landing.reference_m(tick.t_s)
+            requested = self._landing.thrust_n(tick.t_s, tick.z, tick.vz)
+        thrust, limited = requested, []
+        for row in _COMMAND_ROWS[phase]:
+            thrust, acted = row.check(self._state, tick, thrust)
+            if acted:
+                limited.append(row.kind)
+                self.limit_ticks[row.kind] += 1
+                self.limit_first_t_s.setdefault(row.kind, tick.t_s)
+        return Command(tick.t_s, phase, thrust, False, False, source, reference, requested, tuple(limited), events)

@@ -1,0 +1,43 @@
+"""The vocabulary of the safety layer: the phases of a flight and the actions a row of the table takes.
+
+Both the table (``table.py``: which condition takes which action) and the
+machine (``machine.py``: what each phase sends) speak in these.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class Phase(str, Enum):
+    PREFLIGHT = "preflight"
+    ARMED = "armed"
+    TAKEOFF = "takeoff"
+    FLYING = "flying"
+    LANDING = "landing"
+    LANDED = "landed"
+    DISARMED = "disarmed"
+    FAILSAFE_LANDING = "failsafe_landing"
+    EMERGENCY_STOP = "emergency_stop"
+
+
+class Action(str, Enum):
+    """What a row of the table does; the value is the Event's ``action``."""
+
+    REFUSE = "refuse"  # preflight: do not start; the caller exits with code 2
+    ARM = "arm"
+    TAKE_OFF = "take_off"  # ramp the reference from the measured z to the first reference
+    FLY_PROFILE = "fly_profile"
+    LAND = "land"  # the normal, controlled landing
+    MOTORS_OFF = "motors_off"  # on the floor: thrust 0
+    DISARM = "disarm"
+    FAILSAFE_LAND = "failsafe_landing"  # the controlled landing, after a fault: the link still works
+    EMERGENCY_STOP = "emergency_stop"  # motors off now and the vehicle's emergency stop: the link does not
+    CLAMP = "clamp"
+    RATE_LIMIT = "rate_limit"
+
+
+AIRBORNE = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)
+POLICY_PHASES = (Phase.TAKEOFF, Phase.FLYING)
+LANDING_PHASES = (Phase.LANDING, Phase.FAILSAFE_LANDING)
+TERMINAL = (Phase.DISARMED, Phase.EMERGENCY_STOP)
