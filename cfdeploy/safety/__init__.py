@@ -1,0 +1,86 @@
+"""The safety layer: one state machine between the controllers and every real vehicle.
+
+PX4's failsafe framework is the model: the safety logic is its own state
+machine, separate from the controllers, and every fault -> action transition
+is a row of one written-down table, ``TRANSITIONS``. The code evaluates the
+table (each row carries the check that decides it), the docs render it
+(docs/safety.md) and the tests run every row (tests/test_safety.py).
+
+As in PX4, mechanism, policy and detection are apart, one module each:
+
+- ``phases.py``: the vocabulary, ``Phase`` and ``Action``;
+- ``limits.py``: every threshold with its reason (``SafetyLimits``) and the
+  vehicle's ``ThrustCalibration``;
+- ``inputs.py``: what the machine is handed (``Telemetry``, the profile, the card);
+- ``conditions.py`` (detection): whether each row holds, with the reason;
+- ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
+- ``landing.py``: the built-in landing controller;
+- ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
+- ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
+
+The machine is pure: no I/O, no threads, no clock. Time is passed in (on the
+clock the measurements are stamped with) and the caller sends what it says.
+It knows nothing of cflib or MAVLink: a backend translates its link status
+into ``link_alive`` and the output thrust into its own command units
+(``ThrustCalibration.units``).
+
+Phases (docs/safety.md has the full diagram, generated from the table)::
+
+    PREFLIGHT -> ARMED -> TAKEOFF -> FLYING -> LANDING -> LANDED -> DISARMED       the normal path
+    TAKEOFF, FLYING, LANDING --a fault, Ctrl-C--> FAILSAFE_LANDING --touchdown--> LANDED
+    ARMED ... FAILSAFE_LANDING --link lost, stale telemetry, no estimate--> EMERGENCY_STOP
+
+Driving it, per tick (every time on the measurement's clock)::
+
+    machine = SafetyMachine(profile, calibration, SafetyLimits())
+    result = machine.preflight(now, telemetry, link_alive=True, card=controller.card)
+    if not result.ok:
+        raise BadInput(result.message())              # exit code 2
+    while True:
+        r = machine.reference_m(now)                  # None: the policy is not in control
+        thrust_n = calibration.hover_thrust_n + policy(obs(r)) if r is not None else math.nan
+        command = machine.step(now, telemetry, link_alive=..., thrust_n=thrust_n,
+                               overruns=loop_overruns, stop_requests=signals_received)
+        send(command)                                 # thrust, or motors off, or emergency stop
+        if command.done:
+            break
+    sys.exit(machine.exit_code)                       # 0, or 1 after any failsafe
+"""
+
+from cfdeploy.safety.docs import limits_table_markdown, state_diagram_mermaid, transition_table_markdown
+from cfdeploy.safety.inputs import HasPlant, ReferenceProfile, Telemetry
+from cfdeploy.safety.landing import LandingController
+from cfdeploy.safety.limits import G0_M_S2, SafetyLimits, ThrustCalibration, crazyflie_thrust_calibration
+from cfdeploy.safety.machine import Command, PreflightResult, SafetyMachine, preflight_refusals
+from cfdeploy.safety.phases import AIRBORNE, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
+from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
+
+__all__ = [
+    "AIRBORNE",
+    "COMMAND",
+    "G0_M_S2",
+    "LANDING_PHASES",
+    "POLICY_PHASES",
+    "PREFLIGHT",
+    "TERMINAL",
+    "TICK",
+    "TRANSITIONS",
+    "Action",
+    "Command",
+    "HasPlant",
+    "LandingController",
+    "Phase",
+    "PreflightResult",
+    "ReferenceProfile",
+    "SafetyLimits",
+    "SafetyMachine",
+    "Telemetry",
+    "ThrustCalibration",
+    "Transition",
+    "crazyflie_thrust_calibration",
+    "limits_table_markdown",
+    "preflight_refusals",
+    "row_for",
+    "state_diagram_mermaid",
+    "transition_table_markdown",
+]
