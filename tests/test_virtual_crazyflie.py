@@ -397,7 +397,7 @@ def test_the_vehicle_stops_by_itself_after_its_duration():
 
 def test_the_command_line_runs_answers_a_scan_probe_and_stops_by_itself():
     process = subprocess.Popen(
-        [sys.executable, "-m", "sim.devices.crazyflie", "--port", "0", "--duration", "1.5", "--sag", "0.2"],
+        [sys.executable, "-m", "cfdeploy", "emulate", "--port", "0", "--duration", "1.5", "--sag", "0.2"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -430,7 +430,7 @@ def test_a_datagram_longer_than_a_crtp_packet_is_dropped_and_the_vehicle_answers
 
 def test_the_command_line_refuses_bad_faults_in_one_line():
     result = subprocess.run(
-        [sys.executable, "-m", "sim.devices.crazyflie", "--port", "0", "--loss", "2", "--duration", "1"],
+        [sys.executable, "-m", "cfdeploy", "emulate", "--port", "0", "--loss", "2", "--duration", "1"],
         capture_output=True,
         text=True,
         timeout=10.0,

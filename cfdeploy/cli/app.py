@@ -329,19 +329,25 @@ def emulate(
     mute_at: Optional[float] = typer.Option(None, help="go mute at this time, s (socket open, no traffic)"),
     die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
     calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
+    sag: Optional[float] = typer.Option(None, help="a Crazyflie's battery sag: extra volts dropped at full thrust (default: the calibration's)"),
     seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
 ) -> None:
     """Run a virtual vehicle in the foreground, for cfdeploy fly --uri: a Crazyflie (udp://127.0.0.1:PORT) or, with --mavlink, a MAVLink multirotor."""
     if mavlink:
+        if sag is not None:
+            raise BadInput("--sag applies to the virtual Crazyflie only, not with --mavlink")
         _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
                          mute_at, die_at, calibration, seed)
         return
     port = 19850 if port is None else port
+    from dataclasses import replace
     from sim.plants.crazyflie_realistic import default_calibration, load_calibration
     from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
 
     try:
         vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
+        if sag is not None:  # checked where the vehicle takes it: one line if it is not a number >= 0
+            vehicle = replace(vehicle, vbat_sag_v=sag)
         faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
                             mute_at_s=mute_at, die_at_s=die_at, seed=seed)
         vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed)
