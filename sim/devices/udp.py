@@ -20,6 +20,9 @@ latency and jitter (each direction; order kept), going mute at a time (socket
 open, nothing received or sent), dying at a time (socket closed: the peer sees
 the link fail).
 
+Every virtual vehicle logs what happens to it (its firmware's decisions, the
+link's mute and death) as ``DeviceEvent`` pairs of time and text.
+
 This module never imports ``cfdeploy``.
 """
 
@@ -35,12 +38,22 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 HOST = "127.0.0.1"
 TICK_S = 0.005  # how often the serve loop wakes when nothing else is due
 
 _Device = TypeVar("_Device", bound="VirtualDevice")
+
+
+class DeviceEvent(NamedTuple):
+    """One event of a virtual vehicle: when, on its clock (s since start), and what, in words.
+
+    A NamedTuple: code that wants the pair unpacks it (``for t, text in events``).
+    """
+
+    t_s: float
+    text: str
 
 
 @dataclass(frozen=True)
@@ -232,7 +245,7 @@ class VirtualDevice:
         return math.inf
 
     def _note(self, now: float, text: str) -> None:
-        """An event of the link (mute, death) for the vehicle's own event log."""
+        """An event of the link (mute, death) for the vehicle's own event log (a ``DeviceEvent``)."""
         raise NotImplementedError
 
     def _wind_down(self) -> None:

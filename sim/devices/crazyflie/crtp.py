@@ -11,19 +11,23 @@ so the header byte is ``port << 4 | 0x0C | channel``; cflib reads only the port
 and channel bits. The byte 0xFF (port 15, channel 3) is the "null packet" that
 cflib's UDP scan sends as a probe.
 
-This module is the codec and the type tables; it owns no socket.
+This module is the codec, the type tables and the errno values replies carry;
+it owns no socket. The tables of contents that log and param serve over it
+are ``toc``'s.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 
 MAX_DATA = 30  # bytes of data after the header (firmware CRTP_MAX_DATA_SIZE)
 NULL_HEADER = 0xFF
+
+# errno values the firmware answers with (cflib maps them to messages).
+EPERM, ENOENT, E2BIG, ENOEXEC, ENOMEM, EEXIST = 1, 2, 7, 8, 12, 17
 
 
 class Port(IntEnum):
@@ -114,37 +118,13 @@ def pack_value(fmt: str, value: float) -> bytes:
     return struct.pack(fmt, integer)
 
 
-@dataclass(frozen=True)
-class TocEntry:
-    """One variable of a log or param table of contents."""
-
-    group: str
-    name: str
-    ctype: str
-    read_only: bool = False
-
-    @property
-    def complete_name(self) -> str:
-        return f"{self.group}.{self.name}"
-
-
-def log_toc_item(entry: TocEntry) -> bytes:
-    """The element description of a log TOC item: type id, group NUL, name NUL."""
-    return bytes((LOG_TYPES[entry.ctype][0],)) + entry.group.encode() + b"\0" + entry.name.encode() + b"\0"
-
-
-def param_toc_item(entry: TocEntry) -> bytes:
-    """The element description of a param TOC item: metadata, group NUL, name NUL."""
-    meta = PARAM_TYPES[entry.ctype][0] | (PARAM_READ_ONLY if entry.read_only else 0)
-    return bytes((meta,)) + entry.group.encode() + b"\0" + entry.name.encode() + b"\0"
-
-
-def toc_crc(items: list[bytes]) -> int:
-    """A CRC32 over the TOC's item descriptions: cflib keys its TOC cache on it."""
-    return zlib.crc32(b"".join(items)) & 0xFFFFFFFF
-
-
 __all__ = [
+    "E2BIG",
+    "EEXIST",
+    "ENOENT",
+    "ENOEXEC",
+    "ENOMEM",
+    "EPERM",
     "LOG_TYPES",
     "LOG_TYPE_BY_ID",
     "MAX_DATA",
@@ -152,9 +132,5 @@ __all__ = [
     "PARAM_TYPES",
     "Packet",
     "Port",
-    "TocEntry",
-    "log_toc_item",
     "pack_value",
-    "param_toc_item",
-    "toc_crc",
 ]
