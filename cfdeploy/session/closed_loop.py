@@ -10,7 +10,7 @@ bisection on loops with a gain or an input delay put in (docs/metrics.md).
 from __future__ import annotations
 
 import contextlib
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -26,10 +26,8 @@ from sim.plants import make_plant
 from sim.plants.base import Plant, PlantSpec
 from sim.plants.crazyflie_realistic import default_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle, noise_free
+from cfdeploy.session.sim_run import SimRun
 from sim.scenarios import Perturbation
-
-if TYPE_CHECKING:
-    from cfdeploy.session.simulate import SimRun
 
 STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
 

@@ -9,7 +9,7 @@ manifest.json, metrics.json and plot.png.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,10 +24,11 @@ from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult, loop_columns
 from cfdeploy.analysis.metrics import run_metrics
 from cfdeploy.analysis.timing import loop_timing
 from cfdeploy.reporting.figures import plot_run
-from cfdeploy.runtime.profiles import Profile, load_profile
+from cfdeploy.runtime.profiles import load_profile
 from cfdeploy.record import Manifest, Metrics
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.run_session import RunSession
+from cfdeploy.session.sim_run import PerturbationOptions, SimConfig, SimRun
 from sim.perturbations import (
     ActuatorLimits,
     InputDelay,
@@ -44,65 +45,6 @@ from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibra
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
-
-
-@dataclass
-class PerturbationOptions:
-    """Perturbations asked for on the command line; each replaces the scenario's of its kind."""
-
-    disturbance: float | None = None
-    disturbance_time_s: float | None = None
-    disturbance_entry: str = "input"
-    noise_sigma: float | None = None
-    noise_time_s: float | None = None
-    delay_s: float | None = None
-    saturation: float | None = None
-    rate_limit: float | None = None
-    unmodelled: bool = False
-    scale: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass
-class SimConfig:
-    plant: str | None = None  # None: crazyflie, or the plant of the --policy model's card
-    controller: str | None = None  # None: lqi, unless a policy is given
-    policy: str | None = None  # an ONNX model: a path, or a bare name in trained_models/<plant>/
-    scenario: str = "nominal"
-    profile: str | None = None  # None: the plant's benchmark test (multistep for the Crazyflie, step otherwise)
-    duration_s: float | None = None
-    rate_hz: float | None = None
-    realtime: bool = False
-    seed: int = 0
-    perturb: PerturbationOptions = field(default_factory=PerturbationOptions)
-    Q: list[float] | None = None
-    R: float | None = None
-    out: Path | None = None
-    runs_root: Path = Path("runs")
-    margins: bool = True
-    plan: bool = True  # a TD-MPC2 model: run its planner (False: the policy prior alone)
-    planner_action: str = "mean"  # which of the plan's actions is applied: mean or elite (cfdeploy.controllers.planner)
-    vehicle: str = "reduced"  # the Crazyflie: the paper's reduced model, or "realistic" (the dry run of a flight)
-    calibration: Path | None = None  # the realistic vehicle's calibration JSON (default: the Crazyflie 2.1+'s)
-
-
-@dataclass
-class SimRun:
-    config: SimConfig
-    spec: PlantSpec
-    scenario: Scenario
-    profile: Profile
-    perturbations: list[Perturbation]
-    plant: Plant
-    controller: Controller
-    rate_hz: float
-    controller_label: str = "lqi"
-    vehicle_calibration: CrazyflieCalibration | None = None  # set where the plant is the realistic vehicle
-
-    @property
-    def title(self) -> str:
-        """plant / controller / scenario / profile, as the table, the plot and the run directory's name say it."""
-        plant = f"{self.spec.name} (realistic: {self.vehicle_calibration.name})" if self.vehicle_calibration is not None else self.spec.name
-        return f"{plant} / {self.controller_label} / {self.scenario.name} / {self.profile.name}"
 
 
 def controller_label(config: SimConfig, policy_path: Path | None) -> str:
