@@ -31,13 +31,13 @@ def untrained(sizes, plant: str, out: Path) -> Path:
 
     from cfdeploy.training.envs import PlantEnv
     from cfdeploy.training.tdmpc2 import Agent, TdMpc2Training, settings_record
-    from cfdeploy.training.tdmpc2_train import export_tdmpc2
+    from cfdeploy.training.tdmpc2.export import export_tdmpc2
 
     torch.manual_seed(0)
     env = PlantEnv(plant)
     agent = Agent(env.observation_space.shape[0], 1, sizes, TdMpc2Training())
     path = out / "tdmpc2.onnx"
-    import cfdeploy.training.tdmpc2_train as tt
+    import cfdeploy.training.tdmpc2.export as tt
 
     tt.PRIOR_PARITY_SAMPLES, tt.PLANNER_PARITY_SAMPLES = 200, 5  # timing, not parity, is measured here
     export_tdmpc2(agent, env, path, {"algorithm": "tdmpc2", "settings": settings_record(sizes, TdMpc2Training())})

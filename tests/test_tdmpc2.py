@@ -19,7 +19,8 @@ from cfdeploy.controllers.planner import PlannerController, load_policy
 from cfdeploy.training.tdmpc2 import (
     Planner, SimNorm, TdMpc2Sizes, TdMpc2Training, WorldModel, bin_values, noise_shapes, soft_ce, symexp, symlog, two_hot, two_hot_inv,
 )
-from cfdeploy.training.tdmpc2_train import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file, train_tdmpc2
+from cfdeploy.training.tdmpc2.export import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file
+from cfdeploy.training.tdmpc2.train import train_tdmpc2
 from cfdeploy.training.train import TrainSettings
 from sim.plants import PLANTS
 from cli_helpers import cfdeploy
@@ -175,7 +176,7 @@ def test_a_prior_missing_the_gate_by_float32_rounding_is_exported_in_float64(tra
     from cfdeploy.training.envs import EnvOptions, PlantEnv
     from cfdeploy.training.export import ExportFailed
     from cfdeploy.training.tdmpc2 import Agent, TdMpc2Sizes, TdMpc2Training
-    from cfdeploy.training.tdmpc2_train import _export, _modules, gate_prior
+    from cfdeploy.training.tdmpc2.export import _export, _modules, gate_prior
 
     state = torch.load(trained.onnx_path.with_suffix(".pt"), weights_only=True)
     env = PlantEnv("nmp", EnvOptions())

@@ -22,7 +22,7 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.config import TRAINING
 from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
 
-ALGORITHMS = ("ddpg", "td3", "ppo", "tdmpc2")  # tdmpc2: cfdeploy.training.tdmpc2_train
+ALGORITHMS = ("ddpg", "td3", "ppo", "tdmpc2")  # tdmpc2: cfdeploy.training.tdmpc2.train
 
 
 @dataclass
@@ -154,7 +154,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     if settings.steps < 1:
         raise BadInput("--steps must be at least 1")
     if settings.algo == "tdmpc2":
-        from cfdeploy.training.tdmpc2_train import train_tdmpc2
+        from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
         result = train_tdmpc2(settings, out_dir, progress=progress)
         return TrainResult(result.onnx_path, result.config_path, result.curve_path, result.wall_time_s, result.parity_error)

@@ -1,9 +1,4 @@
-"""Train TD-MPC2 on a plant's environment and export it: the policy prior and the MPPI planner, each with its card.
-
-Same environments, reward and observation as the stable-baselines3
-controllers (:mod:`cfdeploy.training.envs`). Data are collected by the
-planner itself (after ``seed_steps`` of uniform random actions), one model
-update per environment step, as in the paper.
+"""Export a trained TD-MPC2: the policy prior and the MPPI planner, each an ONNX graph with its card.
 
 Two graphs ship per plant:
 
@@ -20,16 +15,30 @@ against the torch planner on the same inputs and noise, both to 1e-5.
 from __future__ import annotations
 
 import json
-import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+import onnx
+import torch
 
-from cfdeploy.runtime.card import ActionSpec, ModelCard
 from cfdeploy.controllers.onnx_io import OPSET, attach_card
-from cfdeploy.training.export import PARITY_TOLERANCE, onnx_graph, parity_gate, parity_session
+from cfdeploy.runtime.card import ActionSpec, ModelCard
+from cfdeploy.training.envs import EnvOptions, PlantEnv
+from cfdeploy.training.export import (
+    PARITY_TOLERANCE,
+    ExportFailed,
+    onnx_graph,
+    parity_gate,
+    parity_observations,
+    parity_session,
+)
+from cfdeploy.training.tdmpc2.agent import Agent
+from cfdeploy.training.tdmpc2.config import TdMpc2Sizes, TdMpc2Training
+from cfdeploy.training.tdmpc2.layers import exported_activations
+from cfdeploy.training.tdmpc2.planner import PhysicalPlanner, noise_shapes
+from cfdeploy.training.tdmpc2.world_model import PhysicalPrior
 
 PRIOR_PARITY_SAMPLES = 10_000
 PLANNER_PARITY_SAMPLES = 500
@@ -46,74 +55,17 @@ def planner_file(prior_path: Path) -> Path:
     return prior_path.with_name(prior_path.stem + ".planner.onnx")
 
 
-@dataclass
-class TdMpc2Result:
-    onnx_path: Path
-    planner_path: Path
-    config_path: Path
-    curve_path: Path
-    wall_time_s: float
-    parity_error: float
-    planner_parity_error: float
-
-
-def _modules(agent, obs_scale: np.ndarray, low: float, high: float, wide_prior: bool = False):
+def _modules(agent: Agent, obs_scale: np.ndarray, low: float, high: float, wide_prior: bool = False):
     """The torch modules that are exported: prior and planner, physical units at both ends.
 
     ``wide_prior``: only the prior, computing in float64 (see cfdeploy.training.export).
     """
-    import copy
-
-    import torch
-    from torch import nn
-
-    model, planner = agent.model, agent.planner
-
-    class Physical(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.register_buffer("scale", torch.as_tensor(obs_scale, dtype=torch.float32).reshape(1, -1))
-            self.register_buffer("low", torch.tensor([[low]], dtype=torch.float32))
-            self.register_buffer("high", torch.tensor([[high]], dtype=torch.float32))
-
-        def unscale(self, a: torch.Tensor) -> torch.Tensor:
-            u = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
-            return torch.minimum(torch.maximum(u, self.low), self.high)
-
-    class Prior(Physical):
-        """The policy prior's mean; ``wide``: computing in float64 from the float32 quotient on (on a copy of the weights)."""
-
-        def __init__(self, wide: bool = False) -> None:
-            super().__init__()
-            self.wide = wide
-            self.model = copy.deepcopy(model).to(torch.float64) if wide else model
-            if wide:
-                self.low, self.high = self.low.to(torch.float64), self.high.to(torch.float64)
-
-        def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            x = obs / self.scale
-            z = self.model.encode(x.to(torch.float64) if self.wide else x)
-            mean, _, _ = self.model.policy(z, torch.zeros(z.shape[0], 1, dtype=z.dtype))
-            return self.unscale(mean)
-
     if wide_prior:
-        return Prior(wide=True).eval()
-
-    class PhysicalPlanner(Physical):
-        def __init__(self) -> None:
-            super().__init__()
-            self.planner = planner
-
-        def forward(self, obs, prev_mean, pi_eps, eps, term_eps, gumbel):
-            a, mean = self.planner(obs / self.scale, prev_mean, pi_eps, eps, term_eps, gumbel)
-            return self.unscale(a), mean, self.unscale(mean[0:1])
-
-    return Prior().eval(), PhysicalPlanner().eval()
+        return PhysicalPrior(agent.model, obs_scale, low, high, wide=True).eval()
+    return PhysicalPrior(agent.model, obs_scale, low, high).eval(), PhysicalPlanner(agent.planner, obs_scale, low, high).eval()
 
 
 def _export(module, args: tuple, input_names, output_names):
-    from cfdeploy.training.tdmpc2 import exported_activations
-
     with exported_activations():  # Mish from one Exp: onnxruntime's Softplus is slow
         return onnx_graph(module, args, input_names, output_names)
 
@@ -126,8 +78,6 @@ def gate_prior(agent, obs_scale: np.ndarray, low: float, high: float, prior, pri
     float32 graph that misses by rounding alone (an AUV rudder in degrees) is
     built again computing in float64 and gated against the torch prior in float64.
     """
-    import torch
-
     with torch.no_grad():
         expected = prior(torch.as_tensor(physical)).numpy().reshape(-1).astype(np.float64)
 
@@ -140,14 +90,8 @@ def gate_prior(agent, obs_scale: np.ndarray, low: float, high: float, prior, pri
                        tolerance=tolerance)
 
 
-def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: int = 12345) -> tuple[float, float]:
+def export_tdmpc2(agent: Agent, env: PlantEnv, path: Path, training: dict[str, Any], rng_seed: int = 12345) -> tuple[float, float]:
     """Write ``path`` (the prior) and its planner beside it, both with cards; returns both parity errors."""
-    import onnx
-    import torch
-
-    from cfdeploy.training.export import ExportFailed, parity_observations
-    from cfdeploy.training.tdmpc2 import noise_shapes
-
     spec = env.plant_spec
     low, high = spec.u_bounds
     sizes = agent.sizes
@@ -260,104 +204,6 @@ def export_tdmpc2(agent, env, path: Path, training: dict[str, Any], rng_seed: in
     return prior_error, planner_error
 
 
-def _previous_record(checkpoint: Path) -> dict[str, Any]:
-    record_path = checkpoint.with_suffix(".train.json")
-    if not record_path.is_file():
-        return {}
-    record = json.loads(record_path.read_text())
-    return {k: record.get(k) for k in ("steps", "seed", "wall_time_s", "continued_from")}
-
-
-def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
-                 sizes=None, opt=None, log: Callable[[str], None] | None = None, init: Path | None = None) -> TdMpc2Result:
-    """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc)."""
-    import torch
-
-    from cfdeploy.training.envs import EnvOptions, PlantEnv
-    from cfdeploy.training.export import ExportFailed
-    from cfdeploy.training.tdmpc2 import Agent, EpisodeBuffer, TdMpc2Sizes, TdMpc2Training, settings_record
-    from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
-
-    torch.set_num_threads(1)
-    sizes = sizes or TdMpc2Sizes()
-    opt = opt or TdMpc2Training(seed_steps=min(TdMpc2Training().seed_steps, max(settings.steps // 5, 10)))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    env = PlantEnv(settings.plant, EnvOptions(**settings.env))
-    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
-    n_obs = env.observation_space.shape[0]
-    torch.manual_seed(settings.seed)
-    np_rng = np.random.default_rng(settings.seed)
-    agent = Agent(n_obs, 1, sizes, opt)
-    agent.seed(settings.seed)
-    if init is not None:  # go on from a saved model: the seed data come from its planner, not random actions
-        state = torch.load(init, weights_only=True)
-        agent.model.load_state_dict(state["model"])
-    buffer = EpisodeBuffer(opt.buffer_size, n_obs, 1, sizes.horizon, np_rng)
-    obs, _ = env.reset(seed=settings.seed)
-    first, episode, ep_return = True, 0, 0.0
-    curve_steps: list[int] = []
-    curve_returns: list[float] = []
-    last_losses: dict[str, float] = {}
-    t0 = time.perf_counter()
-    for step in range(settings.steps):
-        if step < opt.seed_steps and init is None:
-            a = np_rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
-        else:
-            a = agent.act(obs, first, explore=True).astype(np.float32)
-        first = False
-        u = low + 0.5 * (a + 1.0) * (high - low)
-        next_obs, reward, terminated, truncated, _ = env.step(u)
-        buffer.add(obs, a, reward, next_obs, episode)
-        ep_return += float(reward)
-        obs = next_obs
-        if terminated or truncated:
-            curve_steps.append(step + 1)
-            curve_returns.append(ep_return)
-            if log is not None:
-                log(f"episode {episode} step {step + 1} return {ep_return:.2f} {last_losses}")
-            obs, _ = env.reset()
-            first, episode, ep_return = True, episode + 1, 0.0
-        if step + 1 >= opt.seed_steps and buffer.size > sizes.horizon + 1:
-            updates = opt.seed_steps if step + 1 == opt.seed_steps else 1  # the paper pretrains on the seed data
-            for _ in range(min(updates, 1000)):
-                last_losses = agent.update(*buffer.sample(opt.batch_size))
-        if progress is not None and (step + 1) % 500 == 0:
-            progress(step + 1, settings.steps)
-    wall = time.perf_counter() - t0
-    if progress is not None:
-        progress(settings.steps, settings.steps)
-    curve_path = out_dir / "tdmpc2.curve.png"
-    plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / tdmpc2: learning curve")
-    training_record = {
-        "algorithm": "tdmpc2",
-        "library": "cfdeploy.training.tdmpc2 (written from the paper)",
-        "torch": torch.__version__,
-        "steps": settings.steps,
-        "seed": settings.seed,
-        "wall_time_s": round(wall, 1),
-        "code_version": code_version(),
-        "settings": {"plant": settings.plant, "env": settings.env, **settings_record(sizes, opt)},
-        "continued_from": None if init is None else {"checkpoint": Path(init).name, **_previous_record(Path(init))},
-        "episodes": len(curve_returns),
-        "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
-        "final_losses": last_losses,
-    }
-    torch.save({"model": agent.model.state_dict(), "sizes": asdict(sizes), "opt": asdict(opt)}, out_dir / "tdmpc2.pt")
-    config_path = out_dir / "tdmpc2.train.json"
-    record = {**training_record, "curve": [curve_steps, curve_returns]}
-    config_path.write_text(json.dumps(record, indent=1) + "\n")
-    onnx_path = out_dir / "tdmpc2.onnx"
-    try:
-        prior_error, planner_error = export_tdmpc2(agent, PlantEnv(settings.plant, EnvOptions(**settings.env)), onnx_path, training_record)
-    except ExportFailed as exc:
-        raise TrainingFailed(f"export of {out_dir / 'tdmpc2.pt'} failed: {exc}") from None
-    record["parity_max_abs_error"] = prior_error
-    record["planner_parity_max_abs_error"] = planner_error
-    config_path.write_text(json.dumps(record, indent=1) + "\n")
-    return TdMpc2Result(onnx_path, planner_file(onnx_path), config_path, curve_path, wall, prior_error, planner_error)
-
-
 def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options: dict[str, Any] | None = None,
                       planner: dict[str, Any] | None = None) -> tuple[float, float]:
     """Export a saved ``tdmpc2.pt`` again (with the training record beside it, ``tdmpc2.train.json``).
@@ -365,11 +211,6 @@ def export_checkpoint(checkpoint: Path, plant: str, onnx_path: Path, env_options
     ``planner`` overrides the planner's own sizes (iterations, num_samples, num_elites, num_pi_trajs,
     min_std, temperature): they hold no weights, so a model can plan wider than it was trained to.
     """
-    import torch
-
-    from cfdeploy.training.envs import EnvOptions, PlantEnv
-    from cfdeploy.training.tdmpc2 import Agent, TdMpc2Sizes, TdMpc2Training
-
     checkpoint = Path(checkpoint)
     state = torch.load(checkpoint, weights_only=True)
     record = json.loads(checkpoint.with_suffix(".train.json").read_text())

@@ -1,0 +1,134 @@
+"""Train TD-MPC2 on a plant's environment, then export it (:mod:`cfdeploy.training.tdmpc2.export`).
+
+Same environments, reward and observation as the stable-baselines3
+controllers (:mod:`cfdeploy.training.envs`). Data are collected by the
+planner itself (after ``seed_steps`` of uniform random actions), one model
+update per environment step, as in the paper. The training leaves
+``tdmpc2.pt`` (the weights and both settings records), ``tdmpc2.train.json``
+(the record, with the learning curve), ``tdmpc2.curve.png`` and the two
+graphs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cfdeploy.training.envs import EnvOptions, PlantEnv
+from cfdeploy.training.export import ExportFailed
+from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
+from cfdeploy.training.tdmpc2.agent import Agent
+from cfdeploy.training.tdmpc2.buffer import EpisodeBuffer
+from cfdeploy.training.tdmpc2.config import TdMpc2Sizes, TdMpc2Training, settings_record
+from cfdeploy.training.tdmpc2.export import export_tdmpc2, planner_file
+
+
+@dataclass
+class TdMpc2Result:
+    """What a training wrote (the prior, its planner, the record, the learning curve) and its figures."""
+
+    onnx_path: Path
+    planner_path: Path
+    config_path: Path
+    curve_path: Path
+    wall_time_s: float
+    parity_error: float
+    planner_parity_error: float
+
+
+def _previous_record(checkpoint: Path) -> dict[str, Any]:
+    record_path = checkpoint.with_suffix(".train.json")
+    if not record_path.is_file():
+        return {}
+    record = json.loads(record_path.read_text())
+    return {k: record.get(k) for k in ("steps", "seed", "wall_time_s", "continued_from")}
+
+
+def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
+                 sizes=None, opt=None, log: Callable[[str], None] | None = None, init: Path | None = None) -> TdMpc2Result:
+    """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc)."""
+    torch.set_num_threads(1)
+    sizes = sizes or TdMpc2Sizes()
+    opt = opt or TdMpc2Training(seed_steps=min(TdMpc2Training().seed_steps, max(settings.steps // 5, 10)))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = PlantEnv(settings.plant, EnvOptions(**settings.env))
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    n_obs = env.observation_space.shape[0]
+    torch.manual_seed(settings.seed)
+    np_rng = np.random.default_rng(settings.seed)
+    agent = Agent(n_obs, 1, sizes, opt)
+    agent.seed(settings.seed)
+    if init is not None:  # go on from a saved model: the seed data come from its planner, not random actions
+        state = torch.load(init, weights_only=True)
+        agent.model.load_state_dict(state["model"])
+    buffer = EpisodeBuffer(opt.buffer_size, n_obs, 1, sizes.horizon, np_rng)
+    obs, _ = env.reset(seed=settings.seed)
+    first, episode, ep_return = True, 0, 0.0
+    curve_steps: list[int] = []
+    curve_returns: list[float] = []
+    last_losses: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for step in range(settings.steps):
+        if step < opt.seed_steps and init is None:
+            a = np_rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
+        else:
+            a = agent.act(obs, first, explore=True).astype(np.float32)
+        first = False
+        u = low + 0.5 * (a + 1.0) * (high - low)
+        next_obs, reward, terminated, truncated, _ = env.step(u)
+        buffer.add(obs, a, reward, next_obs, episode)
+        ep_return += float(reward)
+        obs = next_obs
+        if terminated or truncated:
+            curve_steps.append(step + 1)
+            curve_returns.append(ep_return)
+            if log is not None:
+                log(f"episode {episode} step {step + 1} return {ep_return:.2f} {last_losses}")
+            obs, _ = env.reset()
+            first, episode, ep_return = True, episode + 1, 0.0
+        if step + 1 >= opt.seed_steps and buffer.size > sizes.horizon + 1:
+            updates = opt.seed_steps if step + 1 == opt.seed_steps else 1  # the paper pretrains on the seed data
+            for _ in range(min(updates, 1000)):
+                last_losses = agent.update(*buffer.sample(opt.batch_size))
+        if progress is not None and (step + 1) % 500 == 0:
+            progress(step + 1, settings.steps)
+    wall = time.perf_counter() - t0
+    if progress is not None:
+        progress(settings.steps, settings.steps)
+    curve_path = out_dir / "tdmpc2.curve.png"
+    plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / tdmpc2: learning curve")
+    training_record = {
+        "algorithm": "tdmpc2",
+        "library": "cfdeploy.training.tdmpc2 (written from the paper)",
+        "torch": torch.__version__,
+        "steps": settings.steps,
+        "seed": settings.seed,
+        "wall_time_s": round(wall, 1),
+        "code_version": code_version(),
+        "settings": {"plant": settings.plant, "env": settings.env, **settings_record(sizes, opt)},
+        "continued_from": None if init is None else {"checkpoint": Path(init).name, **_previous_record(Path(init))},
+        "episodes": len(curve_returns),
+        "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
+        "final_losses": last_losses,
+    }
+    torch.save({"model": agent.model.state_dict(), "sizes": asdict(sizes), "opt": asdict(opt)}, out_dir / "tdmpc2.pt")
+    config_path = out_dir / "tdmpc2.train.json"
+    record = {**training_record, "curve": [curve_steps, curve_returns]}
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    onnx_path = out_dir / "tdmpc2.onnx"
+    try:
+        prior_error, planner_error = export_tdmpc2(agent, PlantEnv(settings.plant, EnvOptions(**settings.env)), onnx_path, training_record)
+    except ExportFailed as exc:
+        raise TrainingFailed(f"export of {out_dir / 'tdmpc2.pt'} failed: {exc}") from None
+    record["parity_max_abs_error"] = prior_error
+    record["planner_parity_max_abs_error"] = planner_error
+    config_path.write_text(json.dumps(record, indent=1) + "\n")
+    return TdMpc2Result(onnx_path, planner_file(onnx_path), config_path, curve_path, wall, prior_error, planner_error)
