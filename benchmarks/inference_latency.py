@@ -15,7 +15,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.study.catalog import shipped_models
+from cfdeploy.study.model_table import shipped_models
 from cfdeploy.controllers.onnx_policy import OnnxController
 from sim.plants import PLANTS
 

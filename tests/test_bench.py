@@ -11,7 +11,7 @@ import pytest
 
 from cfdeploy.study.bench import BenchConfig, BenchTest, Job, plan, run_job
 from sim.plants.realistic_vehicle import RealisticVehicle
-from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.session.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
 from cli_helpers import cfdeploy

@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from cfdeploy.study.catalog import acceptance
+from cfdeploy.study.acceptance import acceptance
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_policy import OnnxController, read_card
 from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model

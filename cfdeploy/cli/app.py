@@ -203,7 +203,7 @@ def models_lqi(
     root: Optional[Path] = typer.Option(None, help="trained_models directory"),
 ) -> None:
     """Export each plant's LQI baseline as a linear ONNX graph (trained_models/<plant>/lqi.onnx)."""
-    from cfdeploy.study.catalog import export_lqi
+    from cfdeploy.controllers.export_lqi import export_lqi
     from cfdeploy.session.simulate import trained_models_dir
     from sim.plants import PLANTS
 
@@ -220,7 +220,7 @@ def models_table(
     root: Optional[Path] = typer.Option(None, help="trained_models directory"),
 ) -> None:
     """Evaluate every shipped controller and write trained_models/README.md."""
-    from cfdeploy.study.catalog import catalog_markdown
+    from cfdeploy.study.model_table import catalog_markdown
     from cfdeploy.session.simulate import trained_models_dir
 
     root = root or trained_models_dir()
@@ -250,7 +250,7 @@ def models_export(
 @models_app.command("accept")
 def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
     """Run the acceptance tests of each model's plant; exit 1 if any fails."""
-    from cfdeploy.study.catalog import acceptance
+    from cfdeploy.study.acceptance import acceptance
     from cfdeploy.controllers.onnx_policy import read_card
 
     failed = False

@@ -42,7 +42,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.analysis.compare import spread
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import METRIC_KEYS

@@ -1,0 +1,91 @@
+"""The acceptance tests of a shipped controller.
+
+Acceptance (per shipped model): on its plant's nominal step the closed loop
+is stable, e_ss is under 2 % of the step and the output settles within the
+episode. The Crazyflie's controllers also pass the multi-step profile, and
+the multi-step profile under the realities of flight: mass -20 % and +20 %,
+each with a 20 ms input delay and 0.01 m of altitude noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cfdeploy.runtime.loop import LoopResult
+from cfdeploy.session.simulate import PerturbationOptions, SimConfig, SimRun, closed_loop, default_profile, measure, prepare
+
+E_SS_LIMIT = 0.02  # fraction of the step
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    reason: str
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+class ModelRuns:
+    """One model's simulated runs on its plant, each prepared and run once, whoever asks for it.
+
+    The model table and the acceptance tests ask for some of the same runs:
+    the nominal benchmark profile is a table row (with margins) and an
+    acceptance check (without). A run is keyed by what makes its loop
+    (scenario, profile, perturbations); its metrics with and without margins
+    are measured from that one loop. The margin tests run loops of their own
+    after it, and every loop resets the controller and the plant (the
+    planner's generator included), so a run's metrics do not depend on which
+    caller asked first.
+    """
+
+    def __init__(self, path: Path, plant: str):
+        self.path = path
+        self.plant = plant
+        self._loops: dict[tuple[str, str, str], tuple[SimRun, LoopResult]] = {}
+        self._metrics: dict[tuple[tuple[str, str, str], bool], dict[str, Any]] = {}
+
+    def metrics(self, scenario: str = "nominal", profile: str | None = None, margins: bool = False,
+                perturb: PerturbationOptions | None = None) -> dict[str, Any]:
+        """metrics.json's content for the run; ``profile`` None is the plant's benchmark profile."""
+        perturb = perturb or PerturbationOptions()
+        key = (scenario, profile or default_profile(self.plant), repr(perturb))
+        if (key, margins) not in self._metrics:
+            if key not in self._loops:
+                config = SimConfig(plant=self.plant, policy=str(self.path), scenario=scenario, profile=profile, margins=margins,
+                                   perturb=perturb)
+                run = prepare(config)
+                self._loops[key] = (run, closed_loop(run, run.plant, run.profile))
+            run, result = self._loops[key]
+            self._metrics[(key, margins)] = measure(run, result, margins=margins)
+        return self._metrics[(key, margins)]
+
+
+def judge(name: str, metrics: dict[str, Any]) -> Check:
+    """Stable, every step settled within its segment, e_ss under 2 % of each step."""
+    if not metrics.get("stable") or metrics["status"] != "complete":
+        return Check(name, False, f"not stable ({metrics['status']})", metrics)
+    for i, seg in enumerate(metrics["segments"]):
+        step = abs(seg["r_to"] - seg["r_from"])
+        if step == 0:
+            continue
+        if seg["t_s"] is None:
+            return Check(name, False, f"step {i + 1} did not settle", metrics)
+        if seg["e_ss"] > E_SS_LIMIT * step:
+            return Check(name, False, f"step {i + 1}: e_ss {seg['e_ss']:.3g} is over 2 % of the step", metrics)
+    return Check(name, True, "ok", metrics)
+
+
+def acceptance(path: Path, plant: str, runs: ModelRuns | None = None) -> list[Check]:
+    """The model's checks on its plant, in order; ``runs``: the model's runs already made (the model table's)."""
+    if runs is None:
+        runs = ModelRuns(path, plant)
+    checks = [judge("nominal step", runs.metrics(profile="step"))]
+    if plant == "crazyflie":
+        checks.append(judge("multistep", runs.metrics(profile="multistep")))
+        for mass in (0.8, 1.2):
+            perturb = PerturbationOptions(delay_s=0.02, noise_sigma=0.01, scale={"m": mass})
+            checks.append(judge(f"multistep, mass x{mass:g}, 20 ms delay, noise 0.01 m",
+                                runs.metrics(profile="multistep", perturb=perturb)))
+    return checks
