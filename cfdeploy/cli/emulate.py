@@ -1,0 +1,71 @@
+"""``cfdeploy emulate``: a virtual vehicle in the foreground, a Crazyflie or a MAVLink multirotor, for ``cfdeploy fly --uri``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cfdeploy.cli.app import app, out
+from cfdeploy.runtime.errors import BadInput
+
+
+@app.command()
+def emulate(
+    mavlink: bool = typer.Option(False, "--mavlink", help="a virtual MAVLink multirotor (ArduPilot Copter, or --autopilot px4) instead of a Crazyflie"),
+    port: Optional[int] = typer.Option(None, help="UDP port on 127.0.0.1 (0: any free one; default 19850, or 14555 with --mavlink: fly it with mavlink:udpout)"),
+    gcs_port: int = typer.Option(14550, help="--mavlink: the UDP port it streams to, as SITL does (fly it with mavlink:udpin:127.0.0.1:PORT)"),
+    autopilot: str = typer.Option("ardupilot", help="--mavlink: ardupilot or px4"),
+    origin_at: float = typer.Option(0.0, help="--mavlink: its EKF origin is set at this time, s (no altitude before it)"),
+    no_origin: bool = typer.Option(False, "--no-origin", help="--mavlink: never set the EKF origin (armable, but never an altitude)"),
+    duration: float = typer.Option(600.0, help="stop by itself after this many seconds"),
+    loss: float = typer.Option(0.0, help="packet loss rate, each direction (0..1)"),
+    loss_from: float = typer.Option(0.0, help="loss starts at this time, s (so a link can connect first)"),
+    latency_ms: float = typer.Option(0.0, help="added one-way latency, ms"),
+    jitter_ms: float = typer.Option(0.0, help="latency jitter, +/- ms"),
+    mute_at: Optional[float] = typer.Option(None, help="go mute at this time, s (socket open, no traffic)"),
+    die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
+    calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
+    seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
+) -> None:
+    """Run a virtual vehicle in the foreground, for cfdeploy fly --uri: a Crazyflie (udp://127.0.0.1:PORT) or, with --mavlink, a MAVLink multirotor."""
+    if mavlink:
+        _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
+                         mute_at, die_at, calibration, seed)
+        return
+    port = 19850 if port is None else port
+    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
+    from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
+
+    try:
+        vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
+        faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
+                            mute_at_s=mute_at, die_at_s=die_at, seed=seed)
+        vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed)
+        vcf.start()
+    except (ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    out.print(f"virtual Crazyflie on {vcf.uri} for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    out.print(serve_in_foreground(vcf), highlight=False)
+
+
+def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, loss_from, latency_ms, jitter_ms, mute_at, die_at,
+                     calibration, seed) -> None:
+    from sim.plants.crazyflie_realistic import load_calibration
+    from sim.devices.crazyflie import LinkFaults
+    from sim.devices.mavlink import DEFAULT_PORT, HOST, VirtualMavlinkVehicle, serve_in_foreground
+
+    try:
+        plant = load_calibration(calibration) if calibration is not None else None
+        faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
+                            mute_at_s=mute_at, die_at_s=die_at, seed=seed)
+        vehicle = VirtualMavlinkVehicle(DEFAULT_PORT if port is None else port, gcs=(HOST, gcs_port), autopilot=autopilot,
+                                        calibration=plant, origin_at_s=origin_at_s, faults=faults, duration_s=duration, seed=seed)
+        vehicle.start()
+    except (ValueError, OSError) as exc:
+        raise BadInput(str(exc)) from None
+    origin = "never" if origin_at_s is None else f"at {origin_at_s:g} s"
+    out.print(f"virtual {autopilot} multirotor on udp {HOST}:{vehicle.port}, streaming to {HOST}:{gcs_port}, EKF origin {origin}; "
+              f"fly it with --uri {vehicle.gcs_uri} (or {vehicle.uri}) for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    out.print(serve_in_foreground(vehicle), highlight=False)

@@ -1,0 +1,58 @@
+"""``cfdeploy fly``: a real or virtual vehicle under the safety layer, one run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.progress import Progress, TextColumn
+
+from cfdeploy.cli.app import app, err, out
+from cfdeploy.cli.format import metrics_table
+from cfdeploy.reporting.format import fmt
+
+
+@app.command()
+def fly(
+    policy: str = typer.Option(..., help="an ONNX controller: a path, or a bare name (td3.onnx) in trained_models/crazyflie/"),
+    profile: str = typer.Option("multistep", help="step, multistep or a CSV file (time_s,reference)"),
+    duration: Optional[float] = typer.Option(None, help="profile length, s (default: the profile's)"),
+    uri: str = typer.Option("radio://0/80/2M/E7E7E7E7E7", help="the vehicle: a Crazyflie at radio://DONGLE/CHANNEL/RATE/ADDRESS or udp://HOST:PORT (cfdeploy emulate), or a PX4/ArduPilot multirotor at mavlink:CONNECTION, any pymavlink connection string (e.g. mavlink:udpin:127.0.0.1:14550; cfdeploy emulate --mavlink)"),
+    calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json; for mavlink: quad250_mavlink.json)"),
+    connect_timeout: float = typer.Option(5.0, help="give up connecting after this many seconds"),
+    keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
+    plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: fly its MPPI planner (--no-plan: the policy prior alone)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
+) -> None:
+    """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
+    from cfdeploy.vehicles.vehicle import check_vehicle_uri
+
+    check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
+    from cfdeploy.session.flight import FlightConfig, fly as run_flight, prepare_flight
+
+    flight = prepare_flight(FlightConfig(
+        policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
+        connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,
+    ))
+    # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
+    with Progress(TextColumn("{task.description}"), console=err, transient=True) as bar:
+        task = bar.add_task(f"connecting to {flight.config.uri}")
+        outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
+    metrics = outcome.metrics
+    if "overall" in metrics:
+        out.print(metrics_table(metrics, f"flight / {flight.controller.path.stem} / {flight.profile.name}"))
+    link = metrics["link"]
+    out.print(
+        f"link: telemetry age p50 {fmt(link['telemetry_age_ms_p50'])} ms, p99 {fmt(link['telemetry_age_ms_p99'])} ms, "
+        f"loss {fmt(link['telemetry_loss'])}, round trip {fmt(link['round_trip_ms'])} ms"
+    )
+    for event in metrics["safety"]["events"]:
+        if event["action"] in ("failsafe_landing", "emergency_stop"):
+            err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
+    for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
+        if event["text"].startswith(("emergency stop", "no link", "left to", "the flight ended", "the autopilot did not")):
+            err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['text']}", highlight=False)
+    err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
+    if outcome.exit_code:
+        raise typer.Exit(outcome.exit_code)
