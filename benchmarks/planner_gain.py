@@ -15,7 +15,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.study.catalog import shipped_models
+from cfdeploy.study.model_table import shipped_models
 from cfdeploy.controllers.load import read_card
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.simulate import SimConfig, measure, prepare

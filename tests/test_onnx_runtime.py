@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from cfdeploy.study.catalog import acceptance
+from cfdeploy.study.acceptance import acceptance
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.load import read_card
 from cfdeploy.controllers.onnx_policy import OnnxController
