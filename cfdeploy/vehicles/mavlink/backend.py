@@ -1,0 +1,496 @@
+"""The MAVLink backend: a PX4 or ArduPilot multirotor, through pymavlink, as a flight backend.
+
+It owns the link and nothing else, like the cflib backend: the flight loop
+(``cfdeploy.session.flight``) owns time and the safety machine owns every decision.
+``--uri mavlink:<pymavlink connection string>`` selects it (``udpin:HOST:PORT``,
+``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial device
+``/dev/ttyACM0[,BAUD]``); the string is checked before anything is opened
+(``cfdeploy.vehicles.mavlink.uri``). The link itself, its receive thread and
+what it keeps are ``cfdeploy.vehicles.mavlink.link``; what differs between
+the autopilots is ``cfdeploy.vehicles.mavlink.autopilots``.
+
+What it does, in order (docs/mavlink.md has the why of each step):
+
+- ``open``: the connection under its own deadline (``connect_timeout_s``); a
+  receive thread that stamps every message on the loop's clock; our own GCS
+  HEARTBEAT at 1 Hz; the vehicle's HEARTBEAT, which says the autopilot (PX4 or
+  ArduPilot; anything else is refused) and the frame (a multirotor, or refused);
+  AUTOPILOT_VERSION; the parameters it needs (ArduPilot: GUID_OPTIONS,
+  MOT_THST_HOVER, GUID_TIMEOUT...; PX4: MPC_THR_HOVER, COM_OF_LOSS_T...), the
+  autopilot's hover throttle checked against the calibration's;
+  LOCAL_POSITION_NED and GLOBAL_POSITION_INT at the loop rate, SYS_STATUS,
+  ATTITUDE and EXTENDED_SYS_STATE slower, with MAV_CMD_SET_MESSAGE_INTERVAL.
+  Then it waits for a fresh altitude: the loop never closes on one that has not
+  arrived, and a vehicle that sends none within the connect timeout (ArduPilot
+  sends no LOCAL_POSITION_NED before its EKF origin is set, and zeros in
+  GLOBAL_POSITION_INT) is refused with one line, before anything is changed on
+  it. Only then is it set up for thrust control, each parameter verified by
+  reading it back: its setpoint timeout (GUID_TIMEOUT, PX4's COM_OF_LOSS_T)
+  down to 0.5 s for the flight, since until it runs out the autopilot keeps the
+  last throttle of a host that died; ArduPilot gets GUID_OPTIONS bit 3 (raw
+  throttle; without it the thrust field means a climb rate) and mode
+  GUIDED_NOGPS. Then zero-thrust setpoints stream at 20 Hz until the loop takes
+  over (PX4 needs them for a second before OFFBOARD).
+- ``arm`` (before the first tick): PX4 switches to OFFBOARD; both arm with
+  MAV_CMD_COMPONENT_ARM_DISARM, confirmed by the autopilot's own HEARTBEAT.
+- ``apply(thrust_n)``: one SET_ATTITUDE_TARGET per tick (type_mask 7: body
+  rates ignored; a level quaternion at the heading the vehicle had when armed;
+  the thrust as normalised throttle through the vehicle calibration). The
+  pre-stream stops at the first one, so a host that stops deciding leaves the
+  autopilot's own setpoint timeout to act (GUID_TIMEOUT: altitude hold;
+  COM_OF_LOSS_T: PX4's offboard-loss action).
+- ``link_alive``: no socket error, the autopilot still in our mode (a mode the
+  pilot or a failsafe picked ends our control), and the newest altitude at most
+  ``watchdog_s`` old. Each LOCAL_POSITION_NED is a sample only if its
+  time_boot_ms is newer than the last one's (a repeat is not fresh).
+- ``emergency_stop`` (the machine's motors-off failsafe) never cuts the motors
+  of a MAVLink vehicle in the air: on the ground it disarms; in the air it hands
+  the vehicle to the autopilot (mode LAND, its own landing on its own
+  estimate); with no link nothing arrives, and the autopilot's setpoint timeout
+  acts. After the pilot or a failsafe took the vehicle, it sends nothing.
+- ``disarm`` (the machine's DISARMED, on the floor) and ``safe_stop`` (every
+  exit): disarm only on the ground, retrying while the autopilot's land detector
+  settles; possibly airborne (an exception in the loop), LAND; no link, leave
+  it to the autopilot's failsafe. On the ground and disarmed, the parameters it
+  changed and the mode are put back as they were.
+
+Sends come from the loop's thread (setpoints) and the receive thread
+(heartbeat, time sync, pre-stream) under one lock; nothing the loop calls
+waits on the link, except ``arm`` and ``safe_stop``, outside the ticks. What
+it did and what it saw the autopilot do are ``events`` (``Event``; the kinds
+are ``cfdeploy.vehicles.mavlink.events``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from cfdeploy.runtime.backend import Measurement
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.events import Event
+from cfdeploy.vehicles.mavlink import events as kinds
+from cfdeploy.vehicles.mavlink.autopilots import ARDUPILOT, AUTOPILOTS, PX4, AutopilotProfile, mode_name
+from cfdeploy.vehicles.mavlink.calibration import MavlinkCalibration
+from cfdeploy.vehicles.mavlink.events import written
+from cfdeploy.vehicles.mavlink.link import Heartbeat, Link, open_connection
+from cfdeploy.vehicles.mavlink.protocol import LANDED_STATES, MULTIROTOR_TYPES, RESULT_NAMES, mavlink, result_name
+from cfdeploy.vehicles.mavlink.setup import ModeWatch, VehicleSetup
+from cfdeploy.vehicles.mavlink.uri import parse_connection
+
+PRESTREAM_PERIOD_S = 0.05  # 20 Hz: PX4 wants more than 2 Hz
+PX4_PRESTREAM_S = 1.1  # PX4 switches to OFFBOARD only after a second of setpoints
+CONFIRM_TIMEOUT_S = 2.0  # for a HEARTBEAT to confirm armed / disarmed
+DISARM_TIMEOUT_S = 3.0  # the autopilot's land detector takes about 1 s to agree it is down
+DISARM_RETRY_S = 0.25
+HOVER_TOLERANCE = 0.1  # |calibration's hover throttle - the autopilot's| allowed
+# Ignore the body rates (7): fly the quaternion and the thrust.
+TYPE_MASK_ATTITUDE_THRUST = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+
+@dataclass
+class Control:
+    """What the backend has done with the vehicle since arming: what ``emergency_stop`` and ``safe_stop`` go by."""
+
+    armed_by_us: bool = False
+    thrust_sent: bool = False  # a positive throttle since arming: the vehicle may be in the air
+    disarm_requested: bool = False  # the machine said: on the floor, disarm
+    handed_over: bool = False  # emergency stop: no more setpoints, the autopilot decides
+    attitude: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # the setpoints' quaternion (w, x, y, z)
+
+
+@dataclass
+class Prestream:
+    """Zero-thrust setpoints from the receive thread, from set-up until the loop's first ``apply``."""
+
+    on: bool = False
+    t0: float | None = None  # when it started, on the loop's clock
+    next_s: float = 0.0
+
+
+class MavlinkBackend:
+    """A MAVLink multirotor through pymavlink. ``apply(thrust_n, now)`` takes TOTAL thrust in newtons.
+
+    Parameters
+    ----------
+    uri : mavlink:<pymavlink connection string> (checked before anything is opened).
+    calibration : the vehicle's thrust calibration (``MavlinkCalibration``).
+    clock : the loop's clock (``now()`` in seconds); every message is stamped on it.
+    connect_timeout_s : the HEARTBEAT and the first fresh altitude must come within this.
+    rate_hz : the loop's rate: LOCAL_POSITION_NED and GLOBAL_POSITION_INT are asked for at it.
+    watchdog_s : ``link_alive`` turns False when the newest altitude is older than this.
+    hover_tolerance : refuse when the autopilot's hover throttle and the calibration's differ by more.
+    """
+
+    name = "mavlink"
+    paced_by_telemetry = True
+
+    def __init__(
+        self,
+        uri: str,
+        calibration: MavlinkCalibration,
+        clock: Any,
+        *,
+        connect_timeout_s: float = 5.0,
+        rate_hz: float = 100.0,
+        watchdog_s: float = 0.1,
+        hover_tolerance: float = HOVER_TOLERANCE,
+    ) -> None:
+        self.connection = parse_connection(uri)
+        self.uri = self.connection.uri
+        if not (connect_timeout_s > 0 and math.isfinite(connect_timeout_s)):
+            raise BadInput(f"--connect-timeout must be a number of seconds > 0, not {connect_timeout_s!r}")
+        if not (rate_hz > 0 and math.isfinite(rate_hz)):
+            raise BadInput(f"the loop rate must be a positive number of Hz, not {rate_hz!r}")
+        self.calibration = calibration
+        self.clock = clock
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.rate_hz = float(rate_hz)
+        self.watchdog_s = float(watchdog_s)
+        self.hover_tolerance = float(hover_tolerance)
+        self.link = Link(clock, self.watchdog_s, calibration.battery_cells, on_heartbeat=self._on_heartbeat,
+                         on_tick=self._on_tick)
+        self.watch = ModeWatch()
+        self.setup = VehicleSetup(self.link, self.uri, calibration, self.watch, self._event,
+                                  connect_timeout_s=self.connect_timeout_s, hover_tolerance=self.hover_tolerance)
+        self.control = Control()
+        self.prestream = Prestream()
+        self.events: list[Event] = []
+        self.last_cmd = 0.0
+        self.setpoints_sent = 0
+        self._opened = False
+        self._stopped = False
+        self._closed = False
+
+    # -- what the loop waits on (the link's) ---------------------------------------------------------
+    @property
+    def sample(self) -> Any:
+        return self.link.sample
+
+    @property
+    def lost_reason(self) -> str | None:
+        return self.link.lost_reason
+
+    def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
+        return self.link.wait_for_sample(after_seq, until_s)
+
+    def link_alive(self, now: float) -> bool:
+        return self.link.link_alive(now)
+
+    # -- small helpers -------------------------------------------------------------------------
+    @property
+    def profile(self) -> AutopilotProfile | None:
+        """PX4's or ArduPilot's, once the vehicle's HEARTBEAT said which."""
+        return self.setup.profile
+
+    @property
+    def autopilot(self) -> str | None:
+        return self.profile.name if self.profile is not None else None
+
+    def _event(self, kind: str, reason: str, action: str) -> None:
+        self.events.append(Event(self.clock.now(), kind, reason, action))
+
+    # -- connecting ------------------------------------------------------------------------------
+    def open(self) -> None:
+        deadline = time.monotonic() + self.connect_timeout_s
+        link = self.link
+        try:
+            link.start(open_connection(self.connection, deadline, self.connect_timeout_s))
+            if not link.wait(lambda: link.heartbeat is not None, deadline):
+                why = f": {link.socket_error}" if link.socket_error else f" within {self.connect_timeout_s:g} s (no HEARTBEAT from an autopilot)"
+                raise BadInput(f"no vehicle answered at {self.uri}{why}")
+            setup = self.setup
+            setup.identify()
+            setup.request_version()
+            setup.read_parameters()
+            setup.check_hover()
+            setup.request_streams(self.rate_hz)
+            setup.wait_for_altitude(deadline)
+            setup.set_up_thrust_control()
+            self.prestream.t0 = self.clock.now()
+            self.prestream.on = True
+            self._opened = True
+        except BaseException:
+            self.setup.restore()
+            self.close()
+            raise
+
+    # -- what the receive thread calls ---------------------------------------------------------------
+    def _on_heartbeat(self, previous: Heartbeat | None, hb: Heartbeat, now: float) -> str | None:
+        """Each HEARTBEAT of the vehicle, under the link's lock: what the autopilot did, and whether our control
+        ended (the reason the link now counts as lost, or None)."""
+        autopilot = AUTOPILOTS.get(hb.autopilot)
+        if previous is not None and previous.armed != hb.armed:
+            kind, said = (kinds.AUTOPILOT_ARMED, "armed") if hb.armed else (kinds.AUTOPILOT_DISARMED, "disarmed")
+            self.events.append(Event(now, kind, f"the autopilot reports {said}", "none"))
+        if previous is not None and previous.custom_mode != hb.custom_mode:
+            self.events.append(Event(now, kinds.AUTOPILOT_MODE, f"the autopilot reports mode {mode_name(autopilot, hb.custom_mode)}",
+                                     "none"))
+        watch, control, lost = self.watch, self.control, None
+        if watch.control_mode is not None:
+            if hb.custom_mode == watch.control_mode:
+                watch.confirmed = True
+            elif watch.confirmed and watch.left is None:
+                watch.left = lost = (
+                    f"the autopilot left {mode_name(autopilot, watch.control_mode)} for {mode_name(autopilot, hb.custom_mode)} "
+                    "(a failsafe or the pilot took over)"
+                )
+        if (control.armed_by_us and previous is not None and previous.armed and not hb.armed
+                and not control.disarm_requested and not control.handed_over and watch.left is None):
+            watch.left = lost = "the autopilot disarmed on its own"
+        return lost
+
+    def _on_tick(self, now: float) -> None:
+        prestream = self.prestream
+        if prestream.on and not self.control.handed_over and now >= prestream.next_s:
+            prestream.next_s = now + PRESTREAM_PERIOD_S
+            self._send_setpoint(0.0, now)
+
+    # -- what the loop uses --------------------------------------------------------------------------
+    def read(self, now: float) -> Measurement | None:
+        sample = self.link.sample
+        if sample is None:
+            return None
+        signals = {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s}
+        vbat_cell_v = self.link.report.vbat_cell_v
+        if vbat_cell_v is not None:
+            signals["vbat"] = vbat_cell_v  # per cell: the safety limits are a LiPo cell's
+        return Measurement(sample.t_s, signals)
+
+    def arm(self, now: float) -> None:
+        """Switch PX4 to OFFBOARD (after a second of setpoints) and arm; BadInput when the autopilot refuses."""
+        profile, link = self.profile, self.link
+        if profile.name == PX4:
+            waited = self.clock.now() - (self.prestream.t0 or 0.0)
+            if waited < PX4_PRESTREAM_S:
+                time.sleep(PX4_PRESTREAM_S - waited)
+            self.setup.set_mode(profile.control_mode)
+        yaw = link.report.yaw_rad if link.report.yaw_rad is not None else 0.0
+        self.control.attitude = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))  # level, at the heading it has now
+        t0 = self.clock.now()
+        result = link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise BadInput(f"{self.setup.label()} refused to arm: {result_name(result)}{link.recent_statustext(t0 - 0.5)}")
+        self.control.armed_by_us = True
+        link.request_heartbeat()
+        if not link.wait_armed(True, time.monotonic() + CONFIRM_TIMEOUT_S, t0):
+            raise BadInput(f"{self.setup.label()} accepted the arm command but its HEARTBEAT never said armed")
+        with link.cond:
+            left = self.watch.left
+        if left is not None:
+            raise BadInput(f"{self.setup.label()}: {left} while arming")
+        self._event(kinds.ARMED, f"armed in {profile.control_mode}; heading {math.degrees(yaw):.1f} deg held level", "arm")
+
+    def _send_setpoint(self, throttle: float, now: float) -> None:
+        target = self.link.target
+        if target is None:
+            return
+        if self.link.send("set_attitude_target_send", int(now * 1000.0) & 0xFFFFFFFF, target[0], target[1],
+                          TYPE_MASK_ATTITUDE_THRUST, self.control.attitude, 0.0, 0.0, 0.0, float(throttle)):
+            self.setpoints_sent += 1
+
+    def thrust_cmd(self, thrust_n: float) -> float:
+        """Total thrust (N) as normalised throttle, within [0, 1]."""
+        return self.calibration.throttle(thrust_n)
+
+    def apply(self, u: float, now: float) -> None:
+        """Send total thrust ``u`` (N) as one SET_ATTITUDE_TARGET (throttle through the calibration)."""
+        throttle = self.thrust_cmd(u)
+        self.last_cmd = throttle
+        self.prestream.on = False  # the loop streams from now on; if it stops, the autopilot's timeout acts
+        if self.control.handed_over or self.link.conn is None:
+            return
+        if throttle > 0.0:
+            self.control.thrust_sent = True
+        self._send_setpoint(throttle, now)
+
+    def _ask_disarm(self) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM 0, its ACK not awaited. Never forced (21196): that cuts the motors in the air."""
+        self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+    def _ask_land(self) -> None:
+        """The profile's landing mode, its ACK not awaited."""
+        self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *self.profile.mode_params(self.profile.land_mode))
+
+    def disarm(self, now: float) -> None:
+        """The machine says the vehicle is on the floor: ask to disarm (``safe_stop`` makes sure)."""
+        control = self.control
+        control.disarm_requested = True
+        if self.link.target is not None and control.armed_by_us and not control.handed_over:
+            self._ask_disarm()
+
+    def emergency_stop(self) -> None:
+        """Never a motor cut in the air: on the ground disarm, in the air hand over to the autopilot's LAND."""
+        control = self.control
+        if control.handed_over:
+            return
+        control.handed_over = True
+        self.prestream.on = False
+        with self.link.cond:
+            left = self.watch.left
+            self.watch.control_mode = None  # mode changes from here on are the autopilot's
+        if left is not None or not control.armed_by_us:
+            if left is not None:
+                self._event(kinds.EMERGENCY_STOP, f"emergency stop: nothing sent, {left}", "none")
+            return
+        if not control.thrust_sent:
+            self._ask_disarm()
+            self._event(kinds.EMERGENCY_STOP, "emergency stop on the ground: disarm asked", "disarm")
+            return
+        self._ask_land()
+        self._event(
+            kinds.EMERGENCY_STOP,
+            f"emergency stop in the air: setpoints stopped, {self.profile.land_mode} asked (if it does not arrive: "
+            f"{self.profile.setpoint_loss})",
+            "land",
+        )
+
+    # -- leaving ----------------------------------------------------------------------------------
+    def safe_stop(self) -> None:
+        """Leave the vehicle safe (idempotent): disarmed on the ground, landing in the air, or to its own failsafe."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self.prestream.on = False
+        link, control = self.link, self.control
+        if link.conn is None or self.profile is None:
+            return
+        hb = link.heartbeat
+        armed = hb is not None and hb.armed
+        if not armed and not control.armed_by_us:
+            self.setup.restore()
+            return
+        if not link.lives():
+            self._event(kinds.LINK_LOST, f"no link at the end: the autopilot's own failsafe acts ({self.profile.setpoint_loss})",
+                        "none")
+            return
+        if self.watch.left is not None:
+            if armed:
+                self._event(kinds.LEFT_TO_AUTOPILOT, f"left to the autopilot: {self.watch.left}", "none")
+            else:
+                self.setup.restore()
+            return
+        if control.disarm_requested or not control.thrust_sent:  # on the ground: the machine landed it, or it never lifted
+            if not self._disarm_on_ground():
+                self._request_land(kinds.DISARM_FAILED, "the autopilot did not disarm on the floor")
+        elif armed:  # it may be in the air and the machine did not land it: an exception, or an emergency stop
+            self._request_land(kinds.ENDED_IN_AIR, "the flight ended in the air")
+        if link.heartbeat is not None and not link.heartbeat.armed:
+            self.setup.restore()
+
+    def _disarm_on_ground(self) -> bool:
+        """Zero throttle and disarm, again every 0.25 s, until the HEARTBEAT says disarmed (ArduPilot refuses
+        a disarm until its land detector agrees, about 1 s after touchdown)."""
+        link = self.link
+        t0 = self.clock.now()
+        deadline = time.monotonic() + DISARM_TIMEOUT_S
+        next_ask = 0.0
+        while time.monotonic() < deadline:
+            now = self.clock.now()
+            if not self.control.handed_over:
+                self._send_setpoint(0.0, now)
+            if time.monotonic() >= next_ask:
+                next_ask = time.monotonic() + DISARM_RETRY_S
+                self._ask_disarm()
+                link.request_heartbeat()
+            if link.wait_armed(False, time.monotonic() + PRESTREAM_PERIOD_S, t0):
+                self._event(kinds.DISARMED, f"disarmed on the ground after {self.clock.now() - t0:.2f} s", "disarm")
+                return True
+            if link.socket_error is not None:
+                return False
+        return False
+
+    def _request_land(self, kind: str, why: str) -> None:
+        t0 = self.clock.now()
+        with self.link.cond:
+            self.watch.control_mode = None
+        self.control.handed_over = True
+        profile = self.profile
+        result = self.link.command(mavlink.MAV_CMD_DO_SET_MODE, *profile.mode_params(profile.land_mode), retries=2)
+        if result is None:
+            self._event(kind, f"{why}: {profile.land_mode} asked, no answer: nothing reaches the autopilot, "
+                              f"its own failsafe acts ({profile.setpoint_loss})", "land")
+            return
+        said = RESULT_NAMES.get(result, str(result))
+        self._event(kind, f"{why}: {profile.land_mode} asked ({said}{self.link.recent_statustext(t0)}); "
+                          "the autopilot lands and disarms", "land")
+
+    def close(self) -> None:
+        """Stop the receive thread and close the connection. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self.link.close()
+
+    # -- figures -------------------------------------------------------------------------------------
+    def link_figures(self) -> dict[str, Any]:
+        """Altitude samples received and lost (from the gaps in time_boot_ms), MAVLink sequence gaps, round trip."""
+        link = self.link
+        with link.cond:
+            received, span = link.altitude.received, link.altitude.span_ms
+        period_ms = 1000.0 / self.rate_hz
+        expected = span / period_ms + 1 if received else 0
+        rtt = sorted(link.rtt_ms)
+        packets, sequence_lost = link.packet_counts()
+        landed, hb = link.report.landed_state, link.heartbeat
+        return {
+            "telemetry_received": received,
+            "telemetry_expected": round(expected) if received else 0,
+            "telemetry_loss": (max(0.0, 1.0 - received / expected) if expected else None),
+            "telemetry_repeats_ignored": link.altitude.repeats,
+            "round_trip_ms": (float(rtt[len(rtt) // 2]) if rtt else None),
+            "round_trip_note": "TIMESYNC request to answer, host side, once a second; median over the flight",
+            "setpoints_sent": self.setpoints_sent,
+            "link_lost_reason": link.lost_reason,
+            "mavlink_bad_data": link.bad_data,
+            "mavlink_packets_received": packets,
+            "mavlink_sequence_lost": sequence_lost,
+            "global_position_int_received": link.report.global_count,
+            "landed_state_last_reported": LANDED_STATES.get(landed) if landed is not None else None,
+            "armed_at_end": hb.armed if hb is not None else None,
+            "autopilot_events": [written(event) for event in list(self.events)],
+            "statustext": [{"t_s": t, "severity": s, "text": text} for t, s, text in list(link.statustext)],
+        }
+
+    def describe(self) -> dict[str, Any]:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            pymavlink_version = version("pymavlink")
+        except PackageNotFoundError:
+            pymavlink_version = "unknown"
+        profile, link, setup = self.profile, self.link, self.setup
+        hb = setup.at_connect
+        return {
+            "name": self.name,
+            "uri": self.uri,
+            "connection": self.connection.describe(),
+            "pymavlink": pymavlink_version,
+            "mavlink": "2.0",
+            "autopilot": self.autopilot,
+            "autopilot_version": link.version.get("flight_sw_version", "unknown"),
+            "autopilot_custom_version": link.version.get("flight_custom_version", "unknown"),
+            "vehicle_type": MULTIROTOR_TYPES.get(hb.vehicle_type) if hb is not None else None,
+            "system_id": link.target[0] if link.target else None,
+            "component_id": link.target[1] if link.target else None,
+            "mode_at_connect": mode_name(self.autopilot, hb.custom_mode) if hb is not None else None,
+            "control": {
+                "mode": profile.control_mode if profile else None,
+                "message": "SET_ATTITUDE_TARGET",
+                "type_mask": TYPE_MASK_ATTITUDE_THRUST,
+                "attitude": "level unit quaternion at the heading when armed",
+                "thrust": "normalised throttle 0..1" + (" (GUID_OPTIONS bit 3)" if profile and profile.name == ARDUPILOT else ""),
+                "setpoint_loss": profile.setpoint_loss if profile else None,
+            },
+            "parameters": dict(setup.parameters),
+            "parameter_changes": {k: dict(v) for k, v in setup.parameter_changes.items()},
+            "message_intervals": setup.message_intervals,
+            "altitude_source": "LOCAL_POSITION_NED z and vz (down-positive, negated), a sample only when its time_boot_ms is new",
+            "battery": f"SYS_STATUS voltage_battery / {self.calibration.battery_cells} cells",
+            "watchdog_s": self.watchdog_s,
+            "hover_tolerance": self.hover_tolerance,
+        }
