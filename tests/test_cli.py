@@ -184,7 +184,8 @@ def test_the_dry_run_of_a_flight_flies_the_realistic_vehicle_with_its_calibratio
         runs[name] = (json.loads((out / "manifest.json").read_text()), json.loads((out / "metrics.json").read_text()),
                       pd.read_csv(out / "log.csv"))
     manifest, metrics, log = runs["realistic"]
-    assert manifest["plant"]["name"] == "crazyflie_realistic" and manifest["plant"]["calibration"] == "cf21plus_default"
+    assert manifest["plant"]["name"] == "crazyflie" and manifest["plant"]["model"] == "crazyflie_realistic"
+    assert manifest["plant"]["calibration"] == manifest["plant"]["vehicle"] == "cf21plus_default"
     assert metrics["status"] == "complete" and metrics["stable"]
     assert [round(s["r_to"], 3) for s in metrics["segments"]] == [0.5, 1.0, 0.5]
     assert runs["reduced"][0]["plant"]["name"] == "crazyflie"

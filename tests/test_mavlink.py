@@ -123,7 +123,7 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
     assert link["round_trip_ms"] < 20.0
     assert metrics["timing"]["period_ms_p50"] == pytest.approx(10.0, abs=0.5)
     assert np.median(periods) == pytest.approx(10.0, abs=0.5) and np.percentile(periods, 99) < 25.0
-    assert any(e["text"].startswith("disarmed on the ground") for e in link["autopilot_events"])
+    assert any(e["reason"].startswith("disarmed on the ground") for e in link["autopilot_events"])
 
 
 def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_floor(tmp_path):
@@ -176,7 +176,7 @@ def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_
     assert stop["kind"] in ("stale_telemetry", "link_lost")
     log = read_log(tmp_path / "run")
     assert CODE[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
-    assert any(e["text"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
+    assert any(e["reason"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
     # Its own failsafe, not a fall: level at the altitude it had, then its own landing.
     assert holding.armed and holding.mode == "GUIDED_NOGPS" and holding.z_m > 0.25
     assert abs(held.z_m - holding.z_m) < 0.1 and abs(held.vz_mps) < 0.2

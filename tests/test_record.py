@@ -69,3 +69,16 @@ def test_a_manifest_without_a_plant_is_one_line(tmp_path):
     (run / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BadInput, match="names no plant"):
         load_runs([run])
+
+
+def test_a_dry_run_on_the_realistic_vehicle_reports_beside_a_flight(tmp_path):
+    # The realistic Crazyflie is the reduced plant's vehicle with a calibration: its dry run and a flight are one plant.
+    dry = tmp_path / "dry"
+    proc = cfdeploy("sim", "--policy", "td3", "--vehicle", "realistic", "--profile", "step", "--duration", "4", "--no-margins",
+                    "--out", dry)
+    assert proc.returncode == 0, proc.stderr
+    manifest = json.loads((dry / "manifest.json").read_text())
+    assert manifest["plant"]["name"] == "crazyflie" and manifest["plant"]["model"] == "crazyflie_realistic"
+    proc = cfdeploy("report", dry, OLD / "v0.1-flight-td3", "--out", tmp_path / "cmp.md")
+    assert proc.returncode == 0, proc.stderr
+    assert "sim td3 vs flight td3" in proc.stdout and "M_p" in proc.stdout

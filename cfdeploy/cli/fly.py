@@ -30,6 +30,7 @@ def fly(
 
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
     from cfdeploy.session.flight import FlightConfig, fly as run_flight, prepare_flight
+    from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do, and why
 
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
@@ -51,8 +52,8 @@ def fly(
         if event["action"] in ("failsafe_landing", "emergency_stop"):
             err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
     for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
-        if event["text"].startswith(("emergency stop", "no link", "left to", "the flight ended", "the autopilot did not")):
-            err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['text']}", highlight=False)
+        if event["kind"] in HANDOVER_KINDS:
+            err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['reason']}", highlight=False)
     err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
     if outcome.exit_code:
         raise typer.Exit(outcome.exit_code)

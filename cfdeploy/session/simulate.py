@@ -202,10 +202,19 @@ def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
     return units
 
 
+def _plant_record(run: SimRun) -> dict[str, Any]:
+    """The manifest's plant: the realistic Crazyflie is the same plant as the reduced one, with a vehicle model and a
+    calibration (so a dry run and a flight of it are runs of one plant, and report side by side)."""
+    described = run.plant.describe()
+    if run.vehicle_calibration is None:
+        return described
+    return {**described, "name": run.spec.name, "model": described.get("name"), "vehicle": run.vehicle_calibration.name}
+
+
 def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
     cfg = run.config
     return Manifest(
-        kind="sim", status="running", plant=run.plant.describe(),
+        kind="sim", status="running", plant=_plant_record(run),
         controller={**run.controller.describe(), "card": run.controller.card.to_dict()},
         profile=run.profile.describe(),
         loop={"rate_hz": run.rate_hz, "period_s": 1.0 / run.rate_hz, "clock": "realtime" if cfg.realtime else "simulated",

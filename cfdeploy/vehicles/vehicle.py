@@ -127,7 +127,7 @@ class VehicleKind(ABC):
 
 
 # The kinds of vehicle, by name: the package that holds each kind's VEHICLE (imported only when a flight needs it).
-KINDS = {CRAZYFLIE: "cfdeploy.vehicles.crazyflie", MAVLINK: "cfdeploy.vehicles.mavlink_kind"}
+KINDS = {CRAZYFLIE: "cfdeploy.vehicles.crazyflie", MAVLINK: "cfdeploy.vehicles.mavlink.kind"}
 
 
 def vehicle_kind(uri: str) -> str:

@@ -28,7 +28,6 @@ This module never imports ``cfdeploy``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import random
 import select
@@ -88,20 +87,6 @@ class LinkFaults:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite time >= 0 s, not {value}")
-
-
-def link_faults_from_args(args: argparse.Namespace) -> LinkFaults:
-    """The faults a vehicle's command line asks for with --loss, --loss-from, --latency-ms, --jitter-ms,
-    --mute-at, --die-at and --seed."""
-    return LinkFaults(
-        loss=args.loss,
-        loss_from_s=args.loss_from,
-        latency_ms=args.latency_ms,
-        jitter_ms=args.jitter_ms,
-        mute_at_s=args.mute_at,
-        die_at_s=args.die_at,
-        seed=args.seed,
-    )
 
 
 class VirtualDevice:

@@ -36,6 +36,5 @@ HANDOVER_KINDS = frozenset({EMERGENCY_STOP, LINK_LOST, LEFT_TO_AUTOPILOT, ENDED_
 
 
 def written(event: Event) -> dict[str, Any]:
-    """One event as metrics.json has it: ``Event.to_dict()``, and its reason under "text" too, which the
-    command line reads until it filters by kind."""
-    return {**event.to_dict(), "text": event.reason}
+    """One event as metrics.json has it (``Event.to_dict()``)."""
+    return event.to_dict()

@@ -8,7 +8,7 @@ flies a real vehicle through pymavlink flies this one unchanged::
     with VirtualMavlinkVehicle(port=0, duration_s=30) as vehicle:     # port 0: any free port
         ... cfdeploy fly --uri vehicle.uri                            # mavlink:udpout:127.0.0.1:PORT
 
-    python -m sim.devices.mavlink --port 14555 --gcs-port 14550 --no-origin --duration 60
+    cfdeploy emulate --mavlink --port 14555 --gcs-port 14550 --no-origin --duration 60
 
 It binds 127.0.0.1:PORT and answers whoever talks to it (``mavlink:udpout:...``);
 with ``gcs`` it also streams to that address until someone does, as SITL and a
@@ -56,16 +56,22 @@ stops by itself after ``duration_s``, and never imports ``cfdeploy``.
 The package, one module per concern: ``autopilot`` (the autopilot without
 I/O: modes, arming, setpoints, parameters, failsafes, the vertical
 controller), ``vehicle`` (``VirtualMavlinkVehicle``: the UDP device, the
-plant, and the MAVLink messages it sends and handles), ``cli`` (the command
-line above).
+plant, and the MAVLink messages it sends and handles, and
+``serve_in_foreground`` for ``cfdeploy emulate --mavlink``, its one command line).
 """
 
 from sim.devices.mavlink.autopilot import Autopilot
-from sim.devices.mavlink.cli import main, serve_in_foreground
-from sim.devices.mavlink.vehicle import DEFAULT_CALIBRATION, DEFAULT_GCS_PORT, DEFAULT_PORT, MavlinkVehicleState, VirtualMavlinkVehicle
+from sim.devices.mavlink.vehicle import (
+    DEFAULT_CALIBRATION,
+    DEFAULT_GCS_PORT,
+    DEFAULT_PORT,
+    MavlinkVehicleState,
+    VirtualMavlinkVehicle,
+    serve_in_foreground,
+)
 from sim.devices.udp import HOST, TICK_S, LinkFaults
 
 __all__ = [
     "DEFAULT_CALIBRATION", "DEFAULT_GCS_PORT", "DEFAULT_PORT", "HOST", "TICK_S", "Autopilot", "LinkFaults", "MavlinkVehicleState",
-    "VirtualMavlinkVehicle", "main", "serve_in_foreground",
+    "VirtualMavlinkVehicle", "serve_in_foreground",
 ]

@@ -369,3 +369,16 @@ class VirtualMavlinkVehicle(VirtualDevice):
         self._emit("command_ack", command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         if then is not None:
             self._send_message(then, now)
+
+
+def serve_in_foreground(vehicle: VirtualMavlinkVehicle) -> str:
+    """Serve a started vehicle until its duration ends, it dies, or Ctrl-C; stop it; return a summary line."""
+    vehicle.serve_until_done()
+    s = vehicle.state()
+    how = "died" if s.dead else "stopped"
+    failsafes = ", ".join(kind for _, kind in s.failsafes) or "none"
+    return (
+        f"{how} at t = {s.t_s:.1f} s{' (muted before)' if s.muted else ''}: z = {s.z_m:.3f} m, {s.mode}, "
+        f"{'armed' if s.armed else 'disarmed'}{' (never armed)' if not s.ever_armed else ''}, failsafes: {failsafes}, "
+        f"{s.setpoint_count} setpoints, {s.packets_in} packets in, {s.packets_out} out"
+    )
