@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cfdeploy.runtime.errors import BadInput
@@ -118,3 +119,15 @@ def test_builtin_profile_scaled_past_the_range_is_bad_input() -> None:
 def test_non_positive_or_non_finite_duration_is_bad_input(duration: float) -> None:
     with pytest.raises(BadInput, match="--duration"):
         load_profile("step", CRAZYFLIE, duration_s=duration)
+
+
+def test_the_identification_profile_steps_both_ways_then_chirps_within_the_fence():
+    profile = load_profile("ident", plant_spec("crazyflie"))
+    levels, times = np.array(profile.references), np.array(profile.times_s)
+    assert profile.name == "ident" and profile.duration_s == 20.0
+    assert levels.max() == pytest.approx(1.0) and levels.min() == pytest.approx(0.3)
+    assert (np.diff(levels) > 0).any() and (np.diff(levels) < 0).any()  # steps up and down
+    holds = np.diff(times)
+    chirp = holds[(times[:-1] >= 12.0)][:-1]  # the half-periods, before the last hold
+    assert len(chirp) >= 8 and chirp[0] > chirp[-1] and chirp.min() >= 0.2 - 1e-9  # they shrink, never below 0.2 s
+    assert np.all(np.diff(levels) != 0)  # every step changes the reference

@@ -1,8 +1,10 @@
 """Reference profiles: piecewise-constant references over a run.
 
 A profile is a list of (time, reference) steps and a duration. The built-in
-ones are ``step`` (the plant's benchmark step from rest) and ``multistep``
-(0 -> 0.5 -> 1.0 -> 0.5 of the plant's reference scale, each level held 10 s);
+ones are ``step`` (the plant's benchmark step from rest), ``multistep``
+(0 -> 0.5 -> 1.0 -> 0.5 of the plant's reference scale, each level held 10 s)
+and ``ident`` (a flight made for system identification: steps up and down of
+several sizes, then a square chirp, 20 s; ``IDENT_STEPS``);
 any other name is read as a CSV file with a header ``time_s,reference`` and
 one row per step, in increasing time, the first at t = 0.
 """
@@ -18,7 +20,26 @@ from pathlib import Path
 from cfdeploy.runtime.errors import BadInput
 from sim.plants.base import PlantSpec
 
-BUILTIN = ("step", "multistep")
+BUILTIN = ("step", "multistep", "ident")
+
+# The identification profile, in fractions of the plant's step reference: a hover hides model errors, so the steps
+# (up and down, of several sizes) and a square chirp of shrinking half-periods (1 s down to 0.2 s, between 0.5 and
+# 0.7) carry what a calibration is fitted to: the thrust-to-weight, the lag, and how both move over the flight.
+_CHIRP_HALF_PERIODS_S = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.3, 0.25, 0.25, 0.2, 0.2)
+IDENT_DURATION_S = 20.0
+
+
+def _ident_steps() -> tuple[tuple[float, float], ...]:
+    steps = [(0.0, 0.5), (4.0, 1.0), (7.0, 0.3), (10.0, 0.8), (12.0, 0.5)]
+    t = 12.0
+    for i, half in enumerate(_CHIRP_HALF_PERIODS_S):
+        t += half
+        steps.append((round(t, 6), 0.7 if i % 2 == 0 else 0.5))
+    steps.append((round(t + 0.5, 6), 0.5))
+    return tuple(steps)
+
+
+IDENT_STEPS = _ident_steps()
 
 
 @dataclass(frozen=True)
@@ -47,6 +68,12 @@ def builtin_profile(name: str, spec: PlantSpec, step_reference: float | None = N
         hold = spec.multistep_hold_s
         times = tuple(i * hold for i in range(len(levels)))
         return Profile("multistep", times, levels, duration_s or hold * len(levels))
+    if name == "ident":
+        scale = spec.step_reference if step_reference is None else step_reference
+        steps = [(t, r) for t, r in IDENT_STEPS if duration_s is None or t < duration_s]
+        # Consecutive equal levels are one step: the metrics measure a step where the reference changes.
+        merged = [steps[0]] + [b for a, b in zip(steps, steps[1:]) if b[1] != a[1]]
+        return Profile("ident", tuple(t for t, _ in merged), tuple(r * scale for _, r in merged), duration_s or IDENT_DURATION_S)
     raise KeyError(name)
 
 

@@ -37,8 +37,10 @@ from cfdeploy.vehicles.vehicle import FlightBackend
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
-FLIGHT_COLUMNS = ("phase", "vz", "vbat", "thrust", "cmd", "link")
-FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "thrust": "N", "cmd": "units", "link": "alive"}
+# What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
+# the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, and the link.
+FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link")
+FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive"}
 AIRBORNE = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)
 
 
@@ -122,6 +124,7 @@ class SafetySupervisor:
         extras = (
             PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
+            float(measurement.signals.get("acc_z", math.nan)) if measurement is not None else math.nan,
             command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
         )
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):

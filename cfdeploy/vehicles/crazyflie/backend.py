@@ -44,6 +44,8 @@ from cfdeploy.runtime.errors import BadInput
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
 LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
+# Logged where the firmware offers it: what identification needs beyond the altitude (docs/calibration.md).
+OPTIONAL_LOG_VARIABLES = ("acc.z",)
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
 FIRMWARE_INFO_TIMEOUT_S = 0.3
@@ -110,6 +112,7 @@ class Sample:
     z_m: float
     vz_m_s: float
     vbat_v: float
+    acc_z_g: float = math.nan  # the accelerometer's z, in g (NaN where the firmware does not log it)
 
 
 class CrazyflieBackend(SampledLink, Backend):
@@ -151,6 +154,7 @@ class CrazyflieBackend(SampledLink, Backend):
         self.clock = clock
         self.connect_timeout_s = float(connect_timeout_s)
         self.log_period_ms = int(log_period_ms)
+        self._log_variables: tuple[str, ...] = LOG_VARIABLES
         self.watchdog_s = float(watchdog_s)
         self.keepalive = keepalive
         self.cf = None
@@ -238,7 +242,11 @@ class CrazyflieBackend(SampledLink, Backend):
         from cflib.crazyflie.log import LogConfig
 
         config = LogConfig(name="cfdeploy", period_in_ms=self.log_period_ms)
-        for name in LOG_VARIABLES:
+        toc = getattr(self.cf.log, "toc", None)
+        offered = [name for name in OPTIONAL_LOG_VARIABLES
+                   if toc is not None and toc.get_element_by_complete_name(name) is not None]
+        self._log_variables = (*LOG_VARIABLES, *offered)
+        for name in self._log_variables:
             config.add_variable(name, "float")
         try:
             self.cf.log.add_config(config)
@@ -266,6 +274,7 @@ class CrazyflieBackend(SampledLink, Backend):
             self._sample = Sample(
                 0 if previous is None else previous.seq + 1, now, int(timestamp),
                 float(data["stateEstimate.z"]), float(data["stateEstimate.vz"]), float(data["pm.vbat"]),
+                float(data.get("acc.z", math.nan)),
             )
             self._cond.notify_all()
 
@@ -283,7 +292,8 @@ class CrazyflieBackend(SampledLink, Backend):
         sample = self._sample
         if sample is None:
             return None
-        return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v})
+        return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v,
+                                        "acc_z": sample.acc_z_g})
 
     def arm(self, now: float) -> None:
         """Start feeding the emergency-stop watchdog (where cflib has it)."""
@@ -414,7 +424,7 @@ class CrazyflieBackend(SampledLink, Backend):
             "protocol_version": self.protocol_version,
             "firmware_version": self.firmware.get("firmware_version", "unknown"),
             "device_type": self.firmware.get("device_type", "unknown"),
-            "log_block": {"variables": list(LOG_VARIABLES), "period_ms": self.log_period_ms},
+            "log_block": {"variables": list(self._log_variables), "period_ms": self.log_period_ms},
             "newtons_per_cmd": self.newtons_per_cmd,
             "max_cmd": MAX_CMD,
             "watchdog_s": self.watchdog_s,

@@ -108,6 +108,7 @@ class VirtualCrazyflie(VirtualDevice):
         self.firmware = Firmware()
         self._seed = int(seed)
         self._plant_time_s = 0.0
+        self._acc_z_g = 1.0  # the accelerometer's z (g): 1 at rest
         self._range_rng = random.Random(self._seed + 1)
         # One object per CRTP service, as cflib's client has them (cf.log, cf.param, cf.commander...).
         self.log = LogService(self._log_values)
@@ -210,6 +211,7 @@ class VirtualCrazyflie(VirtualDevice):
             "kalman.varZ": self.calibration.estimate_noise_z_m**2,
             "range.zrange": max(0.0, zrange_mm),
             "pm.vbat": vbat,
+            "acc.z": self._acc_z_g,
             "pm.state": float(pm_state(vbat)),
             "supervisor.info": float(fw.info_bits()),
             "stabilizer.roll": roll if fw.flying else 0.0,
@@ -243,8 +245,12 @@ class VirtualCrazyflie(VirtualDevice):
         """Run the plant up to ``now`` with the motors' present command, then the watchdogs."""
         dt = now - self._plant_time_s
         if dt > 0.0:
+            vz_before = float(self.plant.x[1])
             self.plant.advance(self.firmware.motor_cmd, dt)
             self._plant_time_s = now
+            # The accelerometer reads specific force along z, in g: 1 at rest or in a hover, more in a climb's push.
+            gravity = self.calibration.gravity_mps2
+            self._acc_z_g = 1.0 + (float(self.plant.x[1]) - vz_before) / dt / gravity
         self.firmware.update(now)
 
     # -- the link ----------------------------------------------------------------------------

@@ -47,6 +47,7 @@ LOG_TOC: tuple[TocEntry, ...] = (
     TocEntry("kalman", "varZ", "float"),
     TocEntry("range", "zrange", "uint16_t"),
     TocEntry("pm", "vbat", "float"),
+    TocEntry("acc", "z", "float"),
     TocEntry("pm", "state", "int8_t"),
     TocEntry("supervisor", "info", "uint16_t"),
     TocEntry("stabilizer", "roll", "float"),
