@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +14,8 @@ from cfdeploy.study.catalog import ALGORITHM_ORDER, shipped_models
 from cfdeploy.session.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
 from cli_helpers import cfdeploy
+from repo_paths import MODELS
 
-ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -93,7 +92,7 @@ def test_the_realistic_vehicle_flies_the_flight_thrust_law():
 
 def test_realistic_runs_differ_by_seed_and_still_track():
     test = BenchTest("crazyflie", "nominal", "multistep", vehicle="realistic")
-    model = str(ROOT / "trained_models" / "crazyflie" / "lqi.onnx")
+    model = str(MODELS / "crazyflie" / "lqi.onnx")
     results = [run_job(Job("run", test, "lqi", model, seed)) for seed in (0, 1)]
     for result in results:
         assert result["stable"] and result["overall"]["t_s"] is not None

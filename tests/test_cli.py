@@ -12,8 +12,8 @@ import pytest
 
 from cfdeploy.analysis.metrics import METRIC_KEYS
 from cli_helpers import cfdeploy
+from repo_paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 TIMING_KEYS = {"late_ms_p50", "late_ms_p99", "late_ms_max", "period_ms_p50", "period_ms_p99", "overruns"}
 
 

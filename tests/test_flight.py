@@ -9,11 +9,9 @@ are short so the file stays fast; every vehicle stops by itself after
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -32,23 +30,17 @@ from cfdeploy.controllers.onnx_io import OPSET, attach_card
 from cfdeploy.safety import SafetyLimits
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
+from repo_paths import MODELS, ROOT
+from run_files import PHASE_NAMES, phases, profile_csv, read_log, wait_for_phase
+from virtual_vehicles import free_udp_port, virtual_crazyflie
 
-ROOT = Path(__file__).resolve().parents[1]
-MODELS = ROOT / "trained_models" / "crazyflie"
-CODE = {v: k for k, v in PHASE_CODES.items()}
+CRAZYFLIE_MODELS = MODELS / "crazyflie"
 
 
 # -- helpers ------------------------------------------------------------------------------------
-@contextlib.contextmanager
-def vehicle(duration_s: float = 40.0, **faults):
-    with VirtualCrazyflie(port=0, duration_s=duration_s, faults=LinkFaults(**faults)) as vcf:
-        yield vcf
-
-
-def profile_csv(tmp_path: Path, *steps: tuple[float, float]) -> str:
-    path = tmp_path / "profile.csv"
-    path.write_text("time_s,reference\n" + "".join(f"{t},{r}\n" for t, r in steps))
-    return str(path)
+def vehicle(duration_s: float = 40.0, **faults) -> VirtualCrazyflie:
+    """A virtual Crazyflie that outlives any flight here, with the link faults named (``LinkFaults``'s fields)."""
+    return virtual_crazyflie(duration_s=duration_s, faults=LinkFaults(**faults))
 
 
 def flight(vcf: VirtualCrazyflie, tmp_path: Path, profile: str, duration_s: float, policy: str = "td3", on_connected=None, **config):
@@ -59,22 +51,6 @@ def flight(vcf: VirtualCrazyflie, tmp_path: Path, profile: str, duration_s: floa
     return outcome, read_log(out)
 
 
-def read_log(path: Path) -> pd.DataFrame:
-    log = pd.read_csv(path / "log.csv")
-    log.columns = [c.split(" [")[0] for c in log.columns]
-    return log
-
-
-def phases(log: pd.DataFrame) -> list[str]:
-    """The phases in the order flown (each once)."""
-    seen: list[str] = []
-    for code in log["phase"]:
-        name = CODE[int(code)]
-        if not seen or seen[-1] != name:
-            seen.append(name)
-    return seen
-
-
 def assert_every_tick(log: pd.DataFrame) -> None:
     """One row per tick, none missing, in time order."""
     assert len(log) > 0
@@ -82,16 +58,10 @@ def assert_every_tick(log: pd.DataFrame) -> None:
     assert (np.diff(log["t"].to_numpy()) > 0).all()
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def nan_above(z_m: float, path: Path) -> Path:
     """The shipped LQI, plus 0 * sqrt(z_m - z): exact until z passes z_m, then NaN."""
-    card = replace(read_card(MODELS / "lqi.onnx"), algorithm="nan-test", training={})
-    gain = -np.asarray(read_card(MODELS / "lqi.onnx").training["K"], dtype=np.float32).reshape(3, 1)
+    card = replace(read_card(CRAZYFLIE_MODELS / "lqi.onnx"), algorithm="nan-test", training={})
+    gain = -np.asarray(read_card(CRAZYFLIE_MODELS / "lqi.onnx").training["K"], dtype=np.float32).reshape(3, 1)
     select = np.array([[-1.0], [0.0], [0.0]], dtype=np.float32)
     f32 = lambda v: np.array(v, dtype=np.float32)  # noqa: E731
     graph = helper.make_graph(
@@ -151,7 +121,7 @@ def test_a_multistep_flight_with_td3_takes_off_flies_lands_and_disarms(tmp_path)
     link = metrics["link"]
     assert link["telemetry_age_ms_p50"] < 2.0 and link["telemetry_loss"] < 0.05 and link["round_trip_ms"] is not None
     assert manifest["backend"]["protocol_version"] == 12 and "virtual" in manifest["backend"]["firmware_version"]
-    assert manifest["controller"]["card_sha256"] == read_card(MODELS / "td3.onnx").sha256()
+    assert manifest["controller"]["card_sha256"] == read_card(CRAZYFLIE_MODELS / "td3.onnx").sha256()
     assert manifest["calibration"]["name"] == "cf21plus_default" and manifest["limits"]["max_z_m"] == 2.0
     assert (outcome.path / "plot.png").is_file()
 
@@ -191,7 +161,7 @@ def test_a_mute_link_is_an_emergency_stop_within_150_ms_and_the_keepalive_cuts_t
     assert stop["kind"] in ("stale_telemetry", "link_lost")
     assert_every_tick(log)
     last = log.iloc[-1]
-    assert CODE[int(last["phase"])] == "emergency_stop" and last["t"] == pytest.approx(stop["t_s"])
+    assert PHASE_NAMES[int(last["phase"])] == "emergency_stop" and last["t"] == pytest.approx(stop["t_s"])
     assert last["meas_age"] <= 150.0  # the failsafe came within 150 ms of the last telemetry packet
 
 
@@ -204,7 +174,7 @@ def test_the_vehicle_dying_mid_flight_is_an_emergency_stop(tmp_path):
     assert stop["kind"] in ("link_lost", "stale_telemetry")
     assert_every_tick(log)
     assert log.iloc[-1]["meas_age"] <= 150.0
-    assert CODE[int(log.iloc[-1]["phase"])] == "emergency_stop"
+    assert PHASE_NAMES[int(log.iloc[-1]["phase"])] == "emergency_stop"
 
 
 def test_a_policy_that_returns_nan_is_replaced_by_a_failsafe_landing(tmp_path):
@@ -243,7 +213,7 @@ def test_30_percent_packet_loss_after_connect_never_flies_away(tmp_path):
     assert state.dropped_in > 100 and state.dropped_out > 100
     assert outcome.exit_code in (0, 1)
     assert log["y"].max() < SafetyLimits().max_z_m
-    assert CODE[int(log.iloc[-1]["phase"])] in ("disarmed", "emergency_stop")
+    assert PHASE_NAMES[int(log.iloc[-1]["phase"])] in ("disarmed", "emergency_stop")
     loss = outcome.metrics["link"]["telemetry_loss"]
     assert 0.15 < loss < 0.45  # the estimate from the vehicle's timestamps sees the 30 %
     assert_every_tick(log)
@@ -258,18 +228,6 @@ def start_flight(vcf: VirtualCrazyflie, tmp_path: Path, profile: str, duration_s
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     return proc, out
-
-
-def wait_for_phase(out: Path, phase: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if (out / "log.csv").is_file() and (read_log(out)["phase"] == PHASE_CODES[phase]).any():
-                return
-        except (pd.errors.EmptyDataError, KeyError, ValueError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"the flight never reached {phase} within {timeout_s} s")
 
 
 def test_ctrl_c_lands_under_control_and_exits_non_zero(tmp_path):

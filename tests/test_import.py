@@ -21,9 +21,7 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.importer import guess_columns, import_log
 from cfdeploy.record import read_log, read_table
 from cli_helpers import assert_one_line_error, cfdeploy
-
-ROOT = Path(__file__).resolve().parents[1]
-REAL_FLIGHT = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
+from repo_paths import REAL_FLIGHT
 
 
 @pytest.fixture(scope="module")

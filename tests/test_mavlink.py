@@ -9,14 +9,10 @@ after ``duration_s`` whatever happens to a test.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import socket
 import time
-from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from pymavlink import mavutil
 
@@ -27,48 +23,14 @@ from sim.devices.crazyflie import LinkFaults
 from sim.devices.mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
 from sim.devices.mavlink import HOST, VirtualMavlinkVehicle
 from cli_helpers import assert_one_line_error, cfdeploy
-
-CODE = {v: k for k, v in PHASE_CODES.items()}
+from run_files import PHASE_NAMES, phases, profile_csv, read_log
+from virtual_vehicles import free_tcp_port, free_udp_port, virtual_mavlink_vehicle
 
 
 # -- helpers ------------------------------------------------------------------------------------
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind((HOST, 0))
-        return sock.getsockname()[1]
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        return sock.getsockname()[1]
-
-
-@contextlib.contextmanager
-def vehicle(duration_s: float = 30.0, faults: LinkFaults | None = None, **options):
-    with VirtualMavlinkVehicle(port=0, duration_s=duration_s, faults=faults, **options) as v:
-        yield v
-
-
-def profile_csv(tmp_path: Path, *steps: tuple[float, float]) -> str:
-    path = tmp_path / "profile.csv"
-    path.write_text("time_s,reference\n" + "".join(f"{t},{r}\n" for t, r in steps))
-    return str(path)
-
-
-def read_log(path: Path) -> pd.DataFrame:
-    log = pd.read_csv(path / "log.csv")
-    log.columns = [c.split(" [")[0] for c in log.columns]
-    return log
-
-
-def phases(log: pd.DataFrame) -> list[str]:
-    seen: list[str] = []
-    for code in log["phase"]:
-        name = CODE[int(code)]
-        if not seen or seen[-1] != name:
-            seen.append(name)
-    return seen
+def vehicle(duration_s: float = 30.0, **options) -> VirtualMavlinkVehicle:
+    """A virtual autopilot that outlives any flight here (ArduPilot Copter unless ``autopilot="px4"``)."""
+    return virtual_mavlink_vehicle(duration_s=duration_s, **options)
 
 
 def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) -> np.ndarray:
@@ -175,7 +137,7 @@ def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_
     [stop] = [e for e in metrics["events"] if e["action"] == "emergency_stop"]
     assert stop["kind"] in ("stale_telemetry", "link_lost")
     log = read_log(tmp_path / "run")
-    assert CODE[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
+    assert PHASE_NAMES[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
     assert any(e["text"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
     # Its own failsafe, not a fall: level at the altitude it had, then its own landing.
     assert holding.armed and holding.mode == "GUIDED_NOGPS" and holding.z_m > 0.25

@@ -26,9 +26,8 @@ from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
 from sim.plants import PLANTS, make_plant
 from cli_helpers import assert_one_line_error, cfdeploy
+from repo_paths import MODELS
 
-ROOT = Path(__file__).resolve().parents[1]
-MODELS = ROOT / "trained_models"
 # At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.
 SHIPPED = sorted(p for p in MODELS.glob("*/*.onnx") if not p.name.endswith(".planner.onnx"))
 EPS32 = float(np.finfo(np.float32).eps)

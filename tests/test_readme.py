@@ -1,8 +1,6 @@
 """The README's set-up is what CI runs: the two must not drift apart."""
 
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
+from repo_paths import ROOT
 
 
 def test_ci_runs_exactly_the_readme_test_command():

@@ -17,11 +17,11 @@ from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 from cfdeploy.analysis.metrics import METRIC_KEYS, run_metrics
 from cfdeploy.reporting.report import build_report, load_runs
 from cfdeploy.record import RUN_FORMAT, write_json
-from sim.devices.crazyflie import VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
+from repo_paths import REAL_FLIGHT
+from run_files import profile_csv
+from virtual_vehicles import virtual_crazyflie
 
-ROOT = Path(__file__).resolve().parents[1]
-REAL_FLIGHT = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -122,12 +122,11 @@ def test_the_real_flight_beside_a_sim_of_its_profile(tmp_path):
 @pytest.fixture(scope="module")
 def flight_and_sim(tmp_path_factory):
     root = tmp_path_factory.mktemp("flight")
-    profile = root / "profile.csv"
-    profile.write_text("time_s,reference\n0,0.5\n2,0.8\n")
-    with VirtualCrazyflie(port=0, duration_s=40) as vcf:
-        outcome = fly(prepare_flight(FlightConfig(policy="td3", profile=str(profile), duration_s=4, uri=vcf.uri, out=root / "flight")))
+    profile = profile_csv(root, (0, 0.5), (2, 0.8))
+    with virtual_crazyflie(duration_s=40) as vcf:
+        outcome = fly(prepare_flight(FlightConfig(policy="td3", profile=profile, duration_s=4, uri=vcf.uri, out=root / "flight")))
     assert outcome.exit_code == 0
-    return root / "flight", sim(root / "sim", "--policy", "td3", "--profile", str(profile), "--duration", "4", "--no-margins")
+    return root / "flight", sim(root / "sim", "--policy", "td3", "--profile", profile, "--duration", "4", "--no-margins")
 
 
 def test_a_flight_beside_its_simulation(flight_and_sim, tmp_path):

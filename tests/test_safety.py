@@ -11,7 +11,6 @@ effect, on the realistic plant.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,8 +37,8 @@ from cfdeploy.safety import (
     state_diagram_mermaid,
     transition_table_markdown,
 )
+from repo_paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 DT = 0.01
 MASS_KG = 0.029
 G = 9.81

@@ -32,6 +32,7 @@ from sim.devices.crazyflie import (
     LinkFaults,
     VirtualCrazyflie,
 )
+from virtual_vehicles import virtual_crazyflie
 
 # cflib.crtp.init_drivers() appends its drivers on every call: once per process.
 if UdpDriver not in cflib.crtp.CLASSES:
@@ -41,10 +42,9 @@ CONNECT_TIMEOUT_S = 5.0
 HOVER_PLUS = 45000  # above the 29 g hover command (~38.8k): climbs
 
 
-@contextmanager
-def vehicle(duration_s: float = 15.0, **kwargs):
-    with VirtualCrazyflie(port=0, duration_s=duration_s, **kwargs) as vcf:
-        yield vcf
+def vehicle(duration_s: float = 15.0, **options) -> VirtualCrazyflie:
+    """A virtual Crazyflie for a short session over the link (``options``: ``faults``, ``protocol_version``, ...)."""
+    return virtual_crazyflie(duration_s=duration_s, **options)
 
 
 @contextmanager
