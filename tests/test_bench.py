@@ -19,6 +19,7 @@ from repo_paths import MODELS
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+# One bench for the three tests below, about 3 s: each is marked slow for its share.
 @pytest.fixture(scope="module")
 def nmp_bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "nmp"
@@ -26,6 +27,7 @@ def nmp_bench(tmp_path_factory):
     return proc, out
 
 
+@pytest.mark.slow
 def test_the_bench_writes_its_report(nmp_bench):
     proc, out = nmp_bench
     assert proc.returncode == 0, proc.stderr
@@ -38,6 +40,7 @@ def test_the_bench_writes_its_report(nmp_bench):
     assert "2 worker processes" in html
 
 
+@pytest.mark.slow
 def test_one_table_per_test_with_a_row_per_controller(nmp_bench):
     _, out = nmp_bench
     text = (out / "bench.md").read_text()
@@ -51,6 +54,7 @@ def test_one_table_per_test_with_a_row_per_controller(nmp_bench):
     assert (f"nmp: not shipped: {', '.join(missing)}" in text) if missing else ("nmp: not shipped" not in text)
 
 
+@pytest.mark.slow
 def test_the_bench_agrees_with_cfdeploy_sim(nmp_bench, tmp_path):
     # The nominal row and its margins are what `cfdeploy sim` measures for the same controller.
     _, out = nmp_bench

@@ -22,12 +22,14 @@ def cfdeploy_process(*args: str, timeout: float = 120) -> subprocess.CompletedPr
     return subprocess.run([sys.executable, "-m", "cfdeploy", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
+# One run for the four tests below, about 4 s: each is marked slow for its share.
 @pytest.fixture(scope="module")
 def nmp_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("runs") / "nmp"
     return cfdeploy("sim", "--plant", "nmp", "--controller", "lqi", "--out", str(out)), out
 
 
+@pytest.mark.slow
 def test_sim_writes_the_whole_run_directory(nmp_run):
     proc, out = nmp_run
     assert proc.returncode == 0, proc.stderr
@@ -36,6 +38,7 @@ def test_sim_writes_the_whole_run_directory(nmp_run):
     assert str(out) in proc.stderr  # says where the run is
 
 
+@pytest.mark.slow
 def test_metrics_json_has_the_benchmark_keys_overall_and_per_step(nmp_run):
     _, out = nmp_run
     metrics = json.loads((out / "metrics.json").read_text())
@@ -54,6 +57,7 @@ def test_metrics_json_has_the_benchmark_keys_overall_and_per_step(nmp_run):
     assert metrics["timing"]["overruns"] == 0
 
 
+@pytest.mark.slow
 def test_log_opens_in_pandas_with_units_in_the_header(nmp_run):
     _, out = nmp_run
     log = pd.read_csv(out / "log.csv")
@@ -64,6 +68,7 @@ def test_log_opens_in_pandas_with_units_in_the_header(nmp_run):
     assert log["y [-]"].min() < 0  # the undershoot is in the log too
 
 
+@pytest.mark.slow
 def test_manifest_says_what_ran(nmp_run):
     _, out = nmp_run
     manifest = json.loads((out / "manifest.json").read_text())
@@ -169,6 +174,7 @@ def test_malformed_profile_file_names_the_problem(tmp_path, content, words):
         assert word in line
 
 
+@pytest.mark.slow
 def test_the_dry_run_of_a_flight_flies_the_realistic_vehicle_with_its_calibration(tmp_path):
     """cfdeploy sim --vehicle realistic: the thrust map, lag, ground effect and a noisy estimate, as cfdeploy fly meets them."""
     heavy = json.loads((ROOT / "sim" / "plants" / "calibrations" / "cf21plus_default.json").read_text())
@@ -219,6 +225,7 @@ def test_a_diverging_loop_is_a_result_marked_unstable(tmp_path):
     assert json.loads((out / "manifest.json").read_text())["status"] == "unstable"
 
 
+@pytest.mark.slow
 def test_a_limit_cycle_is_marked_unstable(tmp_path):
     # An aggressive LQI without anti-windup in the AUV's operational test (saturation, rate limit, Rohrs' Gu).
     out = tmp_path / "run"
@@ -230,6 +237,7 @@ def test_a_limit_cycle_is_marked_unstable(tmp_path):
     assert metrics["overall"]["u_max"] == pytest.approx(20.0)  # pinned at the rudder limit
 
 
+@pytest.mark.realtime
 def test_realtime_run_keeps_its_deadlines(tmp_path):
     out = tmp_path / "run"
     proc = cfdeploy("sim", "--realtime", "--duration", "1", "--no-margins", "--json", "--out", str(out))
@@ -249,6 +257,7 @@ def test_help_lists_the_commands():
     assert proc.returncode == 0 and "sim" in proc.stdout
 
 
+@pytest.mark.slow
 def test_a_real_process_gets_exit_code_2_and_one_line(tmp_path):
     proc = cfdeploy_process("sim", "--plant", "boat", "--out", str(tmp_path / "run"))
     assert proc.returncode == 2

@@ -34,6 +34,7 @@ from repo_paths import MODELS, ROOT
 from run_files import PHASE_NAMES, phases, profile_csv, read_log, wait_for_phase
 from virtual_vehicles import free_udp_port, virtual_crazyflie
 
+pytestmark = pytest.mark.realtime
 CRAZYFLIE_MODELS = MODELS / "crazyflie"
 
 

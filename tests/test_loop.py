@@ -193,6 +193,7 @@ def test_more_overruns_than_allowed_end_the_run_with_a_fault() -> None:
 # --- the real-time clock
 
 
+@pytest.mark.realtime
 def test_realtime_clock_keeps_absolute_deadlines() -> None:
     result, _ = _run(Scripted(gain=0.05), _hold(1.0), RealTimeClock())
     assert result.status == "complete"
@@ -214,6 +215,7 @@ def test_realtime_clock_keeps_absolute_deadlines() -> None:
     assert since_deadline[-1] < 0.020
 
 
+@pytest.mark.realtime
 def test_realtime_overrun_skips_missed_ticks_and_never_bursts() -> None:
     controller = Scripted(on_tick={10: lambda obs: (time.sleep(2.5 * DT), 0.0)[1]})
     result, _ = _run(controller, _hold(0.4), RealTimeClock())

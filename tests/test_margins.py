@@ -128,6 +128,7 @@ def test_crazyflie_lqi_linear_margins_equal_the_hand_built_loop() -> None:
     assert _stable(num, den, 1.01 * k_low) and not _stable(num, den, 0.99 * k_low)
 
 
+@pytest.mark.slow
 def test_crazyflie_lqi_linear_and_empirical_margins_agree() -> None:
     margins = margin_tests(prepare(SimConfig(plant="crazyflie")))
     linear, empirical = margins["linear"], margins["empirical"]
@@ -260,6 +261,7 @@ def test_empirical_margins_of_a_loop_with_known_margins() -> None:
     assert linear["DM_s"] == pytest.approx(dm_exact, rel=0.02)
 
 
+@pytest.mark.slow
 def test_a_learned_policy_gets_linear_margins_from_its_jacobian():
     # The shipped Crazyflie TD3 is nonlinear (tanh); near its operating point it is close to linear,
     # so the Jacobian's loop margins must agree with the black-box bisection.

@@ -40,6 +40,7 @@ def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) ->
 
 
 # -- the normal flight ------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores_the_autopilot(tmp_path):
     gcs_port = free_udp_port()
     with vehicle(gcs=(HOST, gcs_port)) as v:  # it streams to the GCS port, as SITL does: the tool listens there
@@ -88,6 +89,7 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
     assert any(e["text"].startswith("disarmed on the ground") for e in link["autopilot_events"])
 
 
+@pytest.mark.realtime
 def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_floor(tmp_path):
     with vehicle(autopilot="px4") as v:
         out = tmp_path / "run"
@@ -104,6 +106,7 @@ def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_fl
 
 
 # -- the trap: armable, but no altitude ---------------------------------------------------------------
+@pytest.mark.realtime
 def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_armed(tmp_path):
     with vehicle(origin_at_s=None) as v:  # ArduPilot without an EKF origin: no LOCAL_POSITION_NED, zeros elsewhere
         t0 = time.monotonic()
@@ -118,6 +121,7 @@ def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_ar
 
 
 # -- link loss ------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_take_over(tmp_path):
     # The GCS failsafe on: LAND after 4 s without a GCS heartbeat (GUID_TIMEOUT is the tool's 0.5 s for the flight).
     params = {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
@@ -165,6 +169,7 @@ def test_a_bad_connection_string_is_one_line_and_exit_2_within_seconds(tmp_path,
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.realtime
 def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp_path):
     for uri, words in ((f"mavlink:udpout:{HOST}:{free_udp_port()}", ("no vehicle answered", "within 1 s")),
                        (f"mavlink:udpin:{HOST}:{free_udp_port()}", ("no vehicle answered", "HEARTBEAT")),
@@ -180,6 +185,7 @@ def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp
     ({"params": {"MOT_THST_HOVER": 0.25}}, ("hover throttle", "MOT_THST_HOVER = 0.250")),
     ({"prearm_failure": "Battery below minimum arming voltage"}, ("refused to arm", "PreArm: Battery below")),
 ])
+@pytest.mark.realtime
 def test_an_autopilot_that_cannot_fly_thrust_control_is_refused_and_left_as_it_was(tmp_path, options, words):
     with vehicle(**options) as v:
         proc = cfdeploy("fly", "--policy", "td3", "--uri", v.uri, "--connect-timeout", 2, "--out", tmp_path / "run")
@@ -197,6 +203,7 @@ def test_a_calibration_that_cannot_lift_the_vehicle_is_refused_naming_the_field(
 
 
 # -- the virtual vehicle as ArduPilot is ------------------------------------------------------------
+@pytest.mark.realtime
 def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
     """The same SET_ATTITUDE_TARGET thrust 0.5: a climb rate of 0 (it stays down), or raw throttle over hover (it lifts)."""
     for guid_options, lifts in ((0, False), (8, True)):
@@ -218,6 +225,7 @@ def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
         assert (z > 0.2) is lifts, (guid_options, z)
 
 
+@pytest.mark.realtime
 def test_emulate_runs_the_virtual_mavlink_vehicle_and_checks_its_options():
     proc = cfdeploy("emulate", "--mavlink", "--port", 0, "--gcs-port", free_udp_port(), "--duration", 0.3)
     assert proc.returncode == 0, proc.stderr

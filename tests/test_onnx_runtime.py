@@ -56,7 +56,11 @@ def test_every_plant_ships_an_lqi():
     assert {p.parent.name for p in SHIPPED if p.stem == "lqi"} == set(PLANTS)
 
 
-@pytest.mark.parametrize("path", SHIPPED, ids=[f"{p.parent.name}/{p.name}" for p in SHIPPED])
+# A model with a planner graph beside it plans (MPPI) every tick: its acceptance takes seconds, not tenths.
+@pytest.mark.parametrize("path", [
+    pytest.param(p, id=f"{p.parent.name}/{p.name}", marks=pytest.mark.slow if p.with_suffix(".planner.onnx").is_file() else ())
+    for p in SHIPPED
+])
 def test_shipped_model_loads_and_passes_its_plants_acceptance(path):
     plant = path.parent.name
     controller = OnnxController(path, PLANTS[plant].spec)  # card checked against the plant, graph loaded
@@ -80,6 +84,7 @@ def test_session_is_set_for_latency():
 
 
 @pytest.mark.parametrize("plant", list(PLANTS))
+@pytest.mark.slow
 def test_exported_lqi_runs_as_the_python_lqi(plant, tmp_path):
     py, ox = tmp_path / "python", tmp_path / "onnx"
     proc = cfdeploy("sim", "--plant", plant, "--controller", "lqi", "--out", py)

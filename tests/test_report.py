@@ -129,6 +129,7 @@ def flight_and_sim(tmp_path_factory):
     return root / "flight", sim(root / "sim", "--policy", "td3", "--profile", profile, "--duration", "4", "--no-margins")
 
 
+@pytest.mark.realtime
 def test_a_flight_beside_its_simulation(flight_and_sim, tmp_path):
     flight, simulated = flight_and_sim
     proc = cfdeploy("report", flight, simulated, "--out", tmp_path / "f.html")
@@ -148,6 +149,7 @@ def test_a_flight_beside_its_simulation(flight_and_sim, tmp_path):
 # -- several runs ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_several_runs_one_column_each_and_the_spread_of_repeats(tmp_path):
     paths = [sim(tmp_path / f"s{seed}", "--plant", "crazyflie", "--scenario", "perturbed", "--no-margins", "--seed", str(seed))
              for seed in range(3)]

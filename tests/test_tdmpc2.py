@@ -62,6 +62,7 @@ def test_two_hot_clips_values_beyond_the_support():
     assert target[0, -1] == 1.0 and target[1, 0] == 1.0
 
 
+@pytest.mark.slow
 def test_soft_cross_entropy_is_smallest_at_the_target():
     logits = torch.zeros(1, SIZES.num_bins, requires_grad=True)
     target = torch.tensor([[-3.7]])
@@ -121,6 +122,7 @@ def trained(tmp_path_factory):
     return result
 
 
+@pytest.mark.train
 def test_training_writes_the_prior_the_planner_the_curve_and_the_config(trained):
     assert trained.onnx_path.name == "tdmpc2.onnx" and trained.planner_path == planner_file(trained.onnx_path)
     assert trained.planner_path.is_file() and trained.curve_path.is_file()
@@ -131,12 +133,14 @@ def test_training_writes_the_prior_the_planner_the_curve_and_the_config(trained)
     assert math.isfinite(record["final_losses"]["consistency"])
 
 
+@pytest.mark.train
 def test_the_card_names_the_planner_and_states_the_sizes(trained):
     proc = cfdeploy("inspect", trained.onnx_path)
     assert proc.returncode == 0, proc.stderr
     assert "tdmpc2.planner.onnx" in proc.stdout and "latent_dim" in proc.stdout
 
 
+@pytest.mark.train
 def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(trained):
     controller = load_policy(trained.onnx_path, PLANTS["nmp"].spec)
     assert isinstance(controller, PlannerController)
@@ -171,6 +175,7 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
     assert worst < PARITY_TOLERANCE and ties <= 0.02 * 200
 
 
+@pytest.mark.train
 def test_a_prior_missing_the_gate_by_float32_rounding_is_exported_in_float64(trained):
     """An AUV rudder in degrees misses 1e-5 by float32 rounding alone; the prior is then built in float64."""
     from cfdeploy.training.envs import EnvOptions, PlantEnv
@@ -211,6 +216,7 @@ def _sim(policy, out, *extra):
     return log, manifest
 
 
+@pytest.mark.train
 def test_the_loop_runs_the_planner_reproducibly_from_its_seed(trained, tmp_path):
     log_a, manifest = _sim(trained.onnx_path, tmp_path / "a")
     log_b, _ = _sim(trained.onnx_path, tmp_path / "b")
@@ -222,6 +228,7 @@ def test_the_loop_runs_the_planner_reproducibly_from_its_seed(trained, tmp_path)
     assert not np.array_equal(log_a[u].to_numpy(), log_c[u].to_numpy())  # the planner samples: another seed, another run
 
 
+@pytest.mark.train
 def test_the_paper_s_elite_draw_is_an_option_and_the_manifest_says_which_action_ran(trained, tmp_path):
     log_mean, manifest_mean = _sim(trained.onnx_path, tmp_path / "mean")
     log_elite, manifest_elite = _sim(trained.onnx_path, tmp_path / "elite", "--planner-action", "elite")
@@ -233,6 +240,7 @@ def test_the_paper_s_elite_draw_is_an_option_and_the_manifest_says_which_action_
     assert proc.returncode == 2 and "--planner-action" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.train
 def test_no_plan_runs_the_prior_alone_and_says_so(trained, tmp_path):
     log_plan, _ = _sim(trained.onnx_path, tmp_path / "plan")
     log_prior, manifest = _sim(trained.onnx_path, tmp_path / "prior", "--no-plan")
@@ -241,6 +249,7 @@ def test_no_plan_runs_the_prior_alone_and_says_so(trained, tmp_path):
     assert not np.allclose(log_plan[u].to_numpy(), log_prior[u].to_numpy())
 
 
+@pytest.mark.train
 def test_a_missing_planner_is_one_line(trained, tmp_path):
     lonely = tmp_path / "tdmpc2.onnx"
     lonely.write_bytes(trained.onnx_path.read_bytes())
@@ -251,6 +260,7 @@ def test_a_missing_planner_is_one_line(trained, tmp_path):
                     "--out", tmp_path / "prior").returncode == 0
 
 
+@pytest.mark.train
 def test_the_planner_graph_given_as_the_policy_is_one_line(trained, tmp_path):
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", trained.planner_path, "--no-margins", "--out", tmp_path / "run")
     assert proc.returncode == 2

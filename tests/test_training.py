@@ -196,6 +196,7 @@ def trained(tmp_path_factory):
 
 
 @pytest.mark.parametrize("algo", ["td3", "ppo", "ddpg"])
+@pytest.mark.train
 def test_export_matches_predict_and_clips_inside_the_graph(trained, algo):
     settings, result, model = trained(algo)
     spec = PLANTS["nmp"].spec
@@ -239,6 +240,7 @@ def test_export_matches_predict_and_clips_inside_the_graph(trained, algo):
             assert u == pytest.approx(float(predicted[0]), abs=1e-6)
 
 
+@pytest.mark.train
 def test_same_seed_gives_a_bitwise_identical_policy(trained, tmp_path):
     settings, first, _ = trained("ppo")
     second = train(settings, tmp_path / "again")
@@ -253,6 +255,7 @@ def test_same_seed_gives_a_bitwise_identical_policy(trained, tmp_path):
     assert second.parity_error == first.parity_error
 
 
+@pytest.mark.train
 def test_an_export_missing_the_gate_by_float32_rounding_computes_in_float64(trained, tmp_path, monkeypatch):
     """A rudder of 20 degrees has a float32 resolution of 2e-6: wide actors miss 1e-5 by rounding alone."""
     import shutil
@@ -288,6 +291,7 @@ def test_an_export_missing_the_gate_by_float32_rounding_computes_in_float64(trai
     assert proc.returncode == 1 and "parity error" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.train
 def test_models_export_exports_a_saved_training_again(trained, tmp_path):
     import shutil
 
@@ -312,6 +316,7 @@ def test_models_export_exports_a_saved_training_again(trained, tmp_path):
 # -- end to end through the CLI ---------------------------------------------------------------------
 
 
+@pytest.mark.train
 def test_cli_trains_a_policy_that_cfdeploy_sim_runs(tmp_path):
     out = tmp_path / "model"
     proc = cfdeploy("train", "--plant", "crazyflie", "--algo", "ppo", "--steps", 2048, "--out", out)

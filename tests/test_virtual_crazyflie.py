@@ -98,6 +98,7 @@ def log_config(name: str, period_ms: int, *variables: str) -> LogConfig:
 
 
 # -- connecting ---------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_cflib_connects_fully_within_two_seconds():
     with vehicle() as vcf:
         t0 = time.monotonic()
@@ -115,6 +116,7 @@ def test_cflib_connects_fully_within_two_seconds():
             assert cf.supervisor.can_fly and not cf.supervisor.is_locked
 
 
+@pytest.mark.realtime
 def test_the_log_streams_at_100_hz_with_monotonic_timestamps():
     with vehicle() as vcf, link(vcf) as scf:
         fast = log_config("fast", 10, "stateEstimate.z", "stateEstimate.vz", "pm.vbat")
@@ -134,6 +136,7 @@ def test_the_log_streams_at_100_hz_with_monotonic_timestamps():
         assert all(4.0 < v["pm.vbat"] <= 4.1 for v in values)
 
 
+@pytest.mark.realtime
 def test_a_slower_block_streams_at_its_own_period():
     with vehicle() as vcf, link(vcf) as scf:
         received = []
@@ -149,6 +152,7 @@ def test_a_slower_block_streams_at_its_own_period():
 
 
 # -- setpoints ----------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_thrust_is_locked_until_a_zero_setpoint_then_the_vehicle_climbs():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -163,6 +167,7 @@ def test_thrust_is_locked_until_a_zero_setpoint_then_the_vehicle_climbs():
         assert state.z_m > 0.05 and state.z_estimate_m > 0.03
 
 
+@pytest.mark.realtime
 def test_thrust_below_1000_is_zero_and_thrust_is_clipped_at_60000():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -177,6 +182,7 @@ def test_thrust_below_1000_is_zero_and_thrust_is_clipped_at_60000():
             cf.commander.send_setpoint(0.0, 0.0, 0.0, 65536)
 
 
+@pytest.mark.realtime
 def test_watchdog_levels_out_keeping_thrust_then_cuts_and_locks():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -206,6 +212,7 @@ def test_watchdog_levels_out_keeping_thrust_then_cuts_and_locks():
         assert vcf.state().motor_cmd == HOVER_PLUS
 
 
+@pytest.mark.realtime
 def test_notify_setpoint_stop_ends_the_stream_and_relocks_the_thrust():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -227,6 +234,7 @@ def test_notify_setpoint_stop_ends_the_stream_and_relocks_the_thrust():
         assert vcf.state().locked  # stopped in the air: the supervisor locks, as the firmware does
 
 
+@pytest.mark.realtime
 def test_the_generic_stop_setpoint_stops_the_motors():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -240,6 +248,7 @@ def test_the_generic_stop_setpoint_stops_the_motors():
 
 
 # -- params --------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_params_read_and_write_with_echo():
     with vehicle() as vcf, link(vcf) as scf:
         param = scf.cf.param
@@ -268,6 +277,7 @@ def test_params_read_and_write_with_echo():
 
 # -- emergency stop ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("protocol_version", [12, 11], ids=["supervisor-port", "localization-port"])
+@pytest.mark.realtime
 def test_emergency_stop_cuts_the_motors_and_locks(protocol_version):
     with vehicle(protocol_version=protocol_version) as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -284,6 +294,7 @@ def test_emergency_stop_cuts_the_motors_and_locks(protocol_version):
         assert vcf.state().motor_cmd == 0
 
 
+@pytest.mark.realtime
 def test_the_emergency_stop_keepalive_stops_the_motors_within_a_second_of_silence():
     with vehicle(protocol_version=11) as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -304,6 +315,7 @@ def test_the_emergency_stop_keepalive_stops_the_motors_within_a_second_of_silenc
 
 
 # -- link faults --------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_30_percent_loss_from_the_start_fails_to_connect_cleanly():
     # cflib's UDP driver never resends and its connection is a chain of about 60
     # request/reply pairs: at 30 % loss each way the chain breaks, cflib waits
@@ -323,6 +335,7 @@ def test_30_percent_loss_from_the_start_fails_to_connect_cleanly():
         assert state.dropped_in + state.dropped_out >= 1  # the chain broke at a lost packet
 
 
+@pytest.mark.realtime
 def test_30_percent_loss_after_connecting_thins_the_stream():
     with vehicle() as vcf, link(vcf) as scf:
         received = []
@@ -342,6 +355,7 @@ def test_30_percent_loss_after_connecting_thins_the_stream():
         assert 50 <= after.setpoint_count - before.setpoint_count <= 88
 
 
+@pytest.mark.realtime
 def test_latency_and_jitter_delay_the_round_trip():
     with vehicle(faults=LinkFaults(latency_ms=5.0, jitter_ms=2.0)) as vcf, link(vcf) as scf:
         latencies = []
@@ -351,6 +365,7 @@ def test_latency_and_jitter_delay_the_round_trip():
         assert 9.0 <= latencies[-1] <= 40.0
 
 
+@pytest.mark.realtime
 def test_mute_stops_all_traffic_but_keeps_the_socket_open():
     with vehicle() as vcf, link(vcf) as scf:
         cf = scf.cf
@@ -375,6 +390,7 @@ def test_mute_stops_all_traffic_but_keeps_the_socket_open():
         assert not lost.is_set()  # cflib never notices a mute peer: the tool needs its own watchdog
 
 
+@pytest.mark.realtime
 def test_dying_closes_the_socket_and_cflib_loses_the_link():
     with vehicle() as vcf:
         with link(vcf) as scf:
@@ -386,6 +402,7 @@ def test_dying_closes_the_socket_and_cflib_loses_the_link():
             assert state.dead and not state.socket_open and not state.running
 
 
+@pytest.mark.realtime
 def test_the_vehicle_stops_by_itself_after_its_duration():
     vcf = VirtualCrazyflie(port=0, duration_s=0.3).start()
     try:
@@ -395,6 +412,7 @@ def test_the_vehicle_stops_by_itself_after_its_duration():
         vcf.stop()
 
 
+@pytest.mark.realtime
 def test_the_command_line_runs_answers_a_scan_probe_and_stops_by_itself():
     process = subprocess.Popen(
         [sys.executable, "-m", "sim.devices.crazyflie", "--port", "0", "--duration", "1.5", "--sag", "0.2"],
