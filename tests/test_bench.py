@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,11 +14,12 @@ from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.session.simulate import SimConfig, execute, prepare
 from sim.plants.crazyflie_realistic import default_calibration
 from cli_helpers import cfdeploy
+from repo_paths import MODELS
 
-ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+# One bench for the three tests below, about 3 s: each is marked slow for its share.
 @pytest.fixture(scope="module")
 def nmp_bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "nmp"
@@ -27,6 +27,7 @@ def nmp_bench(tmp_path_factory):
     return proc, out
 
 
+@pytest.mark.slow
 def test_the_bench_writes_its_report(nmp_bench):
     proc, out = nmp_bench
     assert proc.returncode == 0, proc.stderr
@@ -39,6 +40,7 @@ def test_the_bench_writes_its_report(nmp_bench):
     assert "2 worker processes" in html
 
 
+@pytest.mark.slow
 def test_one_table_per_test_with_a_row_per_controller(nmp_bench):
     _, out = nmp_bench
     text = (out / "bench.md").read_text()
@@ -52,6 +54,7 @@ def test_one_table_per_test_with_a_row_per_controller(nmp_bench):
     assert (f"nmp: not shipped: {', '.join(missing)}" in text) if missing else ("nmp: not shipped" not in text)
 
 
+@pytest.mark.slow
 def test_the_bench_agrees_with_cfdeploy_sim(nmp_bench, tmp_path):
     # The nominal row and its margins are what `cfdeploy sim` measures for the same controller.
     _, out = nmp_bench
@@ -93,7 +96,7 @@ def test_the_realistic_vehicle_flies_the_flight_thrust_law():
 
 def test_realistic_runs_differ_by_seed_and_still_track():
     test = BenchTest("crazyflie", "nominal", "multistep", vehicle="realistic")
-    model = str(ROOT / "trained_models" / "crazyflie" / "lqi.onnx")
+    model = str(MODELS / "crazyflie" / "lqi.onnx")
     results = [run_job(Job("run", test, "lqi", model, seed)) for seed in (0, 1)]
     for result in results:
         assert result["stable"] and result["overall"]["t_s"] is not None

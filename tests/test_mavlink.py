@@ -9,14 +9,10 @@ after ``duration_s`` whatever happens to a test.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import socket
 import time
-from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from pymavlink import mavutil
 
@@ -27,48 +23,14 @@ from sim.devices.crazyflie import LinkFaults
 from sim.devices.mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
 from sim.devices.mavlink import HOST, VirtualMavlinkVehicle
 from cli_helpers import assert_one_line_error, cfdeploy
-
-CODE = {v: k for k, v in PHASE_CODES.items()}
+from run_files import PHASE_NAMES, phases, profile_csv, read_log
+from virtual_vehicles import free_tcp_port, free_udp_port, virtual_mavlink_vehicle
 
 
 # -- helpers ------------------------------------------------------------------------------------
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind((HOST, 0))
-        return sock.getsockname()[1]
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        return sock.getsockname()[1]
-
-
-@contextlib.contextmanager
-def vehicle(duration_s: float = 30.0, faults: LinkFaults | None = None, **options):
-    with VirtualMavlinkVehicle(port=0, duration_s=duration_s, faults=faults, **options) as v:
-        yield v
-
-
-def profile_csv(tmp_path: Path, *steps: tuple[float, float]) -> str:
-    path = tmp_path / "profile.csv"
-    path.write_text("time_s,reference\n" + "".join(f"{t},{r}\n" for t, r in steps))
-    return str(path)
-
-
-def read_log(path: Path) -> pd.DataFrame:
-    log = pd.read_csv(path / "log.csv")
-    log.columns = [c.split(" [")[0] for c in log.columns]
-    return log
-
-
-def phases(log: pd.DataFrame) -> list[str]:
-    seen: list[str] = []
-    for code in log["phase"]:
-        name = CODE[int(code)]
-        if not seen or seen[-1] != name:
-            seen.append(name)
-    return seen
+def vehicle(duration_s: float = 30.0, **options) -> VirtualMavlinkVehicle:
+    """A virtual autopilot that outlives any flight here (ArduPilot Copter unless ``autopilot="px4"``)."""
+    return virtual_mavlink_vehicle(duration_s=duration_s, **options)
 
 
 def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) -> np.ndarray:
@@ -78,6 +40,7 @@ def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) ->
 
 
 # -- the normal flight ------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores_the_autopilot(tmp_path):
     gcs_port = free_udp_port()
     with vehicle(gcs=(HOST, gcs_port)) as v:  # it streams to the GCS port, as SITL does: the tool listens there
@@ -126,6 +89,7 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
     assert any(e["reason"].startswith("disarmed on the ground") for e in link["autopilot_events"])
 
 
+@pytest.mark.realtime
 def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_floor(tmp_path):
     with vehicle(autopilot="px4") as v:
         out = tmp_path / "run"
@@ -142,6 +106,7 @@ def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_fl
 
 
 # -- the trap: armable, but no altitude ---------------------------------------------------------------
+@pytest.mark.realtime
 def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_armed(tmp_path):
     with vehicle(origin_at_s=None) as v:  # ArduPilot without an EKF origin: no LOCAL_POSITION_NED, zeros elsewhere
         t0 = time.monotonic()
@@ -156,6 +121,7 @@ def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_ar
 
 
 # -- link loss ------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_take_over(tmp_path):
     # The GCS failsafe on: LAND after 4 s without a GCS heartbeat (GUID_TIMEOUT is the tool's 0.5 s for the flight).
     params = {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
@@ -175,7 +141,7 @@ def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_
     [stop] = [e for e in metrics["events"] if e["action"] == "emergency_stop"]
     assert stop["kind"] in ("stale_telemetry", "link_lost")
     log = read_log(tmp_path / "run")
-    assert CODE[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
+    assert PHASE_NAMES[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
     assert any(e["reason"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
     # Its own failsafe, not a fall: level at the altitude it had, then its own landing.
     assert holding.armed and holding.mode == "GUIDED_NOGPS" and holding.z_m > 0.25
@@ -203,6 +169,7 @@ def test_a_bad_connection_string_is_one_line_and_exit_2_within_seconds(tmp_path,
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.realtime
 def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp_path):
     for uri, words in ((f"mavlink:udpout:{HOST}:{free_udp_port()}", ("no vehicle answered", "within 1 s")),
                        (f"mavlink:udpin:{HOST}:{free_udp_port()}", ("no vehicle answered", "HEARTBEAT")),
@@ -218,6 +185,7 @@ def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp
     ({"params": {"MOT_THST_HOVER": 0.25}}, ("hover throttle", "MOT_THST_HOVER = 0.250")),
     ({"prearm_failure": "Battery below minimum arming voltage"}, ("refused to arm", "PreArm: Battery below")),
 ])
+@pytest.mark.realtime
 def test_an_autopilot_that_cannot_fly_thrust_control_is_refused_and_left_as_it_was(tmp_path, options, words):
     with vehicle(**options) as v:
         proc = cfdeploy("fly", "--policy", "td3", "--uri", v.uri, "--connect-timeout", 2, "--out", tmp_path / "run")
@@ -235,6 +203,7 @@ def test_a_calibration_that_cannot_lift_the_vehicle_is_refused_naming_the_field(
 
 
 # -- the virtual vehicle as ArduPilot is ------------------------------------------------------------
+@pytest.mark.realtime
 def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
     """The same SET_ATTITUDE_TARGET thrust 0.5: a climb rate of 0 (it stays down), or raw throttle over hover (it lifts)."""
     for guid_options, lifts in ((0, False), (8, True)):
@@ -256,6 +225,7 @@ def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
         assert (z > 0.2) is lifts, (guid_options, z)
 
 
+@pytest.mark.realtime
 def test_emulate_runs_the_virtual_mavlink_vehicle_and_checks_its_options():
     proc = cfdeploy("emulate", "--mavlink", "--port", 0, "--gcs-port", free_udp_port(), "--duration", 0.3)
     assert proc.returncode == 0, proc.stderr
