@@ -22,16 +22,16 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
 from cfdeploy.record import read_log
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 
 

@@ -15,8 +15,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.study.model_table import shipped_models
 from cfdeploy.controllers.onnx_policy import OnnxController
+from cfdeploy.study.model_table import shipped_models
 from sim.plants import PLANTS
 
 

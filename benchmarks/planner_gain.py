@@ -15,10 +15,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.study.model_table import shipped_models
 from cfdeploy.controllers.load import read_card
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.simulate import SimConfig, measure, prepare
+from cfdeploy.study.model_table import shipped_models
 from sim.scenarios import SCENARIOS
 
 KEYS = ("t_r", "M_p", "t_s", "e_ss", "ISE", "ITAE", "IACE", "IACER")

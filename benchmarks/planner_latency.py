@@ -20,9 +20,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.study.model_table import shipped_models
 from cfdeploy.controllers.load import load_policy
 from cfdeploy.controllers.planner import PlannerController
+from cfdeploy.study.model_table import shipped_models
 from sim.plants import PLANTS
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from cfdeploy.runtime.loop import loop_columns
 from cfdeploy.record import LogWriter
+from cfdeploy.runtime.loop import loop_columns
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.simulate import SimConfig, _units, prepare
 from sim.plants import PLANTS

@@ -39,7 +39,10 @@ def main() -> None:
             if label.startswith("cfdeploy"):
                 model = _make_model(TrainSettings(plant=args.plant, algo=algo, learning_starts=100), env)
             else:
-                model = defaults[algo]("MlpPolicy", env, device="cpu", seed=0, learning_starts=100) if algo != "ppo" else PPO("MlpPolicy", env, device="cpu", seed=0)
+                if algo == "ppo":
+                    model = PPO("MlpPolicy", env, device="cpu", seed=0)
+                else:
+                    model = defaults[algo]("MlpPolicy", env, device="cpu", seed=0, learning_starts=100)
             t0 = time.perf_counter()
             model.learn(total_timesteps=args.steps)
             rate = args.steps / (time.perf_counter() - t0)

@@ -9,8 +9,8 @@ from typing import Any, Callable
 
 import pytest
 
-from cfdeploy.runtime.card import card_from_dict, check_card
 from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.runtime.card import card_from_dict, check_card
 from cfdeploy.runtime.errors import BadInput
 from sim.plants import make_plant, plant_spec
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-
-from cfdeploy.analysis.metrics import METRIC_KEYS
 from cli_helpers import cfdeploy
 from repo_paths import ROOT
+
+from cfdeploy.analysis.metrics import METRIC_KEYS
 
 TIMING_KEYS = {"late_ms_p50", "late_ms_p99", "late_ms_max", "period_ms_p50", "period_ms_p99", "overruns"}
 

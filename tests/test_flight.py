@@ -22,17 +22,17 @@ import numpy as np
 import onnx
 import pandas as pd
 import pytest
-from onnx import TensorProto, helper, numpy_helper
-
-from cfdeploy.controllers.load import read_card
-from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from cfdeploy.controllers.onnx_io import OPSET, attach_card
-from cfdeploy.safety import SafetyLimits
-from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 from cli_helpers import assert_one_line_error, cfdeploy
+from onnx import TensorProto, helper, numpy_helper
 from repo_paths import MODELS, ROOT
 from run_files import PHASE_NAMES, phases, profile_csv, read_log, wait_for_phase
 from virtual_vehicles import free_udp_port, virtual_crazyflie
+
+from cfdeploy.controllers.load import read_card
+from cfdeploy.controllers.onnx_io import OPSET, attach_card
+from cfdeploy.safety import SafetyLimits
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
+from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 
 pytestmark = pytest.mark.realtime
 CRAZYFLIE_MODELS = MODELS / "crazyflie"

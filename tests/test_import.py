@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from cli_helpers import assert_one_line_error, cfdeploy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from repo_paths import REAL_FLIGHT
 
+from cfdeploy.record import read_log, read_table
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.importer import guess_columns, import_log
-from cfdeploy.record import read_log, read_table
-from cli_helpers import assert_one_line_error, cfdeploy
-from repo_paths import REAL_FLIGHT
 
 
 @pytest.fixture(scope="module")

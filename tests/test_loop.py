@@ -13,13 +13,13 @@ import time
 import numpy as np
 import pytest
 
-from cfdeploy.vehicles.plant import PlantBackend
+from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock
-from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, load_profile
+from cfdeploy.vehicles.plant import PlantBackend
 from sim.plants import make_plant, plant_spec
 
 SPEC = plant_spec("crazyflie")

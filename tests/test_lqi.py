@@ -10,9 +10,9 @@ import control
 import numpy as np
 import pytest
 
+from cfdeploy.analysis.metrics import run_metrics
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.analysis.metrics import run_metrics
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.simulate import SimConfig, prepare
 from sim.plants import make_plant

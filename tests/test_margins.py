@@ -13,16 +13,16 @@ import control
 import numpy as np
 import pytest
 
-from cfdeploy.vehicles.plant import PlantBackend
+from cfdeploy.analysis.margins import empirical_margins, linear_margins
+from cfdeploy.analysis.metrics import oscillation_growing
 from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
 from cfdeploy.runtime.clock import SimulatedClock
 from cfdeploy.runtime.loop import DivergenceMonitor, run_loop
-from cfdeploy.analysis.margins import empirical_margins, linear_margins
-from cfdeploy.analysis.metrics import oscillation_growing
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile
 from cfdeploy.session.closed_loop import margin_tests
 from cfdeploy.session.simulate import SimConfig, prepare
+from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import InputDelay, InputGain, compose
 from sim.plants.base import LinearModel, LinearPlant, PlantSpec, signal_rows
 

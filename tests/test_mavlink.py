@@ -14,17 +14,17 @@ import time
 
 import numpy as np
 import pytest
+from cli_helpers import assert_one_line_error, cfdeploy
 from pymavlink import mavutil
+from run_files import PHASE_NAMES, phases, profile_csv, read_log
+from virtual_vehicles import free_tcp_port, free_udp_port, virtual_mavlink_vehicle
 
 from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight, trained_mass_kg
 from cfdeploy.vehicles.mavlink import load_mavlink_calibration
-from sim.plants.crazyflie_realistic import load_calibration
 from sim.devices.crazyflie import LinkFaults
 from sim.devices.mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
 from sim.devices.mavlink import HOST, VirtualMavlinkVehicle
-from cli_helpers import assert_one_line_error, cfdeploy
-from run_files import PHASE_NAMES, phases, profile_csv, read_log
-from virtual_vehicles import free_tcp_port, free_udp_port, virtual_mavlink_vehicle
+from sim.plants.crazyflie_realistic import load_calibration
 
 
 # -- helpers ------------------------------------------------------------------------------------

@@ -17,16 +17,16 @@ import numpy as np
 import onnx
 import pandas as pd
 import pytest
-from onnx import TensorProto, helper, numpy_helper
-
-from cfdeploy.study.acceptance import acceptance
-from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.controllers.load import read_card
-from cfdeploy.controllers.onnx_policy import OnnxController
-from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
-from sim.plants import PLANTS, make_plant
 from cli_helpers import assert_one_line_error, cfdeploy
+from onnx import TensorProto, helper, numpy_helper
 from repo_paths import MODELS
+
+from cfdeploy.controllers.load import read_card
+from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
+from cfdeploy.controllers.onnx_policy import OnnxController
+from cfdeploy.study.acceptance import acceptance
+from sim.plants import PLANTS, make_plant
 
 # At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.
 SHIPPED = sorted(p for p in MODELS.glob("*/*.onnx") if not p.name.endswith(".planner.onnx"))

@@ -12,12 +12,12 @@ import json
 from pathlib import Path
 
 import pytest
+from cli_helpers import cfdeploy
 
 from cfdeploy.record import Manifest, Metrics, read_run
 from cfdeploy.record.run_data import load_run, load_runs
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
-from cli_helpers import cfdeploy
 
 OLD = Path(__file__).parent / "data" / "format1_runs"
 

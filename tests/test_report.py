@@ -11,16 +11,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from cfdeploy.analysis.compare import align_responses, manifest_differences, metric_difference, tolerances
-from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
-from cfdeploy.analysis.metrics import METRIC_KEYS, run_metrics
-from cfdeploy.reporting.report import build_report, load_runs
-from cfdeploy.record import RUN_FORMAT, write_json
 from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import REAL_FLIGHT
 from run_files import profile_csv
 from virtual_vehicles import virtual_crazyflie
+
+from cfdeploy.analysis.compare import align_responses, manifest_differences, metric_difference, tolerances
+from cfdeploy.analysis.metrics import METRIC_KEYS, run_metrics
+from cfdeploy.record import RUN_FORMAT, write_json
+from cfdeploy.reporting.report import build_report, load_runs
+from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from repo_paths import ROOT
 
 from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
@@ -37,7 +38,6 @@ from cfdeploy.safety import (
     state_diagram_mermaid,
     transition_table_markdown,
 )
-from repo_paths import ROOT
 
 DT = 0.01
 MASS_KG = 0.029

@@ -14,17 +14,28 @@ import onnxruntime as ort
 import pandas as pd
 import pytest
 import torch
+from cli_helpers import cfdeploy
 
 from cfdeploy.controllers.load import load_policy
 from cfdeploy.controllers.planner import PlannerController
 from cfdeploy.training.tdmpc2 import (
-    Planner, SimNorm, TdMpc2Sizes, TdMpc2Training, WorldModel, bin_values, noise_shapes, soft_ce, symexp, symlog, two_hot, two_hot_inv,
+    Planner,
+    SimNorm,
+    TdMpc2Sizes,
+    TdMpc2Training,
+    WorldModel,
+    bin_values,
+    noise_shapes,
+    soft_ce,
+    symexp,
+    symlog,
+    two_hot,
+    two_hot_inv,
 )
 from cfdeploy.training.tdmpc2.export import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file
 from cfdeploy.training.tdmpc2.train import train_tdmpc2
 from cfdeploy.training.train import TrainSettings
 from sim.plants import PLANTS
-from cli_helpers import cfdeploy
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")
 SIZES = TdMpc2Sizes()

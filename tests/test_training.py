@@ -12,6 +12,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from cli_helpers import cfdeploy
 from gymnasium.utils.env_checker import check_env
 
 from cfdeploy import __version__
@@ -22,7 +23,6 @@ from cfdeploy.training.envs import ENV_IDS, EnvOptions, PlantEnv
 from cfdeploy.training.export import PARITY_SAMPLES, PARITY_TOLERANCE
 from cfdeploy.training.train import TrainSettings, train
 from sim.plants import PLANTS, make_plant
-from cli_helpers import cfdeploy
 
 # Only advice that does not apply here may pass check_env: the observations are physical errors and
 # states (unbounded) and the actions physical commands (the algorithms rescale them themselves).

@@ -23,6 +23,7 @@ from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.crazyflie.syncLogger import SyncLogger
 from cflib.crtp.udpdriver import UdpDriver
+from virtual_vehicles import virtual_crazyflie
 
 from sim.devices.crazyflie import (
     BIT_IS_LOCKED,
@@ -32,7 +33,6 @@ from sim.devices.crazyflie import (
     LinkFaults,
     VirtualCrazyflie,
 )
-from virtual_vehicles import virtual_crazyflie
 
 # cflib.crtp.init_drivers() appends its drivers on every call: once per process.
 if UdpDriver not in cflib.crtp.CLASSES:

@@ -124,7 +124,8 @@ def linear_margins(model: LinearModel, observations: tuple[ObservationSpec, ...]
     }
 
 
-def _bisect(stable_at: Callable[[float], bool], start: float, grow: Callable[[float], float], limit: float, tol: Callable[[float, float], bool]) -> tuple[float, bool]:
+def _bisect(stable_at: Callable[[float], bool], start: float, grow: Callable[[float], float], limit: float,
+            tol: Callable[[float, float], bool]) -> tuple[float, bool]:
     """The largest stable value found from ``start`` towards ``limit``; (value, at_limit)."""
     good = start
     bad = None

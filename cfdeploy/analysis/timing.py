@@ -7,9 +7,8 @@ array has no percentile (None).
 
 from __future__ import annotations
 
-from typing import Any
-
 import math
+from typing import Any
 
 import numpy as np
 

@@ -40,8 +40,8 @@ def emulate(
     port = 19850 if port is None else port
     from dataclasses import replace
 
-    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
     from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
+    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
 
     try:
         vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
@@ -59,9 +59,9 @@ def emulate(
 
 def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, loss_from, latency_ms, jitter_ms, mute_at, die_at,
                      calibration, seed) -> None:
-    from sim.plants.crazyflie_realistic import load_calibration
     from sim.devices.crazyflie import LinkFaults
     from sim.devices.mavlink import DEFAULT_PORT, HOST, VirtualMavlinkVehicle, serve_in_foreground
+    from sim.plants.crazyflie_realistic import load_calibration
 
     try:
         plant = load_calibration(calibration) if calibration is not None else None

@@ -29,7 +29,8 @@ def fly(
     from cfdeploy.vehicles.vehicle import check_vehicle_uri
 
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
-    from cfdeploy.session.flight import FlightConfig, fly as run_flight, prepare_flight
+    from cfdeploy.session.flight import FlightConfig, prepare_flight
+    from cfdeploy.session.flight import fly as run_flight
     from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do, and why
 
     flight = prepare_flight(FlightConfig(

@@ -48,8 +48,8 @@ def models_table(
     root: Optional[Path] = typer.Option(None, help="trained_models directory"),
 ) -> None:
     """Evaluate every shipped controller and write trained_models/README.md."""
-    from cfdeploy.study.model_table import catalog_markdown
     from cfdeploy.controllers.load import trained_models_dir
+    from cfdeploy.study.model_table import catalog_markdown
 
     root = root or trained_models_dir()
     text = catalog_markdown(root)
@@ -78,8 +78,8 @@ def models_export(
 @models_app.command("accept")
 def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
     """Run the acceptance tests of each model's plant; exit 1 if any fails."""
-    from cfdeploy.study.acceptance import acceptance
     from cfdeploy.controllers.load import read_card
+    from cfdeploy.study.acceptance import acceptance
 
     failed = False
     for model in models:

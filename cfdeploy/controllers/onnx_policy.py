@@ -15,9 +15,9 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from cfdeploy.controllers.onnx_io import card_of, load_model, non_finite_weights
 from cfdeploy.runtime.card import check_card
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.controllers.onnx_io import card_of, load_model, non_finite_weights
 from sim.plants.base import PlantSpec
 
 

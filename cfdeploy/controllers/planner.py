@@ -19,10 +19,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cfdeploy.runtime.card import check_card
-from cfdeploy.controllers.onnx_policy import OnnxController, direct_run, latency_session
-from cfdeploy.runtime.errors import BadInput
 from cfdeploy.controllers.onnx_io import card_of, load_model
+from cfdeploy.controllers.onnx_policy import OnnxController, direct_run, latency_session
+from cfdeploy.runtime.card import check_card
+from cfdeploy.runtime.errors import BadInput
 from sim.plants.base import PlantSpec
 
 NOISE_INPUTS = ("pi_eps", "eps", "term_eps", "gumbel")

@@ -1,4 +1,8 @@
-"""The run-directory format: log.csv (``log``), manifest.json and metrics.json as typed records (``records``), the directory itself (``directory``), and the one reader (``reader``)."""
+"""The run-directory format, written once and read once.
+
+log.csv (``log``), manifest.json and metrics.json as typed records (``records``), the directory itself
+(``directory``), and the one reader (``reader``, and ``run_data`` for what a report measures).
+"""
 
 from cfdeploy.record.directory import RUN_FORMAT, check_format, check_out_dir, claim_run_dir, new_run_dir, read_json, write_json
 from cfdeploy.record.log import LogTable, LogWriter, parse_header, read_log, read_table

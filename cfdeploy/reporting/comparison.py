@@ -23,10 +23,10 @@ from cfdeploy.analysis.compare import (
     number,
     tolerances,
 )
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import MATTERS_MARK, Cell, Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
-from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.tables import TIMING_NOTE, events_table, group_row, profile_text, runs_table, timing_rows
 from sim.plants import PLANTS
 

@@ -32,13 +32,13 @@ import datetime as _dt
 from pathlib import Path
 
 from cfdeploy.analysis.compare import Spread
+from cfdeploy.record.run_data import RunData, load_run, load_runs
 from cfdeploy.reporting.comparison import comparison_report
 from cfdeploy.reporting.document import Cell, Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
 from cfdeploy.reporting.html import html_document
 from cfdeploy.reporting.markdown import markdown_document
-from cfdeploy.record.run_data import RunData, load_run, load_runs
 from cfdeploy.reporting.several import several_report
 from cfdeploy.reporting.single import single_report
 from cfdeploy.reporting.terminal import print_document

@@ -6,10 +6,10 @@ from typing import Any
 
 from cfdeploy.analysis.compare import spread
 from cfdeploy.analysis.metrics import METRIC_KEYS
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import Document, Figure, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
-from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.tables import TIMING_NOTE, groups_rows, runs_table, timing_rows
 from sim.plants import PLANTS
 

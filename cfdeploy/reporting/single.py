@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
-from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.tables import TIMING_NOTE, events_table, metrics_table, runs_table, timing_rows
 from sim.plants import PLANTS
 

@@ -6,9 +6,9 @@ from typing import Any
 
 from cfdeploy.analysis.compare import METRIC_GROUPS
 from cfdeploy.analysis.metrics import METRIC_KEYS
+from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import Table
 from cfdeploy.reporting.format import fmt
-from cfdeploy.record.run_data import RunData
 
 # A flight's events that are its normal sequence, not a fault or a failsafe.
 NORMAL_ACTIONS = ("arm", "take_off", "fly_profile", "land", "motors_off", "disarm")

@@ -20,13 +20,13 @@ from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_threa
 from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
+from cfdeploy.session.sim_run import SimRun
 from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import ActuatorLimits, InputDelay, InputDynamics, InputGain, compose
 from sim.plants import make_plant
 from sim.plants.base import Plant, PlantSpec
 from sim.plants.crazyflie_realistic import default_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle, noise_free
-from cfdeploy.session.sim_run import SimRun
 from sim.scenarios import Perturbation
 
 STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not

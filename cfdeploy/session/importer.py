@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import run_metrics, segment_bounds
 from cfdeploy.record import LogTable, Manifest, Metrics, read_table
+from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.run_session import RunSession
 from sim.plants import PLANTS, make_plant
 
@@ -169,8 +169,8 @@ def import_log(
         metrics use (and the simulation logs); 0 otherwise.
     controller : a label for the controller that flew (e.g. td3).
     """
-    from cfdeploy.reporting.figures import plot_run
     from cfdeploy.analysis.timing import timing_integrity
+    from cfdeploy.reporting.figures import plot_run
 
     path = Path(path)
     if plant not in PLANTS:

@@ -13,22 +13,21 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
-
-from cfdeploy.vehicles.plant import PlantBackend
-from cfdeploy.runtime.controller import Controller
-from cfdeploy.controllers.lqi import design_lqi
-from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
-from cfdeploy.controllers.planner import PLANNER_ACTIONS
-from cfdeploy.runtime.errors import BadInput
-from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult, loop_columns
 from cfdeploy.analysis.metrics import run_metrics
 from cfdeploy.analysis.timing import loop_timing
-from cfdeploy.reporting.figures import plot_run
-from cfdeploy.runtime.profiles import load_profile
+from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
+from cfdeploy.controllers.lqi import design_lqi
+from cfdeploy.controllers.planner import PLANNER_ACTIONS
 from cfdeploy.record import Manifest, Metrics
+from cfdeploy.reporting.figures import plot_run
+from cfdeploy.runtime.controller import Controller
+from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult, loop_columns
+from cfdeploy.runtime.profiles import load_profile
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.session.sim_run import PerturbationOptions, SimConfig, SimRun
+from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import (
     ActuatorLimits,
     InputDelay,
@@ -39,9 +38,9 @@ from sim.perturbations import (
     compose,
 )
 from sim.plants import PLANTS, make_plant
-from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle
 from sim.plants.base import Plant, PlantSpec
 from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
+from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
@@ -137,7 +136,9 @@ def prepare(config: SimConfig) -> SimRun:
     controller_name = config.controller or "lqi"
     if policy_path is None and controller_name not in CONTROLLERS:
         raise BadInput(f"unknown controller {controller_name!r}; choose one of {', '.join(CONTROLLERS)}, or give --policy MODEL.onnx")
-    controller: Controller | None = load_policy(model_file, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action) if model_file is not None else None
+    controller: Controller | None = None
+    if model_file is not None:
+        controller = load_policy(model_file, spec, plan=config.plan, seed=config.seed, planner_action=config.planner_action)
     if controller is not None:
         model_rate = 1.0 / controller.card.period_s
         if config.rate_hz is not None and abs(config.rate_hz - model_rate) > 1e-6 * model_rate:

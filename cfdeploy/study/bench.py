@@ -42,13 +42,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.analysis.compare import spread
-from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import METRIC_KEYS
 from cfdeploy.record import write_json
+from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
+from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration

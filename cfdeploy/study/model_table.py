@@ -6,8 +6,8 @@ import datetime as _dt
 from pathlib import Path
 
 from cfdeploy.analysis.metrics import METRIC_KEYS
-from cfdeploy.reporting.format import fmt
 from cfdeploy.controllers.load import trained_models_dir
+from cfdeploy.reporting.format import fmt
 from cfdeploy.session.simulate import default_profile
 from cfdeploy.study.acceptance import ModelRuns, acceptance
 from sim.plants import PLANTS
@@ -22,7 +22,8 @@ def shipped_models(root: Path | None = None) -> dict[str, list[Path]]:
     root = root or trained_models_dir()
     found: dict[str, list[Path]] = {}
     for plant in PLANTS:
-        paths = sorted((p for p in (root / plant).glob("*.onnx") if not p.name.endswith(PLANNER_SUFFIX)), key=lambda p: (ALGORITHM_ORDER.index(p.stem) if p.stem in ALGORITHM_ORDER else 99, p.stem))
+        controllers = (p for p in (root / plant).glob("*.onnx") if not p.name.endswith(PLANNER_SUFFIX))
+        paths = sorted(controllers, key=lambda p: (ALGORITHM_ORDER.index(p.stem) if p.stem in ALGORITHM_ORDER else 99, p.stem))
         if paths:
             found[plant] = paths
     return found

@@ -48,8 +48,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from sim.plants.calibration import checked_fields
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
+from sim.plants.calibration import checked_fields
 
 CMD_FULL = 65535  # the thrust command's full scale (uint16)
 CALIBRATIONS_DIR = Path(__file__).resolve().parent / "calibrations"

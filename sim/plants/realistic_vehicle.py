@@ -14,11 +14,11 @@ import math
 from dataclasses import replace
 from typing import Any
 
+from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST  # the firmware's: below 1000 is 0, above 60000 is 60000
 from sim.perturbations import PlantWrapper
 from sim.plants import PLANTS
 from sim.plants.base import LinearModel, PlantSpec
 from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
-from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST  # the firmware's: below 1000 is 0, above 60000 is 60000
 
 VEHICLES = ("reduced", "realistic")  # what cfdeploy sim --vehicle takes (the Crazyflie)
 # The realistic vehicle's RK4 substep: 2.5 ms is 1/32 of its thrust lag, divides the control period and the
