@@ -44,7 +44,7 @@ from cfdeploy.runtime.errors import BadInput
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
 LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
-# Logged where the firmware offers it: what identification needs beyond the altitude (docs/calibration.md).
+# Logged where the firmware offers it: what identification needs beyond the altitude (docs/crazyflie.md).
 OPTIONAL_LOG_VARIABLES = ("acc.z",)
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
