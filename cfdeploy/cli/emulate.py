@@ -29,13 +29,14 @@ def emulate(
     calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
     sag: Optional[float] = typer.Option(None, help="a Crazyflie's battery sag: extra volts dropped at full thrust (default: the calibration's)"),
     seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
+    log: Optional[Path] = typer.Option(None, "--log", help="write the vehicle's own record to this CSV file: its true state at every physics step (time, z, vz, the motor command it applies, armed or locked, its firmware's or autopilot's events), flushed as it goes"),
 ) -> None:
     """Run a virtual vehicle in the foreground, for cfdeploy fly --uri: a Crazyflie (udp://127.0.0.1:PORT) or, with --mavlink, a MAVLink multirotor."""
     if mavlink:
         if sag is not None:
             raise BadInput("--sag applies to the virtual Crazyflie only, not with --mavlink")
         _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
-                         mute_at, die_at, calibration, seed)
+                         mute_at, die_at, calibration, seed, log)
         return
     port = 19850 if port is None else port
     from dataclasses import replace
@@ -49,16 +50,17 @@ def emulate(
             vehicle = replace(vehicle, vbat_sag_v=sag)
         faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
                             mute_at_s=mute_at, die_at_s=die_at, seed=seed)
-        vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed)
+        vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed, log_path=log)
         vcf.start()
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     out.print(f"virtual Crazyflie on {vcf.uri} for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    _say_record(log)
     out.print(serve_in_foreground(vcf), highlight=False)
 
 
 def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, loss_from, latency_ms, jitter_ms, mute_at, die_at,
-                     calibration, seed) -> None:
+                     calibration, seed, log) -> None:
     from sim.devices.crazyflie import LinkFaults
     from sim.devices.mavlink import DEFAULT_PORT, HOST, VirtualMavlinkVehicle, serve_in_foreground
     from sim.plants.crazyflie_realistic import load_calibration
@@ -68,11 +70,18 @@ def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, los
         faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
                             mute_at_s=mute_at, die_at_s=die_at, seed=seed)
         vehicle = VirtualMavlinkVehicle(DEFAULT_PORT if port is None else port, gcs=(HOST, gcs_port), autopilot=autopilot,
-                                        calibration=plant, origin_at_s=origin_at_s, faults=faults, duration_s=duration, seed=seed)
+                                        calibration=plant, origin_at_s=origin_at_s, faults=faults, duration_s=duration, seed=seed,
+                                        log_path=log)
         vehicle.start()
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     origin = "never" if origin_at_s is None else f"at {origin_at_s:g} s"
     out.print(f"virtual {autopilot} multirotor on udp {HOST}:{vehicle.port}, streaming to {HOST}:{gcs_port}, EKF origin {origin}; "
               f"fly it with --uri {vehicle.gcs_uri} (or {vehicle.uri}) for {duration:g} s (Ctrl-C stops it)", highlight=False)
+    _say_record(log)
     out.print(serve_in_foreground(vehicle), highlight=False)
+
+
+def _say_record(log: Optional[Path]) -> None:
+    if log is not None:
+        out.print(f"its own record: {log} (its true state at every physics step, flushed as it goes)", highlight=False, soft_wrap=True)

@@ -21,7 +21,12 @@ open, nothing received or sent), dying at a time (socket closed: the peer sees
 the link fail).
 
 Every virtual vehicle logs what happens to it (its firmware's decisions, the
-link's mute and death) as ``DeviceEvent`` pairs of time and text.
+link's mute and death) as ``DeviceEvent`` pairs of time and text; given a
+``log_path``, it also writes its own record (``sim.devices.record``): its true
+state at every physics step, with those events, flushed as it goes. A
+vehicle names the record's columns (``_record_columns``), gives their values
+(``_record_values``) and its live event list (``_event_list``), and calls
+``_write_record`` each time it advances its plant.
 
 This module never imports ``cfdeploy``.
 """
@@ -37,7 +42,10 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, NamedTuple, TypeVar
+
+from sim.devices.record import VehicleRecord
 
 HOST = "127.0.0.1"
 TICK_S = 0.005  # how often the serve loop wakes when nothing else is due
@@ -96,14 +104,16 @@ class VirtualDevice:
     name themselves in ``_noun`` (errors), ``_thread_prefix`` (the thread's
     name) and ``_address_format`` (the bind error). ``_recv_bytes`` is the
     largest datagram read; the rest of a longer one is discarded, as UDP does.
+    ``log_path``: where to write the vehicle's own record (``VehicleRecord``), or None.
     """
 
     _noun = "virtual device"
     _thread_prefix = "virtual-device"
     _address_format = "udp {host}:{port}"
     _recv_bytes = 4096
+    _record_columns: tuple[str, ...] = ()
 
-    def __init__(self, port: int, *, faults: LinkFaults | None, duration_s: float) -> None:
+    def __init__(self, port: int, *, faults: LinkFaults | None, duration_s: float, log_path: str | Path | None = None) -> None:
         if not 0 <= int(port) <= 65535:
             raise ValueError(f"a UDP port is between 0 and 65535, not {port}")
         if not (math.isfinite(duration_s) and duration_s > 0):
@@ -125,17 +135,24 @@ class VirtualDevice:
         self._counts = {"in": 0, "out": 0, "dropped_in": 0, "dropped_out": 0}
         self._muted = False
         self._dead = False
+        self._record = VehicleRecord(log_path, self._record_columns) if log_path is not None else None
+        self._recorded_events: tuple[list[Any] | None, int] = (None, 0)  # the event list last recorded from, and how far
+        self._recorded_t_s = -math.inf
 
     # -- lifetime --------------------------------------------------------------------------
     def start(self: _Device) -> _Device:
         """Bind the socket (``port`` is then the one bound) and start serving; the clock starts now."""
         if self._thread is not None:
             raise RuntimeError(f"this {self._noun} was already started")
+        if self._record is not None:
+            self._record.open()  # before the socket: a record that cannot be written costs no port
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind((HOST, self._requested_port))
         except OSError as error:
             sock.close()
+            if self._record is not None:
+                self._record.close()
             address = self._address_format.format(host=HOST, port=self._requested_port)
             raise OSError(f"cannot bind {address}: {error.strerror}") from None
         sock.setblocking(False)
@@ -152,6 +169,8 @@ class VirtualDevice:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
         self._close_socket()
+        if self._thread is None and self._record is not None:
+            self._record.close()  # never started: no thread to close it
 
     def join(self, timeout_s: float | None = None) -> bool:
         """Wait until the vehicle stops by itself; True if it has."""
@@ -240,6 +259,29 @@ class VirtualDevice:
         """A queued message as its datagram; called only once the faults let it go out."""
         return message
 
+    def _record_values(self) -> tuple[Any, ...]:
+        """The record's values now, in ``_record_columns`` order (under the lock)."""
+        return ()
+
+    def _event_list(self) -> list[Any]:
+        """The vehicle's live event list (``DeviceEvent`` or (t, text) pairs), for the record's ``events`` column."""
+        return []
+
+    # -- the vehicle's own record ----------------------------------------------------------
+    def _write_record(self, now: float) -> None:
+        """One row of the record (if there is one): the state now and the events since the row before (under the lock)."""
+        record = self._record
+        if record is None:
+            return
+        events = self._event_list()
+        seen, count = self._recorded_events
+        if events is not seen or count > len(events):  # a new list (a reboot): from its start
+            count = 0
+        if now <= self._recorded_t_s and count == len(events):
+            return  # nothing moved and nothing happened since the last row
+        self._recorded_events, self._recorded_t_s = (events, len(events)), now
+        record.write(now, self._record_values(), [event[1] for event in events[count:]])
+
     # -- the loop ---------------------------------------------------------------------------
     def _run(self) -> None:
         try:
@@ -247,6 +289,9 @@ class VirtualDevice:
         finally:
             self._wind_down()
             self._close_socket()
+            if self._record is not None:
+                with self._lock:
+                    self._record.close()
 
     def _loop(self) -> None:
         next_tick = 0.0

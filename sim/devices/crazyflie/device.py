@@ -9,8 +9,11 @@ than a CRTP packet is dropped (no radio carries it), and the null packet
 0xFF, cflib's scan probe, is answered with a null packet.
 
 What the vehicle shows besides its replies: ``state()``, a ``VehicleState``
-snapshot for tests and the command line, and the values of its log
-variables (``_log_values``). Battery sag, fault injection, comes through
+snapshot for tests and the command line, the values of its log
+variables (``_log_values``), and, given a ``log_path``, its own record
+(``sim.devices.record``): at every physics step its true z and vz, the rotor
+thrust, the motor command the firmware applies, armed, locked, the
+commander's watchdog, and the firmware's events. Battery sag, fault injection, comes through
 ``set_battery_sag``, the param ``sim.vbatSag``, or the calibration.
 """
 
@@ -20,6 +23,8 @@ import math
 import random
 import struct
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from sim.devices.crazyflie.commander import CommanderService, GenericCommanderService
 from sim.devices.crazyflie.crtp import MAX_DATA, NULL_HEADER, Packet, Port
@@ -83,12 +88,14 @@ class VirtualCrazyflie(VirtualDevice):
     seed : seed of the plant's estimator noise and the range sensor's noise.
     protocol_version : what the platform service reports (cflib picks its
         emergency-stop route by it: >= 12 supervisor port, below localization).
+    log_path : write the vehicle's own record there (CSV, ``sim.devices.record``), or None.
     """
 
     _noun = "virtual Crazyflie"
     _thread_prefix = "virtual-crazyflie"
     _address_format = "udp://{host}:{port}"
     _recv_bytes = 64
+    _record_columns = ("z_m", "vz_mps", "thrust_n", "motor_cmd", "armed", "locked", "watchdog")
 
     def __init__(
         self,
@@ -100,8 +107,9 @@ class VirtualCrazyflie(VirtualDevice):
         seed: int = 0,
         protocol_version: int = PROTOCOL_VERSION,
         plant_step_s: float = 0.001,
+        log_path: str | Path | None = None,
     ) -> None:
-        super().__init__(port, faults=faults, duration_s=duration_s)
+        super().__init__(port, faults=faults, duration_s=duration_s, log_path=log_path)
         self.calibration = calibration or default_calibration()
         self.protocol_version = int(protocol_version)
         self.plant = CrazyflieRealistic(self.calibration, step_s=plant_step_s, seed=seed)
@@ -252,6 +260,14 @@ class VirtualCrazyflie(VirtualDevice):
             gravity = self.calibration.gravity_mps2
             self._acc_z_g = 1.0 + (float(self.plant.x[1]) - vz_before) / dt / gravity
         self.firmware.update(now)
+        self._write_record(now)
+
+    def _record_values(self) -> tuple[Any, ...]:
+        fw, true = self.firmware, self.plant.signals_true()
+        return (true["z"], true["vz"], true["thrust_n"], fw.motor_cmd, fw.armed, fw.locked, fw.watchdog)
+
+    def _event_list(self) -> list[DeviceEvent]:
+        return self.firmware.events
 
     # -- the link ----------------------------------------------------------------------------
     def _on_datagram(self, datagram: bytes, addr: tuple[str, int], now: float) -> None:

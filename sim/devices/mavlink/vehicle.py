@@ -14,6 +14,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -97,12 +98,14 @@ class VirtualMavlinkVehicle(VirtualDevice):
     faults : link faults (``LinkFaults``).
     duration_s : it stops by itself this long after ``start``.
     seed : seed of the plant's estimator noise.
+    log_path : write the vehicle's own record there (CSV, ``sim.devices.record``), or None.
     """
 
     _noun = "virtual vehicle"
     _thread_prefix = "virtual-mavlink"
     _address_format = "udp {host}:{port}"
     _recv_bytes = 4096
+    _record_columns = ("z_m", "vz_mps", "thrust_n", "throttle", "armed", "mode")
 
     def __init__(
         self,
@@ -121,8 +124,9 @@ class VirtualMavlinkVehicle(VirtualDevice):
         seed: int = 0,
         plant_step_s: float = 0.001,
         heading_rad: float = 0.0,
+        log_path: str | Path | None = None,
     ) -> None:
-        super().__init__(port, faults=faults, duration_s=duration_s)
+        super().__init__(port, faults=faults, duration_s=duration_s, log_path=log_path)
         if gcs is not None and not 1 <= int(gcs[1]) <= 65535:
             raise ValueError(f"a GCS port is between 1 and 65535, not {gcs[1]}")
         if origin_at_s is not None and not (math.isfinite(origin_at_s) and origin_at_s >= 0):
@@ -193,6 +197,14 @@ class VirtualMavlinkVehicle(VirtualDevice):
         if dt > 0.0:
             self.plant.advance(self.autopilot.throttle * CMD_FULL, dt)
             self._plant_time_s = now
+        self._write_record(now)
+
+    def _record_values(self) -> tuple[Any, ...]:
+        ap, true = self.autopilot, self.plant.signals_true()
+        return (true["z"], true["vz"], true["thrust_n"], ap.throttle, ap.armed, ap.mode)
+
+    def _event_list(self) -> list[tuple[float, str]]:
+        return self.autopilot.events
 
     def _update_autopilot(self, now: float) -> None:
         est = self.plant.signals()
