@@ -27,12 +27,14 @@ from cfdeploy.safety import (
     TICK,
     TRANSITIONS,
     Action,
+    DeadManEnvelope,
     Phase,
     SafetyLimits,
     SafetyMachine,
     Telemetry,
     ThrustCalibration,
     crazyflie_thrust_calibration,
+    envelope_table_markdown,
     limits_table_markdown,
     row_for,
     state_diagram_mermaid,
@@ -48,6 +50,9 @@ PROFILE = Profile("test", (0.0, 1.0), (0.5, 0.7), 2.0)
 LIMITS = SafetyLimits()
 OBS = (ObservationSpec("z", "signal", "m", signal="z"), ObservationSpec("e", "error", "m"))
 CARD = ModelCard("crazyflie", "test", DT, OBS, ActionSpec("thrust", "N", -0.2, 0.2), {"Q": [1.0, 1.0], "R": 1.0})
+# The test vehicle's dead-man envelope: a firmware that keeps the last thrust for 3 s, a tight envelope, so that
+# the table's rows hold beside it at the profile's heights and its own trigger need not fly high.
+ENVELOPE = DeadManEnvelope(mass_kg=MASS_KG, gravity_mps2=G, hold_s=3.0, lag_s=0.08, delay_s=0.05, name="test vehicle")
 
 
 class Flight:
@@ -57,8 +62,9 @@ class Flight:
     flight, on the landing's reference, clipped at the floor, when landing).
     """
 
-    def __init__(self, limits: SafetyLimits = LIMITS, calibration: ThrustCalibration | None = CAL, profile=PROFILE):
-        self.m = SafetyMachine(profile, calibration, limits)
+    def __init__(self, limits: SafetyLimits = LIMITS, calibration: ThrustCalibration | None = CAL, profile=PROFILE,
+                 envelope: DeadManEnvelope | None = None):
+        self.m = SafetyMachine(profile, calibration, limits, envelope=envelope)
         self.t = 100.0
         self.z, self.vz, self.vbat, self.var = 0.0, 0.0, 3.9, 1e-5
         self.stops = 0
@@ -159,7 +165,21 @@ TRIGGERS = {
     "thrust_rate_limit": lambda f: (
         f.tick(thrust_n=f.last.thrust_n + 0.1) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING) else _landing_overload(f)
     ),
+    "dead_man_envelope": lambda f: _held_back(f),
 }
+
+
+def _held_back(f: Flight):
+    """Ask for a climb (the policy, or a landing under its reference) until the envelope holds it back: the rate
+    limit lets the thrust rise 0.05 N a tick, and the envelope's 3 s hold allows only a few mN over hover."""
+    for _ in range(10):
+        if f.m.phase in (Phase.TAKEOFF, Phase.FLYING):
+            command = f.tick(thrust_n=HOVER_N + 0.05)
+        else:
+            command = f.tick(z_m=f.z - 0.3)
+        if "dead_man_envelope" in command.limited:
+            break
+    return command
 
 CASES = [(row, phase) for row in TRANSITIONS for phase in row.sources]
 
@@ -185,7 +205,7 @@ def test_every_row_of_the_table(row, phase):
             assert result.ok and f.m.phase is row.target
             assert [e.kind for e in f.m.events] == [row.kind]
         return
-    f = Flight().to(phase)
+    f = Flight(envelope=ENVELOPE).to(phase)  # a vehicle with an envelope: every row holds beside it
     command = TRIGGERS[row.kind](f)
     if row.when == TICK:
         assert [(e.kind, e.action) for e in command.events] == [(row.kind, row.action.value)]
@@ -205,7 +225,7 @@ def test_every_row_of_the_table(row, phase):
 def test_the_doc_holds_the_table_the_code_runs():
     doc = (ROOT / "docs" / "safety.md").read_text()
     for block, name in ((transition_table_markdown(), "transition table"), (limits_table_markdown(), "limits table"),
-                        (state_diagram_mermaid(), "state diagram")):
+                        (state_diagram_mermaid(), "state diagram"), (envelope_table_markdown(), "dead-man envelope table")):
         assert block in doc, f"docs/safety.md: the {name} differs from cfdeploy.safety; paste `python -m cfdeploy.safety`"
 
 

@@ -14,6 +14,7 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``inputs.py``: what the machine is handed (``Telemetry``, the profile, the card);
 - ``conditions.py`` (detection): whether each row holds, with the reason;
 - ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
+- ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
 - ``landing.py``: the built-in landing controller;
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
 - ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
@@ -32,7 +33,7 @@ Phases (docs/safety.md has the full diagram, generated from the table)::
 
 Driving it, per tick (every time on the measurement's clock)::
 
-    machine = SafetyMachine(profile, calibration, SafetyLimits())
+    machine = SafetyMachine(profile, calibration, SafetyLimits(), envelope=envelope)  # envelope: None, or the vehicle's
     result = machine.preflight(now, telemetry, link_alive=True, card=controller.card)
     if not result.ok:
         raise BadInput(result.message())              # exit code 2
@@ -47,7 +48,8 @@ Driving it, per tick (every time on the measurement's clock)::
     sys.exit(machine.exit_code)                       # 0, or 1 after any failsafe
 """
 
-from cfdeploy.safety.docs import limits_table_markdown, state_diagram_mermaid, transition_table_markdown
+from cfdeploy.safety.docs import envelope_table_markdown, limits_table_markdown, state_diagram_mermaid, transition_table_markdown
+from cfdeploy.safety.envelope import DeadManEnvelope, WorstCase, crazyflie_dead_man_envelope, worst_case
 from cfdeploy.safety.inputs import HasPlant, ReferenceProfile, Telemetry
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import G0_M_S2, SafetyLimits, ThrustCalibration, crazyflie_thrust_calibration
@@ -67,6 +69,7 @@ __all__ = [
     "TRANSITIONS",
     "Action",
     "Command",
+    "DeadManEnvelope",
     "HasPlant",
     "LandingController",
     "Phase",
@@ -77,10 +80,14 @@ __all__ = [
     "Telemetry",
     "ThrustCalibration",
     "Transition",
+    "WorstCase",
+    "crazyflie_dead_man_envelope",
     "crazyflie_thrust_calibration",
+    "envelope_table_markdown",
     "limits_table_markdown",
     "preflight_refusals",
     "row_for",
     "state_diagram_mermaid",
     "transition_table_markdown",
+    "worst_case",
 ]

@@ -19,6 +19,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import POLICY_PHASES, Phase
@@ -33,13 +34,16 @@ class FlightState:
     """What the tick conditions and the command limits read besides the tick: one flight's memory.
 
     The phase clocks are set by the machine when it takes a row; the
-    trackers by ``track_battery`` and ``track_overruns`` every tick, before
-    the rows are decided; the last command by the machine after each tick.
+    trackers by ``track_battery``, ``track_overruns`` and ``track_rotor_thrust``
+    every tick, before the rows are decided; the last command by the machine
+    after each tick. ``envelope``: the vehicle's dead-man envelope, or None
+    (a vehicle it does not model: the limit never acts).
     """
 
     profile: ReferenceProfile
     calibration: ThrustCalibration | None
     limits: SafetyLimits
+    envelope: DeadManEnvelope | None = None
     # the phase clocks
     armed_t_s: float | None = None
     takeoff: tuple[float, float, float, float] | None = None  # t0, z0, r1, duration
@@ -49,9 +53,10 @@ class FlightState:
     low_battery_since_s: float | None = None
     overrun_history: deque[tuple[float, int]] = field(default_factory=deque)  # (t_s, the loop's overrun count then)
     overruns_before_window: int = 0
-    # the last command (the rate limit's)
+    # the last command (the rate limit's), and the rotor thrust it is bringing (the envelope's)
     last_t_s: float | None = None
     last_thrust_n: float = 0.0
+    rotor_thrust_n: float = 0.0
 
 
 # -- the trackers --------------------------------------------------------------------------------
@@ -78,6 +83,12 @@ def track_overruns(s: FlightState, k: Tick) -> None:
     history.append((k.t_s, k.overruns))
     while history and history[0][0] < k.t_s - s.limits.overrun_window_s:
         s.overruns_before_window = history.popleft()[1]
+
+
+def track_rotor_thrust(s: FlightState, k: Tick) -> None:
+    """The rotor thrust now, by the envelope's lag, under the command held since the last tick."""
+    if s.envelope is not None and s.last_t_s is not None:
+        s.rotor_thrust_n = s.envelope.rotor_after_n(s.rotor_thrust_n, s.last_thrust_n, k.t_s - s.last_t_s)
 
 
 # -- preflight checks ------------------------------------------------------------------------------
@@ -261,6 +272,20 @@ def thrust_rate_limit(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, 
     return s.last_thrust_n + math.copysign(max_step, delta), True
 
 
+def dead_man_envelope(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+    """At most the thrust that, held until the firmware cuts and then cut, keeps the vehicle under the envelope's top."""
+    envelope = s.envelope
+    if envelope is None or not (math.isfinite(k.z) and math.isfinite(k.vz)):
+        return thrust_n, False
+    lim, cal = s.limits, s.calibration
+    rotor = max(s.rotor_thrust_n, s.last_thrust_n)
+    bound = envelope.max_thrust_n(k.z, k.vz, rotor, envelope.top_m(lim.ceiling_z_m, lim.max_impact_m_s), cal.min_thrust_n,
+                                  thrust_n, age_s=k.age_s)
+    if bound is None:  # outside the envelope already: no more than the thrust that adds no climb of its own
+        bound = min(thrust_n, cal.hover_thrust_n)
+    return bound, bound < thrust_n
+
+
 #: Every condition written above, by when it is decided. table.py checks on import that each is
 #: bound to a row of that kind and that every row is bound to one of these: none is left over.
 PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
@@ -270,4 +295,4 @@ TICK_CONDITIONS: tuple[TickCondition, ...] = (
     link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,
     geofence_z, geofence_vz, low_battery, overruns, takeoff, takeoff_done, profile_done, touchdown, disarm,
 )
-COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit)
+COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit, dead_man_envelope)

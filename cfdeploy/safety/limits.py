@@ -58,6 +58,17 @@ class SafetyLimits:
         "A landing that cannot stop a climb is a flyaway: cut. 0.5 m over max_z_m is more than a 1.5 m/s climb "
         "coasts after thrust goes to zero (v^2 / 2g = 0.11 m).",
     )
+    max_impact_m_s: float = _limit(
+        6.3,
+        "The dead-man envelope's bound on the speed at the floor after a dying host's last command: the free fall from "
+        "the geofence's top (max_z_m, sqrt(2 g 2 m) = 6.26 m/s), so a host that dies anywhere inside the geofence leaves "
+        "the vehicle no worse than its own height does (the issue's kill mid-climb hit the floor at 6.7 m/s).",
+    )
+    max_round_trip_periods: float = _limit(
+        3.0,
+        "The slowest link a flight accepts, in control periods (30 ms at 100 Hz): the dead-man envelope counts the state's "
+        "way up and the command's way down as this long, and a policy acting on state older than a few periods oscillates.",
+    )
     max_abs_vz_m_s: float = _limit(1.5, "The profiles never need 1 m/s; from 1.5 m/s the landing controller stops within about 0.15 m.")
     max_thrust_rate_n_s: float = _limit(
         5.0,

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from cfdeploy.runtime.events import Event
-from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns
+from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns, track_rotor_thrust
+from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
@@ -78,7 +79,12 @@ class Command:
     keepalive), best effort, since the link may be gone. ``source``: "policy",
     "landing" or "none". ``requested_thrust_n``: what the source asked for,
     before the limits (NaN where it is not finite, or none). ``limited``: the
-    limit rows that changed it.
+    limit rows that changed it. ``windup``: a limit moved the policy's thrust
+    against its error (cut it while the reference is above the vehicle, or
+    raised it while below), so an integrating policy must not integrate this
+    tick's error (anti-windup: the dead-man envelope holds a climb back for
+    seconds, and an integral grown meanwhile throws the vehicle past the
+    reference once it is let go).
     """
 
     t_s: float
@@ -91,6 +97,7 @@ class Command:
     requested_thrust_n: float
     limited: tuple[str, ...] = ()
     events: tuple[Event, ...] = ()
+    windup: bool = False
 
     @property
     def done(self) -> bool:
@@ -112,6 +119,8 @@ class SafetyMachine:
     calibration : the vehicle's thrust calibration, or None (preflight refuses).
     limits : the thresholds (default ``SafetyLimits()``).
     plant : the plant the model card must be made for.
+    envelope : the vehicle's dead-man envelope (``envelope.py``), or None: the
+        ``dead_man_envelope`` limit then never acts.
     """
 
     def __init__(
@@ -120,8 +129,9 @@ class SafetyMachine:
         calibration: ThrustCalibration | None,
         limits: SafetyLimits | None = None,
         plant: str = "crazyflie",
+        envelope: DeadManEnvelope | None = None,
     ):
-        self._state = FlightState(profile, calibration, limits or SafetyLimits())
+        self._state = FlightState(profile, calibration, limits or SafetyLimits(), envelope)
         self.plant = plant
         self.phase = Phase.PREFLIGHT
         self.events: list[Event] = []
@@ -143,6 +153,10 @@ class SafetyMachine:
     @property
     def limits(self) -> SafetyLimits:
         return self._state.limits
+
+    @property
+    def envelope(self) -> DeadManEnvelope | None:
+        return self._state.envelope
 
     # -- preflight ----------------------------------------------------------------------------
     def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None) -> PreflightResult:
@@ -197,6 +211,7 @@ class SafetyMachine:
         self._stops_seen = max(self._stops_seen, stop_requests)
         track_battery(self._state, self.phase, tick)
         track_overruns(self._state, tick)
+        track_rotor_thrust(self._state, tick)
         raised: list[Event] = []
         for row in _TICK_ROWS[self.phase]:
             reason = row.check(self._state, tick)
@@ -278,4 +293,6 @@ class SafetyMachine:
                 limited.append(row.kind)
                 self.limit_ticks[row.kind] += 1
                 self.limit_first_t_s.setdefault(row.kind, tick.t_s)
-        return Command(tick.t_s, phase, thrust, False, False, source, reference, requested, tuple(limited), events)
+        windup = source == "policy" and reference is not None and bool(limited) and (
+            (thrust < requested and reference > tick.z) or (thrust > requested and reference < tick.z))
+        return Command(tick.t_s, phase, thrust, False, False, source, reference, requested, tuple(limited), events, windup)

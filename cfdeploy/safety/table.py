@@ -119,6 +119,11 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.thrust_clamp, Action.CLAMP, None),
     Transition("thrust_rate_limit", COMMAND, AIRBORNE, "the thrust changes faster than {max_thrust_rate_n_s:g} N/s",
                detect.thrust_rate_limit, Action.RATE_LIMIT, None),
+    # last, so that no other limit raises a command over it
+    Transition("dead_man_envelope", COMMAND, AIRBORNE,
+               "the thrust, were it the last setpoint (held until the firmware cuts, then cut), would take the vehicle over "
+               "{ceiling_z_m:g} m or to the floor faster than {max_impact_m_s:g} m/s (a vehicle with an envelope)",
+               detect.dead_man_envelope, Action.CLAMP, None),
 )
 
 

@@ -35,7 +35,7 @@ from cfdeploy.runtime.clock import RealTimeClock, realtime_thread
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.loop import OVERRUN_POLICY
 from cfdeploy.runtime.profiles import Profile, load_profile
-from cfdeploy.safety import SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration
+from cfdeploy.safety import DeadManEnvelope, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration
 from cfdeploy.session.flight_loop import (
     FLIGHT_UNITS,
     PHASE_CODES,
@@ -84,6 +84,7 @@ class Flight:
     rate_hz: float
     thrust_scale: float  # the policy's thrust is multiplied by this: vehicle mass / trained mass (1 for the vehicle it was trained for)
     limits: SafetyLimits  # the limits the machine runs (the thrust-rate limit scaled with the thrust)
+    envelope: DeadManEnvelope | None = None  # the kind's dead-man envelope (what its firmware does once the host is gone)
 
     @property
     def safety_limits(self) -> SafetyLimits:
@@ -121,7 +122,7 @@ def prepare_flight(config: FlightConfig) -> Flight:
     # Every newton of the policy's becomes `scale` newtons of this vehicle's, and the thrust-rate limit (N/s) with it.
     limits = replace(config.limits, max_thrust_rate_n_s=config.limits.max_thrust_rate_n_s * scale)
     return Flight(replace(config, uri=uri), controller, profile, kind, vehicle, calibration_path, thrust, 1.0 / card.period_s,
-                  thrust_scale=scale, limits=limits)
+                  thrust_scale=scale, limits=limits, envelope=kind.dead_man_envelope(vehicle, config, limits, 1.0 / card.period_s))
 
 
 def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifest:
@@ -138,6 +139,7 @@ def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifes
             "thrust_calibration": {"hover_thrust_n": flight.thrust.hover_thrust_n, "max_thrust_n": flight.thrust.max_thrust_n,
                                    "newtons_per_unit": flight.thrust.newtons_per_unit},
             "limits": {name: getattr(limits, name) for name in limits.__dataclass_fields__},
+            "dead_man_envelope": flight.envelope.describe() if flight.envelope is not None else None,
             "phase_codes": PHASE_CODES,
             "backend": backend.describe(),
             # log.csv's t and every event's t_s are on the loop's clock; t0_unix is that clock's zero in wall time.
@@ -172,7 +174,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     """Connect, preflight, fly, land, and write the run directory. BadInput when nothing answers or preflight refuses."""
     cfg = flight.config
     clock = RealTimeClock()
-    machine = SafetyMachine(flight.profile, flight.thrust, flight.limits, plant=PLANT)
+    machine = SafetyMachine(flight.profile, flight.thrust, flight.limits, plant=PLANT, envelope=flight.envelope)
     # realtime_thread before connecting: cflib's threads (receive, incoming, ping) inherit its policy,
     # so none of them holds the interpreter's lock at a lower priority than the loop.
     with StopRequests() as stops, realtime_thread():

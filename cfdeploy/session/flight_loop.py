@@ -92,13 +92,19 @@ class SafetySupervisor:
     (``Flight.thrust_scale``), which the machine clamps, rate-limits or
     replaces. The command goes to the backend as the machine says: thrust,
     motors off, emergency stop, disarm.
+
+    Where a limit held the policy's thrust against its error (``Command.windup``:
+    the dead-man envelope holding a climb back, the clamp), the observation
+    builder holds its integral for the next tick (``ObservationBuilder.hold_integral``).
     """
 
     def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
-                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None):
+                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None,
+                 builder: ObservationBuilder | None = None):
         self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
         self.hover_n = machine.calibration.hover_thrust_n
         self.thrust_scale, self.progress = thrust_scale, progress
+        self.builder = builder
 
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
@@ -121,6 +127,8 @@ class SafetySupervisor:
         if command.phase is Phase.FLYING and result.fly_t_s is None:
             result.fly_t_s = start
         z = telemetry.z_m if telemetry is not None else math.nan
+        if self.builder is not None:
+            self.builder.hold_integral = command.windup
         extras = (
             PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
@@ -154,7 +162,7 @@ def run_flight_loop(
     result = FlightResult(flight_columns([o.name for o in card.observations]), [], machine=machine)
     backend.arm(clock.now())
     schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
-    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress)
+    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress, builder)
     run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
     return result
 

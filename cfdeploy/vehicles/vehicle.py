@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.card import ModelCard
-from cfdeploy.safety import ThrustCalibration
+from cfdeploy.safety import DeadManEnvelope, ThrustCalibration
 
 CRAZYFLIE = "crazyflie"
 MAVLINK = "mavlink"
@@ -112,6 +112,11 @@ class VehicleKind(ABC):
     @abstractmethod
     def thrust_calibration(self, vehicle: Any) -> ThrustCalibration:
         """Hover and maximum thrust (N) and the backend's unit, for the safety machine."""
+
+    def dead_man_envelope(self, vehicle: Any, config: Any, limits: Any, rate_hz: float) -> DeadManEnvelope | None:
+        """What this kind's firmware does with the last setpoint once the host is gone, for the safety machine's
+        dead-man envelope (``cfdeploy.safety.envelope``); None where it is not modelled (the limit never acts)."""
+        return None
 
     def thrust_scale(self, vehicle: Any, trained_mass_kg: float) -> float:
         """Newtons of this vehicle per newton of the policy's action (1: the vehicle it was trained for)."""

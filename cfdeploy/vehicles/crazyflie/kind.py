@@ -7,7 +7,7 @@ from typing import Any
 
 from cfdeploy.runtime.card import ModelCard
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.safety import ThrustCalibration, crazyflie_thrust_calibration
+from cfdeploy.safety import DeadManEnvelope, ThrustCalibration, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
 from cfdeploy.vehicles.crazyflie.backend import CrazyflieBackend, check_uri
 from cfdeploy.vehicles.vehicle import CRAZYFLIE, FlightBackend, VehicleKind
 from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
@@ -45,6 +45,10 @@ class CrazyflieVehicle(VehicleKind):
 
     def thrust_calibration(self, vehicle: CrazyflieCalibration) -> ThrustCalibration:
         return crazyflie_thrust_calibration(vehicle)
+
+    def dead_man_envelope(self, vehicle: CrazyflieCalibration, config: Any, limits: Any, rate_hz: float) -> DeadManEnvelope:
+        """The firmware keeps the last thrust until the keepalive's watchdog (1 s) or, without it, the commander's (2 s) cuts."""
+        return crazyflie_dead_man_envelope(vehicle, keepalive=config.keepalive, round_trip_s=limits.max_round_trip_periods / rate_hz)
 
     def manifest_sections(self, vehicle: CrazyflieCalibration, calibration_path: Path, thrust_scale: float,
                           trained_mass_kg: float) -> dict[str, Any]:
