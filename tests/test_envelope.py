@@ -49,7 +49,11 @@ def last_setpoint(z_m: float, vz_m_s: float, rotor_n: float, thrust_n: float, ho
     return top, impact
 
 
-@pytest.mark.parametrize("z_m,vz_m_s", [(0.0, 0.0), (0.02, 0.0), (0.5, 0.0), (0.5, 0.8), (0.58, 0.3), (1.0, -0.5), (1.0, 1.0), (1.8, 0.2)])
+STATES = [(0.0, 0.0), (0.02, 0.0), (0.5, 0.0), (0.5, 0.8), (0.58, 0.3), (1.0, 1.0), (1.8, 0.2),  # on the floor, climbing
+          (1.0, -0.5), (0.7, -1.7), (0.3, -1.0), (0.1, -0.5), (0.05, -0.3)]  # descending, diving: braking must be allowed
+
+
+@pytest.mark.parametrize("z_m,vz_m_s", STATES)
 @pytest.mark.parametrize("rotor", ["hover", "full", "idle"])
 def test_the_realistic_plant_never_passes_the_bound_of_the_command_the_envelope_allows(z_m, vz_m_s, rotor):
     rotor_n = {"hover": THRUST.hover_thrust_n, "full": THRUST.max_thrust_n, "idle": 0.05}[rotor]
@@ -64,6 +68,21 @@ def test_the_realistic_plant_never_passes_the_bound_of_the_command_the_envelope_
     # The bound is not loose to the point of uselessness: a tenth more thrust than allowed would pass the top.
     if allowed < THRUST.max_thrust_n:
         assert ENVELOPE.apex_m(z_m, vz_m_s, rotor_n, allowed * 1.1) > TOP
+
+
+def test_the_bound_holds_from_random_states_and_rotor_thrusts():
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(150):
+        z = float(rng.choice([rng.uniform(0.0, 0.15), rng.uniform(0.0, 1.95)]))  # half of them in the ground cushion
+        vz, rotor_n = float(rng.uniform(-2.5, 1.5)), float(rng.uniform(0.0, THRUST.max_thrust_n))
+        allowed = ENVELOPE.max_thrust_n(z, vz, rotor_n, TOP, 0.0, THRUST.max_thrust_n)
+        if allowed is None:
+            continue
+        top, _ = last_setpoint(z, vz, rotor_n, allowed, ENVELOPE.hold_s, ENVELOPE.delay_s)
+        assert top <= ENVELOPE.apex_m(z, vz, rotor_n, allowed) + 1e-6 and top <= TOP, (z, vz, rotor_n, allowed, top)
+        checked += 1
+    assert checked > 140
 
 
 def test_full_thrust_from_a_hover_at_half_a_metre_is_what_the_issue_saw_and_the_envelope_forbids_it():

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import pytest
 from repo_paths import ROOT
-from run_files import read_log
+from run_files import PHASE_CODES, phases, profile_csv, read_log
 from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyflie
 
 from cfdeploy.safety import SafetyLimits, crazyflie_dead_man_envelope
-from sim.devices.crazyflie import VirtualCrazyflie
+from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 from sim.plants.crazyflie_realistic import default_calibration
 
 pytestmark = pytest.mark.realtime
@@ -36,6 +36,15 @@ def fly_process(vcf: VirtualCrazyflie, out: Path, *options: str) -> subprocess.P
         [sys.executable, "-m", "cfdeploy", "fly", "--policy", "td3", "--uri", vcf.uri, "--out", str(out), *options],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+
+
+def assert_one_line_stderr(returncode: int, stderr: str, *words: str) -> str:
+    """Exit code 2 and one line on stderr, ``cfdeploy: error: ...``, holding every word (any case); that line."""
+    lines = stderr.strip().splitlines()
+    assert returncode == 2 and len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), (returncode, stderr)
+    for word in words:
+        assert word.lower() in lines[0].lower(), (word, lines[0])
+    return lines[0]
 
 
 def wait_for_rows(out: Path, predicate, timeout_s: float) -> None:
@@ -79,3 +88,54 @@ def test_a_host_killed_just_after_the_climb_step_leaves_the_vehicle_under_the_en
     log = read_log(out)
     assert json.loads((out / "manifest.json").read_text())["dead_man_envelope"]["hold_s"] == 1.0
     assert (log["r"] > 0.99).any()
+
+
+# -- a slow link ------------------------------------------------------------------------------------
+def floor_contacts(record, after_s: float = 0.0) -> list[float]:
+    """The vehicle's true speed at each contact with the floor after ``after_s``, from its own record."""
+    z, vz, t = (record[c].to_numpy() for c in ("z_m", "vz_mps", "t_s"))
+    return [-float(vz[i - 1]) for i in range(1, len(z)) if z[i] == 0.0 and z[i - 1] > 0.0 and t[i] > after_s]
+
+
+def test_a_link_too_slow_for_the_loop_is_refused_before_anything_flies(tmp_path):
+    record_path, out = tmp_path / "vehicle.csv", tmp_path / "run"
+    with virtual_crazyflie(duration_s=60.0, log_path=record_path, faults=LinkFaults(latency_ms=50.0)) as vcf:
+        proc = fly_process(vcf, out, "--profile", "step", "--connect-timeout", "25")
+        _, stderr = proc.communicate(timeout=40)
+    # 50 ms each way: the round trip is about 100 ms, where 3 periods of 10 ms are the most a flight accepts.
+    line = assert_one_line_stderr(proc.returncode, stderr, "preflight refused", "round trip", "30 ms")
+    measured_ms = float(line.split("round trip is ")[1].split(" ms")[0])
+    assert 95.0 <= measured_ms <= 200.0, line
+    assert (read_vehicle_record(record_path)["motor_cmd"] == 0).all()  # not one setpoint with thrust
+    assert not out.exists()
+
+
+def test_connecting_over_a_150_ms_link_says_what_it_measured(tmp_path):
+    with virtual_crazyflie(duration_s=30.0, faults=LinkFaults(latency_ms=150.0)) as vcf:
+        proc = fly_process(vcf, tmp_path / "run", "--connect-timeout", "3")
+        _, stderr = proc.communicate(timeout=20)
+    line = assert_one_line_stderr(proc.returncode, stderr, "answered", "packets", "round trip", "too slow")
+    answered = int(line.split("answered ")[1].split(" packets")[0])
+    round_trip_ms = float(line.split("round trip ")[1].split(" ms")[0])
+    assert 3 <= answered <= 15 and 290.0 <= round_trip_ms <= 400.0, line  # 3 s of 300 ms request-reply pairs
+
+
+def test_a_failsafe_landing_after_the_link_slowed_to_50_ms_touches_down_gently(tmp_path):
+    record_path, out = tmp_path / "vehicle.csv", tmp_path / "run"
+    with virtual_crazyflie(duration_s=60.0, log_path=record_path) as vcf:
+        proc = fly_process(vcf, out, "--profile", profile_csv(tmp_path, (0, 0.6)), "--duration", "20")
+        try:
+            wait_for_rows(out, lambda log: log["phase"] == PHASE_CODES["flying"], 20.0)
+            vcf.set_faults(latency_ms=50.0)  # the link slows in flight: 100 ms round trip, three times preflight's bound
+            slowed_s = vcf.elapsed_s()
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGINT)  # the failsafe landing, over the slow link
+            _, stderr = proc.communicate(timeout=30)
+        finally:
+            proc.kill()
+        assert vcf.wait_for(lambda s: not s.motors_on and s.z_m == 0.0, 3.0)
+    assert proc.returncode == 1, stderr
+    log = read_log(out)
+    assert phases(log)[-3:] == ["failsafe_landing", "landed", "disarmed"]
+    contacts = floor_contacts(read_vehicle_record(record_path), slowed_s)
+    assert contacts and max(contacts) <= LIMITS.max_touchdown_m_s, contacts

@@ -75,8 +75,9 @@ class Flight:
         values.update(over)
         return Telemetry(**values)
 
-    def preflight(self, link_alive: bool = True, card=CARD, telemetry="nominal", **over):
-        return self.m.preflight(self.t, self.telemetry(**over) if telemetry == "nominal" else telemetry, link_alive=link_alive, card=card)
+    def preflight(self, link_alive: bool = True, card=CARD, telemetry="nominal", round_trip_s=0.002, **over):
+        return self.m.preflight(self.t, self.telemetry(**over) if telemetry == "nominal" else telemetry, link_alive=link_alive, card=card,
+                                round_trip_s=round_trip_s)
 
     def tick(self, *, link_alive=True, thrust_n=None, overruns=0, stop=False, telemetry="nominal", **over):
         self.t += DT
@@ -130,6 +131,7 @@ class Flight:
 # How to make a preflight check refuse: overrides of Flight.preflight.
 PREFLIGHT_BREAKS = {
     "preflight_link": dict(link_alive=False),
+    "preflight_round_trip": dict(round_trip_s=0.05),  # over 3 periods of 10 ms
     "preflight_telemetry": dict(age_s=0.5),
     "preflight_battery": dict(vbat_v=3.5),
     "preflight_estimator": dict(z_m=0.5),
@@ -140,7 +142,7 @@ PREFLIGHT_BREAKS = {
 
 def _landing_overload(f: Flight):
     """A landing asked for far more thrust than it may have, at once: falling fast, well under its reference."""
-    return f.tick(z_m=0.1, vz_m_s=-1.4)
+    return f.tick(z_m=0.3, vz_m_s=-1.4)
 
 
 # How to make each tick and command row hold, from a flight in one of its source phases.
@@ -159,7 +161,7 @@ TRIGGERS = {
     "takeoff": lambda f: f.until("takeoff"),
     "takeoff_done": lambda f: f.until("takeoff_done"),
     "profile_done": lambda f: f.until("profile_done"),
-    "touchdown": lambda f: f.tick(z_m=0.01, vz_m_s=0.0),
+    "touchdown": lambda f: f.until("touchdown", max_ticks=20, z_m=0.01, vz_m_s=0.0),  # held for touchdown_hold_s
     "disarm": lambda f: f.tick(),
     "thrust_clamp": lambda f: f.tick(thrust_n=10.0) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING) else _landing_overload(f),
     "thrust_rate_limit": lambda f: (

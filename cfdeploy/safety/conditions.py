@@ -22,7 +22,7 @@ from typing import Callable
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
-from cfdeploy.safety.phases import POLICY_PHASES, Phase
+from cfdeploy.safety.phases import LANDING_PHASES, POLICY_PHASES, Phase
 
 PreflightCheck = Callable[[PreflightInputs], "str | None"]
 TickCondition = Callable[["FlightState", Tick], "str | None"]
@@ -51,6 +51,7 @@ class FlightState:
     landing_deadline_s: float = math.inf
     # the trackers
     low_battery_since_s: float | None = None
+    touchdown_since_s: float | None = None  # since when the touchdown condition has held (a landing phase)
     overrun_history: deque[tuple[float, int]] = field(default_factory=deque)  # (t_s, the loop's overrun count then)
     overruns_before_window: int = 0
     # the last command (the rate limit's), and the rotor thrust it is bringing (the envelope's)
@@ -83,6 +84,17 @@ def track_overruns(s: FlightState, k: Tick) -> None:
     history.append((k.t_s, k.overruns))
     while history and history[0][0] < k.t_s - s.limits.overrun_window_s:
         s.overruns_before_window = history.popleft()[1]
+
+
+def track_touchdown(s: FlightState, phase: Phase, k: Tick) -> None:
+    """Since when the vehicle has looked landed (z low, and |vz| low or the landing past its time): it must hold."""
+    lim = s.limits
+    looks_landed = phase in LANDING_PHASES and k.z < lim.touchdown_z_m and (
+        abs(k.vz) < lim.touchdown_vz_m_s or k.t_s >= s.landing_deadline_s)
+    if not looks_landed:
+        s.touchdown_since_s = None
+    elif s.touchdown_since_s is None:
+        s.touchdown_since_s = k.t_s
 
 
 def track_rotor_thrust(s: FlightState, k: Tick) -> None:
@@ -129,6 +141,17 @@ def preflight_estimator(p: PreflightInputs) -> str | None:
         return f"estimated |vz| = {abs(vz):.3f} m/s at rest, over {limits.max_rest_abs_vz_m_s:g} m/s"
     if var is not None and not var <= limits.max_var_z_m2:
         return f"the estimator's z variance {var:.3g} m^2 is over {limits.max_var_z_m2:g} m^2 (not converged)"
+    return None
+
+
+def preflight_round_trip(p: PreflightInputs) -> str | None:
+    period_s = getattr(p.card, "period_s", None)
+    if p.round_trip_s is None or period_s is None:
+        return None  # a backend that cannot measure it, or no card to give the period (preflight_card refuses that)
+    bound_s = p.limits.max_round_trip_periods * period_s
+    if not p.round_trip_s <= bound_s:
+        return (f"the link's round trip is {p.round_trip_s * 1e3:.0f} ms, over {bound_s * 1e3:.0f} ms "
+                f"({p.limits.max_round_trip_periods:g} control periods of {period_s * 1e3:g} ms): too slow to fly")
     return None
 
 
@@ -241,13 +264,13 @@ def profile_done(s: FlightState, k: Tick) -> str | None:
 
 def touchdown(s: FlightState, k: Tick) -> str | None:
     lim = s.limits
-    if not k.z < lim.touchdown_z_m:
+    since = s.touchdown_since_s
+    if since is None or k.t_s - since < lim.touchdown_hold_s - 1e-9:
         return None
+    held = f" for {k.t_s - since:.2f} s"
     if abs(k.vz) < lim.touchdown_vz_m_s:
-        return f"on the floor (z = {k.z:.3f} m, vz = {k.vz:.3f} m/s)"
-    if k.t_s >= s.landing_deadline_s:
-        return f"on the floor (z = {k.z:.3f} m) past the landing timeout, |vz| = {abs(k.vz):.3f} m/s"
-    return None
+        return f"on the floor (z = {k.z:.3f} m, vz = {k.vz:.3f} m/s){held}"
+    return f"on the floor (z = {k.z:.3f} m) past the landing timeout, |vz| = {abs(k.vz):.3f} m/s{held}"
 
 
 def disarm(s: FlightState, k: Tick) -> str | None:
@@ -278,9 +301,12 @@ def dead_man_envelope(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, 
     if envelope is None or not (math.isfinite(k.z) and math.isfinite(k.vz)):
         return thrust_n, False
     lim, cal = s.limits, s.calibration
-    rotor = max(s.rotor_thrust_n, s.last_thrust_n)
-    bound = envelope.max_thrust_n(k.z, k.vz, rotor, envelope.top_m(lim.ceiling_z_m, lim.max_impact_m_s), cal.min_thrust_n,
-                                  thrust_n, age_s=k.age_s)
+    # The rotors head from their lagged thrust to the last command: between the two.
+    rotor_low, rotor_high = sorted((s.rotor_thrust_n, s.last_thrust_n))
+    # The envelope counts the link as its bound (max_round_trip_periods); a link measured slower adds the difference.
+    slower_s = max((k.round_trip_s or 0.0) - envelope.round_trip_s, 0.0)
+    bound = envelope.max_thrust_n(k.z, k.vz, rotor_high, envelope.top_m(lim.ceiling_z_m, lim.max_impact_m_s), cal.min_thrust_n,
+                                  thrust_n, age_s=k.age_s + slower_s, rotor_low_n=rotor_low)
     if bound is None:  # outside the envelope already: no more than the thrust that adds no climb of its own
         bound = min(thrust_n, cal.hover_thrust_n)
     return bound, bound < thrust_n
@@ -289,7 +315,8 @@ def dead_man_envelope(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, 
 #: Every condition written above, by when it is decided. table.py checks on import that each is
 #: bound to a row of that kind and that every row is bound to one of these: none is left over.
 PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
-    preflight_link, preflight_telemetry, preflight_battery, preflight_estimator, preflight_card, preflight_calibration,
+    preflight_link, preflight_round_trip, preflight_telemetry, preflight_battery, preflight_estimator, preflight_card,
+    preflight_calibration,
 )
 TICK_CONDITIONS: tuple[TickCondition, ...] = (
     link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,

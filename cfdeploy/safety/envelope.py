@@ -27,14 +27,20 @@ true velocity and height never exceed the bound's at any instant:
 4. then no thrust: a free coast to the apex and a free fall to the floor.
 
 The thrust map is the calibration's (a sagging battery only gives less);
-drag is left out (it only shortens the climb and slows the fall); ground
+drag is left out of the climb (it only shortens it) and of the fall (it only
+slows it), but it pushes a descending vehicle up, at most drag x the way
+down in impulse, which is given as a climb speed where the climb begins; ground
 effect is bounded twice, and the lower apex wins: the thrust times
 1 + g(lowest height reached) (g only falls with height), and, near the floor,
-its work, T times the integral of g above the lowest height, given to the
-vehicle at the start as a climb speed (so it is at least as fast at every
-height). The bound is monotone in
-the command, so the largest command that keeps it is found by bisection, in
-some 16 evaluations of closed-form parabolas.
+its work on the way up, T times the integral of g above the lowest height
+the vehicle can reach (with the least rotor thrust it may have until the
+command has arrived and one lag has passed), given to it as a climb speed
+where the bound's own climb begins (so it is at least as fast at every
+height above). Where less thrust could reach the floor, whose contact takes
+the fall's speed for nothing, the bound also climbs from rest on the floor
+at the earliest contact with the rest of the schedule, and the higher wins.
+The bound grows with the command, so the largest command that keeps it is
+found by bisection, in some 16 evaluations of closed-form parabolas.
 
 What it cannot do: a vehicle already falling faster than ``max_impact_m_s``
 at its height falls as it does whatever the command (thrust only slows a
@@ -61,6 +67,8 @@ class DeadManEnvelope:
     delay_s : how old the state is when a command based on it reaches the vehicle, besides the
         telemetry's age on the host: the estimate's own delay and the link's round trip.
     ground_effect_* : the calibration's g(z) = floor / (1 + (z / height)^exponent) (floor 0: none).
+    drag_n_per_mps : the calibration's linear drag: it slows a climb (left out there, the worst case) but
+        pushes a descending vehicle up, which the bound counts.
     """
 
     mass_kg: float
@@ -71,6 +79,8 @@ class DeadManEnvelope:
     ground_effect_floor: float = 0.0
     ground_effect_height_m: float = 1.0
     ground_effect_exponent: float = 2.0
+    drag_n_per_mps: float = 0.0
+    round_trip_s: float = 0.0  # the part of delay_s that is the link's round trip (a slower link measured adds to it)
     name: str = ""
 
     def top_m(self, ceiling_z_m: float, max_impact_m_s: float) -> float:
@@ -91,53 +101,94 @@ class DeadManEnvelope:
         tail = floor * height * (height / z) ** (n - 1.0) / (n - 1.0) if z > 0.0 and n > 1.0 else math.inf  # g < floor (h/z)^n
         return thrust_n * min(whole, tail) / self.mass_kg
 
-    def apex_m(self, z_m: float, vz_m_s: float, rotor_n: float, thrust_n: float, age_s: float = 0.0) -> float:
+    def apex_m(self, z_m: float, vz_m_s: float, rotor_n: float, thrust_n: float, age_s: float = 0.0,
+               rotor_low_n: float | None = None) -> float:
         """The worst-case highest point if ``thrust_n`` were the last command (the module's four steps).
 
-        z_m, vz_m_s : the estimate the command is based on; rotor_n : the rotor thrust the vehicle has
-        (N); age_s : the telemetry's age on the host, on top of ``delay_s``.
+        z_m, vz_m_s : the estimate the command is based on; rotor_n : the most rotor thrust the vehicle
+        may have (N), and rotor_low_n the least (default: rotor_n); age_s : the telemetry's age on the
+        host, on top of ``delay_s``.
         """
         z, v = max(z_m, 0.0), vz_m_s
-        top, low = self._climb(z, v, rotor_n, thrust_n, age_s)
+        schedule = self._schedule(rotor_n, thrust_n, age_s)
+        top, _, low_s = self._fly(z, v, schedule)
+        # The lowest the vehicle can get (for ground effect): the least rotor thrust until the command has arrived
+        # and one lag has passed (a first-order lag from it never gives less).
+        least = min(rotor_n if rotor_low_n is None else rotor_low_n, thrust_n)
+        _, low, low_first_s = self._fly(z, v, ((least, schedule[0][1] + schedule[1][1]), schedule[2]))
+        floor_top = 0.0
+        if low <= 0.0:
+            # Less thrust can reach the floor, where the contact takes the fall's speed for nothing, and climb from
+            # there for longer: the vehicle at rest on the floor at the earliest contact, with the rest of the
+            # schedule and the cushion's work (the floor's integral of g) as a climb speed.
+            rest = _after(schedule, low_first_s)
+            floor_top, _, _ = self._fly(0.0, 0.0, rest, 0.0, self.ground_effect_work_m2_s2(0.0, max(rotor_n, thrust_n)))
+        # Drag pushes a descending vehicle up: at most drag x the way down, as a climb speed where the climb begins.
+        descent_m = max(z + max(v, 0.0) ** 2 / (2.0 * self.gravity_mps2) - low, 0.0)
+        drag_m_s = self.drag_n_per_mps * descent_m / self.mass_kg
         gain = self.ground_effect(low)
         if gain <= 0.0:
-            return top
-        # Two bounds on ground effect, the lower wins. High up: g never exceeds g(lowest height), so the thrust times
-        # 1 + g(lowest) dominates at every instant. Near the floor: its work, at most T x the integral of g above the
-        # lowest height, given as a climb speed at the start, leaves the vehicle at least as fast at every height
-        # (under constant thrust v^2 grows by the same amount at every height).
-        scaled, _ = self._climb(z, v, rotor_n * (1.0 + gain), thrust_n * (1.0 + gain), age_s)
-        work = self.ground_effect_work_m2_s2(low, max(rotor_n, thrust_n))
-        boosted, _ = self._climb(z, math.sqrt(max(v, 0.0) ** 2 + 2.0 * work), rotor_n, thrust_n, age_s)
-        return min(scaled, boosted)
+            if drag_m_s > 0.0:
+                top, _, _ = self._fly(z, v, schedule, low_s, 0.0, drag_m_s)
+            return max(top, floor_top)
+        # Two bounds on ground effect, the lower wins. High up: g never exceeds g(the lowest height), so the thrust
+        # times 1 + g(lowest) dominates at every instant. Near the floor: its work on the way up from the lowest
+        # point, at most T x the integral of g above it, given as a climb speed where the bound's own climb begins,
+        # leaves the vehicle at least as fast at every height (under constant thrust v^2 grows by the same amount
+        # at every height).
+        scaled, _, _ = self._fly(z, v, tuple((force * (1.0 + gain), duration) for force, duration in schedule), low_s, 0.0, drag_m_s)
+        kicked, _, _ = self._fly(z, v, schedule, low_s, self.ground_effect_work_m2_s2(low, max(rotor_n, thrust_n)), drag_m_s)
+        return max(min(scaled, kicked), floor_top)
 
     def ground_effect(self, z_m: float) -> float:
         """The extra thrust fraction g(z) at ``z_m``."""
         floor = self.ground_effect_floor
         return floor / (1.0 + (max(z_m, 0.0) / self.ground_effect_height_m) ** self.ground_effect_exponent) if floor > 0.0 else 0.0
 
-    def _climb(self, z: float, v: float, rotor_n: float, thrust_n: float, age_s: float) -> tuple[float, float]:
-        """The highest and lowest points of the bound's piecewise-constant thrust from (z, v), without ground effect."""
+    def _schedule(self, rotor_n: float, thrust_n: float, age_s: float) -> tuple[tuple[float, float], ...]:
+        """The bound's piecewise-constant thrust, (N, s) each: the old thrust, one lag of the larger, the hold."""
+        return ((rotor_n, self.delay_s + max(age_s, 0.0)), (max(rotor_n, thrust_n), self.lag_s), (thrust_n, self.hold_s))
+
+    def _fly(self, z: float, v: float, schedule: tuple[tuple[float, float], ...], kick_s: float | None = None,
+             work_m2_s2: float = 0.0, speed_m_s: float = 0.0) -> tuple[float, float, float]:
+        """The highest point, the lowest and when it is first reached, of ``schedule`` from (z, v) and a free coast
+        after, without ground effect or drag; at ``kick_s`` the vehicle gets ``work_m2_s2`` more kinetic energy per
+        kg, upward, and ``speed_m_s`` more climb speed."""
         g, m = self.gravity_mps2, self.mass_kg
-        top, low = z, z
-        for force_n, duration_s in ((rotor_n, self.delay_s + max(age_s, 0.0)), (max(rotor_n, thrust_n), self.lag_s),
-                                    (thrust_n, self.hold_s)):
-            z, v, seg_top, seg_low = _parabola(z, v, force_n / m - g, duration_s)
-            top, low = max(top, seg_top), min(low, seg_low)
+        top, low, low_s, t = z, z, 0.0, 0.0
+        for force_n, duration_s in schedule:
+            a = force_n / m - g
+            pieces: tuple[float | None, ...] = (duration_s,)
+            if kick_s is not None and t <= kick_s < t + duration_s:
+                pieces = (kick_s - t, None, t + duration_s - kick_s)
+            for piece in pieces:
+                if piece is None:
+                    v, kick_s = math.sqrt(max(v, 0.0) ** 2 + 2.0 * work_m2_s2) + speed_m_s, None
+                    continue
+                z, v, seg_top, seg_low, seg_low_s = _parabola(z, v, a, piece)
+                top = max(top, seg_top)
+                if seg_low < low:
+                    low, low_s = seg_low, t + seg_low_s
+                t += piece
+        if kick_s is not None:  # the lowest point is where the schedule ends
+            v = math.sqrt(max(v, 0.0) ** 2 + 2.0 * work_m2_s2) + speed_m_s
         if v > 0.0:
             top = max(top, z + v * v / (2.0 * g))
-        return top, low
+        return top, low, low_s
 
     def max_thrust_n(self, z_m: float, vz_m_s: float, rotor_n: float, top_m: float, lo_n: float, hi_n: float,
-                     age_s: float = 0.0) -> float | None:
+                     age_s: float = 0.0, rotor_low_n: float | None = None) -> float | None:
         """The largest thrust in [lo_n, hi_n] whose worst-case apex is under ``top_m``; None when not even ``lo_n``'s is."""
-        if self.apex_m(z_m, vz_m_s, rotor_n, hi_n, age_s) <= top_m:
+        def apex(thrust_n: float) -> float:
+            return self.apex_m(z_m, vz_m_s, rotor_n, thrust_n, age_s, rotor_low_n)
+
+        if apex(hi_n) <= top_m:
             return hi_n
-        if self.apex_m(z_m, vz_m_s, rotor_n, lo_n, age_s) > top_m:
+        if apex(lo_n) > top_m:
             return None
         for _ in range(_BISECTIONS):
             mid = 0.5 * (lo_n + hi_n)
-            if self.apex_m(z_m, vz_m_s, rotor_n, mid, age_s) <= top_m:
+            if apex(mid) <= top_m:
                 lo_n = mid
             else:
                 hi_n = mid
@@ -179,27 +230,43 @@ def worst_case(envelope: DeadManEnvelope, z_m: float, vz_m_s: float, hover_n: fl
     return WorstCase(z_m, vz_m_s, envelope.hold_s, allowed, apex, envelope.impact_m_s(apex), full, envelope.impact_m_s(full))
 
 
-def _parabola(z: float, v: float, a: float, duration_s: float) -> tuple[float, float, float, float]:
-    """Constant acceleration ``a`` for ``duration_s`` above a floor at 0 (an inelastic contact): (z, v, highest, lowest)."""
+def _parabola(z: float, v: float, a: float, duration_s: float) -> tuple[float, float, float, float, float]:
+    """Constant acceleration ``a`` for ``duration_s`` above a floor at 0 (an inelastic contact):
+    (z, v at the end, the highest point, the lowest, when the lowest is first reached)."""
     if duration_s <= 0.0:
-        return z, v, z, z
+        return z, v, z, z, 0.0
     if z <= 0.0 and v <= 0.0 and a <= 0.0:
-        return 0.0, 0.0, 0.0, 0.0  # resting on the floor
+        return 0.0, 0.0, 0.0, 0.0, 0.0  # resting on the floor
     t = duration_s
     z1, v1 = z + v * t + 0.5 * a * t * t, v + a * t
-    top, low = max(z, z1), min(z, z1)
+    top = max(z, z1)
+    low, low_s = (z, 0.0) if z <= z1 else (z1, t)
     turn = -v / a if a != 0.0 else -1.0
     if 0.0 < turn < t:
         z_turn = z + v * turn + 0.5 * a * turn * turn
-        top, low = max(top, z_turn), min(low, z_turn)
+        top = max(top, z_turn)
+        if z_turn < low:
+            low, low_s = z_turn, turn
     if low >= 0.0:
-        return z1, v1, top, low
+        return z1, v1, top, low, low_s
     contact = _first_contact_s(z, v, a)  # it reaches the floor within the segment: rests there, or lifts off again
     top = max(z, z + v * turn + 0.5 * a * turn * turn) if 0.0 < turn < contact else z
     rest = t - contact
     if a <= 0.0:
-        return 0.0, 0.0, top, 0.0
-    return 0.5 * a * rest * rest, a * rest, max(top, 0.5 * a * rest * rest), 0.0
+        return 0.0, 0.0, top, 0.0, contact
+    return 0.5 * a * rest * rest, a * rest, max(top, 0.5 * a * rest * rest), 0.0, contact
+
+
+def _after(schedule: tuple[tuple[float, float], ...], t_s: float) -> tuple[tuple[float, float], ...]:
+    """What is left of a piecewise-constant schedule ((N, s), ...) ``t_s`` after it begins."""
+    out = []
+    for force_n, duration_s in schedule:
+        if t_s >= duration_s:
+            t_s -= duration_s
+            continue
+        out.append((force_n, duration_s - t_s))
+        t_s = 0.0
+    return tuple(out)
 
 
 def _first_contact_s(z: float, v: float, a: float) -> float:
@@ -227,5 +294,6 @@ def crazyflie_dead_man_envelope(vehicle: Any, *, keepalive: bool = True, round_t
         hold_s=ESTOP_WATCHDOG_S if keepalive else SHUTDOWN_S, lag_s=float(vehicle.thrust_tau_s),
         delay_s=float(vehicle.estimate_delay_s) + float(round_trip_s),
         ground_effect_floor=float(vehicle.ground_effect_floor), ground_effect_height_m=float(vehicle.ground_effect_height_m),
-        ground_effect_exponent=float(vehicle.ground_effect_exponent), name=str(vehicle.name),
+        ground_effect_exponent=float(vehicle.ground_effect_exponent), drag_n_per_mps=float(vehicle.drag_n_per_mps),
+        round_trip_s=float(round_trip_s), name=str(vehicle.name),
     )

@@ -61,6 +61,7 @@ class PreflightInputs:
     calibration: ThrustCalibration | None
     limits: SafetyLimits
     plant: str
+    round_trip_s: float | None = None  # the link's measured round trip (None: the backend cannot measure it)
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,7 @@ class Tick:
     stop_source: str
     policy_asked: bool  # the phase was the policy's when the caller asked reference_m()
     link_lost_reason: str | None = None
+    round_trip_s: float | None = None  # the link's latest measured round trip (None: not measured)
 
     @property
     def age_s(self) -> float:

@@ -66,8 +66,10 @@ class SafetyLimits:
     )
     max_round_trip_periods: float = _limit(
         3.0,
-        "The slowest link a flight accepts, in control periods (30 ms at 100 Hz): the dead-man envelope counts the state's "
-        "way up and the command's way down as this long, and a policy acting on state older than a few periods oscillates.",
+        "The slowest link a flight accepts, in control periods (30 ms at 100 Hz; preflight measures it): a policy acting "
+        "on state a few periods old, and commanding a vehicle a few periods later, oscillates (50 ms each way threw the "
+        "shipped TD3 into its vertical-speed failsafe), and the dead-man envelope counts the state's way up and the "
+        "command's way down as this long.",
     )
     max_abs_vz_m_s: float = _limit(1.5, "The profiles never need 1 m/s; from 1.5 m/s the landing controller stops within about 0.15 m.")
     max_thrust_rate_n_s: float = _limit(
@@ -101,8 +103,40 @@ class SafetyLimits:
         "The landing controller is a critically damped PD on z (gains omega^2 and 2 omega), well under the rotor "
         "lag (1 / 0.08 s = 12.5 rad/s) and the estimate's 15 to 40 ms delay, so neither costs it much phase.",
     )
-    touchdown_z_m: float = _limit(0.03, "On the floor the estimate reads about 0; motors go off only under 3 cm, never in the air.")
-    touchdown_vz_m_s: float = _limit(0.1, "At rest |vz| is noise (10 mm/s); descending it is the landing rate (0.3 m/s).")
+    max_touchdown_m_s: float = _limit(
+        0.5,
+        "The landing's speed bound at the floor: whatever the link does, it never lets the descent outrun the speed from "
+        "which landing_brake_m_s2, applied as late as the state is old, still brakes to this at the floor (the nominal "
+        "descent is 0.3 m/s; the issue's failsafe landings on a slow link hit at 1.5 to 1.9 m/s).",
+    )
+    landing_brake_m_s2: float = _limit(
+        3.0,
+        "The deceleration the landing's speed bound counts on: about 60 % of what full thrust gives the default "
+        "calibration (5.3 m/s^2), the rest left to the dead-man envelope, the thrust lag and a sagging battery.",
+    )
+    flare_z_m: float = _limit(
+        0.06,
+        "Under this the landing's thrust only goes down: the ground cushion (+17 % thrust at 5 cm, +27 % at 4 cm) brakes "
+        "the last centimetres by itself, and a brake on a late estimate threw the vehicle back up off it, over and over "
+        "(a 50 ms link: bounces to 15 cm, back on the floor at 1.2 m/s).",
+    )
+    touchdown_z_m: float = _limit(
+        0.015,
+        "On the floor the estimate reads about 0; motors go off only under 1.5 cm, never in the air: a cut from there "
+        "drops the vehicle at most 0.54 m/s in free fall, about 0.3 m/s with the rotors' lag (cut under 3 cm, it had been "
+        "hovering on the ground cushion and fell at 0.5 m/s).",
+    )
+    touchdown_vz_m_s: float = _limit(
+        0.05,
+        "At rest |vz| is noise (10 mm/s, so 5 sigma); descending it is the landing rate (0.3 m/s), and a vehicle still "
+        "bobbing on the ground cushion (+-0.1 m/s) is not down: cut there, it drops from the crest.",
+    )
+    touchdown_hold_s: float = _limit(
+        0.1,
+        "The touchdown condition must hold this long: longer than the state's age on a slow link (the estimate's 25 ms "
+        "and the round trip), so a bounce on the ground cushion, seen late at its lowest, is not taken for the floor "
+        "(on a 50 ms link the motors were cut 8 cm up, rising, and the vehicle fell from 15 cm at 1.5 m/s).",
+    )
     landing_timeout_margin_s: float = _limit(
         3.0,
         "After the expected descent (start height / landing rate) plus this margin, touchdown needs z under "
@@ -117,7 +151,8 @@ class SafetyLimits:
                 raise BadInput(f"safety limits: {f.name} must be a finite number, not {value!r}")
             if f.name not in ("min_rest_z_m", "min_z_m") and value < 0:
                 raise BadInput(f"safety limits: {f.name} must be >= 0, not {value!r}")
-        for name in ("takeoff_rate_m_s", "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m"):
+        for name in ("takeoff_rate_m_s", "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
+                     "max_round_trip_periods", "max_touchdown_m_s", "landing_brake_m_s2"):
             if getattr(self, name) <= 0:
                 raise BadInput(f"safety limits: {name} must be > 0")
         if not self.min_z_m < self.touchdown_z_m < self.max_z_m < self.ceiling_z_m:
@@ -141,6 +176,7 @@ class ThrustCalibration:
     newtons_per_unit: float
     min_thrust_n: float = 0.0
     name: str = ""
+    state_delay_s: float = 0.0  # how old the vehicle's state estimate already is when it is sent (its estimator's delay)
 
     def problems(self) -> list[str]:
         """What is missing or wrong, in words (empty when usable)."""
@@ -170,5 +206,6 @@ def crazyflie_thrust_calibration(vehicle: Any, max_cmd: float = 60000.0) -> Thru
     (``sim.plants.crazyflie_realistic.CrazyflieCalibration``); ``max_cmd`` is the firmware's clip."""
     per_cmd = float(vehicle.newtons_per_cmd)
     return ThrustCalibration(
-        hover_thrust_n=float(vehicle.weight_n), max_thrust_n=max_cmd * per_cmd, newtons_per_unit=per_cmd, name=str(vehicle.name)
+        hover_thrust_n=float(vehicle.weight_n), max_thrust_n=max_cmd * per_cmd, newtons_per_unit=per_cmd, name=str(vehicle.name),
+        state_delay_s=float(getattr(vehicle, "estimate_delay_s", 0.0)),
     )

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cfdeploy.runtime.events import Event
-from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns, track_rotor_thrust
+from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns, track_rotor_thrust, track_touchdown
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
 from cfdeploy.safety.landing import LandingController
@@ -43,9 +43,10 @@ def preflight_refusals(
     calibration: ThrustCalibration | None,
     limits: SafetyLimits,
     plant: str = "crazyflie",
+    round_trip_s: float | None = None,
 ) -> tuple[Event, ...]:
     """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely."""
-    inputs = PreflightInputs(t_s, telemetry, link_alive, card, calibration, limits, plant)
+    inputs = PreflightInputs(t_s, telemetry, link_alive, card, calibration, limits, plant, round_trip_s)
     out = []
     for row in _PREFLIGHT_ROWS:
         reason = row.check(inputs)
@@ -159,11 +160,15 @@ class SafetyMachine:
         return self._state.envelope
 
     # -- preflight ----------------------------------------------------------------------------
-    def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None) -> PreflightResult:
-        """Run every preflight check; arm if all pass. Refusals are recorded (exit code 2)."""
+    def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None,
+                  round_trip_s: float | None = None) -> PreflightResult:
+        """Run every preflight check; arm if all pass. Refusals are recorded (exit code 2).
+
+        round_trip_s : the link's round trip as the backend measured it (None: it cannot).
+        """
         if self.phase is not Phase.PREFLIGHT:
             raise RuntimeError(f"preflight() in phase {self.phase.value}: it runs once, before arming")
-        refusals = preflight_refusals(t_s, telemetry, link_alive, card, self.calibration, self.limits, self.plant)
+        refusals = preflight_refusals(t_s, telemetry, link_alive, card, self.calibration, self.limits, self.plant, round_trip_s)
         self.events.extend(refusals)
         self.refused = bool(refusals)
         if not refusals:
@@ -194,6 +199,7 @@ class SafetyMachine:
         stop_requests: int = 0,
         stop_source: str = "SIGINT (Ctrl-C)",
         link_lost_reason: str | None = None,
+        round_trip_s: float | None = None,
     ) -> Command:
         """One tick: take at most one transition of the table, then form the command.
 
@@ -205,13 +211,16 @@ class SafetyMachine:
         stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
             it every tick is safe); ``stop_source`` names the latest for the event.
         link_lost_reason : the backend's word on why its link is lost, for the event (optional).
+        round_trip_s : the link's latest measured round trip (optional): the landing predicts the
+            vehicle that far ahead, with the estimator's delay and the telemetry's age.
         """
         tick = Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
-                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason)
+                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s)
         self._stops_seen = max(self._stops_seen, stop_requests)
         track_battery(self._state, self.phase, tick)
         track_overruns(self._state, tick)
         track_rotor_thrust(self._state, tick)
+        track_touchdown(self._state, self.phase, tick)
         raised: list[Event] = []
         for row in _TICK_ROWS[self.phase]:
             reason = row.check(self._state, tick)
@@ -264,10 +273,18 @@ class SafetyMachine:
             s.fly_t_s = t_s
         elif self.phase in LANDING_PHASES and previous not in LANDING_PHASES:
             lim = self.limits
-            self._landing = LandingController(self.calibration.hover_thrust_n, lim.landing_rate_m_s, lim.landing_omega_rad_s)
+            self._landing = LandingController(self.calibration.hover_thrust_n, lim.landing_rate_m_s, lim.landing_omega_rad_s,
+                                              lim.max_touchdown_m_s, lim.landing_brake_m_s2, lim.flare_z_m)
             self._landing.start(t_s, z)
+            self._landing.sent(s.last_t_s if s.last_t_s is not None else t_s, s.last_thrust_n)  # what the rotors have now
             s.landing_deadline_s = t_s + max(z, 0.0) / lim.landing_rate_m_s + lim.landing_timeout_margin_s
         return event
+
+    def _state_age_s(self, tick: Tick) -> float:
+        """How old the telemetry's state is when a command based on it reaches the vehicle: the estimator's delay,
+        the telemetry's age on the host and the link's round trip (as far as they are known)."""
+        age = tick.age_s if math.isfinite(tick.age_s) else 0.0
+        return self.calibration.state_delay_s + max(age, 0.0) + (tick.round_trip_s or 0.0)
 
     def _command(self, tick: Tick, events: tuple[Event, ...]) -> Command:
         phase = self.phase
@@ -285,7 +302,7 @@ class SafetyMachine:
             source, requested, reference = "policy", tick.thrust_n, self.reference_m(tick.t_s)
         else:
             source, reference = "landing", self._landing.reference_m(tick.t_s)
-            requested = self._landing.thrust_n(tick.t_s, tick.z, tick.vz)
+            requested = self._landing.thrust_n(tick.t_s, tick.z, tick.vz, self._state_age_s(tick))
         thrust, limited = requested, []
         for row in _COMMAND_ROWS[phase]:
             thrust, acted = row.check(self._state, tick, thrust)
@@ -293,6 +310,8 @@ class SafetyMachine:
                 limited.append(row.kind)
                 self.limit_ticks[row.kind] += 1
                 self.limit_first_t_s.setdefault(row.kind, tick.t_s)
+        if source == "landing":
+            self._landing.sent(tick.t_s, thrust)
         windup = source == "policy" and reference is not None and bool(limited) and (
             (thrust < requested and reference > tick.z) or (thrust > requested and reference < tick.z))
         return Command(tick.t_s, phase, thrust, False, False, source, reference, requested, tuple(limited), events, windup)

@@ -53,6 +53,9 @@ TRANSITIONS: tuple[Transition, ...] = (
     # preflight: every check runs, each refusal names its reason
     Transition("preflight_link", PREFLIGHT, (P.PREFLIGHT,), "the link is not up",
                detect.preflight_link, Action.REFUSE, P.PREFLIGHT),
+    Transition("preflight_round_trip", PREFLIGHT, (P.PREFLIGHT,),
+               "the link's measured round trip over {max_round_trip_periods:g} control periods (where the backend measures it)",
+               detect.preflight_round_trip, Action.REFUSE, P.PREFLIGHT),
     Transition("preflight_telemetry", PREFLIGHT, (P.PREFLIGHT,),
                "no telemetry yet, or the newest sample is older than {stale_telemetry_s:g} s",
                detect.preflight_telemetry, Action.REFUSE, P.PREFLIGHT),
@@ -110,7 +113,7 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.profile_done, Action.LAND, P.LANDING),
     Transition("touchdown", TICK, LANDING_PHASES,
                "z under {touchdown_z_m:g} m and |vz| under {touchdown_vz_m_s:g} m/s (after the expected descent + "
-               "{landing_timeout_margin_s:g} s: z under {touchdown_z_m:g} m alone)",
+               "{landing_timeout_margin_s:g} s: z under {touchdown_z_m:g} m alone), held for {touchdown_hold_s:g} s",
                detect.touchdown, Action.MOTORS_OFF, P.LANDED),
     Transition("disarm", TICK, (P.LANDED,), "one tick of motors off on the floor",
                detect.disarm, Action.DISARM, P.DISARMED),

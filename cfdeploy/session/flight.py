@@ -183,7 +183,8 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             now = clock.now()
             measurement = backend.read(now)
             telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
-            verdict = machine.preflight(now, telemetry, link_alive=backend.link_alive(now), card=flight.controller.card)
+            verdict = machine.preflight(now, telemetry, link_alive=backend.link_alive(now), card=flight.controller.card,
+                                        round_trip_s=backend.round_trip_s())
             if not verdict.ok:
                 raise BadInput(verdict.message())
             label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"

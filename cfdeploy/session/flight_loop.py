@@ -116,7 +116,7 @@ class SafetySupervisor:
         command = machine.step(
             start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
-            link_lost_reason=None if link_alive else backend.lost_reason,
+            link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=backend.round_trip_s(),
         )
         if command.emergency_stop:
             backend.emergency_stop()

@@ -63,6 +63,9 @@ class FlightBackend(Protocol):
 
     def link_alive(self, now: float) -> bool: ...
 
+    def round_trip_s(self) -> float | None:
+        """The link's round trip as measured once connected (s), for preflight; None where it is not measured."""
+
     def arm(self, now: float) -> None:
         """Called once preflight passed, right before the first tick."""
 

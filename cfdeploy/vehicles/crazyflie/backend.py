@@ -6,7 +6,14 @@ time and the safety machine owns every decision. What it adds to cflib
 
 - its own connect timeout: cflib's ``open_link`` can wait forever (its UDP
   driver never resends), so the link is opened on a thread and the backend
-  waits for "fully connected" or "connection failed" under a deadline;
+  waits for "fully connected" or "connection failed" under a deadline; when
+  the vehicle answered but the deadline passed, the error says what it
+  measured (the packets answered, the round trip, a silence after them;
+  ``link_timing``);
+- the link's round trip (``round_trip_s``), measured once connected with a
+  few echo packets for preflight (a link too slow for the loop is refused),
+  then from each answer to cflib's own pings, for the landing's prediction
+  and the dead-man envelope;
 - one log block (``stateEstimate.z``, ``stateEstimate.vz``, ``pm.vbat`` at
   10 ms), each sample stamped on the loop's clock when it arrives, so the
   loop can act on it at once and knows how old it is;
@@ -41,6 +48,7 @@ from typing import Any, Callable
 
 from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.vehicles.crazyflie.link_timing import connect_timeout_message, measure_round_trip, ping_round_trip_s
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
 LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
@@ -127,6 +135,7 @@ class CrazyflieBackend(SampledLink, Backend):
     log_period_ms : the log block's period (10 ms: the firmware's fastest).
     watchdog_s : ``link_alive`` turns False when the newest sample is older than this.
     keepalive : feed the firmware's emergency-stop watchdog once armed.
+    max_round_trip_s : the slowest round trip a flight accepts (preflight's; the connect error names it).
     """
 
     name = "crazyflie"
@@ -142,6 +151,7 @@ class CrazyflieBackend(SampledLink, Backend):
         log_period_ms: int = 10,
         watchdog_s: float = 0.1,
         keepalive: bool = True,
+        max_round_trip_s: float | None = None,
     ) -> None:
         self.uri = check_uri(uri)
         if not (newtons_per_cmd > 0 and math.isfinite(newtons_per_cmd)):
@@ -157,6 +167,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self._log_variables: tuple[str, ...] = LOG_VARIABLES
         self.watchdog_s = float(watchdog_s)
         self.keepalive = keepalive
+        self.max_round_trip_s = max_round_trip_s
+        self._round_trip_s: float | None = None
         self.cf = None
         self.protocol_version: int | None = None
         self.firmware: dict[str, str] = {}
@@ -182,6 +194,7 @@ class CrazyflieBackend(SampledLink, Backend):
         init_drivers_once()
         quiet_cflib()
         from cflib.crazyflie import Crazyflie
+        from cflib.crtp.crtpstack import CRTPPort
 
         cf = Crazyflie(rw_cache=None)
         cf._link_error_cb = deferred_link_errors(cf._link_error_cb)  # before open_link hands it to the driver
@@ -193,26 +206,44 @@ class CrazyflieBackend(SampledLink, Backend):
             why.append(str(message))
             failed.set()
 
+        answers: list[float] = []  # when each packet came in while connecting (monotonic s)
+
+        def on_packet(pk: Any) -> None:
+            answers.append(time.monotonic())
+
         cf.fully_connected.add_callback(lambda uri: fully.set())
         cf.connection_failed.add_callback(on_failed)
         cf.connection_lost.add_callback(self._on_lost)
         cf.disconnected_link_error.add_callback(self._on_lost)
         cf.link_statistics.latency_updated.add_callback(self._on_latency)
+        cf.packet_received.add_callback(on_packet)
         opener = threading.Thread(target=cf.open_link, args=(self.uri,), name="cflib-open-link", daemon=True)
+        opened_at = time.monotonic()
         opener.start()
-        deadline = time.monotonic() + self.connect_timeout_s
+        deadline = opened_at + self.connect_timeout_s
         while not (fully.is_set() or failed.is_set()) and time.monotonic() < deadline:
             fully.wait(0.01)
+        cf.packet_received.remove_callback(on_packet)
         if not fully.is_set():
             self._close_in_background()
             if failed.is_set():
                 first = next((line.strip() for line in why[0].splitlines() if line.strip()), "no reason given") if why else ""
                 raise BadInput(f"no vehicle answered at {self.uri}: {first}")
+            if answers:
+                raise BadInput(connect_timeout_message(self.uri, answers, opened_at, time.monotonic(), self.connect_timeout_s,
+                                                       self.max_round_trip_s))
             raise BadInput(f"no vehicle answered at {self.uri} within {self.connect_timeout_s:g} s")
         self._opened = True
         self.protocol_version = int(cf.platform.get_protocol_version())
         self._read_firmware_info()
+        self._round_trip_s = measure_round_trip(cf, deadline)
+        self.cf.add_header_callback(self._on_ping, CRTPPort.LINKCTRL, 0)  # from now on, the round trip as it is
         self._start_log(deadline)
+
+    def round_trip_s(self) -> float | None:
+        """The link's round trip: at connect, the median of a few echo packets (preflight's); in flight, the newest
+        answer to cflib's own pings (every 0.1 s), which the landing's prediction and the envelope count."""
+        return self._round_trip_s
 
     def _read_firmware_info(self) -> None:
         """Firmware version and device type: cflib fetches neither, the platform port answers both."""
@@ -286,6 +317,11 @@ class CrazyflieBackend(SampledLink, Backend):
 
     def _on_latency(self, latency_ms: float) -> None:
         self._latency_ms.append(float(latency_ms))
+
+    def _on_ping(self, pk: Any) -> None:
+        round_trip = ping_round_trip_s(pk)
+        if round_trip is not None:
+            self._round_trip_s = round_trip
 
     # -- what the loop uses --------------------------------------------------------------
     def read(self, now: float) -> Measurement | None:
@@ -429,5 +465,6 @@ class CrazyflieBackend(SampledLink, Backend):
             "max_cmd": MAX_CMD,
             "watchdog_s": self.watchdog_s,
             "emergency_stop_keepalive": self.keepalive,
+            "round_trip_ms_at_connect": self._round_trip_s * 1e3 if self._round_trip_s is not None else None,
         }
 

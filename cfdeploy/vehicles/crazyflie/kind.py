@@ -62,6 +62,7 @@ class CrazyflieVehicle(VehicleKind):
         return CrazyflieBackend(
             uri, vehicle.newtons_per_cmd, clock, connect_timeout_s=config.connect_timeout_s,
             log_period_ms=int(round(1000.0 / rate_hz)), watchdog_s=limits.stale_telemetry_s, keepalive=config.keepalive,
+            max_round_trip_s=limits.max_round_trip_periods / rate_hz,
         )
 
 
