@@ -95,10 +95,6 @@ class SampledLink:
                     return False
                 self._cond.wait(remaining)
 
-    def round_trip_s(self) -> float | None:
-        """The link's round trip as measured (s), for preflight; None where the backend does not measure it."""
-        return None
-
     def link_alive(self, now: float) -> bool:
         """False once the link is lost, or when the newest sample is older than ``watchdog_s``."""
         sample = self._sample

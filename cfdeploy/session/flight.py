@@ -48,7 +48,7 @@ from cfdeploy.session.flight_loop import (
 )
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.vehicles.crazyflie import DEFAULT_URI
-from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, vehicle_for_uri
+from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, measured_round_trip_s, vehicle_for_uri
 from sim.plants import PLANTS
 from sim.plants.crazyflie import CrazyflieParams
 
@@ -184,7 +184,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             measurement = backend.read(now)
             telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
             verdict = machine.preflight(now, telemetry, link_alive=backend.link_alive(now), card=flight.controller.card,
-                                        round_trip_s=backend.round_trip_s())
+                                        round_trip_s=measured_round_trip_s(backend))
             if not verdict.ok:
                 raise BadInput(verdict.message())
             label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"

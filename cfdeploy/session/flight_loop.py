@@ -33,7 +33,7 @@ from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.safety import Phase, SafetyMachine, Telemetry
-from cfdeploy.vehicles.vehicle import FlightBackend
+from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
@@ -116,7 +116,7 @@ class SafetySupervisor:
         command = machine.step(
             start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
-            link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=backend.round_trip_s(),
+            link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=measured_round_trip_s(backend),
         )
         if command.emergency_stop:
             backend.emergency_stop()

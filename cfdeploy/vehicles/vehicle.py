@@ -63,9 +63,6 @@ class FlightBackend(Protocol):
 
     def link_alive(self, now: float) -> bool: ...
 
-    def round_trip_s(self) -> float | None:
-        """The link's round trip as measured once connected (s), for preflight; None where it is not measured."""
-
     def arm(self, now: float) -> None:
         """Called once preflight passed, right before the first tick."""
 
@@ -86,6 +83,20 @@ class FlightBackend(Protocol):
     def link_figures(self) -> dict[str, Any]: ...
 
     def describe(self) -> dict[str, Any]: ...
+
+
+# What a backend may also offer (the Crazyflie's does); a flight asks through these, and a backend without them
+# answers None: it is not measured, or not known.
+def measured_round_trip_s(backend: Any) -> float | None:
+    """The link's round trip (s) as the backend measures it (``round_trip_s()``: at connect, then in flight), or None."""
+    measure = getattr(backend, "round_trip_s", None)
+    return measure() if measure is not None else None
+
+
+def own_failsafe(backend: Any, timeout_s: float = 0.5) -> str | None:
+    """What the vehicle's own failsafe did while the host could not see it, in words (``own_failsafe()``), or None."""
+    report = getattr(backend, "own_failsafe", None)
+    return report(timeout_s) if report is not None else None
 
 
 class VehicleKind(ABC):
