@@ -139,3 +139,38 @@ def test_a_failsafe_landing_after_the_link_slowed_to_50_ms_touches_down_gently(t
     assert phases(log)[-3:] == ["failsafe_landing", "landed", "disarmed"]
     contacts = floor_contacts(read_vehicle_record(record_path), slowed_s)
     assert contacts and max(contacts) <= LIMITS.max_touchdown_m_s, contacts
+
+
+# -- a frozen host --------------------------------------------------------------------------------------
+def test_a_host_frozen_for_3_s_records_the_vehicles_own_cut_and_its_fall(tmp_path):
+    record_path, out = tmp_path / "vehicle.csv", tmp_path / "run"
+    with virtual_crazyflie(duration_s=60.0, log_path=record_path) as vcf:
+        proc = fly_process(vcf, out, "--profile", profile_csv(tmp_path, (0, 0.5)), "--duration", "20")
+        try:
+            wait_for_rows(out, lambda log: (log["phase"] == PHASE_CODES["flying"]).cumsum() > 100, 20.0)  # a second of hover
+            os.kill(proc.pid, signal.SIGSTOP)
+            stopped_s = vcf.elapsed_s()
+            time.sleep(3.0)
+            os.kill(proc.pid, signal.SIGCONT)
+            _, stderr = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+            proc.kill()
+    # What the vehicle did meanwhile, from its own record: the keepalive's watchdog cut it, and it fell.
+    record = read_vehicle_record(record_path)
+    cut_s = next(t for t, text in record_events(record) if text.startswith("locked: emergency-stop watchdog"))
+    assert 0.0 < cut_s - stopped_s < 1.2
+    fell = record[record["t_s"] > cut_s]
+    assert fell["z_m"].iloc[-1] == 0.0 and record.loc[record["t_s"] <= stopped_s, "z_m"].iloc[-1] > 0.3
+    # What the host's record says: the gap in its own clock, then the vehicle's own cut and its fall; not a landing.
+    assert proc.returncode == 1, stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    events = {e["kind"]: e for e in metrics["events"]}
+    gap_s = float(events["host_stalled"]["reason"].split("did not run for ")[1].split(" s")[0])
+    assert 2.9 <= gap_s <= 4.0, events["host_stalled"]
+    said = events["vehicle_failsafe"]["reason"]
+    assert "own failsafe cut its motors and locked it" in said and "fell from 0." in said and "to 0.00 m" in said, said
+    assert not {"touchdown", "disarm", "overruns"} & set(events)
+    assert metrics["safety"]["phase"] == "emergency_stop" and "ended emergency_stop" in stderr
+    assert metrics["link"]["telemetry_late"] > 50  # the queued samples were dated by the vehicle's clock, not taken for fresh

@@ -146,7 +146,15 @@ def _landing_overload(f: Flight):
 
 
 # How to make each tick and command row hold, from a flight in one of its source phases.
+def _after_a_stall(f: Flight):
+    """A tick, then the host comes back after 2 s in which it did not run (SIGSTOP), to fresh telemetry."""
+    f.tick()
+    f.t += 2.0
+    return f.tick()
+
+
 TRIGGERS = {
+    "host_stalled": _after_a_stall,
     "link_lost": lambda f: f.tick(link_alive=False),
     "stale_telemetry": lambda f: f.tick(age_s=0.15),
     "estimate_not_finite": lambda f: f.tick(z_m=math.nan),

@@ -174,6 +174,14 @@ def preflight_calibration(p: PreflightInputs) -> str | None:
 # -- tick conditions -------------------------------------------------------------------------------
 
 
+def host_stalled(s: FlightState, k: Tick) -> str | None:
+    gap = k.t_s - s.last_t_s if s.last_t_s is not None else 0.0
+    if gap > s.limits.max_host_stall_s:
+        return (f"the host did not run for {gap:.2f} s (its process was stopped or starved; limit {s.limits.max_host_stall_s:g} s): "
+                "the vehicle was on its own")
+    return None
+
+
 def link_lost(s: FlightState, k: Tick) -> str | None:
     if k.link_alive:
         return None
@@ -319,7 +327,7 @@ PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
     preflight_calibration,
 )
 TICK_CONDITIONS: tuple[TickCondition, ...] = (
-    link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,
+    host_stalled, link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,
     geofence_z, geofence_vz, low_battery, overruns, takeoff, takeoff_done, profile_done, touchdown, disarm,
 )
 COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit, dead_man_envelope)

@@ -84,6 +84,12 @@ class SafetyLimits:
         1.0, "Overruns count over the last second, not the whole flight: a host that stalls now and then over a long "
         "flight is not failing; one that misses a tenth of its decisions within a second is."
     )
+    max_host_stall_s: float = _limit(
+        1.0,
+        "A host that did not run for longer (stopped, starved) comes back to a vehicle its keepalive's watchdog has cut "
+        "1 s after the last keepalive: nothing is left to land, so emergency stop, and say so. Shorter stalls are "
+        "overruns (a failsafe landing). Without the keepalive the vehicle holds its last thrust for 2 s: it is cut here.",
+    )
     min_battery_v: float = _limit(3.3, "A Crazyflie lands near 3.3 V loaded (docs/crazyflie.md).")
     low_battery_hold_s: float = _limit(
         0.5, "Thrust transients sag the loaded voltage for tens of ms; a flat battery stays low. 0.5 s tells them apart."

@@ -245,6 +245,13 @@ class SafetyMachine:
     def must_exit_nonzero(self) -> bool:
         return self.exit_code != 0
 
+    def note(self, t_s: float, kind: str, reason: str, action: str) -> Event:
+        """Record what the machine did not decide but the flight's record must say (what the vehicle's own failsafe
+        did while the host could not see it); no phase changes."""
+        event = Event(t_s, kind, reason, action)
+        self.events.append(event)
+        return event
+
     def failsafe_events(self) -> list[Event]:
         failsafe_kinds = {(row.kind, row.action.value) for row in TRANSITIONS if row.failsafe}
         return [e for e in self.events if (e.kind, e.action) in failsafe_kinds]

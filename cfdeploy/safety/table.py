@@ -75,7 +75,10 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.preflight_calibration, Action.REFUSE, P.PREFLIGHT),
     Transition("armed", PREFLIGHT, (P.PREFLIGHT,), "every preflight check passes",
                None, Action.ARM, P.ARMED),
-    # emergency stop: the link is gone, or nothing a landing needs can be trusted
+    # emergency stop: the host was gone, the link is gone, or nothing a landing needs can be trusted
+    Transition("host_stalled", TICK, _EMERGENCY_FROM,
+               "the host's own clock jumped over {max_host_stall_s:g} s between two ticks (the process was stopped or starved)",
+               detect.host_stalled, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("link_lost", TICK, _EMERGENCY_FROM, "the backend reports the link lost",
                detect.link_lost, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("stale_telemetry", TICK, _EMERGENCY_FROM, "no telemetry, or the newest sample older than {stale_telemetry_s:g} s",

@@ -48,7 +48,7 @@ from cfdeploy.session.flight_loop import (
 )
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.vehicles.crazyflie import DEFAULT_URI
-from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, measured_round_trip_s, vehicle_for_uri
+from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, measured_round_trip_s, own_failsafe, vehicle_for_uri
 from sim.plants import PLANTS
 from sim.plants.crazyflie import CrazyflieParams
 
@@ -196,6 +196,8 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                 with session.log(columns, _units(flight)) as log:
                     result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
                                              max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale)
+                if machine.failsafe and (said := own_failsafe(backend)) is not None:
+                    machine.note(clock.now(), "vehicle_failsafe", said, "emergency_stop")  # the vehicle's own, before ours
             except BadInput:  # the vehicle refused to arm: nothing flew
                 session.abandon("refused")
                 raise

@@ -6,17 +6,16 @@ time and the safety machine owns every decision. What it adds to cflib
 
 - its own connect timeout: cflib's ``open_link`` can wait forever (its UDP
   driver never resends), so the link is opened on a thread and the backend
-  waits for "fully connected" or "connection failed" under a deadline; when
-  the vehicle answered but the deadline passed, the error says what it
-  measured (the packets answered, the round trip, a silence after them;
-  ``link_timing``);
-- the link's round trip (``round_trip_s``), measured once connected with a
-  few echo packets for preflight (a link too slow for the loop is refused),
-  then from each answer to cflib's own pings, for the landing's prediction
-  and the dead-man envelope;
+  waits for "fully connected" or "connection failed" under a deadline (when
+  the vehicle answered, the error says what was measured: ``link_timing``);
+- the link's round trip (``round_trip_s``): at connect, for preflight; in
+  flight, for the landing's prediction and the dead-man envelope;
 - one log block (``stateEstimate.z``, ``stateEstimate.vz``, ``pm.vbat`` at
-  10 ms), each sample stamped on the loop's clock when it arrives, so the
-  loop can act on it at once and knows how old it is;
+  10 ms; ``acc.z`` and ``supervisor.info`` where offered), each sample
+  stamped on the loop's clock when it arrives, or, delivered late (queued
+  while the host was stopped), when the vehicle sent it (``SampleClock``);
+- what the vehicle's own failsafe did (``own_failsafe``, from its supervisor's
+  state: ``own_failsafe.py``);
 - its own watchdog on the age of the newest sample: cflib notices a dead
   link only through socket errors and never notices a mute one;
 - thrust in newtons turned into the firmware's command units through the
@@ -48,12 +47,14 @@ from typing import Any, Callable
 
 from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.vehicles.crazyflie.link_timing import connect_timeout_message, measure_round_trip, ping_round_trip_s
+from cfdeploy.vehicles.crazyflie.link_timing import SampleClock, connect_timeout_message, measure_round_trip, ping_round_trip_s
+from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
 LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
 # Logged where the firmware offers it: what identification needs beyond the altitude (docs/crazyflie.md).
 OPTIONAL_LOG_VARIABLES = ("acc.z",)
+
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
 FIRMWARE_INFO_TIMEOUT_S = 0.3
@@ -112,15 +113,17 @@ def quiet_cflib() -> None:
 
 @dataclass
 class Sample:
-    """One log sample: values, the vehicle's timestamp (ms) and when it arrived on the loop's clock."""
+    """One log sample: values, the vehicle's timestamp (ms), and when it was sent and arrived on the loop's clock."""
 
     seq: int
-    t_s: float  # arrival, on the loop's clock
+    t_s: float  # its arrival, on the loop's clock; for a sample delivered late, when the vehicle sent it
     vehicle_ms: int
     z_m: float
     vz_m_s: float
     vbat_v: float
     acc_z_g: float = math.nan  # the accelerometer's z, in g (NaN where the firmware does not log it)
+    supervisor_info: int | None = None  # the supervisor's state bits (None where the firmware does not log them)
+    arrived_s: float = math.nan  # its arrival, on the loop's clock
 
 
 class CrazyflieBackend(SampledLink, Backend):
@@ -174,6 +177,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self.firmware: dict[str, str] = {}
         self._cond = threading.Condition()
         self._sample: Sample | None = None
+        self._sample_clock = SampleClock()
+        self._own = OwnFailsafeWatch()
         self._first_vehicle_ms: int | None = None
         self._received = 0
         self._vehicle_span_ms = 0  # unwrapped vehicle time from the first sample to the newest
@@ -274,11 +279,11 @@ class CrazyflieBackend(SampledLink, Backend):
 
         config = LogConfig(name="cfdeploy", period_in_ms=self.log_period_ms)
         toc = getattr(self.cf.log, "toc", None)
-        offered = [name for name in OPTIONAL_LOG_VARIABLES
+        offered = [name for name in (*OPTIONAL_LOG_VARIABLES, SUPERVISOR_INFO)
                    if toc is not None and toc.get_element_by_complete_name(name) is not None]
         self._log_variables = (*LOG_VARIABLES, *offered)
         for name in self._log_variables:
-            config.add_variable(name, "float")
+            config.add_variable(name, "uint16_t" if name == SUPERVISOR_INFO else "float")
         try:
             self.cf.log.add_config(config)
         except (KeyError, AttributeError) as exc:
@@ -302,10 +307,13 @@ class CrazyflieBackend(SampledLink, Backend):
             else:
                 self._vehicle_span_ms += (int(timestamp) - previous.vehicle_ms) & 0xFFFFFF  # 24-bit ms counter
             self._received += 1
+            sent = self._sample_clock.sent_s(now, (self._first_vehicle_ms + self._vehicle_span_ms) / 1000.0)
+            info = data.get(SUPERVISOR_INFO)
+            self._own.sample(sent, info)
             self._sample = Sample(
-                0 if previous is None else previous.seq + 1, now, int(timestamp),
+                0 if previous is None else previous.seq + 1, sent, int(timestamp),
                 float(data["stateEstimate.z"]), float(data["stateEstimate.vz"]), float(data["pm.vbat"]),
-                float(data.get("acc.z", math.nan)),
+                float(data.get("acc.z", math.nan)), None if info is None else int(info), now,
             )
             self._cond.notify_all()
 
@@ -331,6 +339,20 @@ class CrazyflieBackend(SampledLink, Backend):
         return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v,
                                         "acc_z": sample.acc_z_g})
 
+    def own_failsafe(self, timeout_s: float = 0.5) -> str | None:
+        """What the vehicle's own failsafe did, in words (``own_failsafe``), once a fresh sample is in (within
+        ``timeout_s``: the late ones drained), or None where it did nothing before the host's own emergency stop."""
+        called_s = self.clock.now()
+        with self._cond:
+            while not (self._sample is not None and self._sample.arrived_s >= called_s
+                       and self.clock.now() - self._sample.t_s <= self.watchdog_s):
+                remaining = called_s + timeout_s - self.clock.now()
+                if remaining <= 0 or self._lost_reason is not None:
+                    break
+                self._cond.wait(remaining)
+            sample = self._sample
+        return self._own.said(sample.z_m if sample is not None else None)
+
     def arm(self, now: float) -> None:
         """Start feeding the emergency-stop watchdog (where cflib has it)."""
         self._armed = True
@@ -351,6 +373,7 @@ class CrazyflieBackend(SampledLink, Backend):
         try:
             self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
             self.setpoints_sent += 1
+            self._own.setpoint(now, self._sample.z_m if self._sample is not None else None)
             self._feed_keepalive(now)
         except Exception as exc:  # the link went away between the check and the send
             self._on_lost(self.uri, f"send failed: {exc}")
@@ -375,6 +398,7 @@ class CrazyflieBackend(SampledLink, Backend):
         if self._estopped:
             return
         self._estopped = True
+        self._own.host_stop(self.clock.now())
         cf = self.cf
         if cf is None or cf.link is None:
             return
@@ -440,6 +464,7 @@ class CrazyflieBackend(SampledLink, Backend):
             "telemetry_received": received,
             "telemetry_expected": round(expected) if received else 0,
             "telemetry_loss": (max(0.0, 1.0 - received / expected) if expected else None),
+            "telemetry_late": self._sample_clock.late,
             "round_trip_ms": (float(sorted(latency)[len(latency) // 2]) if latency else None),
             "round_trip_note": "cflib's link statistics (a 95th percentile of its echo pings, every 0.1 s), median over the flight",
             "setpoints_sent": self.setpoints_sent,

@@ -11,6 +11,13 @@
   double) with another first byte, which cflib's latency statistics ignore.
 - ``ping_round_trip_s``: cflib pings every 0.1 s once connected, each ping
   carrying its send time: each answer is the round trip as it is now.
+- ``SampleClock``: when a log sample was sent, on the host's clock. cflib
+  hands samples over as they come off the socket, and after a host that was
+  stopped (SIGSTOP, a starved process) they come in a burst, seconds old:
+  judged by their arrival they would look fresh. Each carries the vehicle's
+  millisecond clock; the least offset between the two clocks is the fastest
+  delivery, and a sample that arrives later than that by more than
+  ``LATE_S`` is dated by the vehicle's clock instead.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ ROUND_TRIP_PINGS = 3  # echo packets for preflight's round trip, one after the o
 ECHO_MARK = 0xCF  # the first byte of our echo packets (cflib's own pings start with CFLIB_PING_HEADER)
 CFLIB_PING_HEADER = 0x00  # cflib.crazyflie.link_statistics.PING_HEADER: its pings are this byte and time.time() as a double
 CONNECT_ROUND_TRIPS = 60  # about how many request-reply pairs cflib's connection takes (docs/crazyflie.md)
+LATE_S = 0.02  # a sample delivered this much later than the fastest is dated by the vehicle's clock (two log periods)
+CLOCK_DRIFT = 1e-3  # the offset's reference rises this fast (s per s): far over two crystals' drift, far under a queue
 
 
 def connect_timeout_message(uri: str, answers: list[float], opened_at: float, gave_up_at: float, timeout_s: float,
@@ -76,3 +85,30 @@ def ping_round_trip_s(pk: Any) -> float | None:
     if len(data) != 9 or data[0] != CFLIB_PING_HEADER:
         return None
     return max(time.time() - struct.unpack("<d", data[1:])[0], 0.0)
+
+
+class SampleClock:
+    """When each log sample was sent, on the host's clock, from its arrival and the vehicle's own clock (s).
+
+    ``sent_s(arrival_s, vehicle_s)``: the arrival for a sample delivered about as fast as the fastest so
+    far (the normal case: nothing changes), else the vehicle's clock moved onto the host's by the
+    fastest delivery's offset. The offset's reference follows the least offset seen, rising by
+    ``CLOCK_DRIFT`` per second so that the two clocks' drift never makes samples look late.
+    """
+
+    def __init__(self) -> None:
+        self._offset_s: float | None = None  # arrival - vehicle clock, of the fastest delivery (drift allowed)
+        self._last_arrival_s = 0.0
+        self.late = 0  # samples dated by the vehicle's clock
+
+    def sent_s(self, arrival_s: float, vehicle_s: float) -> float:
+        offset = arrival_s - vehicle_s
+        if self._offset_s is None:
+            self._offset_s = offset
+        else:
+            self._offset_s = min(self._offset_s + CLOCK_DRIFT * max(arrival_s - self._last_arrival_s, 0.0), offset)
+        self._last_arrival_s = arrival_s
+        if offset - self._offset_s <= LATE_S:
+            return arrival_s
+        self.late += 1
+        return vehicle_s + self._offset_s
