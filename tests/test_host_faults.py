@@ -22,6 +22,7 @@ from run_files import PHASE_CODES, phases, profile_csv, read_log
 from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyflie
 
 from cfdeploy.safety import SafetyLimits, crazyflie_dead_man_envelope
+from cfdeploy.session.vehicle_lock import VehicleLock
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 from sim.plants.crazyflie_realistic import default_calibration
 
@@ -174,3 +175,28 @@ def test_a_host_frozen_for_3_s_records_the_vehicles_own_cut_and_its_fall(tmp_pat
     assert not {"touchdown", "disarm", "overruns"} & set(events)
     assert metrics["safety"]["phase"] == "emergency_stop" and "ended emergency_stop" in stderr
     assert metrics["link"]["telemetry_late"] > 50  # the queued samples were dated by the vehicle's clock, not taken for fresh
+
+
+# -- two hosts, one vehicle -------------------------------------------------------------------------------
+def test_a_second_flight_on_the_same_vehicle_refuses_before_it_sends_anything(tmp_path):
+    record_path, first_out, second_out = tmp_path / "vehicle.csv", tmp_path / "first", tmp_path / "second"
+    with virtual_crazyflie(duration_s=60.0, log_path=record_path) as vcf:
+        first = fly_process(vcf, first_out, "--profile", profile_csv(tmp_path, (0, 0.5)), "--duration", "8")
+        try:
+            wait_for_rows(first_out, lambda log: log["phase"] == PHASE_CODES["flying"], 20.0)
+            packets_before = vcf.state().packets_in
+            second = fly_process(vcf, second_out, "--profile", profile_csv(tmp_path, (0, 0.5), name="second.csv"))
+            _, stderr = second.communicate(timeout=30)
+            assert_one_line_stderr(second.returncode, stderr, vcf.uri, "already being flown", f"pid {first.pid}", str(first_out),
+                                   "one vehicle, one pilot")
+            _, first_stderr = first.communicate(timeout=30)
+        finally:
+            first.kill()
+        events = [text for _, text in vcf.state().events]
+        packets_from_the_first = vcf.state().packets_in - packets_before
+    assert first.returncode == 0, first_stderr  # the first flew on, landed and disarmed
+    assert not second_out.exists() and packets_from_the_first > 0
+    assert not any("second peer" in text for text in events), events  # the second never sent a packet
+    assert phases(read_log(first_out))[-1] == "disarmed"
+    with VehicleLock(vcf.uri):  # released by the first on its way out
+        pass

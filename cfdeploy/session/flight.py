@@ -9,7 +9,8 @@ loop (``cfdeploy.session.flight_loop``) sees only the ``FlightBackend`` protocol
 
 ``prepare_flight`` turns a ``FlightConfig`` into a ``Flight`` (controller,
 profile, vehicle calibration, URI) and raises ``BadInput`` before anything is
-opened. ``fly`` connects, runs preflight, runs the flight loop, and writes the
+opened. ``fly`` takes the host's lock on the vehicle's URI (one vehicle, one
+pilot: ``vehicle_lock``), connects, runs preflight, runs the flight loop, and writes the
 run directory through ``RunSession``: manifest.json before the first tick and
 again at the end; every tick one row of log.csv, flushed as it goes (a SIGKILL
 loses at most 0.1 s); metrics.json and plot.png at the end. The backend's safe
@@ -47,6 +48,7 @@ from cfdeploy.session.flight_loop import (
     run_flight_loop,
 )
 from cfdeploy.session.run_session import RunSession
+from cfdeploy.session.vehicle_lock import VehicleLock
 from cfdeploy.vehicles.crazyflie import DEFAULT_URI
 from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, measured_round_trip_s, own_failsafe, vehicle_for_uri
 from sim.plants import PLANTS
@@ -177,7 +179,8 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     machine = SafetyMachine(flight.profile, flight.thrust, flight.limits, plant=PLANT, envelope=flight.envelope)
     # realtime_thread before connecting: cflib's threads (receive, incoming, ping) inherit its policy,
     # so none of them holds the interpreter's lock at a lower priority than the loop.
-    with StopRequests() as stops, realtime_thread():
+    # The vehicle's lock first: a second flight on the URI refuses before it sends anything.
+    with VehicleLock(cfg.uri) as lock, StopRequests() as stops, realtime_thread():
         backend = connect(flight, clock)
         try:
             now = clock.now()
@@ -189,6 +192,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                 raise BadInput(verdict.message())
             label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"
             session = RunSession.claim(_manifest(flight, backend, time.time() - clock.now()), cfg.out, cfg.runs_root, label)
+            lock.note_run(session.path)
             if on_connected is not None:
                 on_connected(session.path)
             columns = flight_columns([o.name for o in flight.controller.card.observations])

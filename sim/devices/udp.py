@@ -20,6 +20,11 @@ latency and jitter (each direction; order kept), going mute at a time (socket
 open, nothing received or sent), dying at a time (socket closed: the peer sees
 the link fail).
 
+One peer at a time (``_take_peer``): while the peer that has the link is
+heard from, a datagram from a second address is ignored and noted, as a real
+vehicle answers one pilot; a peer silent for ``_peer_timeout_s`` is gone, and
+the next one takes the link (noted too).
+
 Every virtual vehicle logs what happens to it (its firmware's decisions, the
 link's mute and death) as ``DeviceEvent`` pairs of time and text; given a
 ``log_path``, it also writes its own record (``sim.devices.record``): its true
@@ -112,6 +117,7 @@ class VirtualDevice:
     _address_format = "udp {host}:{port}"
     _recv_bytes = 4096
     _record_columns: tuple[str, ...] = ()
+    _peer_timeout_s = 1.0  # a peer silent this long is gone (cflib pings every 0.1 s once connected)
 
     def __init__(self, port: int, *, faults: LinkFaults | None, duration_s: float, log_path: str | Path | None = None) -> None:
         if not 0 <= int(port) <= 65535:
@@ -128,6 +134,8 @@ class VirtualDevice:
         self._sock: socket.socket | None = None
         self._t0 = 0.0
         self._client: tuple[str, int] | None = None
+        self._client_heard_s = -math.inf
+        self._refused_peers: set[tuple[str, int]] = set()
         self._link_rng = random.Random(self.faults.seed)
         self._incoming: deque[tuple[float, bytes, tuple[str, int]]] = deque()
         self._outgoing: deque[tuple[float, bytes, tuple[str, int]]] = deque()
@@ -266,6 +274,21 @@ class VirtualDevice:
     def _event_list(self) -> list[Any]:
         """The vehicle's live event list (``DeviceEvent`` or (t, text) pairs), for the record's ``events`` column."""
         return []
+
+    def _take_peer(self, addr: tuple[str, int], now: float) -> bool:
+        """Whether a datagram from ``addr`` is the link's (under the lock): the peer that has it, or a new one once
+        the old one has been silent for ``_peer_timeout_s``. A second peer is ignored, and noted once."""
+        client = self._client
+        if client is not None and addr != client and now - self._client_heard_s <= self._peer_timeout_s:
+            if addr not in self._refused_peers:
+                self._refused_peers.add(addr)
+                self._note(now, f"ignored a second peer {addr[0]}:{addr[1]}: {client[0]}:{client[1]} has the link")
+            return False
+        if client is not None and addr != client:
+            self._note(now, f"peer {addr[0]}:{addr[1]} took the link: {client[0]}:{client[1]} was silent for "
+                            f"{now - self._client_heard_s:.1f} s")
+        self._client, self._client_heard_s = addr, now
+        return True
 
     # -- the vehicle's own record ----------------------------------------------------------
     def _write_record(self, now: float) -> None:

@@ -6,7 +6,10 @@
 ``log``, ``param``, ``memory``, ``commander``, ``supervisor``); every request
 gets its reply, because cflib's UDP driver never resends. A datagram longer
 than a CRTP packet is dropped (no radio carries it), and the null packet
-0xFF, cflib's scan probe, is answered with a null packet.
+0xFF, cflib's scan probe, is answered with a null packet. One peer has the
+link at a time: while it is heard from, a second host's packets are ignored
+and noted (``VirtualDevice._take_peer``), so it cannot silently take the
+vehicle over.
 
 What the vehicle shows besides its replies: ``state()``, a ``VehicleState``
 snapshot for tests and the command line, the values of its log
@@ -277,7 +280,8 @@ class VirtualCrazyflie(VirtualDevice):
         if len(datagram) > 1 + MAX_DATA:  # no radio carries it: dropped, as the firmware never sees it
             self.firmware.note(now, f"dropped a {len(datagram)}-byte datagram (a CRTP packet is at most {1 + MAX_DATA})")
             return
-        self._client = addr
+        if not self._take_peer(addr, now):
+            return  # a second host while the first is connected: one vehicle, one pilot
         for reply in self._dispatch(Packet.decode(datagram), now):
             self._send(reply, now)
 
