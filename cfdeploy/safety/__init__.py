@@ -29,7 +29,7 @@ Phases (docs/safety.md has the full diagram, generated from the table)::
 
     PREFLIGHT -> ARMED -> TAKEOFF -> FLYING -> LANDING -> LANDED -> DISARMED       the normal path
     TAKEOFF, FLYING, LANDING --a fault, Ctrl-C--> FAILSAFE_LANDING --touchdown--> LANDED
-    ARMED ... FAILSAFE_LANDING --link lost, stale telemetry, no estimate--> EMERGENCY_STOP
+    ARMED ... FAILSAFE_LANDING --host stalled, link lost, stale telemetry, no estimate--> EMERGENCY_STOP
 
 Driving it, per tick (every time on the measurement's clock)::
 
