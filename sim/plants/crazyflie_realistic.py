@@ -7,10 +7,15 @@ cut and 60000 clip, which live in the virtual firmware, not here), and the
 plant adds what the reduced model leaves out:
 
 - the firmware's thrust map (2025.12 and later, battery compensated): each
-  motor makes ``motor_thrust_full_n * cmd / 65535`` newtons, as long as the
+  motor makes ``motor_thrust_full_n * (cmd / 65535)^p`` newtons (p =
+  ``thrust_exponent``, 1 by default: the firmware's linear map), as long as the
   battery can deliver it; with a sagging battery the compensated motors
   saturate at ``cmd / 65535 = vbat / vbat_compensation_v``;
-- a first-order thrust lag (time constant ``thrust_tau_s``);
+- the thrust gain's drift as the battery sags beyond what the firmware
+  compensates (``thrust_drift_per_s``: the fraction lost per second of
+  hover-load drawn, 0 by default);
+- a pure delay of the command (``command_delay_s``, 0 by default) and a
+  first-order thrust lag (time constant ``thrust_tau_s``);
 - linear vertical drag;
 - ground effect, a smooth fit through +27 % at 4 cm, +4 % at 10 cm and +1 % at
   20 cm (``ground_effect_gain``, ``fit_ground_effect``);
@@ -23,7 +28,8 @@ plant adds what the reduced model leaves out:
 Model, with T the lagged rotor thrust (N), x = [z, vz, T]::
 
     T'  = (T_cmd - T) / tau
-    T_cmd = N F_motor min(cmd / 65535, vbat / V_comp)
+    T_cmd = N F_motor (1 - k_drift E) min(cmd(t - D) / 65535, vbat / V_comp)^p
+    E' = T / (m g)                                  (hover-seconds of load drawn)
     m z'' = T (1 + g(z)) - m g - c vz + d          (d: external force, N)
     g(z) = G0 / (1 + (z / z_h)^n)                   (ground effect)
     vbat = V_rest - (R_drop + sag) T / T_full,   V_rest' = -k_dis T / T_full
@@ -63,8 +69,10 @@ DESIGN_GROUND_EFFECT = ((0.04, 0.27), (0.10, 0.04), (0.20, 0.01))
 class CrazyflieCalibration:
     """The per-vehicle parameters of the realistic plant (all SI units).
 
-    Every numeric field is required in a calibration file; ``load_calibration``
-    names the field that is missing, unknown or not a number.
+    Every numeric field without a default is required in a calibration file
+    (the model's later terms and the fit's record default to "absent", so
+    older files load as they did); ``load_calibration`` names the field that is
+    missing, unknown or not a number.
     """
 
     name: str
@@ -86,7 +94,22 @@ class CrazyflieCalibration:
     vbat_compensation_v: float  # reference voltage of the firmware's battery compensation
     vbat_empty_v: float  # the rest voltage never falls below this
     vbat_sag_v: float = 0.0  # extra drop at full thrust (an aged battery; fault injection)
+    # The model's terms beyond the firmware's map; their defaults leave a file without them as it was.
+    thrust_exponent: float = 1.0  # p of the thrust map, thrust = full (cmd / 65535)^p; 1 = the firmware's linear map
+    command_delay_s: float = 0.0  # pure delay between a command and the motors acting on it
+    thrust_drift_per_s: float = 0.0  # fraction of the thrust gain lost per second of hover-load drawn (battery sag)
     notes: str = ""
+    # What an identification (cfdeploy calibrate) adds: which fields it fitted, from which logs, and one
+    # standard deviation of each fitted value (0 = not known: not fitted, or fitted without a bootstrap).
+    fitted: str = ""  # comma-separated names of the fitted values (hover_cmd: the thrust gain, through the mass)
+    fitted_from: str = ""  # the logs fitted to (file names and sha256)
+    hover_cmd_sd: float = 0.0  # of hover_cmd(), the command that hovers at the start of the log
+    thrust_exponent_sd: float = 0.0
+    thrust_drift_per_s_sd: float = 0.0
+    thrust_tau_s_sd: float = 0.0
+    command_delay_s_sd: float = 0.0
+    effective_lag_s_sd: float = 0.0  # of effective_lag_s(): tau + command and estimate delays
+    ground_effect_floor_sd: float = 0.0
 
     # -- derived figures ---------------------------------------------------------
     @property
@@ -96,30 +119,51 @@ class CrazyflieCalibration:
 
     @property
     def newtons_per_cmd(self) -> float:
-        """Thrust per command unit (N), the slope of the firmware's map."""
-        return self.thrust_full_n / CMD_FULL
+        """Thrust per command unit (N), the slope of the firmware's map.
+
+        For a map that is not linear (``thrust_exponent`` != 1), the secant
+        through hover: the slope a linear thrust law (command = total thrust /
+        newtons_per_cmd, the flight's) needs to command hover exactly.
+        """
+        if self.thrust_exponent == 1.0:
+            return self.thrust_full_n / CMD_FULL
+        return self.weight_n / self.hover_cmd()
 
     @property
     def weight_n(self) -> float:
         return self.mass_kg * self.gravity_mps2
 
     def hover_cmd(self) -> float:
-        """The command that holds the vehicle out of ground effect (full battery, no sag)."""
-        return self.weight_n / self.newtons_per_cmd
+        """The command that holds the vehicle out of ground effect (full battery, no sag, no drift yet)."""
+        if self.thrust_exponent == 1.0:
+            return self.weight_n / self.newtons_per_cmd
+        return CMD_FULL * (self.weight_n / self.thrust_full_n) ** (1.0 / self.thrust_exponent)
+
+    def effective_lag_s(self) -> float:
+        """The total lag between a command and the estimate's response: thrust lag plus command and estimate delays (s)."""
+        return self.thrust_tau_s + self.command_delay_s + self.estimate_delay_s
 
     def numbers(self) -> dict[str, float]:
-        """The numeric parameters by name (what ``Plant.parameters`` reports)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in _TEXT_FIELDS}
+        """The numeric parameters by name (what ``Plant.parameters`` reports; the fit's uncertainties are not parameters)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name not in _TEXT_FIELDS and f.name not in UNCERTAINTY_FIELDS}
+
+    def uncertainty(self) -> dict[str, float]:
+        """One standard deviation of each fitted value, by the value's name (empty when nothing was fitted)."""
+        return {name[:-3]: getattr(self, name) for name in UNCERTAINTY_FIELDS if getattr(self, name) > 0.0}
 
 
-_TEXT_FIELDS = ("name", "notes")
+_TEXT_FIELDS = ("name", "notes", "fitted", "fitted_from")
+UNCERTAINTY_FIELDS = ("hover_cmd_sd", "thrust_exponent_sd", "thrust_drift_per_s_sd", "thrust_tau_s_sd",
+                      "command_delay_s_sd", "effective_lag_s_sd", "ground_effect_floor_sd")
 _POSITIVE = (
     "mass_kg", "gravity_mps2", "motor_count", "motor_thrust_full_n", "thrust_tau_s",
-    "ground_effect_height_m", "ground_effect_exponent", "vbat_full_v", "vbat_compensation_v",
+    "ground_effect_height_m", "ground_effect_exponent", "vbat_full_v", "vbat_compensation_v", "thrust_exponent",
 )
 _NON_NEGATIVE = (
     "drag_n_per_mps", "ground_effect_floor", "estimate_noise_z_m", "estimate_noise_vz_mps",
     "estimate_delay_s", "vbat_drop_full_v", "vbat_discharge_v_per_s", "vbat_empty_v", "vbat_sag_v",
+    "command_delay_s", *UNCERTAINTY_FIELDS,
 )
 
 
@@ -255,6 +299,10 @@ class CrazyflieRealistic(Plant):
         self.x = np.zeros(3) if x0 is None else x0
         self.vbat_rest_v = p.vbat_full_v
         self.sag_v = p.vbat_sag_v
+        self.load_drawn_s = 0.0  # hover-seconds of load drawn since the reset (the drift's clock)
+        self._gain = 1.0  # 1 - thrust_drift_per_s * load_drawn_s
+        self._pending: deque[tuple[float, float]] = deque()  # (time it acts, command) behind the command delay
+        self._acting_cmd = 0.0  # the command the motors act on now (delayed)
         self._cache_ground_effect()
         self._rng = np.random.default_rng(self.seed)
         self._noise = self._rng.standard_normal((_NOISE_BLOCK, 2))
@@ -279,12 +327,14 @@ class CrazyflieRealistic(Plant):
         return self.vbat_rest_v - (p.vbat_drop_full_v + self.sag_v) * max(thrust_n, 0.0) / p.thrust_full_n
 
     def thrust_target_n(self, cmd: float, thrust_n: float | None = None) -> float:
-        """What the motors settle to for command ``cmd``: the map, capped by the battery."""
+        """What the motors settle to for command ``cmd``: the map (with its drift so far), capped by the battery."""
         p = self.params
         ratio = min(max(cmd / CMD_FULL, 0.0), 1.0)
         vbat = self.vbat_for(self._thrust if thrust_n is None else thrust_n)
         available = max(vbat, 0.0) / p.vbat_compensation_v
-        return p.thrust_full_n * min(ratio, available)
+        if p.thrust_exponent == 1.0 and self._gain == 1.0:
+            return p.thrust_full_n * min(ratio, available)
+        return p.thrust_full_n * self._gain * min(ratio, available) ** p.thrust_exponent
 
     def _derivative(self, z: float, vz: float, thrust: float, cmd: float, d: float) -> tuple[float, float, float]:
         p = self.params
@@ -304,11 +354,20 @@ class CrazyflieRealistic(Plant):
         n = max(1, int(math.ceil(duration_s / self.step_s - 1e-9)))
         h = duration_s / n
         u = float(u)
+        delayed = p.command_delay_s > 0.0
+        if delayed:  # the motors act on u a delay after it is given, and on the earlier commands till then
+            self._pending.append((self.t + p.command_delay_s, u))
         f = self._derivative
         z, vz, thrust = self._z, self._vz, self._thrust
         discharge = p.vbat_discharge_v_per_s / p.thrust_full_n
+        drift, per_weight = p.thrust_drift_per_s, 1.0 / p.weight_n
         t0 = self.t
         for i in range(n):
+            if delayed:
+                due = t0 + i * h + 1e-9
+                while self._pending and self._pending[0][0] <= due:
+                    self._acting_cmd = self._pending.popleft()[1]
+                u = self._acting_cmd
             k1 = f(z, vz, thrust, u, d)
             k2 = f(z + 0.5 * h * k1[0], vz + 0.5 * h * k1[1], thrust + 0.5 * h * k1[2], u, d)
             k3 = f(z + 0.5 * h * k2[0], vz + 0.5 * h * k2[1], thrust + 0.5 * h * k2[2], u, d)
@@ -322,6 +381,9 @@ class CrazyflieRealistic(Plant):
                     vz = 0.0
             # The battery's rest voltage falls slowly with the charge drawn (Euler is plenty).
             self.vbat_rest_v = max(p.vbat_empty_v, self.vbat_rest_v - discharge * max(thrust, 0.0) * h)
+            if drift != 0.0:  # the gain the firmware's compensation leaves uncorrected drifts with the load drawn
+                self.load_drawn_s += max(thrust, 0.0) * per_weight * h
+                self._gain = max(0.0, 1.0 - drift * self.load_drawn_s)
             self._z, self._vz, self._thrust = z, vz, thrust
             self.t = t0 + (i + 1) * h
             self._push_estimate()
@@ -369,11 +431,13 @@ class CrazyflieRealistic(Plant):
         """The linearisation about hover out of ground effect.
 
         States and input are deviations from hover (z, vz, thrust_n - m g; cmd -
-        hover cmd); ground effect, the floor and battery saturation are left out.
+        hover cmd); ground effect, the floor, battery saturation, the command
+        delay and the drift are left out.
         """
         p = self.params
         A = np.array([[0.0, 1.0, 0.0], [0.0, -p.drag_n_per_mps / p.mass_kg, 1.0 / p.mass_kg], [0.0, 0.0, -1.0 / p.thrust_tau_s]])
-        B = np.array([0.0, 0.0, p.newtons_per_cmd / p.thrust_tau_s])
+        # The map's local slope at hover: the secant newtons_per_cmd times the exponent (1 for the linear map).
+        B = np.array([0.0, 0.0, p.thrust_exponent * p.newtons_per_cmd / p.thrust_tau_s])
         E = np.array([0.0, 1.0 / p.mass_kg, 0.0])
         return LinearModel(A=A, B=B, E=E, signals=signal_rows(SPEC.states, output="z"))
 
@@ -406,6 +470,7 @@ __all__ = [
     "CrazyflieCalibration",
     "CrazyflieRealistic",
     "SPEC",
+    "UNCERTAINTY_FIELDS",
     "calibration_from_dict",
     "default_calibration",
     "fit_ground_effect",
