@@ -27,29 +27,14 @@ import numpy as np
 
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.analysis.metrics import run_metrics, segment_bounds
-from cfdeploy.record import LogTable, Manifest, Metrics, read_table
+from cfdeploy.record import Manifest, Metrics, read_table
+from cfdeploy.record.columns import (  # noqa: F401 (the column mapping, re-exported: it was defined here)
+    IMPORT_ROLES as ROLES, ROLE_ALIASES, ROLE_EXCLUDE, ROLE_TEXT, ROLE_WORDS, columns_list, find_column, guess_columns,
+    TIME_UNITS, header_words, parse_columns_option, time_scale,
+)
 from cfdeploy.session.run_session import RunSession
 from sim.plants import PLANTS, make_plant
 
-ROLES = ("time", "y", "ref", "u")
-ROLE_ALIASES = {"time": "time", "t": "time", "y": "y", "output": "y", "ref": "ref", "r": "ref", "reference": "ref", "u": "u", "command": "u"}
-ROLE_TEXT = {"time": "time", "y": "the output", "ref": "the reference", "u": "the command"}
-
-# Header names each role answers to, best first (compared without units, case and punctuation).
-ROLE_WORDS = {
-    "time": ("time", "t", "timestamp", "time s", "stamp", "elapsed", "seconds", "sec"),
-    "y": ("altitude", "z", "stateestimate z", "height", "alt", "y", "output", "heading", "psi", "position", "pos"),
-    "ref": ("reference", "ref", "setpoint", "z ref", "zref", "target", "r", "desired", "sp"),
-    "u": ("u", "thrust", "command", "cmd", "control", "input", "action", "rudder", "force", "pwm"),
-}
-# Words that rule a header out of a role, e.g. "Position Error" is not the output.
-ROLE_EXCLUDE = {
-    "time": (),
-    "y": ("error", "integral", "ref", "reference", "setpoint", "target", "velocity", "speed", "rate"),
-    "ref": ("error", "integral"),
-    "u": ("error", "integral"),
-}
-TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9}
 G_M_S2 = 9.81  # as in the vehicle calibrations
 
 
@@ -59,78 +44,6 @@ class ImportOutcome:
     mapping: dict[str, str]  # role -> source column (or "constant VALUE")
     notes: list[str] = field(default_factory=list)  # what the import decided, for the user
     metrics: dict[str, Any] = field(default_factory=dict)
-
-
-def _words(name: str) -> str:
-    return " ".join(re.sub(r"[^0-9a-zA-Z]+", " ", name).lower().split())
-
-
-def parse_columns_option(text: str | None) -> dict[str, str]:
-    """``time=COL,y=COL,ref=COL,u=COL`` (ref may be a number: a constant reference)."""
-    if text is None or not text.strip():
-        return {}
-    mapping: dict[str, str] = {}
-    for item in text.split(","):
-        if not item.strip():
-            continue
-        role, sep, column = item.partition("=")
-        role = role.strip().lower()
-        if not sep or not column.strip():
-            raise BadInput(f"--columns takes ROLE=COLUMN pairs (e.g. time=Time,y=Altitude,ref=Reference,u=Thrust), not {item.strip()!r}")
-        if role not in ROLE_ALIASES:
-            raise BadInput(f"--columns: unknown role {role!r}; the roles are time, y, ref and u")
-        mapping[ROLE_ALIASES[role]] = column.strip()
-    return mapping
-
-
-def guess_columns(names: list[str]) -> dict[str, str]:
-    """Which header is time, output, reference and command, by name; roles not found are left out."""
-    taken: set[str] = set()
-    found: dict[str, str] = {}
-    for role in ("time", "ref", "y", "u"):  # the reference first: "z ref" must not become the output
-        best: tuple[tuple[int, int], str] | None = None
-        for name in names:
-            if name in taken:
-                continue
-            words = _words(name)
-            if any(bad in words.split() for bad in ROLE_EXCLUDE[role]):
-                continue
-            for rank, word in enumerate(ROLE_WORDS[role]):
-                if words == word:
-                    score = (0, rank)  # the whole name
-                elif len(word) > 1 and f" {word} " in f" {words} ":
-                    score = (1, rank)  # a word of the name
-                else:
-                    continue
-                if best is None or score < best[0]:
-                    best = (score, name)
-        if best is not None:
-            found[role] = best[1]
-            taken.add(best[1])
-    return found
-
-
-def _find_column(table: LogTable, wanted: str) -> str | None:
-    """A column by its name, with or without its unit, in any case."""
-    for name in table.names:
-        unit = table.units.get(name)
-        shown = [name, f"{name} [{unit}]", f"{name} ({unit})"] if unit else [name]
-        if any(wanted.strip().lower() == s.lower() for s in shown):
-            return name
-    return None
-
-
-def _columns_list(table: LogTable) -> str:
-    return ", ".join(repr(n) for n in table.names)
-
-
-def _time_scale(name: str, unit: str | None) -> tuple[float, str]:
-    if unit and unit.strip().lower() in TIME_UNITS:
-        return TIME_UNITS[unit.strip().lower()], unit.strip()
-    match = re.search(r"(?:^|[_\s])(ms|us|ns)$", name.strip().lower())
-    if match:
-        return TIME_UNITS[match.group(1)], match.group(1)
-    return 1.0, "s (assumed)" if unit is None else unit
 
 
 def _hover_thrust_n(plant: str) -> float | None:
@@ -189,7 +102,7 @@ def import_log(
     for role in ROLES:
         if role in given:
             wanted = given[role]
-            name = _find_column(table, wanted)
+            name = find_column(table, wanted)
             if name is None and role == "ref":
                 try:
                     constant_ref = float(wanted)
@@ -199,7 +112,7 @@ def import_log(
                     mapping[role] = f"constant {constant_ref:g}"
                     continue
             if name is None:
-                raise BadInput(f"{path}: --columns {role}={wanted}: no such column; the columns are {_columns_list(table)}")
+                raise BadInput(f"{path}: --columns {role}={wanted}: no such column; the columns are {columns_list(table)}")
             if name not in table.columns:
                 raise table.not_a_number(name)
             mapping[role] = name
@@ -209,21 +122,21 @@ def import_log(
             mapping[role] = guessed[role]
     how = {role: ("given" if role in given else "guessed from its name") for role in mapping}
     if "y" not in mapping:
-        raise BadInput(f"{path}: no column for the output (y); the columns are {_columns_list(table)}; give --columns y=NAME")
+        raise BadInput(f"{path}: no column for the output (y); the columns are {columns_list(table)}; give --columns y=NAME")
     if "ref" not in mapping:
-        raise BadInput(f"{path}: no column for the reference; the columns are {_columns_list(table)}; "
+        raise BadInput(f"{path}: no column for the reference; the columns are {columns_list(table)}; "
                        f"give --columns ref=NAME, or ref=VALUE for a constant reference")
     nominal = rate_hz if rate_hz is not None else 1.0 / spec.period_s
     n_rows = table.rows
     if "time" in mapping:
         time_name = mapping["time"]
-        scale, time_unit = _time_scale(time_name, table.units.get(time_name))
+        scale, time_unit = time_scale(time_name, table.units.get(time_name))
         t_file = table.columns[time_name] * scale
     elif rate_hz is not None:
         time_unit = f"none: rows assumed {1e3 / rate_hz:g} ms apart (--rate)"
         t_file = np.arange(n_rows) / rate_hz
     else:
-        raise BadInput(f"{path}: no time column; the columns are {_columns_list(table)}; "
+        raise BadInput(f"{path}: no time column; the columns are {columns_list(table)}; "
                        f"give --columns time=NAME (or --rate HZ for rows evenly spaced at that rate)")
     y = table.columns[mapping["y"]]
     r = np.full(n_rows, constant_ref) if constant_ref is not None else table.columns[mapping["ref"]]
@@ -254,7 +167,7 @@ def import_log(
         u_offset = 0.0
         hover = _hover_thrust_n(plant)
         u_unit = (table.units.get(u_name) or "") if u_name else ""
-        looks_total = has_u and "thrust" in _words(u_name or "") and u_unit in ("N", "") and np.nanmin(u_raw) >= 0.0
+        looks_total = has_u and "thrust" in header_words(u_name or "") and u_unit in ("N", "") and np.nanmin(u_raw) >= 0.0
         if hover is not None and looks_total and np.nanmedian(u_raw) > 0.5 * hover:
             u_offset = hover
             offset_note = (f"u = {u_name!r} - {hover:.4g} N: a total thrust made the deviation from hover that the "
