@@ -508,5 +508,8 @@ def entry() -> None:
     sys.exit(main())
 
 
+from cfdeploy.cli import calibrate  # noqa: E402,F401  (registers cfdeploy calibrate on the app)
+
+
 if __name__ == "__main__":
     entry()
