@@ -70,6 +70,8 @@ def entry() -> None:
     sys.exit(main())
 
 
+
+
 if __name__ == "__main__":
     # Run as a script this file is a second copy of the module, without the commands; the package's copy has them.
     from cfdeploy.cli.app import entry as registered_entry
