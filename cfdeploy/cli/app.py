@@ -2,7 +2,9 @@
 
 This module holds the one typer app, the consoles every command prints on,
 and ``main``: every error a user can cause ends in one line on stderr and
-exit code 2. Each command group lives in its own module beside this one and
+exit code 2; a run that failed after its directory was written
+(``RunFailed``: its manifest says "failed" and why) in one line and exit
+code 1. Each command group lives in its own module beside this one and
 registers itself on ``app`` when ``cfdeploy.cli`` is imported.
 """
 
@@ -43,7 +45,7 @@ def _usage_error(exc: BaseException) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app and turn user errors into one line and exit code 2."""
+    """Entry point: run the app and turn user errors into one line and exit code 2 (a failed run: 1)."""
     try:
         result = app(args=argv, standalone_mode=False, prog_name="cfdeploy")
     except BadInput as exc:
@@ -55,6 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         error_line("interrupted", prefix="")
         return 130
     except Exception as exc:
+        from cfdeploy.session.run_session import RunFailed  # imported already by whichever run raised it
+
+        if isinstance(exc, RunFailed):  # the manifest says "failed" and why; the traceback is not the user's business
+            error_line(str(exc))
+            return exc.exit_code
         if type(exc).__name__ == "NoArgsIsHelpError" and getattr(exc, "ctx", None) is not None:
             print(exc.ctx.get_help())
             return 0

@@ -307,18 +307,19 @@ def import_log(
         }},
     )
     session = RunSession.claim(manifest, out, runs_root, f"import-{_slug(path.stem)}")
-    log_columns = ["tick", "t", "r", "y", "y_meas", "u", *extra_names.values()]
-    units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit,
-             "u": spec.input_unit if has_u else "-"}
-    for name, slug in extra_names.items():
-        units[slug] = table.units.get(name, "-")
-    extra_values = [table.columns[name][index] for name in extra]
-    with session.log(log_columns, units) as log:
-        for k in range(len(t)):
-            log.append((k, t[k], r[k], y[k], y[k], u[k], *(v[k] for v in extra_values)))
-    metrics = Metrics(status="imported", stable=stable, timing=timing, has_margins_key=False,
-                      sections={"scope": "every row of the log; t from its first row" + (f"; {offset_note}" if offset_note else "")})
-    metrics.with_measurement(measured)
+    with session.guard():  # an exception from here on marks the manifest "failed"
+        log_columns = ["tick", "t", "r", "y", "y_meas", "u", *extra_names.values()]
+        units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit,
+                 "u": spec.input_unit if has_u else "-"}
+        for name, slug in extra_names.items():
+            units[slug] = table.units.get(name, "-")
+        extra_values = [table.columns[name][index] for name in extra]
+        with session.log(log_columns, units) as log:
+            for k in range(len(t)):
+                log.append((k, t[k], r[k], y[k], y[k], u[k], *(v[k] for v in extra_values)))
+        metrics = Metrics(status="imported", stable=stable, timing=timing, has_margins_key=False,
+                          sections={"scope": "every row of the log; t from its first row" + (f"; {offset_note}" if offset_note else "")})
+        metrics.with_measurement(measured)
     label = controller or path.stem
 
     def plot(plot_path: Path) -> None:
