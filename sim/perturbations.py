@@ -110,6 +110,8 @@ class StepDisturbance(PlantWrapper):
         super().__init__(plant)
         if entry not in self.ENTRIES:
             raise ValueError(f"disturbance entry must be one of {', '.join(self.ENTRIES)}, not {entry!r}")
+        if not (math.isfinite(size) and math.isfinite(t_on_s)):
+            raise ValueError(f"a step disturbance needs a finite size and start time, not size {size}, t_on_s {t_on_s}")
         self.size = float(size)
         self.t_on_s = float(t_on_s)
         self.entry = entry
@@ -166,8 +168,10 @@ class MeasurementNoise(PlantWrapper):
 
     def __init__(self, plant: Plant, sigma: float, t_on_s: float = 0.0, seed: int = 0):
         super().__init__(plant)
-        if not sigma >= 0.0:
-            raise ValueError(f"noise sigma must be >= 0, not {sigma}")
+        if not (sigma >= 0.0 and math.isfinite(sigma)):
+            raise ValueError(f"noise sigma must be a finite number >= 0, not {sigma}")
+        if not math.isfinite(t_on_s):
+            raise ValueError(f"noise start time must be finite, not {t_on_s}")
         self.sigma = float(sigma)
         self.t_on_s = float(t_on_s)
         self.seed = int(seed)
@@ -366,6 +370,8 @@ class InputGain(PlantWrapper):
 
     def __init__(self, plant: Plant, gain: float):
         super().__init__(plant)
+        if not math.isfinite(gain):
+            raise ValueError(f"input gain must be finite, not {gain}")
         self.gain = float(gain)
 
     def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:

@@ -216,7 +216,7 @@ def test_a_diverging_loop_is_a_result_marked_unstable(tmp_path):
     # A force on body 2 fifty times what the actuator can push back: the output runs away.
     out = tmp_path / "run"
     proc = cfdeploy("sim", "--plant", "tms", "--disturbance", "50", "--disturbance-at", "plant", "--no-margins", "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == 1, proc.stderr  # a loop stopped before the profile's end exits 1, its directory complete
     assert "unstable" in proc.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "unstable" and metrics["stable"] is False

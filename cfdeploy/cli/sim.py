@@ -25,7 +25,7 @@ def sim(
     duration: Optional[float] = typer.Option(None, help="run length, s (default: the profile's)"),
     rate: Optional[float] = typer.Option(None, help="control rate, Hz (default: the plant's, 100 Hz for the crazyflie, 10 Hz otherwise)"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the loop by the wall clock instead of simulated time"),
-    seed: int = typer.Option(0, help="seed of every random draw (measurement noise)"),
+    seed: int = typer.Option(0, min=0, help="seed of every random draw (measurement noise)"),
     disturbance: Optional[float] = typer.Option(None, help="step disturbance size (plant input units, or output units with --disturbance-at output)"),
     disturbance_time: Optional[float] = typer.Option(None, help="when the step disturbance starts, s"),
     disturbance_at: str = typer.Option("input", help="where it enters: input, plant (the plant's own channel, e.g. body 2 of the tms) or output"),
@@ -60,7 +60,7 @@ def sim(
         ),
     )
     run = prepare(config)
-    show_progress = realtime or run.profile.duration_s * run.rate_hz > 200_000
+    show_progress = (realtime or run.profile.duration_s * run.rate_hz > 200_000) and err.is_interactive
     if show_progress:
         with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
             task = bar.add_task("run", total=1.0)
@@ -82,8 +82,12 @@ def sim(
         err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
     if outcome.status == "unstable":
         err.print("[bold red]the closed loop went unstable[/]: the run is marked unstable in metrics.json")
+    if outcome.status == "fault":
+        err.print("[bold red]the controller failed[/]: the run is marked fault in metrics.json")
     err.print(f"run directory: {outcome.path}")
     if outcome.status == "interrupted":
         raise typer.Exit(130)
-    if outcome.status == "fault":  # the controller broke (a non-finite action): not a result to trust
+    # One rule (README, "Exit codes"): a loop stopped before the profile's end, diverged (unstable) or broken by a
+    # non-finite value (fault), exits 1 with its run directory complete; a run to the end exits 0, stable or not.
+    if outcome.status in ("unstable", "fault"):
         raise typer.Exit(1)

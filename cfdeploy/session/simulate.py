@@ -8,10 +8,13 @@ manifest.json, metrics.json and plot.png.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
+
+import numpy as np
 
 from cfdeploy.analysis.metrics import run_metrics
 from cfdeploy.analysis.timing import loop_timing
@@ -45,6 +48,13 @@ from sim.scenarios import SCENARIOS, Perturbation, Scenario
 
 CONTROLLERS = ("lqi",)
 
+# The most ticks one run may have. A run holds every tick's row in memory until it is measured (the metrics and
+# the plot read the whole run): measured on a 2-core, 24 GB machine, a million ticks of the TD3 on the Crazyflie
+# peak at 1.0 GB (0.8 kB a tick over the interpreter's 0.2 GB) in 26 s. Ten million (about 28 h at 100 Hz, some
+# 4 min) is then about 9 GB at the peak, room left for other work beside it. A longer run is refused before
+# anything is written.
+MAX_TICKS = 10_000_000
+
 
 def controller_label(config: SimConfig, policy_path: Path | None) -> str:
     return policy_path.stem if policy_path is not None else (config.controller or "lqi")
@@ -52,6 +62,27 @@ def controller_label(config: SimConfig, policy_path: Path | None) -> str:
 
 def default_profile(plant: str) -> str:
     return "multistep" if plant == "crazyflie" else "step"
+
+
+def _check_perturbation_numbers(options: PerturbationOptions) -> None:
+    """Every number a perturbation option was given is finite and in its range; BadInput naming the option."""
+    checks = (  # option, value, its bound (None: any finite number; ">=": 0 or more; ">": more than 0), what it must be
+        ("--disturbance", options.disturbance, None, "a finite number (plant input or output units)"),
+        ("--disturbance-time", options.disturbance_time_s, None, "a finite number of seconds"),
+        ("--noise", options.noise_sigma, ">=", "a finite sigma >= 0 (output units)"),
+        ("--noise-time", options.noise_time_s, None, "a finite number of seconds"),
+        ("--delay", options.delay_s, ">=", "a finite number of seconds >= 0"),
+        ("--saturation", options.saturation, ">", "a finite amplitude > 0 (plant input units)"),
+        ("--rate-limit", options.rate_limit, ">", "a finite rate > 0 (plant input units per second)"),
+    )
+    for option, value, bound, what in checks:
+        if value is None:
+            continue
+        if not math.isfinite(value) or (bound == ">=" and value < 0) or (bound == ">" and value <= 0):
+            raise BadInput(f"{option} must be {what}, not {value:g}")
+    for name, factor in options.scale.items():
+        if not (factor > 0 and math.isfinite(factor)):
+            raise BadInput(f"--scale {name}={factor:g}: a factor must be a finite number > 0")
 
 
 def _perturbations(spec: PlantSpec, scenario: Scenario, options: PerturbationOptions, seed: int) -> list[Perturbation]:
@@ -79,8 +110,6 @@ def _perturbations(spec: PlantSpec, scenario: Scenario, options: PerturbationOpt
             raise BadInput("--noise-time needs --noise SIGMA")
         replace(MeasurementNoise, {**noise, "t_on_s": options.noise_time_s})
     if options.delay_s is not None:
-        if options.delay_s < 0 or not math.isfinite(options.delay_s):
-            raise BadInput(f"--delay must be a finite number of seconds >= 0, not {options.delay_s:g}")
         replace(InputDelay, {"delay_s": options.delay_s} if options.delay_s > 0 else None)
     if options.saturation is not None or options.rate_limit is not None:
         limits = existing(ActuatorLimits)
@@ -110,6 +139,10 @@ def _build_plant(spec: PlantSpec, scale: dict[str, float], perturbations: list[P
 
 def prepare(config: SimConfig) -> SimRun:
     """Resolve and check a simulated run; raises BadInput naming the first problem."""
+    for option, value in (("--plant", config.plant), ("--controller", config.controller), ("--policy", config.policy),
+                          ("--profile", config.profile)):
+        if value is not None and not value.strip():  # an empty name is a mistake (an unset shell variable), not the default
+            raise BadInput(f"{option} is empty; leave it out for the default")
     policy_path = None
     model_file = None
     plant_name = config.plant
@@ -150,14 +183,17 @@ def prepare(config: SimConfig) -> SimRun:
     rate_hz = config.rate_hz if config.rate_hz is not None else 1.0 / spec.period_s
     if not (rate_hz > 0 and math.isfinite(rate_hz)) or rate_hz > 10000:
         raise BadInput(f"--rate must be a number of Hz in (0, 10000], not {rate_hz:g}")
-    for name, factor in config.perturb.scale.items():
-        if not (factor > 0 and math.isfinite(factor)):
-            raise BadInput(f"--scale {name}={factor:g}: a factor must be a finite number > 0")
+    _check_perturbation_numbers(config.perturb)
     if config.perturb.disturbance_entry not in StepDisturbance.ENTRIES:
         raise BadInput(f"--disturbance-at must be one of {', '.join(StepDisturbance.ENTRIES)}, not {config.perturb.disturbance_entry!r}")
     profile = load_profile(config.profile or default_profile(config.plant), spec, config.duration_s, scenario.step_reference)
     if profile.duration_s * rate_hz < 2:
         raise BadInput(f"a run of {profile.duration_s:g} s at {rate_hz:g} Hz has fewer than two ticks")
+    if profile.duration_s * rate_hz > MAX_TICKS:
+        raise BadInput(
+            f"--duration: a run of {profile.duration_s:g} s at {rate_hz:g} Hz is {profile.duration_s * rate_hz:.3g} ticks; a run "
+            f"holds at most {MAX_TICKS:,} ticks in memory ({MAX_TICKS / rate_hz:g} s at {rate_hz:g} Hz)"
+        )
     perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
     calibration = _vehicle_calibration(config)
     if calibration is not None:
@@ -167,6 +203,10 @@ def prepare(config: SimConfig) -> SimRun:
             raise BadInput(str(exc)) from None
     else:
         plant = _build_plant(spec, config.perturb.scale, perturbations)
+    if config.Q is not None and not all(math.isfinite(w) for w in config.Q):
+        raise BadInput(f"--Q must be finite weights, not {','.join(f'{w:g}' for w in config.Q)}")
+    if config.R is not None and not math.isfinite(config.R):
+        raise BadInput(f"--R must be a finite weight > 0, not {config.R:g}")
     if controller is None:
         # Designed on the nominal model: parameter scaling is a perturbation it does not know of.
         controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
@@ -231,10 +271,14 @@ def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metric
     """The metrics of a finished loop: metrics, margins, timing and events."""
     status = result.status
     metrics = Metrics(status=status, stable=status != "unstable")
+    # A loop stopped for a diverged or non-finite signal has integrals that overflow to inf: the right figure
+    # for it, not something for numpy to warn about on stderr.
+    stopped = np.errstate(over="ignore", invalid="ignore") if status in ("unstable", "fault") else contextlib.nullcontext()
     if result.rows:
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
         metrics.margins = margin_tests(run) if margins and status != "interrupted" else None
-        metrics.with_measurement(run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=metrics.margins))
+        with stopped:
+            metrics.with_measurement(run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=metrics.margins))
     metrics.timing = loop_timing(result.array("t"), result.array("late"), result.array("compute"), result.overruns,
                                  OVERRUN_POLICY, run.rate_hz)
     metrics.events = list(result.events)
@@ -254,15 +298,21 @@ class RunOutcome:
 
 
 def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
-    """Run the loop and write the run directory (``RunSession``); the log is on disk whatever happens to the run."""
+    """Run the loop and write the run directory (``RunSession``); the log is on disk whatever happens to the run.
+
+    An exception in the loop, the measuring or the plot leaves the manifest
+    saying so (status "failed" and the error's line) and comes out as
+    ``cfdeploy.session.run_session.RunFailed``.
+    """
     cfg = run.config
     plant = f"{run.spec.name}_realistic" if run.vehicle_calibration is not None else run.spec.name
     label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
     session = RunSession.claim(_manifest(run, PlantBackend(run.plant).describe()), cfg.out, cfg.runs_root, label)
-    columns = loop_columns([o.name for o in run.controller.card.observations])
-    with session.log(columns, _units(run.spec, run.controller)) as log:
-        result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
-    metrics = measure_run(run, result, margins=cfg.margins)
+    with session.guard():  # from here an exception marks the manifest "failed" (RunFailed: one line, exit 1)
+        columns = loop_columns([o.name for o in run.controller.card.observations])
+        with session.log(columns, _units(run.spec, run.controller)) as log:
+            result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
+        metrics = measure_run(run, result, margins=cfg.margins)
 
     def plot(path: Path) -> None:
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
