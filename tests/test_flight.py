@@ -194,9 +194,14 @@ def test_a_policy_that_returns_nan_is_replaced_by_a_failsafe_landing(tmp_path):
 
 
 def test_a_geofence_breach_lands_under_control(tmp_path):
-    limits = SafetyLimits(max_z_m=0.6, ceiling_z_m=1.2)
+    # A profile above the fence is refused on the ground (prepare_flight); in the air the fence still guards against
+    # what no check can foresee (an overshoot, a flyaway): here it is lowered under the profile after the check.
     with vehicle() as vcf:
-        outcome, log = flight(vcf, tmp_path, profile_csv(tmp_path, (0, 0.8)), duration_s=4.0, limits=limits)
+        checked = prepare_flight(FlightConfig(policy="td3", profile=profile_csv(tmp_path, (0, 0.8)), duration_s=4.0, uri=vcf.uri,
+                                              out=tmp_path / "run"))
+        limits = replace(checked.limits, max_z_m=0.6, ceiling_z_m=1.2)
+        outcome = fly(replace(checked, limits=limits))
+        log = read_log(tmp_path / "run")
         assert landed(vcf)
     assert outcome.exit_code == 1
     assert [e["kind"] for e in outcome.metrics["events"] if e["action"] == "failsafe_landing"] == ["geofence_z"]

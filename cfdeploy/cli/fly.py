@@ -38,7 +38,8 @@ def fly(
         connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,
     ))
     # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
-    with Progress(TextColumn("{task.description}"), console=err, transient=True) as bar:
+    # Only on a terminal: off one, rich ends a progress display with a blank line (before an error's one line, too).
+    with Progress(TextColumn("{task.description}"), console=err, transient=True, disable=not err.is_interactive) as bar:
         task = bar.add_task(f"connecting to {flight.config.uri}")
         outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
     metrics = outcome.metrics

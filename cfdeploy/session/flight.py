@@ -106,6 +106,12 @@ def prepare_flight(config: FlightConfig) -> Flight:
         raise BadInput(f"{controller.path.name}: a flight needs a thrust action in N (the deviation from hover), not {card.action.unit!r}")
     kind.check_controller(card, controller.path.name)
     profile = load_profile(config.profile, spec, config.duration_s)
+    fence_m = config.limits.max_z_m
+    above = [(t, r) for t, r in zip(profile.times_s, profile.references) if r > fence_m]
+    if above:  # on the ground, before connecting: in the air it would only end in a failsafe landing
+        t, r = above[0]
+        raise BadInput(f"profile {profile.name}: reference {r:g} m at t = {t:g} s is above the geofence "
+                       f"(max_z_m = {fence_m:g} m of the safety limits); the flight would end in a failsafe landing")
     if config.out is not None:
         check_out_dir(Path(config.out))  # raises the one-line reason
     calibration_path = Path(config.calibration) if config.calibration is not None else Path(kind.default_calibration)
