@@ -10,9 +10,19 @@ import typer
 from cfdeploy.cli.app import app, out
 from cfdeploy.runtime.errors import BadInput
 
+# The options that only the virtual MAVLink multirotor takes: given without --mavlink they would be ignored.
+MAVLINK_ONLY = (("gcs_port", "--gcs-port"), ("autopilot", "--autopilot"), ("origin_at", "--origin-at"), ("no_origin", "--no-origin"))
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether the option was on the command line (not its default)."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
+
 
 @app.command()
 def emulate(
+    ctx: typer.Context,
     mavlink: bool = typer.Option(False, "--mavlink", help="a virtual MAVLink multirotor (ArduPilot Copter, or --autopilot px4) instead of a Crazyflie"),
     port: Optional[int] = typer.Option(None, help="UDP port on 127.0.0.1 (0: any free one; default 19850, or 14555 with --mavlink: fly it with mavlink:udpout)"),
     gcs_port: int = typer.Option(14550, help="--mavlink: the UDP port it streams to, as SITL does (fly it with mavlink:udpin:127.0.0.1:PORT)"),
@@ -28,7 +38,7 @@ def emulate(
     die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
     calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
     sag: Optional[float] = typer.Option(None, help="a Crazyflie's battery sag: extra volts dropped at full thrust (default: the calibration's)"),
-    seed: int = typer.Option(0, help="seed of the noise, loss and jitter"),
+    seed: int = typer.Option(0, min=0, help="seed of the noise, loss and jitter"),
 ) -> None:
     """Run a virtual vehicle in the foreground, for cfdeploy fly --uri: a Crazyflie (udp://127.0.0.1:PORT) or, with --mavlink, a MAVLink multirotor."""
     if mavlink:
@@ -37,6 +47,9 @@ def emulate(
         _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
                          mute_at, die_at, calibration, seed)
         return
+    given = [option for name, option in MAVLINK_ONLY if _given(ctx, name)]
+    if given:
+        raise BadInput(f"{given[0]} applies to the virtual MAVLink multirotor: give it with --mavlink")
     port = 19850 if port is None else port
     from dataclasses import replace
 

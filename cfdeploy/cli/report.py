@@ -10,6 +10,10 @@ import typer
 from cfdeploy.cli.app import app, err, error_line, out
 from cfdeploy.runtime.errors import BadInput
 
+# The suffixes cfdeploy.reporting.writer.write_document renders (and its message for any other), checked here before
+# the report is built, printed or a log imported: a name it would refuse at the end is refused first.
+REPORT_SUFFIXES = (".html", ".htm", ".md", ".markdown")
+
 
 @app.command()
 def report(
@@ -28,6 +32,8 @@ def report(
     from cfdeploy.reporting.report import build_report, default_report_path, print_document, write_document
     from cfdeploy.session.importer import import_log, parse_columns_option
 
+    if out_file is not None and out_file.suffix.lower() not in REPORT_SUFFIXES:  # before anything is imported or printed
+        raise BadInput(f"--out {out_file}: give a file name ending in .html (one self-contained file) or .md (PNGs beside it)")
     if not import_logs:
         used = [name for name, value in (("--columns", columns), ("--rate", rate), ("--u-offset", u_offset),
                                          ("--controller", controller), ("--import-out", import_out)) if value is not None]

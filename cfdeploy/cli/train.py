@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import typer
@@ -10,33 +11,67 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from cfdeploy.cli.app import app, err, error_line
 from cfdeploy.runtime.errors import BadInput
 
+# What the train extra installs (pyproject.toml), as the modules training imports.
+TRAIN_EXTRA_MODULES = ("torch", "stable_baselines3", "gymnasium", "onnxscript")
+
+
+def _missing_extra(name: str) -> BadInput:
+    return BadInput(f"training needs the train extra (pip install -e '.[train]'): {name} is missing")
+
+
+def require_train_extra() -> None:
+    """BadInput naming the first module of the train extra that is not installed (found, not imported: cheap)."""
+    for name in TRAIN_EXTRA_MODULES:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):  # a module half there (a spec-less stub): as good as missing
+            found = False
+        if not found:
+            raise _missing_extra(name)
+
 
 @app.command()
 def train(
     plant: str = typer.Option(..., help="crazyflie, nmp, tms or auv"),
     algo: str = typer.Option(..., help="ddpg, td3, ppo or tdmpc2"),
     steps: int = typer.Option(200_000, help="environment steps"),
-    seed: int = typer.Option(0, help="seed of the environment, the networks and the exploration"),
+    seed: int = typer.Option(0, min=0, help="seed of the environment, the networks and the exploration"),
     out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),
     fixed_reference: bool = typer.Option(False, "--fixed-reference", help="train on the benchmark step only (no random references)"),
 ) -> None:
     """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
+    require_train_extra()
     try:
-        from cfdeploy.training.train import TrainSettings
+        from cfdeploy.training.train import TrainingFailed, TrainSettings
         from cfdeploy.training.train import train as run_training
     except ImportError as exc:
-        raise BadInput(f"training needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
+        raise _missing_extra(exc.name or "a module") from None
     settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed,
                              env={"random_references": not fixed_reference})
-    from cfdeploy.training.train import TrainingFailed
 
-    with Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
-                  TimeRemainingColumn(), console=err) as bar:
-        task = bar.add_task("train", total=steps)
-        try:
-            result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done))
-        except TrainingFailed as exc:
-            error_line(str(exc))
-            raise typer.Exit(1) from None
+    # The bar starts with the training's first report: an error before it (an unknown plant) stays one line.
+    bar = Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+                   TimeRemainingColumn(), console=err)
+    task = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal task
+        if task is None:
+            bar.start()
+            task = bar.add_task("train", total=steps)
+        bar.update(task, completed=done)
+
+    try:
+        result = run_training(settings, out_dir, progress=progress)
+    except TrainingFailed as exc:
+        error_line(str(exc))
+        raise typer.Exit(1) from None
+    except ImportError as exc:  # a package of the extra that is there but does not import
+        if (exc.name or "").split(".")[0] not in TRAIN_EXTRA_MODULES:
+            raise
+        raise _missing_extra(exc.name) from None
+    finally:
+        if task is not None:
+            bar.stop()
     err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
