@@ -8,6 +8,7 @@ time), so a killed process loses at most the last 0.1 s.
 
 from __future__ import annotations
 
+import codecs
 import csv
 import math
 import re
@@ -104,6 +105,54 @@ class LogTable:
         return len(next(iter(self.columns.values()))) if self.columns else 0
 
 
+# A byte-order mark names its encoding: UTF-16 from Excel's "Unicode text" or Windows PowerShell, UTF-32 rarely.
+# UTF-32 LE's mark begins with UTF-16 LE's, so it is looked for first.
+_BOMS = ((codecs.BOM_UTF32_LE, "utf-32", "UTF-32"), (codecs.BOM_UTF32_BE, "utf-32", "UTF-32"),
+         (codecs.BOM_UTF16_LE, "utf-16", "UTF-16"), (codecs.BOM_UTF16_BE, "utf-16", "UTF-16"))
+# Characters no text log holds (C0 controls other than tab, line ends and form feeds): read as Latin-1, a binary
+# file would decode, so these are what tells it from text.
+_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f]")
+
+
+def _utf16_without_bom(data: bytes) -> str | None:
+    """"utf-16-le" or "utf-16-be" where the bytes look like mostly ASCII text in UTF-16 without a mark, else None."""
+    if len(data) < 4 or len(data) % 2:
+        return None
+    even, odd = data[0::2], data[1::2]
+    for codec, zeros, chars in (("utf-16-le", odd, even), ("utf-16-be", even, odd)):
+        if chars.count(0) == 0 and zeros.count(0) >= 0.9 * len(zeros):
+            return codec
+    return None
+
+
+def decode_log(data: bytes, path: Path) -> tuple[str, str | None]:
+    """A log's text and, where it was not UTF-8, a note saying how it was read; ``BadInput`` for a binary file.
+
+    UTF-8 (with or without its byte-order mark) is the usual case. A UTF-16
+    or UTF-32 mark is read as it says (so is UTF-16 without one, recognised
+    by its NUL bytes); bytes that are not UTF-8 are read as Latin-1 (an
+    older or a Windows logger's file: names and units with accents).
+    """
+    for bom, codec, name in _BOMS:
+        if data.startswith(bom):
+            try:
+                return data.decode(codec), f"read as {name} (its byte-order mark says so)"
+            except UnicodeDecodeError:
+                raise BadInput(f"{path} starts with a {name} byte-order mark but is not {name} text") from None
+    codec = _utf16_without_bom(data)
+    if codec is not None:
+        return data.decode(codec, errors="replace"), f"read as {codec.upper()} (no byte-order mark; its NUL bytes say so)"
+    if b"\x00" in data:
+        raise BadInput(f"{path} is not a text CSV file (it holds NUL bytes)")
+    try:
+        return data.decode("utf-8-sig"), None
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    if _CONTROL.search(text):
+        raise BadInput(f"{path} is not a text CSV file (neither UTF-8 nor Latin-1 text: it holds control bytes)")
+    return text, "not UTF-8: read as Latin-1 (ISO 8859-1); names and units with accents may differ from the logger's"
+
+
 def _delimiter(header_line: str) -> str:
     counts = {d: header_line.count(d) for d in (",", ";", "\t")}
     return max(counts, key=lambda d: (counts[d], d == ","))
@@ -119,6 +168,8 @@ def read_table(path: Path, allow_text: bool = False) -> LogTable:
       with a note. A short or malformed row anywhere else is corruption.
     - An empty cell is a missing value (NaN). With ``allow_text`` a column
       holding text is left out (with a note) instead of being an error.
+    - Not UTF-8: UTF-16 and UTF-32 are read, and other bytes as Latin-1, with a
+      note (``decode_log``); a binary file is refused.
     """
     path = Path(path)
     if path.is_dir():
@@ -126,12 +177,10 @@ def read_table(path: Path, allow_text: bool = False) -> LogTable:
     if not path.is_file():
         raise BadInput(f"no log at {path}")
     try:
-        with path.open(newline="", encoding="utf-8-sig") as handle:
-            text = handle.read()
-    except UnicodeDecodeError:
-        raise BadInput(f"{path} is not a text CSV file") from None
+        data = path.read_bytes()
     except OSError as exc:
         raise BadInput(f"cannot read {path}: {exc.strerror}") from None
+    text, encoding_note = decode_log(data, path)
     if "\x00" in text:
         raise BadInput(f"{path} is not a text CSV file (it holds NUL bytes)")
     lines = text.splitlines()
@@ -148,7 +197,7 @@ def read_table(path: Path, allow_text: bool = False) -> LogTable:
         raise BadInput(f"{path} is not a readable CSV file ({exc})") from None
     header = [cell.strip() for cell in records[0][1]]
     names, units = parse_header(header)
-    notes: list[str] = []
+    notes: list[str] = [encoding_note] if encoding_note else []
     seen: dict[str, int] = {}
     for i, name in enumerate(names):
         if not name:
