@@ -25,6 +25,11 @@ What it does, as ArduPilot Copter 4.5 does (``autopilot="ardupilot"``, the defau
   disarm is refused until the land detector says landed (about 1 s of rest on the
   floor at low throttle) unless forced (21196). Disarms itself on landing in
   LAND, after DISARM_DELAY on the floor otherwise.
+- The take-off: from the floor the motors spool up at idle for MOT_SPOOL_TIME
+  (0.5 s), then, while the land detector still says landed, the throttle slews
+  up at 1 / TKOFF_SLEW_TIME (2 s) per second, at most TKOFF_THR_MAX (0.9), until
+  the vehicle lifts; only then does the demand go through as it is. The vehicle
+  sits still for about a second after the throttle rises.
 - SET_ATTITUDE_TARGET in GUIDED_NOGPS: with GUID_OPTIONS bit 3 (8) the thrust
   is raw throttle 0..1; without it, a climb rate ((thrust - 0.5) x 2 x
   WPNAV_SPEED_UP or _DN). After GUID_TIMEOUT (3 s) without one: level, climb
@@ -38,14 +43,18 @@ What it does, as ArduPilot Copter 4.5 does (``autopilot="ardupilot"``, the defau
   STATUSTEXT). MOT_THST_HOVER is the plant's hover throttle.
 - COMMAND_ACK for every COMMAND_LONG, TIMESYNC answers, AUTOPILOT_VERSION
   (4.5.7, custom version "virtual"), STATUSTEXT for what it refuses.
-- GCS failsafe where FS_GCS_ENABLE is set: no GCS HEARTBEAT for FS_GCS_TIMEOUT
-  while armed: LAND.
+- ArduCopter's GCS failsafe where FS_GCS_ENABLE is set (any value; RTL,
+  SmartRTL and Brake need a position it has not, so all land): no GCS HEARTBEAT
+  for FS_GCS_TIMEOUT while armed, once per loss: disarm if landed, carry on if
+  already in LAND, else LAND after a 4 s hold (LAND_WITH_DELAY_MS).
 
 With ``autopilot="px4"``: PX4's custom_mode encoding (main << 16 | sub << 24),
 OFFBOARD accepted only after a second of setpoints above 2 Hz, thrust always
 normalised, COM_OF_LOSS_T (1 s) without a setpoint: its COM_OBL_RC_ACT (1:
-ALTCTL, 4: AUTO.LAND), MPC_THR_HOVER, disarm COM_DISARM_LAND after landing,
-integer parameters encoded bytewise.
+ALTCTL, 4: AUTO.LAND), its data link loss failsafe (NAV_DLL_ACT after
+COM_DL_LOSS_T without a GCS HEARTBEAT: 1 Hold, 2 and 3 Land, 5 and 6 motors off),
+MPC_THR_HOVER, disarm COM_DISARM_LAND after landing, integer parameters encoded
+bytewise.
 
 Link faults and the UDP server are those of every virtual vehicle
 (``sim.devices.udp``; ``LinkFaults``): loss each datagram each way from

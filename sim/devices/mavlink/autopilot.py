@@ -21,6 +21,9 @@ SYSTEM_ID, COMPONENT_ID = 1, 1
 IDLE_THROTTLE = 0.05  # what armed motors make at idle (MOT_SPIN_ARM), as a fraction of full thrust
 LAND_DETECTOR_TRIGGER_S = 1.0  # ArduPilot's LAND_DETECTOR_TRIGGER_SEC
 GUID_OPTIONS_RAW_THRUST = 8  # ArduPilot's GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is raw throttle
+LAND_WITH_DELAY_S = 4.0  # ArduPilot's LAND_WITH_DELAY_MS: a failsafe's LAND holds altitude this long before descending
+# PX4's NAV_DLL_ACT: what the data link loss failsafe does (2, Return, needs a home position: an altitude plant has none).
+PX4_DLL_ACTIONS = {1: "AUTO.LOITER", 2: "AUTO.LAND", 3: "AUTO.LAND", 5: "terminate", 6: "disarm"}
 
 # The modes it flies (any other is refused), by name, with pymavlink's numbers.
 _ARDUCOPTER_MODE_NUMBERS = {name: number for number, name in mavutil.mode_mapping_acm.items()}
@@ -53,11 +56,13 @@ def _params(autopilot: str, hover_throttle: float) -> dict[str, list]:
             "MPC_THR_HOVER": [round(hover_throttle, 4), REAL32], "COM_OF_LOSS_T": [1.0, REAL32],
             "COM_OBL_RC_ACT": [1, INT32],  # 1: Altitude mode, 4: Land
             "COM_DISARM_LAND": [2.0, REAL32], "MPC_LAND_SPEED": [0.7, REAL32], "MAV_SYS_ID": [SYSTEM_ID, INT32],
+            "NAV_DLL_ACT": [0, INT32], "COM_DL_LOSS_T": [10, INT32],  # 0: no data link loss failsafe (PX4's default)
         }
     return {
         "GUID_OPTIONS": [0, INT32], "GUID_TIMEOUT": [3.0, REAL32], "MOT_THST_HOVER": [round(hover_throttle, 4), REAL32],
         "DISARM_DELAY": [10, INT8], "FS_GCS_ENABLE": [0, INT8], "FS_GCS_TIMEOUT": [5.0, REAL32],
         "WPNAV_SPEED_UP": [250.0, REAL32], "WPNAV_SPEED_DN": [150.0, REAL32], "LAND_SPEED": [50, INT16],
+        "MOT_SPOOL_TIME": [0.5, REAL32], "TKOFF_SLEW_TIME": [2.0, REAL32], "TKOFF_THR_MAX": [0.9, REAL32],
         "SYSID_THISMAV": [SYSTEM_ID, INT16], "SYSID_MYGCS": [255, INT16],
     }
 
@@ -100,6 +105,10 @@ class Autopilot:
         self.contact_since: float | None = None
         self.idle_since: float | None = None
         self.gcs_heartbeat_t: float | None = None
+        self.gcs_lost = False  # the link-loss failsafe has acted (it clears when the GCS heartbeat is back)
+        self.land_pause_until = 0.0  # a failsafe's LAND holds altitude until then
+        self.spool_s = 0.0  # ArduPilot's take-off: how long the motors have spooled up from ground idle
+        self.takeoff_throttle = 0.0  # and the throttle it slews up while the land detector still says landed
         self.last_update_t: float | None = None
         self.events: list[tuple[float, str]] = [(0.0, "boot")]
         self.failsafes: list[tuple[float, str]] = []
@@ -160,6 +169,7 @@ class Autopilot:
         self.mode = mode
         self.timed_out = False
         self.z_target = None
+        self.land_pause_until = 0.0  # (only a failsafe's LAND holds first)
         if mode in ("GUIDED_NOGPS",):
             self.setpoint_t = None  # a new guided session: nothing to follow yet
 
@@ -177,7 +187,7 @@ class Autopilot:
                 self._say(now_s, "Arming denied: offboard signal lost", mavlink2.MAV_SEVERITY_CRITICAL)
                 return DENIED
             self.armed = self.ever_armed = True
-            self.integrator = 0.0
+            self.integrator = self.spool_s = self.takeoff_throttle = 0.0
             self.events.append((now_s, f"armed in {self.mode}"))
             return ACCEPTED
         if not self.armed:
@@ -221,14 +231,15 @@ class Autopilot:
         if not self.origin_set and self.origin_at_s is not None and now_s >= self.origin_at_s:
             self.origin_set = True
             self._say(now_s, "EKF3 IMU0 origin set")
-        if not self.armed:
+        if self.armed:
+            self._failsafes(now_s, z_est)
+        if not self.armed:  # (a failsafe may have disarmed it)
             self.throttle = self.demand = 0.0
             self._detect_landing(now_s, in_contact)
             return
-        self._failsafes(now_s, z_est)
         demand = self._demand(now_s, dt, z_est, vz_est)
         self.demand = demand
-        self.throttle = max(demand, IDLE_THROTTLE)
+        self.throttle = max(self._take_off(dt, demand), IDLE_THROTTLE)
         self._detect_landing(now_s, in_contact)
         self._auto_disarm(now_s)
 
@@ -240,17 +251,56 @@ class Autopilot:
                     self.z_target = None
                     self.failsafes.append((now_s, "guided_timeout"))
                     self._say(now_s, f"GUID_TIMEOUT: no attitude target for {self.param('GUID_TIMEOUT'):g} s: level, climb rate 0")
-            if (self.param("FS_GCS_ENABLE") > 0 and self.gcs_heartbeat_t is not None and self.mode != "LAND"
-                    and now_s - self.gcs_heartbeat_t > self.param("FS_GCS_TIMEOUT")):
-                self.failsafes.append((now_s, "gcs"))
-                self._say(now_s, "GCS Failsafe On: LAND", mavlink2.MAV_SEVERITY_CRITICAL)
-                self._enter(now_s, "LAND", "GCS failsafe")
-        elif self.mode == "OFFBOARD" and self.setpoint_t is not None and now_s - self.setpoint_t > self.param("COM_OF_LOSS_T"):
+            self._gcs_failsafe(now_s)
+            return
+        if self.mode == "OFFBOARD" and self.setpoint_t is not None and now_s - self.setpoint_t > self.param("COM_OF_LOSS_T"):
             action = int(self.param("COM_OBL_RC_ACT"))
             target = "AUTO.LAND" if action == 4 else "ALTCTL"
             self.failsafes.append((now_s, "offboard_loss"))
             self._say(now_s, f"Failsafe activated: offboard signal lost, {target}", mavlink2.MAV_SEVERITY_CRITICAL)
             self._enter(now_s, target, "offboard lost")
+        self._data_link_failsafe(now_s)
+
+    def _link_lost(self, now_s: float, enable: str, timeout: str) -> bool:
+        """The ground station's heartbeat, once heard, missing for longer than ``timeout`` while ``enable`` is set;
+        True once per loss (it clears when the heartbeat is back)."""
+        if self.param(enable) == 0 or self.gcs_heartbeat_t is None:
+            return False
+        lost = now_s - self.gcs_heartbeat_t > self.param(timeout)
+        if not lost and self.gcs_lost:
+            self.gcs_lost = False
+            self._say(now_s, "GCS Failsafe Cleared" if self.kind == "ardupilot" else "Data link regained")
+        if not lost or self.gcs_lost:
+            return False
+        self.gcs_lost = True
+        return True
+
+    def _gcs_failsafe(self, now_s: float) -> None:
+        """ArduCopter's GCS failsafe (failsafe_gcs_on_event): disarm if landed, carry on if already landing, else LAND
+        after a 4 s hold (every FS_GCS_ENABLE value but 5 tries RTL, SmartRTL or Brake first; each needs a position)."""
+        if not self._link_lost(now_s, "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"):
+            return
+        self.failsafes.append((now_s, "gcs"))
+        if self.land_complete:
+            self._say(now_s, "GCS Failsafe - Disarming", mavlink2.MAV_SEVERITY_WARNING)
+            self._disarm(now_s, "GCS failsafe")
+            return
+        self._say(now_s, "GCS Failsafe", mavlink2.MAV_SEVERITY_WARNING)
+        if self.mode != "LAND":  # (already landing: it lands on)
+            self._enter(now_s, "LAND", "GCS failsafe")
+            self.land_pause_until = now_s + LAND_WITH_DELAY_S
+
+    def _data_link_failsafe(self, now_s: float) -> None:
+        """PX4's data link loss failsafe: NAV_DLL_ACT after COM_DL_LOSS_T without the ground station's heartbeat."""
+        if not self._link_lost(now_s, "NAV_DLL_ACT", "COM_DL_LOSS_T"):
+            return
+        action = PX4_DLL_ACTIONS.get(int(self.param("NAV_DLL_ACT")), "AUTO.LAND")
+        self.failsafes.append((now_s, "data_link_loss"))
+        self._say(now_s, f"Failsafe activated: no connection to ground control station, {action}", mavlink2.MAV_SEVERITY_CRITICAL)
+        if action in ("terminate", "disarm") or self.land_complete:
+            self._disarm(now_s, "data link loss")  # terminate and disarm cut the motors, in the air too
+        elif self.mode != action:
+            self._enter(now_s, action, "data link lost")
 
     def _demand(self, now_s: float, dt: float, z: float, vz: float) -> float:
         mode = self.mode
@@ -268,7 +318,7 @@ class Autopilot:
             return self._climb(0.0, dt, z, vz)
         if mode in ("LAND", "AUTO.LAND"):
             speed = self.param("LAND_SPEED") / 100.0 if self.kind == "ardupilot" else self.param("MPC_LAND_SPEED")
-            return self._climb(-speed, dt, z, vz)
+            return self._climb(0.0 if now_s < self.land_pause_until else -speed, dt, z, vz)
         return 0.0  # STABILIZE, MANUAL: the pilot's stick, which no one holds
 
     def _climb(self, climb_mps: float, dt: float, z: float, vz: float) -> float:
@@ -286,6 +336,27 @@ class Autopilot:
         hover = self.param("MOT_THST_HOVER") if self.kind == "ardupilot" else self.param("MPC_THR_HOVER")
         return min(max(hover * (1.0 + 4.0 * error / 9.81) + self.integrator, 0.0), 1.0)
 
+    def _take_off(self, dt: float, demand: float) -> float:
+        """The motors' output for ``demand`` while the land detector says landed: ArduPilot's take-off.
+
+        The motors spool up from ground idle over MOT_SPOOL_TIME (output idle meanwhile), then the
+        throttle slews up at 1 / TKOFF_SLEW_TIME per second, at most TKOFF_THR_MAX, until the vehicle
+        lifts (the land detector then says in the air) and the demand goes through as it is: for a second
+        or two after the throttle rises the altitude does not move. Once in the air (and on PX4) the demand
+        is the output. Nothing asked (idle or less) puts it back to ground idle.
+        """
+        if self.kind != "ardupilot" or not self.land_complete:
+            return demand
+        if demand <= IDLE_THROTTLE:
+            self.spool_s, self.takeoff_throttle = 0.0, 0.0
+            return demand
+        if self.spool_s < self.param("MOT_SPOOL_TIME"):
+            self.spool_s += dt
+            return 0.0
+        slew_s = max(self.param("TKOFF_SLEW_TIME"), 1e-3)
+        self.takeoff_throttle = min(max(self.takeoff_throttle, IDLE_THROTTLE) + dt / slew_s, self.param("TKOFF_THR_MAX"))
+        return min(demand, self.takeoff_throttle)
+
     def _detect_landing(self, now_s: float, in_contact: bool) -> None:
         """Landed: resting on the floor at low throttle for LAND_DETECTOR_TRIGGER_S; in the air as soon as it lifts."""
         hover = self.param("MOT_THST_HOVER") if self.kind == "ardupilot" else self.param("MPC_THR_HOVER")
@@ -302,6 +373,7 @@ class Autopilot:
             self.contact_since = now_s
         if not self.land_complete and now_s - self.contact_since >= LAND_DETECTOR_TRIGGER_S:
             self.land_complete = True
+            self.takeoff_throttle = self.throttle  # a take-off from here slews up from what the motors make now
             self.events.append((now_s, "landed"))
 
     def _auto_disarm(self, now_s: float) -> None:
