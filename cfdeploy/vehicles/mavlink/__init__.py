@@ -8,9 +8,12 @@ One module per concern:
 - ``autopilots``: what differs between PX4 and ArduPilot (profiles, modes by name and number).
 - ``link``: the connection, the receive thread and what it keeps (HEARTBEATs, altitude samples, ACKs,
   parameters), and the requests that wait for their answer.
-- ``setup``: setting the vehicle up for thrust control before the loop, and putting it back.
+- ``setup``: setting the vehicle up for thrust control before the loop (its own link-loss failsafe on), and
+  putting it back.
 - ``events``: the kinds of event the backend records of what it and the autopilot did.
 - ``backend``: ``MavlinkBackend``: open, arm, apply, disarm, emergency_stop, safe_stop, close.
+- ``run_record``: what the backend puts in the run directory (the manifest's backend section, the link figures).
+- ``kind``: the MAVLink vehicle as a kind of vehicle (``VehicleKind``), and its connect timeout.
 
 The URI check and the calibration are imported with the package; ``MavlinkBackend`` and the
 autopilot tables (which import pymavlink) on first use, so that checking a URI imports nothing more.

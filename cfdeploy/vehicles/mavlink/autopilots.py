@@ -65,9 +65,23 @@ class AutopilotProfile:
     land_mode: str
     hover_param: str  # the autopilot's own hover throttle
     timeout_param: str  # how long without a setpoint before its own failsafe
+    link_loss_param: str  # its link-loss failsafe: what it does without our heartbeat
+    link_loss_land: int  # the value of link_loss_param that lands where it is
+    link_loss_timeout_param: str  # how long without our heartbeat before it acts
     required_params: tuple[str, ...]
     optional_params: tuple[str, ...]
     setpoint_loss: str  # what the autopilot does when the setpoints stop, in words
+
+    def failsafes(self, parameters: dict[str, float]) -> str:
+        """What its own failsafes do once nothing reaches it, named with their parameters (the values it flies with)."""
+        def value(name: str) -> str:
+            return f"{parameters[name]:g}" if name in parameters else "?"
+
+        after_setpoints = ("levels and holds altitude (climb rate 0)" if self.name == ARDUPILOT
+                           else f"leaves OFFBOARD for COM_OBL_RC_ACT {value('COM_OBL_RC_ACT')}")
+        return (f"after {self.timeout_param} {value(self.timeout_param)} s without a setpoint it {after_setpoints}; after "
+                f"{self.link_loss_timeout_param} {value(self.link_loss_timeout_param)} s without our heartbeat its link-loss "
+                f"failsafe ({self.link_loss_param} {value(self.link_loss_param)}) lands it")
 
     def custom_mode(self, mode: str) -> int:
         """The HEARTBEAT's custom_mode while in ``mode``."""
@@ -90,14 +104,16 @@ class AutopilotProfile:
 
 
 PROFILES = {
+    # FS_GCS_ENABLE 5: always LAND (1, 3, 4, 6 and 7 try RTL, SmartRTL or Brake first: with a GPS, RTL climbs to
+    # RTL_ALT and flies home; without one, each falls back to LAND). NAV_DLL_ACT 3: Land mode (2, Return, climbs too).
     ARDUPILOT: AutopilotProfile(
-        ARDUPILOT, "GUIDED_NOGPS", "LAND", "MOT_THST_HOVER", "GUID_TIMEOUT", ("GUID_OPTIONS", "MOT_THST_HOVER", "GUID_TIMEOUT"),
-        ("FS_GCS_ENABLE", "DISARM_DELAY"),
+        ARDUPILOT, "GUIDED_NOGPS", "LAND", "MOT_THST_HOVER", "GUID_TIMEOUT", "FS_GCS_ENABLE", 5, "FS_GCS_TIMEOUT",
+        ("GUID_OPTIONS", "MOT_THST_HOVER", "GUID_TIMEOUT", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"), ("DISARM_DELAY",),
         "after GUID_TIMEOUT without a setpoint it levels and holds altitude (climb rate 0)",
     ),
     PX4: AutopilotProfile(
-        PX4, "OFFBOARD", "AUTO.LAND", "MPC_THR_HOVER", "COM_OF_LOSS_T", ("MPC_THR_HOVER", "COM_OF_LOSS_T"),
-        ("COM_OBL_RC_ACT", "COM_DISARM_LAND"),
+        PX4, "OFFBOARD", "AUTO.LAND", "MPC_THR_HOVER", "COM_OF_LOSS_T", "NAV_DLL_ACT", 3, "COM_DL_LOSS_T",
+        ("MPC_THR_HOVER", "COM_OF_LOSS_T", "NAV_DLL_ACT", "COM_DL_LOSS_T"), ("COM_OBL_RC_ACT", "COM_DISARM_LAND"),
         "after COM_OF_LOSS_T without a setpoint it leaves OFFBOARD for its offboard-loss action (COM_OBL_RC_ACT)",
     ),
 }

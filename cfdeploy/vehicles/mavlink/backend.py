@@ -13,21 +13,24 @@ What it does, in order (docs/mavlink.md has the why of each step):
 
 - ``open``: the connection under its own deadline (``connect_timeout_s``); a
   receive thread that stamps every message on the loop's clock; our own GCS
-  HEARTBEAT at 1 Hz; the vehicle's HEARTBEAT, which says the autopilot (PX4 or
+  HEARTBEAT at 5 Hz; the vehicle's HEARTBEAT, which says the autopilot (PX4 or
   ArduPilot; anything else is refused) and the frame (a multirotor, or refused);
   AUTOPILOT_VERSION; the parameters it needs (ArduPilot: GUID_OPTIONS,
   MOT_THST_HOVER, GUID_TIMEOUT...; PX4: MPC_THR_HOVER, COM_OF_LOSS_T...), the
   autopilot's hover throttle checked against the calibration's;
   LOCAL_POSITION_NED and GLOBAL_POSITION_INT at the loop rate, SYS_STATUS,
   ATTITUDE and EXTENDED_SYS_STATE slower, with MAV_CMD_SET_MESSAGE_INTERVAL.
-  Then it waits for a fresh altitude: the loop never closes on one that has not
-  arrived, and a vehicle that sends none within the connect timeout (ArduPilot
-  sends no LOCAL_POSITION_NED before its EKF origin is set, and zeros in
-  GLOBAL_POSITION_INT) is refused with one line, before anything is changed on
-  it. Only then is it set up for thrust control, each parameter verified by
-  reading it back: its setpoint timeout (GUID_TIMEOUT, PX4's COM_OF_LOSS_T)
-  down to 0.5 s for the flight, since until it runs out the autopilot keeps the
-  last throttle of a host that died; ArduPilot gets GUID_OPTIONS bit 3 (raw
+  Then it waits for a fresh altitude, saying what it waits for: the loop never
+  closes on one that has not arrived, and a vehicle that sends none within the
+  connect timeout (ArduPilot sends no LOCAL_POSITION_NED before its EKF origin
+  is set, about 40 s after boot in SITL, and zeros in GLOBAL_POSITION_INT) is
+  refused with one line, before anything is changed on it. Only then is it set
+  up for thrust control, each parameter verified by reading it back (refused in
+  one line if one does not take): its setpoint timeout (GUID_TIMEOUT, PX4's
+  COM_OF_LOSS_T) down to 0.5 s for the flight, since until it runs out the
+  autopilot keeps the last throttle of a host that died; its own link-loss
+  failsafe on, landing within 5 s of losing our heartbeat (FS_GCS_ENABLE 5 and
+  FS_GCS_TIMEOUT, PX4's NAV_DLL_ACT 3 and COM_DL_LOSS_T); ArduPilot gets GUID_OPTIONS bit 3 (raw
   throttle; without it the thrust field means a climb rate) and mode
   GUIDED_NOGPS. Then zero-thrust setpoints stream at 20 Hz until the loop takes
   over (PX4 needs them for a second before OFFBOARD).
@@ -38,21 +41,25 @@ What it does, in order (docs/mavlink.md has the why of each step):
   the thrust as normalised throttle through the vehicle calibration). The
   pre-stream stops at the first one, so a host that stops deciding leaves the
   autopilot's own setpoint timeout to act (GUID_TIMEOUT: altitude hold;
-  COM_OF_LOSS_T: PX4's offboard-loss action).
+  COM_OF_LOSS_T: PX4's offboard-loss action), then its link-loss failsafe.
 - ``link_alive``: no socket error, the autopilot still in our mode (a mode the
   pilot or a failsafe picked ends our control), and the newest altitude at most
   ``watchdog_s`` old. Each LOCAL_POSITION_NED is a sample only if its
   time_boot_ms is newer than the last one's (a repeat is not fresh).
+  ``lost_reason`` says why, and what the autopilot's own failsafes do now.
 - ``emergency_stop`` (the machine's motors-off failsafe) never cuts the motors
   of a MAVLink vehicle in the air: on the ground it disarms; in the air it hands
   the vehicle to the autopilot (mode LAND, its own landing on its own
   estimate); with no link nothing arrives, and the autopilot's setpoint timeout
-  acts. After the pilot or a failsafe took the vehicle, it sends nothing.
+  and link-loss failsafe act. After the pilot or a failsafe took the vehicle,
+  it sends nothing.
 - ``disarm`` (the machine's DISARMED, on the floor) and ``safe_stop`` (every
   exit): disarm only on the ground, retrying while the autopilot's land detector
   settles; possibly airborne (an exception in the loop), LAND; no link, leave
   it to the autopilot's failsafe. On the ground and disarmed, the parameters it
-  changed and the mode are put back as they were.
+  changed and the mode are put back as they were (retried: a lossy link);
+  whatever was not put back is an event (``parameter_restore_failed``,
+  ``mode_restore_failed``), whatever the path out.
 
 Sends come from the loop's thread (setpoints) and the receive thread
 (heartbeat, time sync, pre-stream) under one lock; nothing the loop calls
@@ -72,11 +79,11 @@ from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
 from cfdeploy.vehicles.mavlink import events as kinds
-from cfdeploy.vehicles.mavlink.autopilots import ARDUPILOT, AUTOPILOTS, PX4, AutopilotProfile, mode_name
+from cfdeploy.vehicles.mavlink import run_record
+from cfdeploy.vehicles.mavlink.autopilots import AUTOPILOTS, PX4, AutopilotProfile, mode_name
 from cfdeploy.vehicles.mavlink.calibration import MavlinkCalibration
-from cfdeploy.vehicles.mavlink.events import written
 from cfdeploy.vehicles.mavlink.link import Heartbeat, Link, open_connection
-from cfdeploy.vehicles.mavlink.protocol import LANDED_STATES, MULTIROTOR_TYPES, RESULT_NAMES, mavlink, result_name
+from cfdeploy.vehicles.mavlink.protocol import RESULT_NAMES, TYPE_MASK_ATTITUDE_THRUST, mavlink, result_name
 from cfdeploy.vehicles.mavlink.setup import ModeWatch, VehicleSetup
 from cfdeploy.vehicles.mavlink.uri import parse_connection
 
@@ -86,10 +93,6 @@ CONFIRM_TIMEOUT_S = 2.0  # for a HEARTBEAT to confirm armed / disarmed
 DISARM_TIMEOUT_S = 3.0  # the autopilot's land detector takes about 1 s to agree it is down
 DISARM_RETRY_S = 0.25
 HOVER_TOLERANCE = 0.1  # |calibration's hover throttle - the autopilot's| allowed
-# Ignore the body rates (7): fly the quaternion and the thrust.
-TYPE_MASK_ATTITUDE_THRUST = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 
 @dataclass
@@ -173,7 +176,17 @@ class MavlinkBackend:
 
     @property
     def lost_reason(self) -> str | None:
-        return self.link.lost_reason
+        """Why the link counts as lost, and what the autopilot's own failsafes do now (None while it does not)."""
+        link = self.link
+        reason = link.lost_reason
+        if reason is not None and self.watch.left is not None:
+            return reason  # the pilot or a failsafe has the vehicle
+        if reason is None:
+            sample = link.sample
+            if sample is None or self.clock.now() - sample.t_s <= self.watchdog_s:
+                return None
+            reason = f"no altitude for {(self.clock.now() - sample.t_s) * 1e3:.0f} ms"
+        return f"{reason}; the setpoints stop, and the autopilot's own failsafes act: {self.setup.failsafes()}"
 
     def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
         return self.link.wait_for_sample(after_seq, until_s)
@@ -200,10 +213,8 @@ class MavlinkBackend:
         link = self.link
         try:
             link.start(open_connection(self.connection, deadline, self.connect_timeout_s))
-            if not link.wait(lambda: link.heartbeat is not None, deadline):
-                why = f": {link.socket_error}" if link.socket_error else f" within {self.connect_timeout_s:g} s (no HEARTBEAT from an autopilot)"
-                raise BadInput(f"no vehicle answered at {self.uri}{why}")
             setup = self.setup
+            setup.wait_for_heartbeat(deadline)
             setup.identify()
             setup.request_version()
             setup.read_parameters()
@@ -344,43 +355,44 @@ class MavlinkBackend:
         self._ask_land()
         self._event(
             kinds.EMERGENCY_STOP,
-            f"emergency stop in the air: setpoints stopped, {self.profile.land_mode} asked (if it does not arrive: "
-            f"{self.profile.setpoint_loss})",
+            f"emergency stop in the air: setpoints stopped, {self.profile.land_mode} asked (if it does not arrive, "
+            "its own failsafes act)",
             "land",
         )
 
     # -- leaving ----------------------------------------------------------------------------------
     def safe_stop(self) -> None:
-        """Leave the vehicle safe (idempotent): disarmed on the ground, landing in the air, or to its own failsafe."""
+        """Leave the vehicle safe (idempotent): disarmed on the ground, landing in the air, or to its own failsafe;
+        then what was changed on it put back where it can be, and what cannot be recorded."""
         if self._stopped:
             return
         self._stopped = True
         self.prestream.on = False
-        link, control = self.link, self.control
-        if link.conn is None or self.profile is None:
+        if self.link.conn is None or self.profile is None:
             return
+        try:
+            self._leave_safe()
+        finally:
+            self.setup.restore()
+
+    def _leave_safe(self) -> None:
+        link, control = self.link, self.control
         hb = link.heartbeat
         armed = hb is not None and hb.armed
         if not armed and not control.armed_by_us:
-            self.setup.restore()
             return
         if not link.lives():
-            self._event(kinds.LINK_LOST, f"no link at the end: the autopilot's own failsafe acts ({self.profile.setpoint_loss})",
-                        "none")
+            self._event(kinds.LINK_LOST, f"no link at the end: the autopilot's own failsafes act ({self.setup.failsafes()})", "none")
             return
         if self.watch.left is not None:
             if armed:
                 self._event(kinds.LEFT_TO_AUTOPILOT, f"left to the autopilot: {self.watch.left}", "none")
-            else:
-                self.setup.restore()
             return
         if control.disarm_requested or not control.thrust_sent:  # on the ground: the machine landed it, or it never lifted
             if not self._disarm_on_ground():
                 self._request_land(kinds.DISARM_FAILED, "the autopilot did not disarm on the floor")
         elif armed:  # it may be in the air and the machine did not land it: an exception, or an emergency stop
             self._request_land(kinds.ENDED_IN_AIR, "the flight ended in the air")
-        if link.heartbeat is not None and not link.heartbeat.armed:
-            self.setup.restore()
 
     def _disarm_on_ground(self) -> bool:
         """Zero throttle and disarm, again every 0.25 s, until the HEARTBEAT says disarmed (ArduPilot refuses
@@ -413,7 +425,7 @@ class MavlinkBackend:
         result = self.link.command(mavlink.MAV_CMD_DO_SET_MODE, *profile.mode_params(profile.land_mode), retries=2)
         if result is None:
             self._event(kind, f"{why}: {profile.land_mode} asked, no answer: nothing reaches the autopilot, "
-                              f"its own failsafe acts ({profile.setpoint_loss})", "land")
+                              "its own failsafes act", "land")
             return
         said = RESULT_NAMES.get(result, str(result))
         self._event(kind, f"{why}: {profile.land_mode} asked ({said}{self.link.recent_statustext(t0)}); "
@@ -426,71 +438,11 @@ class MavlinkBackend:
         self._closed = True
         self.link.close()
 
-    # -- figures -------------------------------------------------------------------------------------
+    # -- what the run directory records (run_record) ----------------------------------------------------
     def link_figures(self) -> dict[str, Any]:
-        """Altitude samples received and lost (from the gaps in time_boot_ms), MAVLink sequence gaps, round trip."""
-        link = self.link
-        with link.cond:
-            received, span = link.altitude.received, link.altitude.span_ms
-        period_ms = 1000.0 / self.rate_hz
-        expected = span / period_ms + 1 if received else 0
-        rtt = sorted(link.rtt_ms)
-        packets, sequence_lost = link.packet_counts()
-        landed, hb = link.report.landed_state, link.heartbeat
-        return {
-            "telemetry_received": received,
-            "telemetry_expected": round(expected) if received else 0,
-            "telemetry_loss": (max(0.0, 1.0 - received / expected) if expected else None),
-            "telemetry_repeats_ignored": link.altitude.repeats,
-            "round_trip_ms": (float(rtt[len(rtt) // 2]) if rtt else None),
-            "round_trip_note": "TIMESYNC request to answer, host side, once a second; median over the flight",
-            "setpoints_sent": self.setpoints_sent,
-            "link_lost_reason": link.lost_reason,
-            "mavlink_bad_data": link.bad_data,
-            "mavlink_packets_received": packets,
-            "mavlink_sequence_lost": sequence_lost,
-            "global_position_int_received": link.report.global_count,
-            "landed_state_last_reported": LANDED_STATES.get(landed) if landed is not None else None,
-            "armed_at_end": hb.armed if hb is not None else None,
-            "autopilot_events": [written(event) for event in list(self.events)],
-            "statustext": [{"t_s": t, "severity": s, "text": text} for t, s, text in list(link.statustext)],
-        }
+        """metrics.json's link figures: altitude samples received and lost, MAVLink sequence gaps, round trip, events."""
+        return run_record.link_figures(self)
 
     def describe(self) -> dict[str, Any]:
-        from importlib.metadata import PackageNotFoundError, version
-
-        try:
-            pymavlink_version = version("pymavlink")
-        except PackageNotFoundError:
-            pymavlink_version = "unknown"
-        profile, link, setup = self.profile, self.link, self.setup
-        hb = setup.at_connect
-        return {
-            "name": self.name,
-            "uri": self.uri,
-            "connection": self.connection.describe(),
-            "pymavlink": pymavlink_version,
-            "mavlink": "2.0",
-            "autopilot": self.autopilot,
-            "autopilot_version": link.version.get("flight_sw_version", "unknown"),
-            "autopilot_custom_version": link.version.get("flight_custom_version", "unknown"),
-            "vehicle_type": MULTIROTOR_TYPES.get(hb.vehicle_type) if hb is not None else None,
-            "system_id": link.target[0] if link.target else None,
-            "component_id": link.target[1] if link.target else None,
-            "mode_at_connect": mode_name(self.autopilot, hb.custom_mode) if hb is not None else None,
-            "control": {
-                "mode": profile.control_mode if profile else None,
-                "message": "SET_ATTITUDE_TARGET",
-                "type_mask": TYPE_MASK_ATTITUDE_THRUST,
-                "attitude": "level unit quaternion at the heading when armed",
-                "thrust": "normalised throttle 0..1" + (" (GUID_OPTIONS bit 3)" if profile and profile.name == ARDUPILOT else ""),
-                "setpoint_loss": profile.setpoint_loss if profile else None,
-            },
-            "parameters": dict(setup.parameters),
-            "parameter_changes": {k: dict(v) for k, v in setup.parameter_changes.items()},
-            "message_intervals": setup.message_intervals,
-            "altitude_source": "LOCAL_POSITION_NED z and vz (down-positive, negated), a sample only when its time_boot_ms is new",
-            "battery": f"SYS_STATUS voltage_battery / {self.calibration.battery_cells} cells",
-            "watchdog_s": self.watchdog_s,
-            "hover_tolerance": self.hover_tolerance,
-        }
+        """manifest.json's backend section: the autopilot, the control, the parameters read and changed."""
+        return run_record.backend_description(self)

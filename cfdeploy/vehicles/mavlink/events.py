@@ -18,9 +18,9 @@ MODE_SET = "mode_set"  # the autopilot accepted the mode thrust control runs in
 ARMED = "armed"  # armed, confirmed by the autopilot's HEARTBEAT
 DISARMED = "disarmed"  # disarmed on the ground, confirmed by the autopilot's HEARTBEAT
 PARAMETER_RESTORED = "parameter_restored"
-PARAMETER_RESTORE_FAILED = "parameter_restore_failed"
+PARAMETER_RESTORE_FAILED = "parameter_restore_failed"  # not put back (no answer, no link, still armed): it keeps the flight's value
 MODE_RESTORED = "mode_restored"
-MODE_RESTORE_FAILED = "mode_restore_failed"
+MODE_RESTORE_FAILED = "mode_restore_failed"  # not put back: it stays in the flight's mode (or where its failsafe put it)
 # What the autopilot's HEARTBEAT says it did (action: none).
 AUTOPILOT_ARMED = "autopilot_armed"
 AUTOPILOT_DISARMED = "autopilot_disarmed"
@@ -33,6 +33,8 @@ ENDED_IN_AIR = "ended_in_air"  # the flight ended possibly airborne (an exceptio
 DISARM_FAILED = "disarm_failed"  # the autopilot did not disarm on the floor: LAND asked
 
 HANDOVER_KINDS = frozenset({EMERGENCY_STOP, LINK_LOST, LEFT_TO_AUTOPILOT, ENDED_IN_AIR, DISARM_FAILED})
+# What the flight changed on the vehicle and could not put back: said on stderr, and the exit code is not 0.
+NOT_RESTORED_KINDS = frozenset({PARAMETER_RESTORE_FAILED, MODE_RESTORE_FAILED})
 
 
 def written(event: Event) -> dict[str, Any]:

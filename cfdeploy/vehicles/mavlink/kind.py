@@ -8,6 +8,10 @@ from typing import Any
 from cfdeploy.safety import ThrustCalibration
 from cfdeploy.vehicles.vehicle import MAVLINK, FlightBackend, VehicleKind
 
+# fly's --connect-timeout for a MAVLink vehicle: an ArduPilot sends no altitude until its EKF origin is set, which
+# takes SITL about 40 s after boot (a real one with a GPS, until its fix); the wait says what it waits for.
+CONNECT_TIMEOUT_S = 60.0
+
 
 def _mavlink() -> Any:
     import cfdeploy.vehicles.mavlink as mavlink  # pymavlink only where a MAVLink vehicle flies

@@ -6,7 +6,7 @@ keeps, under one condition variable, what the backend asks about: the
 vehicle's HEARTBEAT, its altitude (LOCAL_POSITION_NED, a sample only when its
 time_boot_ms is newer than the last one's), battery, heading and landed state,
 COMMAND_ACKs, PARAM_VALUEs, STATUSTEXTs, AUTOPILOT_VERSION and the TIMESYNC
-round trip; it sends our GCS HEARTBEAT and a TIMESYNC once a second. It also
+round trip; it sends our GCS HEARTBEAT at 5 Hz and a TIMESYNC once a second. It also
 carries the requests that wait for their answer (a command and its ACK, a
 parameter read or set and its PARAM_VALUE), retried, each under its own
 timeout. Sends come from the loop's thread and the receive thread under one
@@ -29,7 +29,9 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.vehicles.mavlink.protocol import GCS_COMPONENT_ID, GCS_SYSTEM_ID, UINT16_MAX, VERSION_TYPES, mavlink, mavutil
 from cfdeploy.vehicles.mavlink.uri import Connection
 
-HEARTBEAT_PERIOD_S = 1.0
+# Our GCS HEARTBEAT at 5 Hz, not MAVLink's usual 1 Hz: the autopilot's link-loss failsafe (FS_GCS_TIMEOUT,
+# COM_DL_LOSS_T) counts these, and at 1 Hz a 30 % lossy link would miss five in a row about once in 7 minutes.
+HEARTBEAT_PERIOD_S = 0.2
 TIMESYNC_PERIOD_S = 1.0
 RECEIVE_POLL_S = 0.02
 STATUSTEXT_WAIT_S = 0.3  # after a refusal, for the autopilot's reason
@@ -295,13 +297,16 @@ class Link(SampledLink):
                 return self.params[name][0]
         return None
 
-    def set_param(self, name: str, value: float) -> float | None:
+    def set_param(self, name: str, value: float, retries: int = RETRIES) -> float | None:
         """PARAM_SET with the type the autopilot gave it; the value its PARAM_VALUE answers with, or None."""
         target = self.target
         param_type = self.params[name][1]
-        for _ in range(RETRIES):
+        wire = float(value)
+        if self._bytewise(param_type):  # PX4: an integer's bytes in the float, as it sends them
+            wire = struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
+        for _ in range(retries):
             asked = self.clock.now()
-            self.send("param_set_send", target[0], target[1], name.encode(), value, param_type)
+            self.send("param_set_send", target[0], target[1], name.encode(), wire, param_type)
             if self.wait(lambda asked=asked: name in self.params and self.params[name][2] >= asked,
                          time.monotonic() + REPLY_TIMEOUT_S):
                 return self.params[name][0]
@@ -427,12 +432,17 @@ class Link(SampledLink):
     def _on_param(self, msg: Any, now: float) -> None:
         name = str(msg.param_id).rstrip("\x00")
         value, param_type = float(msg.param_value), int(msg.param_type)
-        bytewise = self.version.get("capabilities", 0) & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE or self.ints_bytewise
-        if bytewise and param_type != mavlink.MAV_PARAM_TYPE_REAL32:
+        if self._bytewise(param_type):
             value = float(struct.unpack("<i", struct.pack("<f", value))[0])  # PX4 sends the integer's bytes in the float
         with self._cond:
             self.params[name] = (value, param_type, now)
             self._cond.notify_all()
+
+    def _bytewise(self, param_type: int) -> bool:
+        """Whether a parameter of this type travels as its bytes in PARAM_VALUE's float (PX4's integers)."""
+        capabilities = self.version.get("capabilities", 0)
+        return bool(capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE or self.ints_bytewise) \
+            and param_type != mavlink.MAV_PARAM_TYPE_REAL32
 
     def _on_version(self, msg: Any, now: float) -> None:
         v = int(msg.flight_sw_version)

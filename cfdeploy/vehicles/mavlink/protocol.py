@@ -22,6 +22,10 @@ mavlink = mavutil.mavlink
 GCS_SYSTEM_ID = 255  # what ground stations use; ArduPilot's SYSID_MYGCS default
 GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
 UINT16_MAX = 65535  # SYS_STATUS voltage_battery when the autopilot does not know it
+# SET_ATTITUDE_TARGET's type_mask: ignore the body rates (7), fly the quaternion and the thrust.
+TYPE_MASK_ATTITUDE_THRUST = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                             | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 
 def _names(enum: str, prefix: str, *, lower: bool = False) -> dict[int, str]:

@@ -1,18 +1,26 @@
 """Setting a MAVLink vehicle up for thrust control, and putting it back: ``MavlinkBackend.open``'s steps.
 
-In order, once the vehicle's HEARTBEAT is in (docs/mavlink.md, "Connecting,
-and the trap it refuses"): ``identify`` (PX4 or ArduPilot, and a multirotor),
+In order (docs/mavlink.md, "Connecting, and the trap it refuses"):
+``wait_for_heartbeat``, ``identify`` (PX4 or ArduPilot, and a multirotor),
 ``request_version``, ``read_parameters`` (the hover throttle checked against
 the calibration's by ``check_hover``), ``request_streams``,
-``wait_for_altitude`` (the trap: an armable vehicle that sends no altitude is
-refused before anything is changed on it), then ``set_up_thrust_control``:
-the setpoint timeout down to 0.5 s and, on ArduPilot, GUID_OPTIONS bit 3 and
+``wait_for_altitude`` (an ArduPilot sends none until its EKF origin is set,
+which takes SITL about 40 s after boot: it waits, saying so, up to the connect
+timeout; an armable vehicle that sends no altitude by then is refused before
+anything is changed on it), then ``set_up_thrust_control``: the setpoint
+timeout down to 0.5 s, the autopilot's own link-loss failsafe on (it lands
+within 5 s of losing our heartbeat) and, on ArduPilot, GUID_OPTIONS bit 3 and
 GUIDED_NOGPS, each parameter read back. ``restore`` puts the parameters and
-the mode back once the vehicle is disarmed on the ground.
+the mode back once the vehicle is disarmed on the ground, each retried for up
+to 5 s (a lossy link); whatever it could not put back is recorded, with why.
+
+What it waits for is logged (``logging``, logger ``cfdeploy.vehicles.mavlink``,
+level INFO, once a second): ``cfdeploy fly`` shows it on its progress line.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -31,6 +39,14 @@ GUID_OPTIONS_RAW_THRUST = 8  # ArduPilot's GUID_OPTIONS bit 3: SET_ATTITUDE_TARG
 # autopilot keeps the last throttle, so a host that dies mid-climb climbs on for that long (3 s by ArduPilot's default).
 # 0.5 s is 50 missed setpoints at 100 Hz, never jitter; the keepalive's role on a Crazyflie.
 SETPOINT_TIMEOUT_S = 0.5
+# The autopilot's link-loss failsafe for the flight (FS_GCS_TIMEOUT, COM_DL_LOSS_T; put back after): how long it holds
+# altitude without our heartbeat before it lands. At most 5 s: ArduPilot's default, and the least PX4 takes. Our
+# heartbeat goes out at 5 Hz (the link's), so even at 30 % loss 25 missed in a row never happen by chance.
+LINK_LOSS_TIMEOUT_S = 5.0
+RESTORE_RETRIES = 10  # putting a parameter or the mode back: 10 x 0.5 s, for a lossy link
+STATUS_PERIOD_S = 1.0  # how often a wait says what it waits for
+
+log = logging.getLogger("cfdeploy.vehicles.mavlink")
 
 
 @dataclass
@@ -71,6 +87,7 @@ class VehicleSetup:
         self.message_intervals: dict[str, dict[str, Any]] = {}
         self.at_connect: Heartbeat | None = None  # the vehicle's HEARTBEAT when it was identified: the mode to put back
         self.mode_changed = False  # the mode was changed for the flight (and is put back)
+        self.mode_restore: str | None = None  # how putting the mode back ended, once tried: "restored" or why not
 
     def label(self) -> str:
         """The vehicle in words, for a line: "ArduPilot 4.5.7 at mavlink:...". """
@@ -78,7 +95,27 @@ class VehicleSetup:
         name = self.profile.name if self.profile is not None else None
         return f"{name or 'the vehicle'}{' ' + version if version else ''} at {self.uri}"
 
+    def failsafes(self) -> str:
+        """What the autopilot's own failsafes do once nothing reaches it, in words, with this flight's values."""
+        return self.profile.failsafes(self.parameters) if self.profile is not None else "its own failsafes act"
+
+    def _wait_saying(self, done: Callable[[], bool], deadline: float, what: Callable[[], str]) -> bool:
+        """Wait for ``done`` until ``deadline`` (monotonic), saying ``what()`` it waits for once a second; ``done()``."""
+        link = self.link
+        while not link.wait(done, min(deadline, time.monotonic() + STATUS_PERIOD_S)):
+            if time.monotonic() >= deadline or link.socket_error:
+                return done()
+            waited = self.connect_timeout_s - (deadline - time.monotonic())
+            log.info("waiting %.0f of %g s for %s", waited, self.connect_timeout_s, what())
+        return True
+
     # -- the steps, in order --------------------------------------------------------------------------
+    def wait_for_heartbeat(self, deadline: float) -> None:
+        link = self.link
+        if not self._wait_saying(lambda: link.heartbeat is not None, deadline, lambda: f"a HEARTBEAT at {self.uri}"):
+            why = f": {link.socket_error}" if link.socket_error else f" within {self.connect_timeout_s:g} s (no HEARTBEAT from an autopilot)"
+            raise BadInput(f"no vehicle answered at {self.uri}{why}")
+
     def identify(self) -> None:
         hb = self.link.heartbeat
         assert hb is not None
@@ -135,7 +172,14 @@ class VehicleSetup:
         """The trap: an armable vehicle with no altitude. Nothing has been changed on it yet."""
         link = self.link
         until = max(deadline, time.monotonic() + 0.5)
-        if link.wait(lambda: link.sample is not None and link.report.vbat_cell_v is not None, until) or link.sample is not None:
+
+        def what() -> str:
+            name = self.profile.name
+            if link.sample is not None:
+                return f"{name}'s battery voltage (SYS_STATUS)"
+            return f"{name}'s {'EKF origin' if name == ARDUPILOT else 'altitude'} (no LOCAL_POSITION_NED yet)"
+
+        if self._wait_saying(lambda: link.sample is not None and link.report.vbat_cell_v is not None, until, what) or link.sample is not None:
             return
         if link.socket_error:
             raise BadInput(f"{self.uri}: {link.socket_error}")
@@ -155,6 +199,12 @@ class VehicleSetup:
         if not timeout <= SETPOINT_TIMEOUT_S:
             self.set_verified(profile.timeout_param, SETPOINT_TIMEOUT_S,
                               "its own failsafe would keep the last throttle that long after the host stops")
+        if self.parameters[profile.link_loss_param] != profile.link_loss_land:
+            self.set_verified(profile.link_loss_param, float(profile.link_loss_land),
+                              "without its link-loss failsafe a vehicle that loses the link hovers until its battery is flat")
+        if not self.parameters[profile.link_loss_timeout_param] <= LINK_LOSS_TIMEOUT_S:
+            self.set_verified(profile.link_loss_timeout_param, LINK_LOSS_TIMEOUT_S,
+                              "its link-loss failsafe would leave a vehicle that lost the link hovering that long")
         if profile.name == ARDUPILOT:
             old = int(self.parameters["GUID_OPTIONS"])
             self.set_verified("GUID_OPTIONS", float(old | GUID_OPTIONS_RAW_THRUST),
@@ -194,27 +244,53 @@ class VehicleSetup:
 
     # -- putting it back ------------------------------------------------------------------------------
     def restore(self) -> None:
-        """On the ground and disarmed: the parameters it changed and the mode back as they were (best effort)."""
+        """The parameters it changed and the mode back as they were, once the vehicle is disarmed on the ground
+        (each retried for up to 5 s); what it cannot put back is recorded once, with why. Idempotent."""
+        link = self.link
+        for name, change in self.parameter_changes.items():
+            if not change.get("changed") or "restored" in change:
+                continue
+            why, was = self._why_not_now(), change["was"]
+            readback = None if why else link.set_param(name, float(was), retries=RESTORE_RETRIES)
+            change["restored"] = readback is not None and abs(readback - was) <= 1e-4 * max(1.0, abs(was))
+            if change["restored"]:
+                self.record(kinds.PARAMETER_RESTORED, f"{name} back to {was:g}", "set_param")
+            else:
+                said = why or ("no answer" if readback is None else f"it reads back {readback:g}")
+                self.record(kinds.PARAMETER_RESTORE_FAILED, f"{name} stays {change['set']:g}, not put back to {was:g} ({said})",
+                            "set_param")
+        first = self.at_connect
+        if self.mode_changed and first is not None and self.mode_restore is None:
+            self._restore_mode(first.custom_mode, self._why_not_now())
+
+    def _why_not_now(self) -> str | None:
+        """Why nothing can be put back now (None: it can be tried)."""
         link = self.link
         if link.conn is None or link.target is None or not link.lives():
+            return "no link"
+        if link.heartbeat is not None and link.heartbeat.armed:
+            return "still armed: left to its autopilot"
+        return None
+
+    def _restore_mode(self, custom_mode: int, why: str | None) -> None:
+        link, profile = self.link, self.profile
+        with link.cond:
+            self.watch.control_mode = None
+        previous = mode_name(profile.name, custom_mode)
+        result = None
+        if why is None:
+            t0 = link.clock.now()
+            result = link.command(mavlink.MAV_CMD_DO_SET_MODE, *profile.set_mode_params(custom_mode), retries=RESTORE_RETRIES)
+            if result != mavlink.MAV_RESULT_ACCEPTED:  # (an ACK lost on the way back: its HEARTBEAT says whether it took)
+                link.request_heartbeat()
+                fresh = link.wait(lambda: link.heartbeat is not None and link.heartbeat.t_s > t0, time.monotonic() + 2 * REPLY_TIMEOUT_S)
+                if fresh and link.heartbeat.custom_mode == custom_mode:
+                    result = mavlink.MAV_RESULT_ACCEPTED
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self.mode_restore = "restored"
+            self.record(kinds.MODE_RESTORED, f"mode back to {previous} ({result_name(result)})", "set_mode")
             return
         hb = link.heartbeat
-        if hb is not None and hb.armed:
-            return
-        for name, change in self.parameter_changes.items():
-            if change.get("changed") and "restored" not in change:
-                readback = link.set_param(name, float(change["was"]))
-                change["restored"] = readback is not None and abs(readback - change["was"]) <= 1e-4 * max(1.0, abs(change["was"]))
-                if change["restored"]:
-                    self.record(kinds.PARAMETER_RESTORED, f"{name} back to {change['was']:g}", "set_param")
-                else:
-                    self.record(kinds.PARAMETER_RESTORE_FAILED, f"{name} could not be put back", "set_param")
-        first = self.at_connect
-        if self.mode_changed and first is not None:  # (the 1 Hz HEARTBEAT may not show our change yet)
-            with link.cond:
-                self.watch.control_mode = None
-            previous = mode_name(self.profile.name, first.custom_mode)
-            result = link.command(mavlink.MAV_CMD_DO_SET_MODE, *self.profile.set_mode_params(first.custom_mode), retries=1)
-            kind = kinds.MODE_RESTORED if result == mavlink.MAV_RESULT_ACCEPTED else kinds.MODE_RESTORE_FAILED
-            self.record(kind, f"mode back to {previous} ({result_name(result)})", "set_mode")
-        self.mode_changed = False
+        now = mode_name(profile.name, hb.custom_mode) if hb is not None else "unknown"
+        self.mode_restore = why or (f"no answer to {RESTORE_RETRIES} tries" if result is None else f"it answers {result_name(result)}")
+        self.record(kinds.MODE_RESTORE_FAILED, f"mode {now}, not put back to {previous} ({self.mode_restore})", "set_mode")
