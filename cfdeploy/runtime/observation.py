@@ -15,6 +15,13 @@ class ObservationBuilder:
     start minus the previous tick's start), not the nominal period, so a late
     tick integrates what really elapsed. The first tick integrates one
     nominal period.
+
+    ``hold_integral`` (set between ticks by whoever knows the vehicle's state:
+    a flight's supervisor) keeps the integral where it is for the ticks it is
+    True: the error still goes into the observation, but not into the
+    integral. A vehicle the floor holds (its motors spooling up, its land
+    detector) cannot follow the reference, and an integral that grows then
+    throws it past the reference once it lifts.
     """
 
     def __init__(self, spec: tuple[ObservationSpec, ...], output: str, period_s: float):
@@ -23,6 +30,7 @@ class ObservationBuilder:
         self.period_s = float(period_s)
         self._plan = [(_CODES[o.kind], o.signal, o.clip) for o in spec]
         self.obs = [0.0] * len(spec)
+        self.hold_integral = False
         self.reset()
 
     def reset(self) -> None:
@@ -38,7 +46,7 @@ class ObservationBuilder:
         dt = self.period_s if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         error = reference - signals[self.output]
-        integral = self.integral + error * dt
+        integral = self.integral if self.hold_integral else self.integral + error * dt
         obs = self.obs
         for i, (code, name, clip) in enumerate(self._plan):
             if code == _SIGNAL:

@@ -92,13 +92,24 @@ class SafetySupervisor:
     (``Flight.thrust_scale``), which the machine clamps, rate-limits or
     replaces. The command goes to the backend as the machine says: thrust,
     motors off, emergency stop, disarm.
+
+    Until the vehicle has left the floor in TAKEOFF (z more than ``touchdown_z_m``
+    over where the takeoff began), the observation builder holds its integral
+    (``ObservationBuilder.hold_integral``, for the next tick): a real autopilot's
+    motors spool up and its land detector holds the vehicle down for a second or
+    two after the throttle rises, and an integral grown meanwhile throws the
+    vehicle past the first reference once it lifts.
     """
 
     def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
-                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None):
+                 thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None,
+                 builder: ObservationBuilder | None = None):
         self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
         self.hover_n = machine.calibration.hover_thrust_n
         self.thrust_scale, self.progress = thrust_scale, progress
+        self.builder = builder
+        self.floor_z_m: float | None = None  # z when TAKEOFF began
+        self.left_floor = False
 
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
@@ -121,6 +132,8 @@ class SafetySupervisor:
         if command.phase is Phase.FLYING and result.fly_t_s is None:
             result.fly_t_s = start
         z = telemetry.z_m if telemetry is not None else math.nan
+        if self.builder is not None:
+            self.builder.hold_integral = self._on_the_floor(command.phase, z)
         extras = (
             PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
@@ -130,6 +143,17 @@ class SafetySupervisor:
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)
         return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done
+
+    def _on_the_floor(self, phase: Phase, z: float) -> bool:
+        """True while the vehicle has not yet left the floor in TAKEOFF (the integral is held)."""
+        if phase is not Phase.TAKEOFF or self.left_floor:
+            return False
+        if not math.isfinite(z):
+            return False  # no estimate: nothing to tell the floor by
+        if self.floor_z_m is None:
+            self.floor_z_m = z
+        self.left_floor = z > self.floor_z_m + self.machine.limits.touchdown_z_m
+        return not self.left_floor
 
 
 def run_flight_loop(
@@ -154,7 +178,7 @@ def run_flight_loop(
     result = FlightResult(flight_columns([o.name for o in card.observations]), [], machine=machine)
     backend.arm(clock.now())
     schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
-    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress)
+    supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress, builder)
     run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
     return result
 
