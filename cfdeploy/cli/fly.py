@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Optional
 
@@ -20,19 +21,22 @@ def fly(
     duration: Optional[float] = typer.Option(None, help="profile length, s (default: the profile's)"),
     uri: str = typer.Option("radio://0/80/2M/E7E7E7E7E7", help="the vehicle: a Crazyflie at radio://DONGLE/CHANNEL/RATE/ADDRESS or udp://HOST:PORT (cfdeploy emulate), or a PX4/ArduPilot multirotor at mavlink:CONNECTION, any pymavlink connection string (e.g. mavlink:udpin:127.0.0.1:14550; cfdeploy emulate --mavlink)"),
     calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json; for mavlink: quad250_mavlink.json)"),
-    connect_timeout: float = typer.Option(5.0, help="give up connecting after this many seconds"),
+    connect_timeout: Optional[float] = typer.Option(None, help="give up connecting after this many seconds (default 5; for mavlink: 60, which covers an ArduPilot's EKF origin, set about 40 s after boot in SITL; the progress line says what it waits for)"),
     keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
     plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: fly its MPPI planner (--no-plan: the policy prior alone)"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
     """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
-    from cfdeploy.vehicles.vehicle import check_vehicle_uri
+    from cfdeploy.vehicles.vehicle import MAVLINK, check_vehicle_uri, vehicle_kind
 
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
     from cfdeploy.session.flight import FlightConfig, prepare_flight
     from cfdeploy.session.flight import fly as run_flight
-    from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do, and why
+    from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS, NOT_RESTORED_KINDS  # what a MAVLink vehicle was left with
+    from cfdeploy.vehicles.mavlink.kind import CONNECT_TIMEOUT_S
 
+    if connect_timeout is None:
+        connect_timeout = CONNECT_TIMEOUT_S if vehicle_kind(uri) == MAVLINK else FlightConfig.connect_timeout_s
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
         connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,
@@ -40,7 +44,8 @@ def fly(
     # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
     with Progress(TextColumn("{task.description}"), console=err, transient=True) as bar:
         task = bar.add_task(f"connecting to {flight.config.uri}")
-        outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
+        with _ShowWaits(lambda text: bar.update(task, description=text)):  # what connecting waits for (the EKF, ...)
+            outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
     metrics = outcome.metrics
     if "overall" in metrics:
         out.print(metrics_table(metrics, f"flight / {flight.controller.path.stem} / {flight.profile.name}"))
@@ -55,6 +60,32 @@ def fly(
     for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
         if event["kind"] in HANDOVER_KINDS:
             err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['reason']}", highlight=False)
+    left = [event["reason"] for event in link.get("autopilot_events", []) if event["kind"] in NOT_RESTORED_KINDS]
+    if left:
+        err.print(f"[bold yellow]not put back on the vehicle[/]: {'; '.join(left)}; set it right from a ground station", highlight=False,
+                  soft_wrap=True)
     err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
-    if outcome.exit_code:
-        raise typer.Exit(outcome.exit_code)
+    if outcome.exit_code or left:
+        raise typer.Exit(outcome.exit_code or 1)
+
+
+class _ShowWaits(logging.Handler):
+    """While installed (a context manager): what a vehicle's backend says it waits for while connecting (its INFO
+    records, logger ``cfdeploy.vehicles``), handed to ``show``."""
+
+    def __init__(self, show) -> None:
+        super().__init__(logging.INFO)
+        self.show, self.logger, self.level_before = show, logging.getLogger("cfdeploy.vehicles"), logging.NOTSET
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.show(record.getMessage())
+
+    def __enter__(self) -> "_ShowWaits":
+        self.level_before = self.logger.level
+        self.logger.setLevel(logging.INFO)
+        self.logger.addHandler(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.logger.removeHandler(self)
+        self.logger.setLevel(self.level_before)
