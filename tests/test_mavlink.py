@@ -9,8 +9,15 @@ after ``duration_s`` whatever happens to a test.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import os
+import select
+import socket
+import threading
 import time
+import tty
 
 import numpy as np
 import pytest
@@ -31,6 +38,66 @@ from sim.plants.crazyflie_realistic import load_calibration
 def vehicle(duration_s: float = 30.0, **options) -> VirtualMavlinkVehicle:
     """A virtual autopilot that outlives any flight here (ArduPilot Copter unless ``autopilot="px4"``)."""
     return virtual_mavlink_vehicle(duration_s=duration_s, **options)
+
+
+class RestoreLost(VirtualMavlinkVehicle):
+    """A virtual ArduPilot whose link loses the first ``params`` PARAM_SETs and the first ``modes`` DO_SET_MODEs
+    that come once it has disarmed after a flight: the tool's putting back, on a lossy link."""
+
+    def __init__(self, params: int, modes: int, **options) -> None:
+        super().__init__(port=0, duration_s=30.0, **options)
+        self.drop, self.dropped = {"PARAM_SET": params, "DO_SET_MODE": modes}, {"PARAM_SET": 0, "DO_SET_MODE": 0}
+
+    def _handle(self, msg, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "COMMAND_LONG" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE:
+            kind = "DO_SET_MODE"
+        if kind in self.dropped and self.autopilot.ever_armed and not self.autopilot.armed and self.dropped[kind] < self.drop[kind]:
+            self.dropped[kind] += 1
+            return
+        super()._handle(msg, now)
+
+
+@contextlib.contextmanager
+def serial_port_to(v: VirtualMavlinkVehicle):
+    """A pseudo-terminal pair: its slave is the serial device the tool opens (pyserial, through pymavlink); its
+    master relays the bytes to and from the vehicle's UDP port, as a serial-to-UDP bridge does."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    relay.bind((HOST, 0))
+    stop = threading.Event()
+
+    def forward() -> None:
+        while not stop.is_set():
+            readable, _, _ = select.select([master, relay], [], [], 0.05)
+            try:
+                if master in readable:
+                    relay.sendto(os.read(master, 4096), (HOST, v.port))
+                if relay in readable:
+                    os.write(master, relay.recv(4096))
+            except OSError:
+                return
+
+    thread = threading.Thread(target=forward, daemon=True)
+    thread.start()
+    try:
+        yield os.ttyname(slave)
+    finally:
+        stop.set()
+        thread.join(1.0)
+        relay.close()
+        os.close(master)
+        os.close(slave)
+
+
+def first_step_overshoot_pct(log) -> float:
+    """How far past the first reference the vehicle went, from the floor: percent of the step (z at takeoff to r1)."""
+    phase = log["phase"].to_numpy()
+    takeoff = int(np.argmax(phase == PHASE_CODES["takeoff"]))
+    flying = np.nonzero(phase == PHASE_CODES["flying"])[0]
+    r1, z0 = log["r"].iloc[flying[0]], log["y"].iloc[takeoff]
+    return 100.0 * (log["y"].iloc[takeoff:flying[-1]].max() - r1) / (r1 - z0)
 
 
 def setpoint_periods_ms(v: VirtualMavlinkVehicle, t_from: float, t_to: float) -> np.ndarray:
@@ -105,6 +172,64 @@ def test_a_px4_flight_switches_to_offboard_after_streaming_and_disarms_on_the_fl
     assert manifest["backend"]["autopilot"] == "PX4" and manifest["backend"]["control"]["mode"] == "OFFBOARD"
 
 
+@pytest.mark.realtime
+def test_a_flight_over_a_serial_port_takes_off_lands_and_disarms(tmp_path):
+    """pyserial is a dependency: mavlink:/dev/... once failed with "No module named 'serial'"."""
+    with vehicle() as v, serial_port_to(v) as device:
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 1,
+                        "--uri", f"mavlink:{device},115200", "--connect-timeout", 5, "--out", tmp_path / "run")
+        state = v.state()
+    assert proc.returncode == 0, proc.stderr
+    assert phases(read_log(tmp_path / "run"))[-3:] == ["landing", "landed", "disarmed"]
+    assert state.ever_armed and not state.armed and state.mode == "STABILIZE" and state.params["GUID_OPTIONS"] == 0
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["backend"]["connection"] == {"kind": "serial", "device": device, "host": None, "port": None, "baud": 115200}
+
+
+# -- a real autopilot's take-off: spool-up and the land detector ---------------------------------------
+@pytest.mark.realtime
+def test_the_virtual_ardupilot_spools_up_and_holds_the_vehicle_landed_for_a_second_after_the_throttle_rises():
+    """MOT_SPOOL_TIME 0.5 s at idle, then the take-off throttle slews up (TKOFF_SLEW_TIME 2 s for 0 to 1) until it
+    lifts: with this plant's ground effect (twice the thrust at the floor) at about a fifth throttle, 0.9 s in."""
+    with vehicle(duration_s=10, params={"GUID_OPTIONS": 8}) as v:
+        conn = mavutil.mavlink_connection(f"udpout:{HOST}:{v.port}", source_system=255, source_component=190, dialect="ardupilotmega")
+        try:
+            conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+            assert conn.wait_heartbeat(timeout=2) is not None
+            conn.mav.command_long_send(1, 1, 176, 0, 1, 20, 0, 0, 0, 0, 0)  # GUIDED_NOGPS
+            conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
+            assert v.wait_for(lambda s: s.armed and s.mode == "GUIDED_NOGPS", 1.0)
+            t0, samples = time.monotonic(), []
+            while time.monotonic() < t0 + 2.5:  # throttle 0.6, well over hover (0.44), from t0 on
+                conn.mav.set_attitude_target_send(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.6)
+                state = v.state()
+                samples.append((time.monotonic() - t0, state.z_m, state.throttle))
+                time.sleep(0.01)
+        finally:
+            conn.close()
+    t, z, throttle = (np.array(column) for column in zip(*samples))
+    assert (throttle[t < 0.45] <= 0.05 + 1e-9).all()  # spooling up (MOT_SPOOL_TIME 0.5 s): idle
+    assert (z[t < 0.8] < 0.005).all()  # still on the floor most of a second after the throttle rose
+    assert z[-1] > 0.2  # then it flies
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("policy", ["td3", "lqi"])
+def test_the_take_off_holds_the_integral_on_the_floor_and_the_first_step_overshoots_under_25_percent(tmp_path, policy):
+    # TKOFF_SLEW_TIME 4 s: the vehicle sits on the floor for about 1.4 s after the throttle rises (2 s: about 1 s).
+    with vehicle(params={"TKOFF_SLEW_TIME": 4.0}) as v:
+        config = FlightConfig(policy=policy, profile=profile_csv(tmp_path, (0, 0.5)), duration_s=4.0, uri=v.uri, out=tmp_path / "run")
+        outcome = fly(prepare_flight(config))
+    assert outcome.exit_code == 0, outcome.metrics["events"]
+    log = read_log(tmp_path / "run")
+    takeoff = log[log["phase"] == PHASE_CODES["takeoff"]]
+    on_floor = takeoff[takeoff["y"] < takeoff["y"].iloc[0] + 0.02]
+    assert on_floor["t"].iloc[-1] - on_floor["t"].iloc[0] > 1.0  # it did sit there
+    assert on_floor["obs.integral_e"].abs().max() < 1e-3  # and the integral did not grow meanwhile
+    assert first_step_overshoot_pct(log) < 25.0
+    assert outcome.metrics["segments"][0]["M_p"] < 25.0
+
+
 # -- the trap: armable, but no altitude ---------------------------------------------------------------
 @pytest.mark.realtime
 def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_armed(tmp_path):
@@ -120,12 +245,29 @@ def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_ar
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.realtime
+def test_fly_waits_for_an_ardupilot_ekf_origin_saying_so(tmp_path, caplog):
+    """An ArduPilot sends no altitude until its EKF origin is set (SITL: about 40 s after boot): the default
+    connect timeout for mavlink: (60 s) covers it, and the wait says what it waits for."""
+    caplog.set_level(logging.INFO, logger="cfdeploy.vehicles.mavlink")
+    with vehicle(origin_at_s=7.0) as v:
+        t0 = time.monotonic()
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 1,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        state = v.state()
+    assert proc.returncode == 0, proc.stderr
+    assert time.monotonic() - t0 > 7.0 and state.ever_armed and not state.armed
+    waits = [r.getMessage() for r in caplog.records if r.name == "cfdeploy.vehicles.mavlink"]
+    assert any(w.startswith("waiting ") and w.endswith(" of 60 s for ArduPilot's EKF origin (no LOCAL_POSITION_NED yet)") for w in waits), waits
+    assert "60" in cfdeploy("fly", "--help").stdout.split("--connect-timeout")[1].split("--")[0]
+
+
 # -- link loss ------------------------------------------------------------------------------------
 @pytest.mark.realtime
-def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_take_over(tmp_path):
-    # The GCS failsafe on: LAND after 4 s without a GCS heartbeat (GUID_TIMEOUT is the tool's 0.5 s for the flight).
-    params = {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 4.0}
-    with vehicle(faults=LinkFaults(mute_at_s=4.0), params=params) as v:
+def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_land_it(tmp_path):
+    # ArduPilot's GCS failsafe off (FS_GCS_ENABLE 0, its default): the tool turns it on for the flight (5: LAND);
+    # FS_GCS_TIMEOUT 2 s is under the tool's 5 s, so it is kept. GUID_TIMEOUT is the tool's 0.5 s.
+    with vehicle(faults=LinkFaults(mute_at_s=4.0), params={"FS_GCS_TIMEOUT": 2.0}) as v:
         proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
                         "--uri", v.uri, "--out", tmp_path / "run")
         # The tool is gone; the vehicle is alone. It holds its altitude, then lands and disarms by itself.
@@ -133,21 +275,84 @@ def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_
         holding = v.state()
         time.sleep(1.0)
         held = v.state()
-        assert v.wait_for(lambda s: not s.armed, 6.0)
+        assert v.wait_for(lambda s: not s.armed, 10.0)
         final = v.state()
     assert proc.returncode == 1, proc.stderr
     assert "stale_telemetry" in proc.stderr or "link_lost" in proc.stderr
+    # What the log says is what this vehicle does, named with its parameters: not a Crazyflie's firmware.
+    assert "firmware" not in proc.stderr and "FS_GCS_ENABLE 5" in proc.stderr and "GUID_TIMEOUT 0.5 s" in proc.stderr, proc.stderr
+    assert "not put back on the vehicle" in proc.stderr and "FS_GCS_ENABLE stays 5, not put back to 0" in proc.stderr
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     [stop] = [e for e in metrics["events"] if e["action"] == "emergency_stop"]
-    assert stop["kind"] in ("stale_telemetry", "link_lost")
+    assert stop["kind"] in ("stale_telemetry", "link_lost") and "firmware" not in stop["reason"]
     log = read_log(tmp_path / "run")
     assert PHASE_NAMES[int(log.iloc[-1]["phase"])] == "emergency_stop" and log.iloc[-1]["meas_age"] <= 150.0
-    assert any(e["reason"].startswith("emergency stop in the air") for e in metrics["link"]["autopilot_events"])
-    # Its own failsafe, not a fall: level at the altitude it had, then its own landing.
+    events = metrics["link"]["autopilot_events"]
+    assert any(e["reason"].startswith("emergency stop in the air") for e in events)
+    assert {e["reason"].split()[0] for e in events if e["kind"] == "parameter_restore_failed"} == {"GUID_OPTIONS", "GUID_TIMEOUT", "FS_GCS_ENABLE"}
+    # Its own failsafes, not a fall: level at the altitude it had, then (ArduPilot's GCS failsafe) its own landing.
     assert holding.armed and holding.mode == "GUIDED_NOGPS" and holding.z_m > 0.25
     assert abs(held.z_m - holding.z_m) < 0.1 and abs(held.vz_mps) < 0.2
     assert [kind for _, kind in final.failsafes] == ["guided_timeout", "gcs"]
-    assert final.mode == "LAND" and final.z_m < 0.02
+    assert final.mode == "LAND" and final.z_m < 0.02 and final.params["FS_GCS_ENABLE"] == 5
+
+
+@pytest.mark.realtime
+def test_a_px4_that_loses_the_link_lands_by_its_data_link_loss_failsafe(tmp_path):
+    # NAV_DLL_ACT 0 (off) and COM_DL_LOSS_T 10 s: the tool sets 3 (Land) and 5 s for the flight.
+    with vehicle(autopilot="px4", faults=LinkFaults(mute_at_s=4.0)) as v:
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        assert v.wait_for(lambda s: not s.armed, 10.0)
+        final = v.state()
+    assert proc.returncode == 1, proc.stderr
+    assert "firmware" not in proc.stderr and "NAV_DLL_ACT 3" in proc.stderr and "COM_DL_LOSS_T 5 s" in proc.stderr, proc.stderr
+    assert [kind for _, kind in final.failsafes] == ["offboard_loss", "data_link_loss"]
+    assert final.mode == "AUTO.LAND" and final.z_m < 0.02
+    assert final.params["NAV_DLL_ACT"] == 3 and final.params["COM_DL_LOSS_T"] == 5
+
+
+@pytest.mark.realtime
+def test_putting_the_vehicle_back_is_retried_on_a_lossy_link(tmp_path):
+    with RestoreLost(params=3, modes=3) as v:  # the first 3 of each lost: one try for the mode, or three per parameter, are not enough
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 1,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        assert v.wait_for(lambda s: s.mode == "STABILIZE", 1.0)
+        state = v.state()
+    assert proc.returncode == 0, proc.stderr
+    assert v.dropped == {"PARAM_SET": 3, "DO_SET_MODE": 3}
+    assert state.params["GUID_OPTIONS"] == 0 and state.params["GUID_TIMEOUT"] == 3.0 and state.params["FS_GCS_ENABLE"] == 0
+    events = json.loads((tmp_path / "run" / "metrics.json").read_text())["link"]["autopilot_events"]
+    assert [e["kind"] for e in events if "restore" in e["kind"]] == ["parameter_restored"] * 3 + ["mode_restored"]
+
+
+@pytest.mark.realtime
+def test_a_flight_under_30_percent_loss_lands_disarms_and_puts_everything_back(tmp_path):
+    # Loss from 3 s (once set up and armed), each datagram each way: the mode and parameters go back all the same,
+    # and the autopilot's link-loss failsafe (5 s without our 5 Hz heartbeat) never fires by chance.
+    with vehicle(faults=LinkFaults(loss=0.3, loss_from_s=3.0)) as v:
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 3,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        state = v.state()
+    assert proc.returncode == 0, proc.stderr
+    assert state.dropped_in > 50 and not state.failsafes and not state.armed and state.mode == "STABILIZE"
+    assert {k: state.params[k] for k in ("GUID_OPTIONS", "GUID_TIMEOUT", "FS_GCS_ENABLE")} == {"GUID_OPTIONS": 0, "GUID_TIMEOUT": 3, "FS_GCS_ENABLE": 0}
+
+
+@pytest.mark.realtime
+def test_what_could_not_be_put_back_is_said_on_stderr_recorded_and_exits_1(tmp_path):
+    with RestoreLost(params=0, modes=10**6) as v:  # the tool's mode change never arrives after the flight
+        proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 1,
+                        "--uri", v.uri, "--out", tmp_path / "run")
+        state = v.state()
+    assert proc.returncode == 1, proc.stderr
+    [line] = [line for line in proc.stderr.splitlines() if line.startswith("not put back on the vehicle: ")]
+    assert line == "not put back on the vehicle: mode GUIDED_NOGPS, not put back to STABILIZE (no answer to 10 tries); set it right from a ground station"
+    assert state.mode == "GUIDED_NOGPS" and not state.armed and state.params["FS_GCS_ENABLE"] == 0  # (the parameters went back)
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    kinds = [e["kind"] for e in metrics["link"]["autopilot_events"]]
+    assert kinds.count("parameter_restored") == 3 and kinds.count("mode_restore_failed") == 1
+    assert metrics["safety"]["phase"] == "disarmed"
 
 
 # -- refusing to start ----------------------------------------------------------------------------
@@ -182,6 +387,7 @@ def test_no_vehicle_at_the_connection_is_one_line_within_the_connect_timeout(tmp
 
 @pytest.mark.parametrize("options, words", [
     ({"readonly_params": ("GUID_OPTIONS",)}, ("GUID_OPTIONS = 8", "climb rate")),
+    ({"readonly_params": ("FS_GCS_ENABLE",)}, ("FS_GCS_ENABLE = 5", "link-loss failsafe", "refusing to fly")),
     ({"params": {"MOT_THST_HOVER": 0.25}}, ("hover throttle", "MOT_THST_HOVER = 0.250")),
     ({"prearm_failure": "Battery below minimum arming voltage"}, ("refused to arm", "PreArm: Battery below")),
 ])
@@ -215,7 +421,7 @@ def test_without_guid_options_bit_3_the_thrust_is_a_climb_rate():
                 conn.mav.command_long_send(1, 1, 176, 0, 1, 20, 0, 0, 0, 0, 0)  # GUIDED_NOGPS
                 conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
                 assert v.wait_for(lambda s: s.armed and s.mode == "GUIDED_NOGPS", 1.0)
-                t_end = time.monotonic() + 1.0
+                t_end = time.monotonic() + 2.5  # (its motors spool up, then its take-off throttle slews: it lifts after 1 s or so)
                 while time.monotonic() < t_end:
                     conn.mav.set_attitude_target_send(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
                     time.sleep(0.02)
