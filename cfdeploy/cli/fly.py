@@ -32,7 +32,7 @@ def fly(
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
     from cfdeploy.session.flight import FlightConfig, prepare_flight
     from cfdeploy.session.flight import fly as run_flight
-    from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS, NOT_RESTORED_KINDS  # what a MAVLink vehicle was left with
+    from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do
     from cfdeploy.vehicles.mavlink.kind import CONNECT_TIMEOUT_S
 
     if connect_timeout is None:
@@ -61,13 +61,12 @@ def fly(
     for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
         if event["kind"] in HANDOVER_KINDS:
             err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['reason']}", highlight=False)
-    left = [event["reason"] for event in link.get("autopilot_events", []) if event["kind"] in NOT_RESTORED_KINDS]
-    if left:
-        err.print(f"[bold yellow]not put back on the vehicle[/]: {'; '.join(left)}; set it right from a ground station", highlight=False,
-                  soft_wrap=True)
+    if outcome.not_restored:
+        err.print(f"[bold yellow]not put back on the vehicle[/]: {'; '.join(outcome.not_restored)}; set it right from a ground station",
+                  highlight=False, soft_wrap=True)
     err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
-    if outcome.exit_code or left:
-        raise typer.Exit(outcome.exit_code or 1)
+    if outcome.exit_code:
+        raise typer.Exit(outcome.exit_code)
 
 
 class _ShowWaits(logging.Handler):

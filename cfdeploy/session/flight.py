@@ -165,6 +165,7 @@ class FlightOutcome:
     path: Path
     exit_code: int
     metrics: dict[str, Any]
+    not_restored: list[str] = field(default_factory=list)  # what was changed on the vehicle and not put back
 
 
 def connect(flight: Flight, clock: RealTimeClock) -> FlightBackend:
@@ -205,7 +206,10 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
         finally:
             backend.safe_stop()  # leave it safe: a Crazyflie thrust 0 and notify-stop; a MAVLink vehicle disarmed or landing
             backend.close()
-    metrics = Metrics(status=machine.phase.value, exit_code=machine.exit_code, has_margins_key=False)
+    # A setting left changed on the vehicle (its mode, a parameter) fails the flight, however it flew.
+    left = backend.not_restored()
+    exit_code = machine.exit_code or (1 if left else 0)
+    metrics = Metrics(status=machine.phase.value, exit_code=exit_code, has_margins_key=False)
     measured = profile_metrics(result, flight.rate_hz)
     if measured is not None:
         metrics.stable = measured.pop("stable")
@@ -222,6 +226,6 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                  events=[e.to_dict() for e in metrics.events if e.t_s is not None and e.action != "arm"])
 
     # The backend again: what it changed on the vehicle and put back.
-    session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=machine.exit_code,
+    session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=exit_code,
                    backend=backend.describe())
-    return FlightOutcome(session.path, machine.exit_code, metrics.to_dict())
+    return FlightOutcome(session.path, exit_code, metrics.to_dict(), not_restored=left)

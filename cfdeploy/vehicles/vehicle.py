@@ -80,6 +80,9 @@ class FlightBackend(Protocol):
 
     def close(self) -> None: ...
 
+    def not_restored(self) -> list[str]:
+        """What the flight changed on the vehicle and could not put back, in words (empty when all was put back)."""
+
     def link_figures(self) -> dict[str, Any]: ...
 
     def describe(self) -> dict[str, Any]: ...

@@ -394,6 +394,10 @@ class CrazyflieBackend(SampledLink, Backend):
         return closer
 
     # -- figures ---------------------------------------------------------------------------
+    def not_restored(self) -> list[str]:
+        """Nothing: a Crazyflie flight changes no setting on the vehicle."""
+        return []
+
     def link_figures(self) -> dict[str, Any]:
         """Telemetry packets received and lost (from the gaps in the vehicle's timestamps), round trip."""
         with self._cond:

@@ -439,6 +439,10 @@ class MavlinkBackend:
         self.link.close()
 
     # -- what the run directory records (run_record) ----------------------------------------------------
+    def not_restored(self) -> list[str]:
+        """What this flight changed on the autopilot and could not put back (a parameter, the mode), in words."""
+        return [e.reason for e in self.events if e.kind in kinds.NOT_RESTORED_KINDS]
+
     def link_figures(self) -> dict[str, Any]:
         """metrics.json's link figures: altitude samples received and lost, MAVLink sequence gaps, round trip, events."""
         return run_record.link_figures(self)
