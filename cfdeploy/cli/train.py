@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -19,6 +20,10 @@ def train(
     seed: int = typer.Option(0, help="seed of the environment, the networks and the exploration"),
     out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),
     fixed_reference: bool = typer.Option(False, "--fixed-reference", help="train on the benchmark step only (no random references)"),
+    shaping: bool = typer.Option(False, "--shaping", help="add potential-based shaping (Phi = -the LQ value of the same cost): the same optimal policy, a denser signal"),
+    ppo_initial_std: Optional[float] = typer.Option(None, help="PPO: initial exploration std, fraction of half the action range (default: std 1, stable-baselines3's)"),
+    vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic), randomised per episode over its calibration's uncertainty"),
+    calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
 ) -> None:
     """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
     try:
@@ -26,8 +31,13 @@ def train(
         from cfdeploy.training.train import train as run_training
     except ImportError as exc:
         raise BadInput(f"training needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
-    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed,
-                             env={"random_references": not fixed_reference})
+    env = {"random_references": not fixed_reference}
+    env.update(_vehicle_options(plant, vehicle, calibration))
+    if shaping:
+        env["shaping_discount"] = TrainSettings.gamma  # the agents' discount (TD-MPC2's too)
+    if ppo_initial_std is not None and not ppo_initial_std > 0:
+        raise BadInput(f"--ppo-initial-std must be > 0, not {ppo_initial_std}")
+    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed, env=env, ppo_initial_std=ppo_initial_std)
     from cfdeploy.training.train import TrainingFailed
 
     with Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
@@ -40,3 +50,22 @@ def train(
             raise typer.Exit(1) from None
     err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
+
+
+def _vehicle_options(plant: str, vehicle: str, calibration: Path | None) -> dict:
+    """The environment's vehicle options, checked before any training starts (nothing for the reduced model)."""
+    from cfdeploy.training.vehicle_randomisation import VEHICLES, read_calibration
+
+    if vehicle not in VEHICLES:
+        raise BadInput(f"--vehicle: unknown vehicle {vehicle!r}; choose one of {', '.join(VEHICLES)}")
+    if vehicle == "reduced":
+        if calibration is not None:
+            raise BadInput("--calibration is the realistic vehicle's: give it with --vehicle realistic")
+        return {}
+    if plant != "crazyflie":
+        raise BadInput(f"--vehicle realistic is the Crazyflie's; the {plant} plant has one model")
+    try:
+        read_calibration(calibration)
+    except ValueError as exc:
+        raise BadInput(f"--calibration: {exc}") from None
+    return {"vehicle": vehicle, "calibration": None if calibration is None else str(calibration)}

@@ -10,6 +10,7 @@ from cfdeploy.reporting.format import fmt
 from cfdeploy.controllers.load import trained_models_dir
 from cfdeploy.session.simulate import default_profile
 from cfdeploy.study.acceptance import ModelRuns, acceptance
+from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
 from sim.plants import PLANTS
 from sim.scenarios import SCENARIOS
 
@@ -42,6 +43,7 @@ def catalog_markdown(root: Path | None = None) -> str:
         "simulation), the same method for every controller. Acceptance: stable, settled within the episode,",
         "e_ss under 2 % of the step; the Crazyflie's also on the multi-step profile and with mass -/+20 %,",
         "20 ms delay and 0.01 m noise.",
+        f"The Crazyflie's are also measured on the realistic vehicle; {NOTES} (kept by hand) is appended at the end.",
         "",
         f"Generated {_dt.date.today().isoformat()}.",
     ]
@@ -77,4 +79,7 @@ def catalog_markdown(root: Path | None = None) -> str:
                 f"| {path.stem} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
                 f"{training.get('library', training.get('method', '-'))} |"
             )
+        if plant == "crazyflie":
+            lines += realistic_section(paths)
+    lines += notes_section(root)
     return "\n".join(lines) + "\n"

@@ -44,6 +44,7 @@ class TrainSettings:
     noise_clip: float = 0.5
     ppo_clip: float = 0.2
     ppo_n_steps: int = 2048
+    ppo_initial_std: float | None = None  # PPO's initial action std, fraction of half the action range (None: 1, SB3's)
     env: dict[str, Any] = field(default_factory=dict)
 
     def resolved_batch(self) -> int:
@@ -131,9 +132,16 @@ def _make_model(settings: TrainSettings, env):
     return cls(
         "MlpPolicy", env, learning_rate=settings.actor_lr, n_steps=settings.ppo_n_steps, batch_size=settings.resolved_batch(),
         clip_range=settings.ppo_clip,
-        policy_kwargs=dict(net_arch=dict(pi=net, vf=net), activation_fn=torch.nn.ReLU),
+        policy_kwargs=dict(net_arch=dict(pi=net, vf=net), activation_fn=torch.nn.ReLU, **_ppo_std(settings, low, high)),
         **common,
     )
+
+
+def _ppo_std(settings: TrainSettings, low, high) -> dict[str, float]:
+    """PPO's initial log std where the settings give one: SB3's std of 1 is 5 times the Crazyflie's whole thrust range."""
+    if settings.ppo_initial_std is None:
+        return {}
+    return {"log_std_init": float(np.log(settings.ppo_initial_std * float(high[0] - low[0]) / 2.0))}
 
 
 @dataclass
@@ -206,6 +214,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "settings": {**asdict(settings), "batch_size": settings.resolved_batch(), "hidden": list(settings.hidden)},
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
+        **env.unwrapped.vehicle_record(),
     }
     # Save the trained model first: a failed export must not lose the training.
     model.save(out_dir / f"{algo}.zip")

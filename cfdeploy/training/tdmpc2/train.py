@@ -118,6 +118,7 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
         "final_losses": last_losses,
+        **env.vehicle_record(),
     }
     torch.save({"model": agent.model.state_dict(), "sizes": asdict(sizes), "opt": asdict(opt)}, out_dir / "tdmpc2.pt")
     config_path = out_dir / "tdmpc2.train.json"

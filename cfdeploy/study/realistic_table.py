@@ -1,0 +1,89 @@
+"""The Crazyflie controllers on the realistic vehicle: the part of trained_models/README.md a flight cares about.
+
+Every shipped Crazyflie controller (the LQI included) is run as
+``cfdeploy sim --policy X --vehicle realistic --profile multistep`` runs it
+(the dry run of a flight, on the default calibration), and judged by the
+targets of a controller fit to fly: every step's overshoot at most
+``MAX_OVERSHOOT_PCT``, its settling time at most ``MAX_SETTLING_S``, and
+IACER at most ``MAX_IACER_RATIO`` times the LQI's on the same vehicle. The
+table also says what each controller was trained on (its card's vehicle
+and randomisation).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from cfdeploy.reporting.format import fmt
+from cfdeploy.session.closed_loop import closed_loop
+from cfdeploy.session.simulate import SimConfig, measure, prepare
+
+MAX_OVERSHOOT_PCT = 25.0
+MAX_SETTLING_S = 4.0
+MAX_IACER_RATIO = 1.5
+COMMAND = "cfdeploy sim --policy {name} --vehicle realistic --profile multistep"
+NOTES = "NOTES.md"  # trained_models/NOTES.md: kept by hand, appended below the generated part
+
+
+def realistic_metrics(path: Path) -> dict[str, Any]:
+    """metrics.json's content of the dry run of ``path`` on the realistic vehicle (multistep, no margins)."""
+    run = prepare(SimConfig(plant="crazyflie", policy=str(path), profile="multistep", vehicle="realistic", margins=False))
+    return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
+
+
+def _trained_on(training: dict[str, Any]) -> str:
+    vehicle = training.get("vehicle")
+    if not training:
+        return "-"
+    if not vehicle:
+        return "reduced model"
+    spreads = []
+    for name, spread in vehicle.get("randomisation", {}).items():
+        if spread["kind"] == "relative":
+            spreads.append(f"{name} x{spread['low']:g}..{spread['high']:g}")
+        elif spread["kind"] == "absolute":
+            spreads.append(f"{name} {spread['low']:g}..{spread['high']:g}")
+        else:
+            spreads.append(f"{name} +-{spread['high']:g}")
+    return f"realistic ({vehicle.get('calibration')}; " + (", ".join(spreads) or "not randomised") + ")"
+
+
+def realistic_section(paths: list[Path]) -> list[str]:
+    """The markdown lines of the realistic-vehicle section for the Crazyflie's controllers ``paths``."""
+    from cfdeploy.controllers.load import read_card
+
+    results = {path: realistic_metrics(path) for path in paths}
+    lqi = next((m for p, m in results.items() if p.stem == "lqi"), None)
+    lqi_iacer = lqi["overall"]["IACER"] if lqi is not None else None
+    lines = [
+        "", "### realistic vehicle (the dry run of a flight; default calibration)", "",
+        f"Measured with `{COMMAND.format(name='X')}`: thrust map and lag, drag, ground",
+        "effect, the floor, a delayed noisy estimate, battery sag. Targets of a controller fit to fly: every step's",
+        f"M_p at most {MAX_OVERSHOOT_PCT:g} %, t_s at most {MAX_SETTLING_S:g} s, IACER at most {MAX_IACER_RATIO:g} x the LQI's.",
+        "",
+        "| controller | M_p per step | t_s per step | IACER | IACER / LQI's | targets | trained on |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path, metrics in results.items():
+        segments = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
+        overshoot = [s["M_p"] for s in segments]
+        settling = [s["t_s"] for s in segments]
+        iacer = metrics["overall"]["IACER"]
+        ratio = iacer / lqi_iacer if lqi_iacer else None
+        met = (metrics["status"] == "complete"
+               and all(m is not None and m <= MAX_OVERSHOOT_PCT for m in overshoot)
+               and all(t is not None and t <= MAX_SETTLING_S for t in settling)
+               and ratio is not None and ratio <= MAX_IACER_RATIO)
+        card = read_card(path)
+        lines.append(f"| {path.stem} | {' / '.join(fmt(m) for m in overshoot)} | {' / '.join(fmt(t) for t in settling)} | "
+                     f"{fmt(iacer)} | {fmt(ratio)} | {'met' if met else 'NOT met'} | {_trained_on(card.training)} |")
+    return lines
+
+
+def notes_section(root: Path) -> list[str]:
+    """trained_models/NOTES.md, where it exists: what a person measured (flights) and wrote, below the table."""
+    path = root / NOTES
+    if not path.is_file():
+        return []
+    return ["", path.read_text().rstrip()]
