@@ -330,8 +330,8 @@ def test_cli_trains_a_policy_that_cfdeploy_sim_runs(tmp_path):
 
     run = tmp_path / "run"
     proc = cfdeploy("sim", "--policy", out / "ppo.onnx", "--profile", "step", "--no-margins", "--out", run)
-    assert proc.returncode == 0, proc.stderr
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["status"] in ("complete", "unstable")  # after 2048 steps the policy may be bad
+    # After 2048 steps the policy may be bad: a run the loop stopped as unstable exits 1, its directory complete.
+    assert (proc.returncode, metrics["status"]) in ((0, "complete"), (1, "unstable")), proc.stderr
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["plant"]["name"] == "crazyflie" and manifest["controller"]["algorithm"] == "ppo"
