@@ -109,6 +109,12 @@ def prepare_flight(config: FlightConfig) -> Flight:
         raise BadInput(f"{controller.path.name}: a flight needs a thrust action in N (the deviation from hover), not {card.action.unit!r}")
     kind.check_controller(card, controller.path.name)
     profile = load_profile(config.profile, spec, config.duration_s)
+    fence_m = config.limits.max_z_m
+    above = [(t, r) for t, r in zip(profile.times_s, profile.references) if r > fence_m]
+    if above:  # on the ground, before connecting: in the air it would only end in a failsafe landing
+        t, r = above[0]
+        raise BadInput(f"profile {profile.name}: reference {r:g} m at t = {t:g} s is above the geofence "
+                       f"(max_z_m = {fence_m:g} m of the safety limits); the flight would end in a failsafe landing")
     if config.out is not None:
         check_out_dir(Path(config.out))  # raises the one-line reason
     calibration_path = Path(config.calibration) if config.calibration is not None else Path(kind.default_calibration)
@@ -163,6 +169,7 @@ class FlightOutcome:
     path: Path
     exit_code: int
     metrics: dict[str, Any]
+    not_restored: list[str] = field(default_factory=list)  # what was changed on the vehicle and not put back
 
 
 def connect(flight: Flight, clock: RealTimeClock) -> FlightBackend:
@@ -208,7 +215,10 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
         finally:
             backend.safe_stop()  # leave it safe: a Crazyflie thrust 0 and notify-stop; a MAVLink vehicle disarmed or landing
             backend.close()
-    metrics = Metrics(status=machine.phase.value, exit_code=machine.exit_code, has_margins_key=False)
+    # A setting left changed on the vehicle (its mode, a parameter) fails the flight, however it flew.
+    left = backend.not_restored()
+    exit_code = machine.exit_code or (1 if left else 0)
+    metrics = Metrics(status=machine.phase.value, exit_code=exit_code, has_margins_key=False)
     measured = profile_metrics(result, flight.rate_hz)
     if measured is not None:
         metrics.stable = measured.pop("stable")
@@ -225,6 +235,6 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                  events=[e.to_dict() for e in metrics.events if e.t_s is not None and e.action != "arm"])
 
     # The backend again: what it changed on the vehicle and put back.
-    session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=machine.exit_code,
+    session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=exit_code,
                    backend=backend.describe())
-    return FlightOutcome(session.path, machine.exit_code, metrics.to_dict())
+    return FlightOutcome(session.path, exit_code, metrics.to_dict(), not_restored=left)
