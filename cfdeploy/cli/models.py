@@ -94,3 +94,80 @@ def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controller
             out.print(f"{model} ({plant}) {check.name}: {mark} {'' if check.passed else check.reason}")
     if failed:
         raise typer.Exit(1)
+
+
+@models_app.command("card")
+def models_card(
+    foreign: Path = typer.Argument(..., help="an ONNX policy trained elsewhere (never changed)"),
+    out_path: Path = typer.Option(..., "--out", help="the carded ONNX file to write"),
+    declaration: Optional[Path] = typer.Option(None, help="the declaration as a TOML or JSON file (instead of the options below)"),
+    plant: Optional[str] = typer.Option(None, help="the plant the policy drives"),
+    obs: list[str] = typer.Option([], help="one observation entry, in order (repeatable): e, r, integral_error:clip=5, a plant signal (x1, y), each with optional offset=,scale= (the network sees (value - offset) / scale)"),
+    action: str = typer.Option("identity", help="the map from the network's output to the command: identity, tanh:BOUND, linear:GAIN[,OFFSET]"),
+    clip: Optional[str] = typer.Option(None, help="the command's clip, LOW,HIGH"),
+    period: Optional[float] = typer.Option(None, help="the control period, s (default: the plant's)"),
+    algorithm: str = typer.Option("foreign", help="what the card calls the algorithm"),
+) -> None:
+    """Card a policy trained elsewhere: a new graph around it, in physical units; then the plant's acceptance tests."""
+    from cfdeploy.controllers.foreign import card_foreign, declaration_from_dict, read_declaration
+    from sim.plants import PLANTS
+
+    if declaration is not None:
+        if obs or plant:
+            raise BadInput("give the declaration either as --declaration FILE or as --plant/--obs, not both")
+        data = read_declaration(declaration)
+    else:
+        data = _declaration_options(plant, obs, action, clip, period, algorithm)
+    decl = declaration_from_dict(data)
+    if decl.plant not in PLANTS:
+        raise BadInput(f"unknown plant {decl.plant!r}; choose one of {', '.join(PLANTS)}")
+    card = card_foreign(foreign, decl, out_path, PLANTS[decl.plant].spec)
+    err.print(f"{out_path}: {foreign.name} carded for the {card.plant} plant ({card.export['inside_graph']})",
+              highlight=False, soft_wrap=True)
+    if not accept_printed(out_path, card.plant):
+        err.print(f"{out_path}: written, but it fails its plant's acceptance: check the declaration (order, clip, scale)",
+                  highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
+
+
+def _declaration_options(plant: str | None, obs: list[str], action: str, clip: str | None, period: float | None,
+                         algorithm: str) -> dict:
+    """The declaration given as ``--plant``, ``--obs``..., as the dict a declaration file parses to."""
+    from cfdeploy.cli.format import parse_floats
+    from cfdeploy.controllers.foreign import parse_action_option, parse_entry_option
+
+    if not obs:
+        raise BadInput("declare the observation entries (--obs, in order) or give --declaration FILE")
+    act = parse_action_option(action)
+    bounds = parse_floats(clip, "--clip")
+    if bounds is not None:
+        if len(bounds) != 2:
+            raise BadInput(f"--clip {clip!r}: expected LOW,HIGH")
+        act["clip"] = list(bounds)
+    data = {"plant": plant, "observations": [parse_entry_option(o) for o in obs], "action": act, "algorithm": algorithm}
+    if period is not None:
+        data["period_s"] = period
+    return data
+
+
+_FIGURES = ("t_r", "M_p", "t_s", "e_ss", "u_max")  # what a wrong declaration shows up in
+
+
+def accept_printed(model: Path, plant: str) -> bool:
+    """The plant's acceptance tests, each on one line with its metrics; True when every one passes."""
+    from cfdeploy.reporting.format import fmt
+    from cfdeploy.study.acceptance import acceptance
+
+    passed = True
+    for check in acceptance(model, plant):
+        passed &= check.passed
+        segments = check.metrics.get("segments") or []
+        figures = "; ".join(
+            f"step {i + 1}: " + ", ".join(f"{k} {fmt(seg.get(k))}" for k in _FIGURES)
+            for i, seg in enumerate(segments) if seg["r_to"] != seg["r_from"]
+        )
+        mark = "[green]pass[/]" if check.passed else "[bold red]FAIL[/]"
+        reason = "" if check.passed else f" {check.reason}"
+        out.print(f"{model} ({plant}) {check.name}: {mark}{reason} (status {check.metrics.get('status')}"
+                  f"{'; ' + figures if figures else ''})", highlight=False, soft_wrap=True)
+    return passed
