@@ -122,3 +122,33 @@ def test_wrong_declarations_are_one_line(foreign, tmp_path, change, words):
 
 def test_the_input_file_is_not_the_output(foreign):
     assert_one_line_error(cfdeploy("models", "card", foreign, *DECLARE, "--out", foreign), "never changed")
+
+
+@pytest.mark.parametrize("how", ["whole", "torchscript"])
+def test_a_torch_actor_is_imported_through_the_parity_gate(tmp_path, how):
+    import torch
+
+    actor, path = _actor(), tmp_path / "actor.pt"
+    if how == "whole":
+        torch.save(actor, path)
+    else:
+        torch.jit.script(actor).save(str(path))
+    decl = tmp_path / "card.json"
+    decl.write_text(json.dumps({"plant": "nmp", "observations": [{"kind": "integral_error", "clip": CLIP}, "x1", "x2"],
+                                "action": {"map": "tanh", "bound": BOUND, "clip": [-3, 3]}}))
+    proc = cfdeploy("models", "import", path, "--card", decl, "--out", tmp_path / "c.onnx")
+    assert proc.returncode == 0, proc.stderr
+    assert "parity error" in proc.stderr and "nominal step: pass" in proc.stdout
+    card = json.loads(cfdeploy("inspect", tmp_path / "c.onnx").stdout)
+    assert card["export"]["parity_max_abs_error"] < 1e-5
+
+
+def test_a_state_dict_is_refused_in_one_line(tmp_path):
+    import torch
+
+    path = tmp_path / "actor.pt"
+    torch.save(_actor().state_dict(), path)
+    decl = tmp_path / "card.json"
+    decl.write_text(json.dumps({"plant": "nmp", "observations": ["integral_error", "x1", "x2"],
+                                "action": {"map": "tanh", "bound": BOUND, "clip": [-3, 3]}}))
+    assert_one_line_error(cfdeploy("models", "import", path, "--card", decl, "--out", tmp_path / "c.onnx"), "state dict")

@@ -171,3 +171,43 @@ def accept_printed(model: Path, plant: str) -> bool:
         out.print(f"{model} ({plant}) {check.name}: {mark}{reason} (status {check.metrics.get('status')}"
                   f"{'; ' + figures if figures else ''})", highlight=False, soft_wrap=True)
     return passed
+
+
+@models_app.command("import")
+def models_import(
+    actor: Path = typer.Argument(..., help="a torch actor: TorchScript, or a module saved whole (torch.save)"),
+    card_path: Path = typer.Option(..., "--card", help="its declaration, TOML or JSON (as for cfdeploy models card)"),
+    out_path: Path = typer.Option(..., "--out", help="the carded ONNX file to write"),
+) -> None:
+    """Export a torch actor to ONNX through the parity gate, card it, and run its plant's acceptance (the train extra)."""
+    import tempfile
+
+    import onnx
+
+    from cfdeploy.controllers.foreign import action_range, card_foreign, declaration_from_dict, read_declaration
+    from sim.plants import PLANTS
+
+    decl = declaration_from_dict(read_declaration(card_path))
+    if decl.plant not in PLANTS:
+        raise BadInput(f"unknown plant {decl.plant!r}; choose one of {', '.join(PLANTS)}")
+    spec = PLANTS[decl.plant].spec
+    low, high = action_range(decl.action, spec)
+    try:
+        import torch  # noqa: F401  # the train extra; imported here so its absence is one line, not a traceback later
+
+        from cfdeploy.training.import_torch import export_actor
+    except ImportError as exc:
+        raise BadInput(f"importing a torch actor needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
+    a = decl.action  # the gate's rounding allowance is a share of the network output's range
+    span = 2.0 if a.map == "tanh" else (high - low) / abs(a.gain if a.map == "linear" else 1.0)
+    graph, parity = export_actor(actor, len(decl.observations), span)
+    with tempfile.TemporaryDirectory() as tmp:
+        exported = Path(tmp) / f"{actor.stem}.onnx"
+        onnx.save(graph, str(exported))
+        card = card_foreign(exported, decl, out_path, spec, export_extra={"torch_source": actor.name, **parity})
+    err.print(f"{out_path}: {actor.name} exported (ONNX parity error {parity['parity_max_abs_error']:.2g}, "
+              f"{parity['precision']}) and carded for the {card.plant} plant", highlight=False, soft_wrap=True)
+    if not accept_printed(out_path, card.plant):
+        err.print(f"{out_path}: written, but it fails its plant's acceptance: check the declaration (order, clip, scale)",
+                  highlight=False, soft_wrap=True)
+        raise typer.Exit(1)

@@ -23,8 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -196,10 +195,22 @@ def read_declaration(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise BadInput(f"no declaration file at {path}")
     text = path.read_text(encoding="utf-8")
+    if path.suffix != ".toml":
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"{path.name}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     try:
-        return tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise BadInput(f"{path.name}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'} ({' '.join(str(exc).split())})") from None
+        import tomllib  # Python 3.11 on
+    except ImportError:  # Python 3.10: the same parser as a package, where installed
+        try:
+            import tomli as tomllib
+        except ImportError:
+            raise BadInput(f"{path.name}: reading TOML needs Python 3.11 or the tomli package; give the declaration as JSON") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"{path.name}: not valid TOML ({' '.join(str(exc).split())})") from None
 
 
 def parse_entry_option(text: str) -> dict[str, Any]:
@@ -303,7 +314,7 @@ def _const(name: str, values, dtype=np.float32) -> onnx.TensorProto:
 
 
 def wrap_graph(foreign: onnx.ModelProto, decl: Declaration, card: ModelCard, name: str) -> onnx.ModelProto:
-    """A new graph: obs (1, n) float32 -> normalisation -> ``foreign`` -> map -> clip -> action (1, 1) float32."""
+    """A new graph: obs (1, n) float32 -> normalisation -> ``foreign`` -> map -> clip -> action (1, 1), float32 or float64 as ``foreign``'s."""
     graph = foreign.graph
     initialisers = {i.name for i in graph.initializer}
     inputs = [v for v in graph.input if v.name not in initialisers]
@@ -346,27 +357,25 @@ def wrap_graph(foreign: onnx.ModelProto, decl: Declaration, card: ModelCard, nam
     nodes.append(helper.make_node("Identity", [x], [fin]))
     nodes.extend(inner.graph.node)
     y = fout
-    if out_type == TensorProto.DOUBLE:
-        nodes.append(helper.make_node("Cast", [y], ["output_float"], to=TensorProto.FLOAT))
-        y = "output_float"
+    wide = np.float64 if out_type == TensorProto.DOUBLE else np.float32  # a float64 graph's command stays float64
     inits.append(_const("action_shape", [1, 1], np.int64))
     nodes.append(helper.make_node("Reshape", [y, "action_shape"], ["output"]))
     y = "output"
     a = decl.action
     if a.map == "tanh":
-        inits.append(_const("action_bound", a.bound))
+        inits.append(_const("action_bound", a.bound, wide))
         nodes += [helper.make_node("Tanh", [y], ["squashed"]), helper.make_node("Mul", ["squashed", "action_bound"], ["mapped"])]
         y = "mapped"
     elif a.map == "linear":
-        inits += [_const("action_gain", a.gain), _const("action_offset", a.offset)]
+        inits += [_const("action_gain", a.gain, wide), _const("action_offset", a.offset, wide)]
         nodes += [helper.make_node("Mul", [y, "action_gain"], ["scaled"]), helper.make_node("Add", ["scaled", "action_offset"], ["mapped"])]
         y = "mapped"
-    inits += [_const("action_low", card.action.low), _const("action_high", card.action.high)]
+    inits += [_const("action_low", card.action.low, wide), _const("action_high", card.action.high, wide)]
     nodes.append(helper.make_node("Clip", [y, "action_low", "action_high"], ["action"]))
     carded = helper.make_graph(
         nodes, f"{card.plant}_{card.algorithm}_carded",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, n])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, 1])],
+        [helper.make_tensor_value_info("action", out_type, [1, 1])],
         initializer=inits + list(inner.graph.initializer),
     )
     model = helper.make_model(carded, opset_imports=list(foreign.opset_import), producer_name="cfdeploy",
@@ -379,14 +388,20 @@ def wrap_graph(foreign: onnx.ModelProto, decl: Declaration, card: ModelCard, nam
     return attach_card(model, card)
 
 
-def card_foreign(source: Path, decl: Declaration, out: Path, spec: PlantSpec) -> ModelCard:
-    """Write ``out``: ``source`` wrapped and carded by ``decl``; ``source`` is read, never written."""
+def card_foreign(source: Path, decl: Declaration, out: Path, spec: PlantSpec,
+                 export_extra: dict[str, Any] | None = None) -> ModelCard:
+    """Write ``out``: ``source`` wrapped and carded by ``decl``; ``source`` is read, never written.
+
+    ``export_extra``: more for the card's ``export`` (how a torch actor became ``source``: its parity).
+    """
     source, out = Path(source), Path(out)
     if out.resolve() == source.resolve():
         raise BadInput(f"--out {out} is the foreign file itself; the input is never changed: give another path")
     data = source.read_bytes() if source.is_file() else b""
     foreign = load_model(source)
     card = card_for(decl, spec, source, hashlib.sha256(data).hexdigest())
+    if export_extra:
+        card = replace(card, export={**card.export, **export_extra})
     model = wrap_graph(foreign, decl, card, source.name)
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(out))
