@@ -120,6 +120,18 @@ def test_wrong_declarations_are_one_line(foreign, tmp_path, change, words):
     assert not (tmp_path / "c.onnx").exists()
 
 
+@pytest.mark.parametrize("text, words", [
+    ('plant = "nmp"\n[[observations]\nkind = "error"\n', ["card.toml", "not valid TOML"]),
+    ('plant = "nmp"\nobservations = ["e", "x1", "x2"]\ncolour = "red"\n', ["unknown field", "colour"]),
+    ('plant = "nmp"\nobservations = ["x1", "x1", "x2"]\n[action]\nclip = [-3, 3]\n', ["named 'x1'"]),
+    ('plant = "nmp"\nobservations = ["e", "x1", "x2"]\n[action]\nmap = "softsign"\n', ["action.map", "identity, tanh, linear"]),
+])
+def test_a_wrong_declaration_file_is_one_line(foreign, tmp_path, text, words):
+    decl = tmp_path / "card.toml"
+    decl.write_text(text)
+    assert_one_line_error(cfdeploy("models", "card", foreign, "--declaration", decl, "--out", tmp_path / "c.onnx"), *words)
+
+
 def test_the_input_file_is_not_the_output(foreign):
     assert_one_line_error(cfdeploy("models", "card", foreign, *DECLARE, "--out", foreign), "never changed")
 

@@ -246,7 +246,7 @@ def parse_action_option(text: str) -> dict[str, Any]:
     raise BadInput(f"--action {text!r}: expected identity, tanh:BOUND or linear:GAIN[,OFFSET]")
 
 
-def _entry_spec(entry: EntryDeclaration, spec: PlantSpec, i: int) -> ObservationSpec:
+def _entry_spec(entry: EntryDeclaration, spec: PlantSpec) -> ObservationSpec:
     out = spec.output_unit
     if entry.kind == "signal":
         unit = spec.units.get(entry.signal, "-") if entry.signal else "-"
@@ -276,11 +276,18 @@ def card_for(decl: Declaration, spec: PlantSpec, source: Path, source_sha256: st
         raise BadInput(f"declaration: made for plant {decl.plant!r}, not {spec.name!r}")
     low, high = action_range(decl.action, spec)
     period = spec.period_s if decl.period_s is None else decl.period_s
+    observations = tuple(_entry_spec(e, spec) for e in decl.observations)
+    seen: dict[str, int] = {}
+    for i, o in enumerate(observations):
+        if o.name in seen:  # the log's obs.<name> columns must tell the entries apart
+            raise BadInput(f"declaration: observations[{i}] is named {o.name!r} as observations[{seen[o.name]}] is; "
+                           f"give one a name (name = ...)")
+        seen[o.name] = i
     card = ModelCard(
         plant=spec.name,
         algorithm=decl.algorithm,
         period_s=period,
-        observations=tuple(_entry_spec(e, spec, i) for i, e in enumerate(decl.observations)),
+        observations=observations,
         action=ActionSpec(spec.input_name, spec.input_unit, low, high),
         cost={"Q": list(spec.Q), "R": spec.R},
         training={"trained": "outside cfdeploy", "source": source.name, "source_sha256": source_sha256},
