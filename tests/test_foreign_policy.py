@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tests.cli_helpers import assert_one_line_error, cfdeploy
+from cli_helpers import assert_one_line_error, cfdeploy
+from repo_paths import ROOT
 
 pytestmark = pytest.mark.train  # the actor is built and exported with torch
 
@@ -164,3 +164,15 @@ def test_a_state_dict_is_refused_in_one_line(tmp_path):
     decl.write_text(json.dumps({"plant": "nmp", "observations": ["integral_error", "x1", "x2"],
                                 "action": {"map": "tanh", "bound": BOUND, "clip": [-3, 3]}}))
     assert_one_line_error(cfdeploy("models", "import", path, "--card", decl, "--out", tmp_path / "c.onnx"), "state dict")
+
+
+def test_the_worked_example_in_the_docs_declares_what_the_card_command_reads():
+    from cfdeploy.controllers.foreign import declaration_from_dict
+
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11 on
+
+    text = (ROOT / "docs" / "bring_your_own_policy.md").read_text()
+    script = text.split("```python\n")[2].split("```")[0]  # the first block is the five-line state-dict export
+    compile(script, "bring_your_own_policy.md", "exec")
+    decl = declaration_from_dict(tomllib.loads(text.split("```toml\n")[1].split("```")[0]))
+    assert [e.kind for e in decl.observations] == ["error", "signal", "signal", "integral_error"]

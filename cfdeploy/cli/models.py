@@ -1,4 +1,4 @@
-"""``cfdeploy inspect`` and the ``cfdeploy models`` group: the shipped controllers in trained_models/."""
+"""``cfdeploy inspect`` and the ``cfdeploy models`` group: the shipped controllers in trained_models/, and policies trained elsewhere (``card``, ``import``)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def inspect(model: Path = typer.Argument(..., help="an ONNX controller")) -> Non
     out.print_json(json.dumps(card.to_dict()))
 
 
-models_app = typer.Typer(help="The shipped controllers in trained_models/.", no_args_is_help=True)
+models_app = typer.Typer(help="The shipped controllers in trained_models/, and policies trained elsewhere (card, import).", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 
 
