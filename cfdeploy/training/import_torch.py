@@ -63,6 +63,21 @@ def _graph(module, dummy, script: bool):
         return strip_provenance(onnx.load(str(raw)))
 
 
+def _as_column(module, script: bool):
+    """``module`` with its one action reshaped to (1, 1)."""
+    import torch
+
+    class Column(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = module
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return self.inner(obs).reshape(-1, 1)
+
+    return torch.jit.script(Column().eval()) if script else Column().eval()
+
+
 def export_actor(path: Path, n_obs: int, action_range: float, seed: int = 12345) -> tuple[Any, dict[str, Any]]:
     """The foreign actor of ``path`` as an ONNX graph (input ``obs`` (1, n), output ``action``) and its parity record."""
     import torch
@@ -78,6 +93,8 @@ def export_actor(path: Path, n_obs: int, action_range: float, seed: int = 12345)
                        f"({' '.join(str(exc).split())[:160]})") from None
     if not isinstance(out, torch.Tensor) or out.numel() != 1:
         raise BadInput(f"{Path(path).name}: the module returns {tuple(getattr(out, 'shape', ()))}; a policy returns one action")
+    if out.dim() != 2:  # (1,) or (): the graph returns (1, 1), as the runtime and the parity gate read it
+        module = _as_column(module, script)
     try:
         graph = _graph(module, dummy, script)
     except Exception as exc:
