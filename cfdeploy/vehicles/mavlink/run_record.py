@@ -10,14 +10,14 @@ and saw (``autopilot_events``) and the autopilot said (STATUSTEXT).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from cfdeploy.vehicles.mavlink.autopilots import ARDUPILOT, mode_name
 from cfdeploy.vehicles.mavlink.events import written
 from cfdeploy.vehicles.mavlink.protocol import LANDED_STATES, MULTIROTOR_TYPES, TYPE_MASK_ATTITUDE_THRUST
 
-if TYPE_CHECKING:
-    from cfdeploy.vehicles.mavlink.backend import MavlinkBackend
+# The backend is passed in (a MavlinkBackend): this module reads it and is imported by it, never the other way.
+MavlinkBackend = Any
 
 
 def link_figures(backend: MavlinkBackend) -> dict[str, Any]:
