@@ -152,3 +152,24 @@ def test_shaping_adds_the_discounted_potential_difference_and_nothing_else():
         _, r_shaped, _, _, _ = shaped.step(np.array([u]))
         assert r_shaped == pytest.approx(r_plain + 0.99 * shaped._phi - phi, abs=1e-12)
         phi = shaped._phi
+
+
+def test_a_training_goes_on_from_a_saved_one_and_says_so(tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    args = ("train", "--plant", "crazyflie", "--algo", "ppo", "--steps", 2048, "--vehicle", "realistic", "--ppo-initial-std", 0.25)
+    assert cfdeploy(*args, "--out", first).returncode == 0
+    proc = cfdeploy(*args, "--init", first / "ppo.zip", "--out", second)
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((second / "ppo.train.json").read_text())
+    assert record["continued_from"]["checkpoint"] == "ppo.zip" and record["continued_from"]["steps"] == 2048
+    assert_one_line_error(cfdeploy(*args, "--init", tmp_path / "none.zip", "--out", tmp_path / "x"), "--init", "none.zip")
+
+
+def test_exploration_std_is_the_fraction_of_half_the_range_it_says():
+    from cfdeploy.training.train import TrainSettings, _make_model
+
+    env = PlantEnv("crazyflie", EnvOptions(vehicle="realistic"))
+    default = _make_model(TrainSettings(plant="crazyflie", algo="td3"), env)
+    given = _make_model(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.1), env)
+    # stable-baselines3 adds the noise in its scaled space [-1, 1]: the default is 1 % of half the +-0.2 N range.
+    assert default.action_noise._sigma == pytest.approx([0.02]) and given.action_noise._sigma == pytest.approx([0.1])

@@ -22,6 +22,8 @@ def train(
     fixed_reference: bool = typer.Option(False, "--fixed-reference", help="train on the benchmark step only (no random references)"),
     shaping: bool = typer.Option(False, "--shaping", help="add potential-based shaping (Phi = -the LQ value of the same cost): the same optimal policy, a denser signal"),
     ppo_initial_std: Optional[float] = typer.Option(None, help="PPO: initial exploration std, fraction of half the action range (default: std 1, stable-baselines3's)"),
+    init: Optional[Path] = typer.Option(None, help="go on from a saved training (its <algo>.zip), on this command's environment"),
+    exploration_std: Optional[float] = typer.Option(None, help="TD3, DDPG: exploration noise std, fraction of half the action range (default: 0.1 x half the range, in stable-baselines3's scaled space)"),
     vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic), randomised per episode over its calibration's uncertainty"),
     calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
 ) -> None:
@@ -37,14 +39,20 @@ def train(
         env["shaping_discount"] = TrainSettings.gamma  # the agents' discount (TD-MPC2's too)
     if ppo_initial_std is not None and not ppo_initial_std > 0:
         raise BadInput(f"--ppo-initial-std must be > 0, not {ppo_initial_std}")
-    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed, env=env, ppo_initial_std=ppo_initial_std)
+    if init is not None and not init.is_file():
+        raise BadInput(f"--init: no saved training at {init}")
+    if exploration_std is not None and not exploration_std > 0:
+        raise BadInput(f"--exploration-std must be > 0, not {exploration_std}")
+    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed, env=env, ppo_initial_std=ppo_initial_std,
+                             exploration_std=exploration_std)
     from cfdeploy.training.train import TrainingFailed
 
     with Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
                   TimeRemainingColumn(), console=err) as bar:
         task = bar.add_task("train", total=steps)
         try:
-            result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done))
+            result = run_training(settings, out_dir, progress=lambda done, total: bar.update(task, completed=done),
+                                  **({} if init is None else {"init": init}))
         except TrainingFailed as exc:
             error_line(str(exc))
             raise typer.Exit(1) from None

@@ -40,6 +40,10 @@ class TrainSettings:
     learning_starts: int = 1000
     hidden: tuple[int, ...] = (64, 64)
     exploration_sigma: float = 0.1  # fraction of the action range
+    # stable-baselines3 adds the noise in its scaled action space [-1, 1], so exploration_sigma x half the range is
+    # exploration_sigma only where the range is +-1 (the Crazyflie's +-0.2 N gets 1 %): exploration_std, where given,
+    # is the std as a fraction of half the range, in that scaled space (what it says, whatever the range).
+    exploration_std: float | None = None
     policy_noise: float = 0.2
     noise_clip: float = 0.5
     ppo_clip: float = 0.2
@@ -115,6 +119,8 @@ def _make_model(settings: TrainSettings, env):
 
     low, high = env.action_space.low, env.action_space.high
     sigma = settings.exploration_sigma * (high - low) / 2.0
+    if settings.exploration_std is not None:
+        sigma = np.full_like(sigma, settings.exploration_std)
     net = list(settings.hidden)
     common = dict(gamma=settings.gamma, seed=settings.seed, verbose=0, device="cpu")
     cls = algorithm_class(settings.algo)
@@ -144,6 +150,27 @@ def _ppo_std(settings: TrainSettings, low, high) -> dict[str, float]:
     return {"log_std_init": float(np.log(settings.ppo_initial_std * float(high[0] - low[0]) / 2.0))}
 
 
+def _continued_model(settings: TrainSettings, env, zip_path: Path):
+    """The saved model at ``zip_path``, set to go on training on ``env`` at this training's rates."""
+    if not zip_path.is_file():
+        raise BadInput(f"--init: no saved training at {zip_path}")
+    cls = algorithm_class(settings.algo)
+    cls.actor_lr, cls.critic_lr = settings.actor_lr, settings.critic_lr
+    try:
+        model = cls.load(str(zip_path), env=env, device="cpu")
+    except Exception as exc:  # a zip that stable-baselines3 cannot read: corrupt, or another algorithm's
+        raise BadInput(f"--init: stable-baselines3 cannot load {zip_path} as {settings.algo} ({exc.__class__.__name__}: {exc})") from None
+    model.actor_lr, model.critic_lr = settings.actor_lr, settings.critic_lr
+    return model
+
+
+def _previous_record(zip_path: Path) -> dict[str, Any]:
+    """What the model table shows of the training gone on from: its steps, seed and wall time."""
+    record_path = zip_path.with_suffix(".train.json")
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    return {"checkpoint": zip_path.name, **{k: record.get(k) for k in ("steps", "seed", "wall_time_s", "continued_from")}}
+
+
 @dataclass
 class TrainResult:
     onnx_path: Path
@@ -153,8 +180,13 @@ class TrainResult:
     parity_error: float
 
 
-def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None) -> TrainResult:
-    """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths."""
+def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
+          init: Path | None = None) -> TrainResult:
+    """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths.
+
+    ``init``: a training saved by this function (its ``<algo>.zip``) to go on
+    from, on this training's environment; the record says so (``continued_from``).
+    """
     if settings.plant not in TRAINING:
         raise BadInput(f"unknown plant {settings.plant!r}; choose one of {', '.join(TRAINING)}")
     if settings.algo not in ALGORITHMS:
@@ -164,7 +196,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
-        result = train_tdmpc2(settings, out_dir, progress=progress)
+        result = train_tdmpc2(settings, out_dir, progress=progress, init=init)
         return TrainResult(result.onnx_path, result.config_path, result.curve_path, result.wall_time_s, result.parity_error)
     import stable_baselines3
     import torch
@@ -181,7 +213,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     env = Monitor(PlantEnv(settings.plant, env_options))
     env.reset(seed=settings.seed)
     env.action_space.seed(settings.seed)
-    model = _make_model(settings, env)
+    model = _make_model(settings, env) if init is None else _continued_model(settings, env, Path(init))
     curve_steps: list[int] = []
     curve_returns: list[float] = []
 
@@ -211,6 +243,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "seed": settings.seed,
         "wall_time_s": round(wall, 1),
         "code_version": code_version(),
+        **({} if init is None else {"continued_from": _previous_record(Path(init))}),
         "settings": {**asdict(settings), "batch_size": settings.resolved_batch(), "hidden": list(settings.hidden)},
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
