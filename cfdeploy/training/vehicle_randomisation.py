@@ -13,8 +13,9 @@ per command unit), as it does in ``cfdeploy fly``: a vehicle whose motors
 are 5 % weaker than calibrated then hovers 5 % above the calibrated hover
 command, and the controller's integral has to find it, as it does in flight.
 
-Where the calibration file carries uncertainties (an ``"uncertainty"``
-object of ``{field: sigma}``, in the field's own unit), a field that has one
+Where the calibration file carries uncertainties (the ``<field>_sd`` fields
+``cfdeploy calibrate`` writes, or an ``"uncertainty"`` object of
+``{field: sigma}``, in the field's own unit), a field that has one
 is drawn over value +- ``SIGMA_SPAN`` sigma; every other field listed in
 ``DEFAULT_SPREADS`` is drawn over its default spread; any further field with
 an uncertainty (one ``cfdeploy calibrate`` identifies) is drawn the same way.
@@ -117,10 +118,26 @@ def _raw_json(path: Path, error: ValueError) -> Any:
         raise error from None
 
 
+def _fitted_uncertainty(calibration: CrazyflieCalibration) -> dict[str, float]:
+    """The uncertainties ``cfdeploy calibrate`` writes (its ``<field>_sd`` fields), as {field: sigma}.
+
+    The hover command's is carried to the thrust gain it sets: with thrust as
+    (cmd / 65535)^p, a hover command off by d cmd is a gain off by p d cmd / cmd.
+    """
+    numbers = calibration.numbers()
+    uncertainty = {name: float(getattr(calibration, f"{name}_sd")) for name in numbers
+                   if float(getattr(calibration, f"{name}_sd", 0.0) or 0.0) > 0.0}
+    hover_sd = float(getattr(calibration, "hover_cmd_sd", 0.0) or 0.0)
+    if hover_sd > 0.0 and "motor_thrust_full_n" in numbers:
+        exponent = float(getattr(calibration, "thrust_exponent", 1.0))
+        uncertainty["motor_thrust_full_n"] = numbers["motor_thrust_full_n"] * exponent * hover_sd / calibration.hover_cmd()
+    return uncertainty
+
+
 def _uncertainty(values: Any, calibration: CrazyflieCalibration, source: str) -> dict[str, float]:
     key = next((k for k in UNCERTAINTY_KEYS if isinstance(values, dict) and k in values), None)
     if key is None:
-        return {}
+        return _fitted_uncertainty(calibration)
     raw = values[key]
     if not isinstance(raw, dict):
         raise ValueError(f"{source}: {key!r} must be an object of {{field: sigma}}, not {type(raw).__name__}")
