@@ -126,6 +126,12 @@ class SafetyLimits:
         "the last centimetres by itself, and a brake on a late estimate threw the vehicle back up off it, over and over "
         "(a 50 ms link: bounces to 15 cm, back on the floor at 1.2 m/s).",
     )
+    liftoff_z_m: float = _limit(
+        0.03,
+        "The vehicle has left the floor once this far over where TAKEOFF began: until then the policy's integral is held "
+        "(a real autopilot's spool-up and land detector keep it down for a second); over the estimate's noise and the "
+        "ground cushion's few cm of float.",
+    )
     touchdown_z_m: float = _limit(
         0.015,
         "On the floor the estimate reads about 0; motors go off only under 1.5 cm, never in the air: a cut from there "

@@ -93,7 +93,7 @@ class SafetySupervisor:
     replaces. The command goes to the backend as the machine says: thrust,
     motors off, emergency stop, disarm.
 
-    Until the vehicle has left the floor in TAKEOFF (z more than ``touchdown_z_m``
+    Until the vehicle has left the floor in TAKEOFF (z more than ``liftoff_z_m``
     over where the takeoff began), the observation builder holds its integral
     (``ObservationBuilder.hold_integral``, for the next tick): a real autopilot's
     motors spool up and its land detector holds the vehicle down for a second or
@@ -155,7 +155,7 @@ class SafetySupervisor:
             return False  # no estimate: nothing to tell the floor by
         if self.floor_z_m is None:
             self.floor_z_m = z
-        self.left_floor = z > self.floor_z_m + self.machine.limits.touchdown_z_m
+        self.left_floor = z > self.floor_z_m + self.machine.limits.liftoff_z_m
         return not self.left_floor
 
 
