@@ -27,16 +27,15 @@ def fly(
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
     """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
-    from cfdeploy.vehicles.vehicle import MAVLINK, check_vehicle_uri, vehicle_kind
+    from cfdeploy.vehicles.vehicle import check_vehicle_uri, vehicle_for_uri
 
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
     from cfdeploy.session.flight import FlightConfig, prepare_flight
     from cfdeploy.session.flight import fly as run_flight
     from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do
-    from cfdeploy.vehicles.mavlink.kind import CONNECT_TIMEOUT_S
 
-    if connect_timeout is None:
-        connect_timeout = CONNECT_TIMEOUT_S if vehicle_kind(uri) == MAVLINK else FlightConfig.connect_timeout_s
+    if connect_timeout is None:  # the kind's own: a MAVLink vehicle may need a minute for its EKF origin
+        connect_timeout = vehicle_for_uri(uri).default_connect_timeout_s
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
         connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,

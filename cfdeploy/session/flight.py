@@ -67,7 +67,7 @@ class FlightConfig:
     calibration: Path | None = None  # vehicle calibration JSON (default: the Crazyflie 2.1+'s, or for mavlink: the virtual quad's)
     out: Path | None = None
     runs_root: Path = Path("runs")
-    connect_timeout_s: float = 5.0
+    connect_timeout_s: float = VehicleKind.default_connect_timeout_s  # a MAVLink vehicle: cfdeploy fly gives its kind's (60 s)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     keepalive: bool = True  # a Crazyflie: feed the firmware's emergency-stop watchdog once armed
     plan: bool = True  # a TD-MPC2 model: fly its MPPI planner (False: the policy prior alone)

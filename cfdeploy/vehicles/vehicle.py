@@ -114,6 +114,7 @@ class VehicleKind(ABC):
     command_unit: str  # log.csv's "cmd": the unit the backend sends thrust in
     vbat_unit: str  # log.csv's "vbat"
     default_calibration: Path
+    default_connect_timeout_s: float = 5.0  # how long `cfdeploy fly` waits for the vehicle unless told (--connect-timeout)
 
     def check_uri(self, uri: str) -> str:
         """``uri`` if this kind can fly it, else BadInput naming the problem. Opens nothing."""

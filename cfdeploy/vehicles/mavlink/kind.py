@@ -24,6 +24,7 @@ class MavlinkVehicle(VehicleKind):
 
     name = MAVLINK
     command_unit = "throttle"
+    default_connect_timeout_s = CONNECT_TIMEOUT_S
     vbat_unit = "V/cell"
 
     @property
