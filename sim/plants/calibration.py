@@ -10,7 +10,9 @@ of how the fields relate.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 from typing import Any, Iterable
 
 
@@ -55,3 +57,16 @@ def checked_fields(
             raise ValueError(f"{source}: field {name!r} must be a whole number, not {value!r}")
         checked[name] = int(value) if name in whole else float(value)
     return checked
+
+
+def read_calibration_json(path: str | Path) -> Any:
+    """A calibration file's JSON content; ``ValueError`` naming the file when it is missing, unreadable or not JSON."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"no calibration file at {path}") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path}: cannot read it as a calibration ({getattr(error, 'strerror', None) or error})") from None

@@ -55,7 +55,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
-from sim.plants.calibration import checked_fields
+from sim.plants.calibration import checked_fields, read_calibration_json
 
 CMD_FULL = 65535  # the thrust command's full scale (uint16)
 CALIBRATIONS_DIR = Path(__file__).resolve().parent / "calibrations"
@@ -180,15 +180,7 @@ def calibration_from_dict(values: dict[str, Any], source: str = "calibration") -
 def load_calibration(path: str | Path = DEFAULT_CALIBRATION) -> CrazyflieCalibration:
     """Read a vehicle calibration from a JSON file (default: the Crazyflie 2.1+ defaults)."""
     path = Path(path)
-    try:
-        values = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"no calibration file at {path}") from None
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ValueError(f"{path}: cannot read it as a calibration ({getattr(error, 'strerror', None) or error})") from None
-    return calibration_from_dict(values, source=str(path))
+    return calibration_from_dict(read_calibration_json(path), source=str(path))
 
 
 def save_calibration(calibration: CrazyflieCalibration, path: str | Path) -> Path:

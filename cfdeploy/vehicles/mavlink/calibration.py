@@ -7,14 +7,13 @@ vehicle's) and its fields are in docs/mavlink.md, "Thrust".
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cfdeploy.safety import G0_M_S2, ThrustCalibration
-from sim.plants.calibration import checked_fields
+from sim.plants.calibration import checked_fields, read_calibration_json
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR
 
 DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "quad250_mavlink.json"
@@ -84,10 +83,4 @@ def mavlink_calibration_from_dict(values: Any, source: str = "calibration") -> M
 
 def load_mavlink_calibration(path: str | Path = DEFAULT_CALIBRATION) -> MavlinkCalibration:
     path = Path(path)
-    try:
-        values = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"no calibration file at {path}") from None
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON ({error.msg}, line {error.lineno})") from None
-    return mavlink_calibration_from_dict(values, source=str(path))
+    return mavlink_calibration_from_dict(read_calibration_json(path), source=str(path))
