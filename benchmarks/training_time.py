@@ -1,53 +1,87 @@
-"""Training throughput per algorithm: the study's settings against stable-baselines3's defaults.
+"""Training time: each algorithm's throughput with the study's settings and with the fast ones, and the
+wall time to a Crazyflie TD3 that passes its acceptance, measured from the command line.
 
-Times a short training (``--steps``, after the warm-up of learning_starts) of
-each algorithm on one plant, with the settings cfdeploy ships (docs/study.md) and
-with stable-baselines3's defaults, and projects the wall time of 200k steps.
-The shipped models' own wall times are in their cards (trained_models/README.md).
+1. Throughput: a short training (``--steps`` environment steps after a warm-up) of each algorithm
+   on ``--plant``, once with the study's settings (one gradient step per environment step, every
+   control period a decision) and once with the fast settings cfdeploy's ``--fast`` preset uses
+   (``cfdeploy.training.train.FAST``), in control periods (the plant's ticks) per second, and the
+   projected wall time of the study's 200k control periods.
+2. Time to an accepted Crazyflie TD3: ``cfdeploy train --plant crazyflie --algo td3 --fast`` then
+   ``cfdeploy models accept`` on what it wrote, as a user runs them, for each of ``--seeds``; the
+   wall time of both commands together, and whether the model passed.
 
-    python benchmarks/training_time.py [--plant nmp] [--steps 4000]
+    python benchmarks/training_time.py [--plant crazyflie] [--steps 3000] [--seeds 1] [--skip-accept]
+
+Run it on a quiet machine: the figures are wall times on whatever shares the cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 
+def _throughput(plant: str, algo: str, fast: bool, steps: int) -> float:
+    """Control periods per second of a short training of ``steps`` agent steps (the export included)."""
+    from cfdeploy.training.train import FAST, TrainSettings, train
+
+    settings = TrainSettings(plant=plant, algo=algo, steps=steps, learning_starts=min(1000, steps // 4))
+    if fast:
+        settings = FAST.apply(settings, steps)
+    with tempfile.TemporaryDirectory() as out:
+        result = train(settings, Path(out))
+    return steps * settings.env.get("action_repeat", 1) / result.wall_time_s
+
+
+def _accepted_td3(seed: int) -> tuple[float, bool, str]:
+    """Wall time of ``cfdeploy train --fast`` plus ``cfdeploy models accept`` for the Crazyflie TD3, and the verdict."""
+    with tempfile.TemporaryDirectory() as out:
+        cli = [sys.executable, "-m", "cfdeploy"]
+        t0 = time.perf_counter()
+        trained = subprocess.run([*cli, "train", "--plant", "crazyflie", "--algo", "td3", "--fast", "--seed", str(seed), "--out", out],
+                                 capture_output=True, text=True)
+        if trained.returncode != 0:
+            return time.perf_counter() - t0, False, trained.stderr.strip().splitlines()[-1:][0] if trained.stderr.strip() else "failed"
+        accepted = subprocess.run([*cli, "models", "accept", str(Path(out) / "td3.onnx")], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        failed = [line.strip() for line in accepted.stdout.splitlines() if "FAIL" in line]
+        return wall, accepted.returncode == 0, "passed" if accepted.returncode == 0 else "; ".join(failed) or accepted.stdout.strip()[-200:]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--plant", default="nmp")
-    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--plant", default="crazyflie")
+    parser.add_argument("--steps", type=int, default=3000, help="environment steps of each throughput training")
+    parser.add_argument("--seeds", type=int, default=1, help="seeds of the time-to-accepted TD3")
+    parser.add_argument("--skip-accept", action="store_true", help="throughput only")
     args = parser.parse_args()
-    import torch
-    from stable_baselines3 import DDPG, PPO, TD3
-
-    from cfdeploy.training.envs import PlantEnv
-    from cfdeploy.training.train import TrainSettings, _make_model
-
-    torch.set_num_threads(1)
-    table = Table(title=f"training throughput on {args.plant}, {args.steps} steps each")
-    for column in ("algorithm", "settings", "steps/s", "projected 200k [min]"):
+    console = Console(width=160)
+    console.print(f"{os.cpu_count()} CPU(s); load average {os.getloadavg()[0]:.1f} at the start")
+    table = Table(title=f"training throughput on {args.plant} ({args.steps} agent steps each)")
+    for column in ("algorithm", "settings", "control periods/s", "projected 200k periods [min]"):
         table.add_column(column, justify="right")
-    defaults = {"ddpg": DDPG, "td3": TD3, "ppo": PPO}
-    for algo in ("ddpg", "td3", "ppo"):
-        for label in ("cfdeploy (docs/study.md)", "stable-baselines3 defaults"):
-            env = PlantEnv(args.plant)
-            if label.startswith("cfdeploy"):
-                model = _make_model(TrainSettings(plant=args.plant, algo=algo, learning_starts=100), env)
-            else:
-                if algo == "ppo":
-                    model = PPO("MlpPolicy", env, device="cpu", seed=0)
-                else:
-                    model = defaults[algo]("MlpPolicy", env, device="cpu", seed=0, learning_starts=100)
-            t0 = time.perf_counter()
-            model.learn(total_timesteps=args.steps)
-            rate = args.steps / (time.perf_counter() - t0)
-            table.add_row(algo, label, f"{rate:,.0f}", f"{200_000 / rate / 60:.1f}")
-    Console(width=160).print(table)
+    for algo in ("ddpg", "td3", "ppo", "tdmpc2"):
+        for fast in (False, True):
+            rate = _throughput(args.plant, algo, fast, args.steps)
+            table.add_row(algo, "fast (--fast)" if fast else "study", f"{rate:,.0f}", f"{200_000 / rate / 60:.1f}")
+    console.print(table)
+    if args.skip_accept:
+        return
+    accepted = Table(title="time to an accepted Crazyflie TD3: cfdeploy train --fast, then cfdeploy models accept")
+    for column in ("seed", "wall [s]", "accepted", "checks"):
+        accepted.add_column(column)
+    for seed in range(args.seeds):
+        wall, ok, why = _accepted_td3(seed)
+        accepted.add_row(str(seed), f"{wall:.0f}", "yes" if ok else "NO", why)
+    console.print(accepted)
 
 
 if __name__ == "__main__":

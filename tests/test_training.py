@@ -335,3 +335,58 @@ def test_cli_trains_a_policy_that_cfdeploy_sim_runs(tmp_path):
     assert (proc.returncode, metrics["status"]) in ((0, "complete"), (1, "unstable")), proc.stderr
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["plant"]["name"] == "crazyflie" and manifest["controller"]["algorithm"] == "ppo"
+
+
+# -- the speed settings -----------------------------------------------------------------------------
+
+
+def test_action_repeat_holds_the_action_and_sums_the_cost_of_the_periods_it_held():
+    held = PlantEnv("crazyflie", EnvOptions(random_references=False, noise=False, delay=False, randomise_parameters=False, action_repeat=4))
+    ticks = PlantEnv("crazyflie", QUIET)
+    held.reset(seed=3)
+    ticks.reset(seed=3)
+    for action in (0.05, -0.02, 0.1):
+        obs, reward, _, _, _ = held.step(np.array([action], dtype=np.float32))
+        steps = [ticks.step(np.array([action], dtype=np.float32)) for _ in range(4)]
+        assert held.k == ticks.k and held.k % 4 == 0
+        assert reward == pytest.approx(sum(step[1] for step in steps), rel=1e-12)
+        assert np.array_equal(obs, steps[-1][0])  # what the agent sees next: the last period's observation
+        assert np.array_equal(held.plant.unwrapped.x, ticks.plant.unwrapped.x)
+    # An episode is the same time: its number of decisions is a quarter.
+    held.reset(seed=3)
+    decisions = 0
+    while True:
+        decisions += 1
+        if held.step(np.zeros(1, dtype=np.float32))[3]:
+            break
+    assert decisions == held.n_steps // 4
+
+
+def test_a_bad_speed_setting_is_one_line_and_exit_2(tmp_path):
+    for option, value in (("--envs", 0), ("--action-repeat", 0), ("--gradient-steps", 0), ("--steps", 0), ("--actor-lr", 2)):
+        proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", option, value, "--out", tmp_path / "m")
+        assert proc.returncode == 2, (option, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1 and option.lstrip("-").split("-")[0] in proc.stderr
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "tdmpc2", "--envs", 2, "--out", tmp_path / "m")
+    assert proc.returncode == 2 and "TD-MPC2" in proc.stderr
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.train
+def test_fast_trains_on_side_by_side_envs_with_held_actions_and_records_it(tmp_path):
+    out = tmp_path / "fast"
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", "--fast", "--steps", 600, "--envs", 2, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((out / "td3.train.json").read_text())
+    settings = record["settings"]
+    assert record["steps"] == 600 and settings["n_envs"] == 2
+    assert settings["env"]["action_repeat"] == 4 and settings["env"]["shaping_discount"] == pytest.approx(0.99)
+    assert settings["exploration_std"] == pytest.approx(0.3)
+    # Two environments side by side: both ran whole episodes (25 s at 0.4 s a decision is 62 decisions each).
+    assert record["episodes"] >= 2 * (600 // 2 // 63)
+    # The exported policy runs every control period, as any other.
+    run = tmp_path / "run"
+    proc = cfdeploy("sim", "--plant", "nmp", "--policy", out / "td3.onnx", "--profile", "step", "--no-margins", "--out", run)
+    assert proc.returncode in (0, 1), proc.stderr
+    log_lines = (run / "log.csv").read_text().splitlines()
+    assert len(log_lines) - 1 >= 250  # 25 s at 0.1 s: a row per period, not per decision

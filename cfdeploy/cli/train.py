@@ -35,7 +35,9 @@ def require_train_extra() -> None:
 def train(
     plant: str = typer.Option(..., help="crazyflie, nmp, tms or auv"),
     algo: str = typer.Option(..., help="ddpg, td3, ppo or tdmpc2"),
-    steps: int = typer.Option(200_000, help="environment steps"),
+    steps: Optional[int] = typer.Option(None, help="agent steps (default: 200,000, the study's; with --fast 20,000)"),
+    fast: bool = typer.Option(False, "--fast", help="train in minutes: a decision every 4 control periods, shaping, wide exploration (docs/training.md)"),
+    action_repeat: int = typer.Option(1, help="the agent decides every this many control periods, its action held between (training only)"),
     seed: int = typer.Option(0, min=0, help="seed of the environment, the networks and the exploration"),
     out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),
     fixed_reference: bool = typer.Option(False, "--fixed-reference", help="train on the benchmark step only (no random references)"),
@@ -45,6 +47,11 @@ def train(
     exploration_std: Optional[float] = typer.Option(None, help="TD3, DDPG: exploration noise std, fraction of half the action range (default: 0.1 x half the range, in stable-baselines3's scaled space)"),
     vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic), randomised per episode over its calibration's uncertainty"),
     calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
+    envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
+    train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
+    gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
+    actor_lr: Optional[float] = typer.Option(None, help="the actor's learning rate (default: 1e-4, the study's)"),
+    critic_lr: Optional[float] = typer.Option(None, help="the critic's learning rate (default: 1e-3, the study's)"),
 ) -> None:
     """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
     require_train_extra()
@@ -53,7 +60,13 @@ def train(
         from cfdeploy.training.train import train as run_training
     except ImportError as exc:
         raise _missing_extra(exc.name or "a module") from None
+    if steps is not None and steps < 1:
+        raise BadInput(f"--steps must be at least 1, not {steps}")
+    if action_repeat < 1:
+        raise BadInput(f"--action-repeat must be at least 1, not {action_repeat}")
     env = {"random_references": not fixed_reference}
+    if action_repeat != 1:
+        env["action_repeat"] = action_repeat
     env.update(_vehicle_options(plant, vehicle, calibration))
     if shaping:
         env["shaping_discount"] = TrainSettings.gamma  # the agents' discount (TD-MPC2's too)
@@ -63,8 +76,19 @@ def train(
         raise BadInput(f"--init: no saved training at {init}")
     if exploration_std is not None and not exploration_std > 0:
         raise BadInput(f"--exploration-std must be > 0, not {exploration_std}")
-    settings = TrainSettings(plant=plant, algo=algo, steps=steps, seed=seed, env=env, ppo_initial_std=ppo_initial_std,
-                             exploration_std=exploration_std)
+    for name, value in (("--actor-lr", actor_lr), ("--critic-lr", critic_lr)):
+        if value is not None and not 0 < value < 1:
+            raise BadInput(f"{name} must be between 0 and 1, not {value}")
+    rates = {k: v for k, v in (("actor_lr", actor_lr), ("critic_lr", critic_lr)) if v is not None}
+    settings = TrainSettings(plant=plant, algo=algo, steps=steps or 200_000, seed=seed, env=env, ppo_initial_std=ppo_initial_std,
+                             exploration_std=exploration_std, n_envs=envs, train_freq=train_freq, gradient_steps=gradient_steps,
+                             **rates)
+    if fast:
+        from cfdeploy.training.train import FAST
+
+        settings = FAST.apply(settings, steps)
+        if action_repeat != 1:
+            settings.env["action_repeat"] = action_repeat
 
     # The bar starts with the training's first report: an error before it (an unknown plant) stays one line.
     bar = Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
@@ -75,7 +99,7 @@ def train(
         nonlocal task
         if task is None:
             bar.start()
-            task = bar.add_task("train", total=steps)
+            task = bar.add_task("train", total=settings.steps)
         bar.update(task, completed=done)
 
     try:

@@ -69,6 +69,9 @@ class EnvOptions:
     shaping_discount: float | None = None  # the agent's discount: add the potential-based shaping term (None: none)
     vehicle: str = "reduced"  # the Crazyflie: "realistic" trains on the realistic vehicle
     calibration: str | None = None  # its calibration JSON (None: the Crazyflie 2.1+ defaults)
+    # The agent decides every action_repeat control periods and its action is held meanwhile (training only: the
+    # exported policy is the same map from observation to command, and the loop runs it every period).
+    action_repeat: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -109,7 +112,10 @@ class PlantEnv(gym.Env):
         self._x_ss_unit, self._u_ss_unit = equilibrium(plant, 1.0)  # linear in the reference
         self._reward_norm = self.period_s / self.plant_spec.step_reference**2
         self._states = self.plant_spec.states
-        self._P = None if self.options.shaping_discount is None else shaping_matrix(plant, self.options.shaping_discount, self.period_s)
+        if self.options.action_repeat < 1:
+            raise ValueError(f"action_repeat must be at least 1, not {self.options.action_repeat}")
+        decision_s = self.period_s * self.options.action_repeat  # the agent's discount is per decision
+        self._P = None if self.options.shaping_discount is None else shaping_matrix(plant, self.options.shaping_discount, decision_s)
         self.randomisation = None  # the realistic vehicle's draw (cfdeploy.training.vehicle_randomisation)
         if self.options.vehicle != "reduced":
             self.randomisation = _vehicle_randomisation(plant, self.options)
@@ -192,7 +198,24 @@ class PlantEnv(gym.Env):
         return (np.asarray(obs, dtype=np.float64) / self.obs_scale).astype(np.float32)
 
     def step(self, action):
+        """Hold the action for ``action_repeat`` control periods; the reward is the cost summed over them."""
         u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], *self.plant_spec.u_bounds))
+        reward, truncated = 0.0, False
+        for _ in range(self.options.action_repeat):
+            obs, tick_reward, cost, diverged = self._tick(u)
+            reward += tick_reward
+            truncated = self.k >= self.n_steps or diverged
+            if truncated:
+                break
+        if self._P is not None:
+            phi = self._potential(float(self.refs[min(self.k, self.n_steps - 1)]))
+            if math.isfinite(phi):
+                reward += self.options.shaping_discount * phi - self._phi
+            self._phi = phi
+        return self._scaled(obs), reward, False, truncated, {"cost": cost}
+
+    def _tick(self, u: float) -> tuple[list[float], float, float, bool]:
+        """One control period: the observation after it, its reward and cost, and whether the output diverged."""
         r = float(self.refs[self.k])
         self.plant.advance(u, self.period_s)
         self.k += 1
@@ -203,15 +226,8 @@ class PlantEnv(gym.Env):
         x_dev = x - self._x_ss_unit * r
         u_dev = u - self._u_ss_unit * r
         cost = float(self._Qp @ (x_dev * x_dev)) + self._Qi * self.builder.integral**2 + self._R * u_dev**2
-        reward = -min(cost * self._reward_norm, 10.0)
-        if self._P is not None:
-            phi = self._potential(r_next)
-            if math.isfinite(phi):
-                reward += self.options.shaping_discount * phi - self._phi
-            self._phi = phi
         diverged = not math.isfinite(cost) or abs(r - self.plant.output) > self.plant_spec.divergence_bound
-        truncated = self.k >= self.n_steps or diverged
-        return self._scaled(obs), reward, False, truncated, {"cost": cost}
+        return obs, -min(cost * self._reward_norm, 10.0), cost, diverged
 
 
 def shaping_matrix(plant: str, discount: float, period_s: float) -> np.ndarray:

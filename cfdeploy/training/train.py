@@ -49,11 +49,49 @@ class TrainSettings:
     ppo_clip: float = 0.2
     ppo_n_steps: int = 2048
     ppo_initial_std: float | None = None  # PPO's initial action std, fraction of half the action range (None: 1, SB3's)
+    # Speed (docs/training.md): environments stepped side by side, and for TD3/DDPG how often the agent learns.
+    # n_envs environments give n_envs transitions per collection step; every train_freq collection steps the
+    # agent takes gradient_steps gradient steps (stable-baselines3's own two knobs). The study's setting is
+    # n_envs 1, train_freq 1, gradient_steps 1: one gradient step per environment step.
+    n_envs: int = 1
+    train_freq: int = 1
+    gradient_steps: int = 1
     env: dict[str, Any] = field(default_factory=dict)
 
     def resolved_batch(self) -> int:
         return self.batch_size or (64 if self.algo == "ppo" else 256)
 
+
+@dataclass(frozen=True)
+class FastPreset:
+    """``cfdeploy train --fast``: the settings that train in minutes what the study's take tens of minutes for.
+
+    Within the study's cost and networks, three changes (docs/training.md): the agent decides every
+    ``action_repeat`` control periods and its action is held between (the exported policy still runs every
+    period), the potential-based shaping of the same cost (``--shaping``), and exploration wide enough to
+    find the thrust that holds a height (TD3, DDPG; PPO's initial std likewise). Fewer decisions, each
+    worth more, so ``steps`` agent steps (``action_repeat`` times as many control periods).
+    """
+
+    steps: int = 20_000
+    action_repeat: int = 4
+    exploration_std: float = 0.3
+    ppo_initial_std: float = 0.3
+
+    def apply(self, settings: TrainSettings, steps: int | None = None) -> TrainSettings:
+        """``settings`` with the preset's; ``steps`` given by the user wins over the preset's."""
+        from dataclasses import replace
+
+        env = {**settings.env, "action_repeat": self.action_repeat, "shaping_discount": settings.gamma}
+        changes: dict[str, Any] = {"env": env, "steps": steps or self.steps}
+        if settings.algo in ("td3", "ddpg") and settings.exploration_std is None:
+            changes["exploration_std"] = self.exploration_std
+        if settings.algo == "ppo" and settings.ppo_initial_std is None:
+            changes["ppo_initial_std"] = self.ppo_initial_std
+        return replace(settings, **changes)
+
+
+FAST = FastPreset()
 
 _CLASSES: dict[str, type] = {}
 
@@ -127,20 +165,38 @@ def _make_model(settings: TrainSettings, env):
     cls.actor_lr, cls.critic_lr = settings.actor_lr, settings.critic_lr
     if settings.algo in ("ddpg", "td3"):
         noise = (OrnsteinUhlenbeckActionNoise if settings.algo == "ddpg" else NormalActionNoise)(np.zeros(1), sigma)
+        if settings.n_envs > 1:
+            from stable_baselines3.common.noise import VectorizedActionNoise
+
+            noise = VectorizedActionNoise(noise, settings.n_envs)
         kwargs = dict(
             learning_rate=settings.actor_lr, buffer_size=settings.buffer_size, batch_size=settings.resolved_batch(),
             tau=settings.tau, learning_starts=settings.learning_starts, action_noise=noise,
             policy_kwargs=dict(net_arch=net, activation_fn=torch.nn.ReLU),
         )
+        kwargs.update(train_freq=(settings.train_freq, "step"), gradient_steps=settings.gradient_steps)
         if settings.algo == "td3":
             kwargs.update(policy_delay=2, target_policy_noise=settings.policy_noise, target_noise_clip=settings.noise_clip)
         return cls("MlpPolicy", env, **kwargs, **common)
     return cls(
-        "MlpPolicy", env, learning_rate=settings.actor_lr, n_steps=settings.ppo_n_steps, batch_size=settings.resolved_batch(),
+        "MlpPolicy", env, learning_rate=settings.actor_lr, n_steps=max(1, settings.ppo_n_steps // settings.n_envs), batch_size=settings.resolved_batch(),
         clip_range=settings.ppo_clip,
         policy_kwargs=dict(net_arch=dict(pi=net, vf=net), activation_fn=torch.nn.ReLU, **_ppo_std(settings, low, high)),
         **common,
     )
+
+
+def _training_env(settings: TrainSettings, env_options):
+    """``n_envs`` monitored environments side by side (stable-baselines3's DummyVecEnv), seeded seed, seed + 1, ..."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from cfdeploy.training.envs import PlantEnv
+
+    env = DummyVecEnv([lambda: Monitor(PlantEnv(settings.plant, env_options)) for _ in range(settings.n_envs)])
+    env.seed(settings.seed)
+    env.action_space.seed(settings.seed)
+    return env
 
 
 def _ppo_std(settings: TrainSettings, low, high) -> dict[str, float]:
@@ -193,6 +249,11 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         raise BadInput(f"unknown algorithm {settings.algo!r}; choose one of {', '.join(ALGORITHMS)}")
     if settings.steps < 1:
         raise BadInput("--steps must be at least 1")
+    for option, value in (("--envs", settings.n_envs), ("--train-freq", settings.train_freq), ("--gradient-steps", settings.gradient_steps)):
+        if value < 1:
+            raise BadInput(f"{option} must be at least 1, not {value}")
+    if settings.algo == "tdmpc2" and (settings.n_envs, settings.train_freq, settings.gradient_steps) != (1, 1, 1):
+        raise BadInput("--envs, --train-freq and --gradient-steps are stable-baselines3's (DDPG, TD3, PPO); TD-MPC2 has its own loop")
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
@@ -201,7 +262,6 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.monitor import Monitor
 
     from cfdeploy.training.envs import EnvOptions, PlantEnv
     from cfdeploy.training.export import ExportFailed, export_policy
@@ -210,20 +270,21 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     env_options = EnvOptions(**settings.env)
-    env = Monitor(PlantEnv(settings.plant, env_options))
-    env.reset(seed=settings.seed)
-    env.action_space.seed(settings.seed)
+    env = _training_env(settings, env_options)
     model = _make_model(settings, env) if init is None else _continued_model(settings, env, Path(init))
     curve_steps: list[int] = []
     curve_returns: list[float] = []
 
     class Record(BaseCallback):
+        reported = 0
+
         def _on_step(self) -> bool:
             for info in self.locals.get("infos", []):
                 if "episode" in info:
                     curve_steps.append(self.num_timesteps)
                     curve_returns.append(float(info["episode"]["r"]))
-            if progress is not None and self.num_timesteps % 500 == 0:
+            if progress is not None and self.num_timesteps // 500 > self.reported:
+                self.reported = self.num_timesteps // 500
                 progress(self.num_timesteps, settings.steps)
             return True
 
@@ -247,7 +308,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "settings": {**asdict(settings), "batch_size": settings.resolved_batch(), "hidden": list(settings.hidden)},
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
-        **env.unwrapped.vehicle_record(),
+        **env.envs[0].unwrapped.vehicle_record(),
     }
     # Save the trained model first: a failed export must not lose the training.
     model.save(out_dir / f"{algo}.zip")
