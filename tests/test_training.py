@@ -372,6 +372,16 @@ def test_a_bad_speed_setting_is_one_line_and_exit_2(tmp_path):
     assert not (tmp_path / "m").exists()
 
 
+def test_fast_decides_every_40_ms_on_every_plant_and_keeps_what_the_user_gave():
+    from cfdeploy.training.train import FAST
+
+    assert {plant: FAST.action_repeat(plant) for plant in TRAINING} == {"crazyflie": 4, "nmp": 1, "tms": 1, "auv": 1}
+    fast = FAST.apply(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.05))
+    assert fast.steps == 20_000 and fast.exploration_std == 0.05 and fast.env["action_repeat"] == 4
+    assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo"), steps=5000).steps == 5000
+    assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo")).ppo_initial_std == pytest.approx(0.3)
+
+
 @pytest.mark.train
 def test_fast_trains_on_side_by_side_envs_with_held_actions_and_records_it(tmp_path):
     out = tmp_path / "fast"
@@ -380,10 +390,10 @@ def test_fast_trains_on_side_by_side_envs_with_held_actions_and_records_it(tmp_p
     record = json.loads((out / "td3.train.json").read_text())
     settings = record["settings"]
     assert record["steps"] == 600 and settings["n_envs"] == 2
-    assert settings["env"]["action_repeat"] == 4 and settings["env"]["shaping_discount"] == pytest.approx(0.99)
+    assert settings["env"]["action_repeat"] == 1 and settings["env"]["shaping_discount"] == pytest.approx(0.99)
     assert settings["exploration_std"] == pytest.approx(0.3)
-    # Two environments side by side: both ran whole episodes (25 s at 0.4 s a decision is 62 decisions each).
-    assert record["episodes"] >= 2 * (600 // 2 // 63)
+    # Two environments side by side: both ran whole episodes (25 s at 0.1 s a decision is 250 decisions each).
+    assert record["episodes"] == 2
     # The exported policy runs every control period, as any other.
     run = tmp_path / "run"
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", out / "td3.onnx", "--profile", "step", "--no-margins", "--out", run)

@@ -67,22 +67,27 @@ class FastPreset:
     """``cfdeploy train --fast``: the settings that train in minutes what the study's take tens of minutes for.
 
     Within the study's cost and networks, three changes (docs/training.md): the agent decides every
-    ``action_repeat`` control periods and its action is held between (the exported policy still runs every
-    period), the potential-based shaping of the same cost (``--shaping``), and exploration wide enough to
+    ``decision_s`` (a whole number of control periods, its action held between; the exported policy still
+    runs every period), the potential-based shaping of the same cost (``--shaping``), and exploration wide enough to
     find the thrust that holds a height (TD3, DDPG; PPO's initial std likewise). Fewer decisions, each
     worth more, so ``steps`` agent steps (``action_repeat`` times as many control periods).
     """
 
     steps: int = 20_000
-    action_repeat: int = 4
+    decision_s: float = 0.04  # the agent's decision period: 4 of the Crazyflie's 10 ms periods, 1 of the others' 100 ms
     exploration_std: float = 0.3
     ppo_initial_std: float = 0.3
+
+    def action_repeat(self, plant: str) -> int:
+        from sim.plants import PLANTS
+
+        return max(1, round(self.decision_s / PLANTS[plant].spec.period_s))
 
     def apply(self, settings: TrainSettings, steps: int | None = None) -> TrainSettings:
         """``settings`` with the preset's; ``steps`` given by the user wins over the preset's."""
         from dataclasses import replace
 
-        env = {**settings.env, "action_repeat": self.action_repeat, "shaping_discount": settings.gamma}
+        env = {**settings.env, "action_repeat": self.action_repeat(settings.plant), "shaping_discount": settings.gamma}
         changes: dict[str, Any] = {"env": env, "steps": steps or self.steps}
         if settings.algo in ("td3", "ddpg") and settings.exploration_std is None:
             changes["exploration_std"] = self.exploration_std
