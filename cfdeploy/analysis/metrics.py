@@ -138,6 +138,63 @@ def oscillation_growing(t: np.ndarray, e: np.ndarray, floor: float) -> bool:
     return bool(last > floor and last >= 0.995 * before)
 
 
+def lost_stability(e: np.ndarray, size: float) -> str | None:
+    """Whether a segment's error shows the loop losing stability, and how: "growing" or "sustained", else None.
+
+    The error's peak-to-peak swing over each quarter of the segment is set
+    against the first quarter's, which holds the step's own transient (or
+    ``size``, the step, where that is larger). The loop has lost stability
+    when, after the first quarter, the swing never falls below half of it
+    (a sustained oscillation: a limit cycle) or when it ends at least as wide
+    as the step's own and still widening (a growing one). A swing that dies
+    down and comes back smaller than the step made it (measurement noise, a
+    late disturbance being recovered from) is a bounded response: the loop
+    is stable, even where it does not settle in the band. A swing under 2 %
+    of the step is never a loss of stability.
+    """
+    n = len(e)
+    if n < 8:
+        return None
+    q = n // 4
+    swing = [float(np.ptp(e[k * q:(k + 1) * q] if k < 3 else e[3 * q:])) for k in range(4)]
+    reference = max(swing[0], abs(size))
+    if swing[3] <= SETTLING_BAND * abs(size):
+        return None
+    if swing[3] >= reference and swing[3] >= swing[2]:
+        return "growing"
+    if min(swing[1:]) >= 0.5 * reference:
+        return "sustained"
+    return None
+
+
+RESPONSES = ("settled", "not settled", "unstable", "fault", "interrupted")
+
+
+def response_label(status: str | None, stable: bool | None, settled: bool | None) -> str:
+    """What a run's loop did, in one word or two: settled, not settled, unstable, fault or interrupted.
+
+    "unstable": it diverged past the plant's bound, or its error kept
+    swinging (``lost_stability``). "not settled": the loop is stable (its
+    response stays bounded and does not grow) but some step ends outside the
+    band of 2 % around its reference, e.g. held out of it by measurement
+    noise. A run measured before ``settled`` was recorded reads "-" for it.
+    """
+    if status == "fault":
+        return "fault"
+    if status == "unstable" or stable is False:
+        return "unstable"
+    if status == "interrupted":
+        return "interrupted"
+    if stable is None or settled is None:
+        return "-"
+    return "settled" if settled else "not settled"
+
+
+def all_settled(segments: list[dict[str, Any]]) -> bool:
+    """Every step of non-zero size settled (has a t_s) within its segment."""
+    return all(s.get("t_s") is not None for s in segments if s.get("r_from") != s.get("r_to"))
+
+
 def run_metrics(
     t: np.ndarray,
     r: np.ndarray,
@@ -146,12 +203,13 @@ def run_metrics(
     period_s: float | None = None,
     margins: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The metrics of a whole run: {"overall": {...}, "segments": [{...}, ...], "stable": bool}.
+    """The metrics of a whole run: {"overall": {...}, "segments": [...], "stable": bool, "settled": bool, "instability": ...}.
 
-    ``stable`` is False when the error's swing, larger than the settling
-    band, does not shrink over the last segment (a growing or sustained
-    oscillation). Only the output is judged: in a noisy run (any flight) the
-    command always keeps moving.
+    ``stable`` is False when the error over the last segment keeps swinging
+    (``lost_stability``: a sustained or growing oscillation; "instability"
+    says which); a loop stopped on the divergence bound is marked by its
+    caller. Only the output is judged: in a noisy run (any flight) the command
+    always keeps moving. ``settled``: every step settled in its band.
     """
     t = np.asarray(t, dtype=float)
     r = np.asarray(r, dtype=float)
@@ -219,9 +277,12 @@ def run_metrics(
         overall["GM_dB"] = margins.get("GM_dB")
         overall["DM_s"] = margins.get("DM_s")
     last = bounds[-1]
-    step = abs(segments[-1]["r_to"] - segments[-1]["r_from"]) or max(abs(segments[-1]["r_to"]), 1.0)
-    growing = oscillation_growing(t[last[0]:last[1]], e[last[0]:last[1]], SETTLING_BAND * step)
-    return {"overall": overall, "segments": segments, "stable": not growing}
+    steps = [abs(s["r_to"] - s["r_from"]) for s in segments]
+    # A last segment of zero size (a hold) is judged against the run's largest step.
+    size = steps[-1] or max(steps) or max(abs(segments[-1]["r_to"]), 1.0)
+    how = lost_stability(e[last[0]:last[1]], size)
+    return {"overall": overall, "segments": segments, "stable": how is None, "settled": all_settled(segments),
+            "instability": None if how is None else f"a {how} oscillation of the error over the last step"}
 
 
 def json_safe(value: Any) -> Any:

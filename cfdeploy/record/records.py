@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cfdeploy.analysis.metrics import all_settled, response_label
 from cfdeploy.record.directory import RUN_FORMAT
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
@@ -170,7 +171,7 @@ class Manifest:
         )
 
 
-_METRICS_FIELDS = ("format", "status", "exit_code", "stable", "overall", "segments", "margins", "timing", "link", "safety", "events")
+_METRICS_FIELDS = ("format", "status", "exit_code", "stable", "settled", "overall", "segments", "margins", "timing", "link", "safety", "events")
 
 
 @dataclass
@@ -178,7 +179,8 @@ class Metrics:
     """metrics.json: the control metrics over the whole run and per reference step, margins, timing, link and events."""
 
     status: str
-    stable: bool | None = None
+    stable: bool | None = None  # the loop did not diverge and its error did not keep swinging
+    settled: bool | None = None  # every step settled in its band (None: a run recorded before this was)
     overall: dict[str, Any] | None = None  # METRIC_KEYS -> value (None: not measured)
     segments: list[dict[str, Any]] = field(default_factory=list)  # one per reference step
     margins: dict[str, Any] | None = None
@@ -195,6 +197,14 @@ class Metrics:
     def measured(self) -> bool:
         return self.overall is not None
 
+    @property
+    def response(self) -> str:
+        """settled, not settled, unstable, fault or interrupted (``cfdeploy.analysis.metrics.response_label``)."""
+        settled = self.settled
+        if settled is None and self.overall is not None:  # a run recorded before "settled" was: from its steps
+            settled = all_settled(self.segments)
+        return response_label(self.status, self.stable, settled)
+
     def with_measurement(self, measured: dict[str, Any]) -> "Metrics":
         """Put ``run_metrics``' result in: overall, segments and stable (anything else it returns into sections)."""
         measured = dict(measured)
@@ -203,6 +213,8 @@ class Metrics:
         if "stable" in measured:
             stable = measured.pop("stable")
             self.stable = bool(stable) if self.stable is None else (self.stable and bool(stable))
+        if "settled" in measured:
+            self.settled = bool(measured.pop("settled"))
         self.sections.update(measured)
         return self
 
@@ -212,6 +224,8 @@ class Metrics:
             data["exit_code"] = self.exit_code
         if self.stable is not None:
             data["stable"] = self.stable
+        if self.settled is not None:
+            data["settled"] = self.settled
         if self.overall is not None:
             data["overall"] = self.overall
             data["segments"] = self.segments
@@ -238,9 +252,11 @@ class Metrics:
             raw_events = safety.get("events", []) if safety is not None else []
         events = [e for e in (Event.from_dict(item) for item in raw_events) if e is not None]
         stable = data.get("stable")
+        settled = data.get("settled")
         exit_code = data.get("exit_code")
         return cls(
-            status=str(data.get("status", "?")), stable=stable if isinstance(stable, bool) else None, overall=overall,
+            status=str(data.get("status", "?")), stable=stable if isinstance(stable, bool) else None, settled=settled if isinstance(settled, bool) else None,
+            overall=overall,
             segments=segments, margins=data.get("margins") if isinstance(data.get("margins"), dict) else None,
             timing=dict(data["timing"]) if isinstance(data.get("timing"), dict) else {},
             link=dict(data["link"]) if isinstance(data.get("link"), dict) else None, safety=safety, events=events,
