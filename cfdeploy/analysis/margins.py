@@ -14,6 +14,10 @@
     simulation, through the same loop, until the loop loses stability
     (diverges, or its error swing stops shrinking).
 
+A loop already unstable at the nominal gain has no margin: 0 dB and 0 s,
+with ``reason`` saying so. A margin that does not exist for a controller
+(a sampling planner's, ``cfdeploy.session.closed_loop``) is None, never 0.
+
 GM_dB is the upward gain margin, 20 log10(k) at the limit; where the loop
 also has a lower limit (k < 1, e.g. an open-loop unstable plant) it is given
 as GM_low_dB. DM_s is the delay margin in seconds: PM (rad) / w_cg for (a),
@@ -32,6 +36,9 @@ import numpy as np
 
 from cfdeploy.runtime.card import ObservationSpec
 from sim.plants.base import LinearModel
+
+
+NO_MARGIN = "the loop is unstable at the nominal gain and delay: it has no margin (0, measured, not a fallback)"
 
 
 def loop_transfer(model: LinearModel, observations: tuple[ObservationSpec, ...], gain: np.ndarray, period_s: float) -> control.StateSpace:
@@ -113,6 +120,7 @@ def linear_margins(model: LinearModel, observations: tuple[ObservationSpec, ...]
     if not stable:
         GM_dB, GM_low_dB, DM_s = 0.0, 0.0, 0.0
     return {
+        **({} if stable else {"reason": NO_MARGIN}),
         "method": "linear: sampled loop broken at the plant input, python-control stability_margins",
         "stable": stable,
         "GM_dB": GM_dB,
@@ -163,7 +171,8 @@ def empirical_margins(
     delays to 1 % (or a hundredth of a period, whichever is larger).
     """
     if not stable_with(1.0, 0.0):
-        return {"method": "empirical", "stable": False, "GM_dB": 0.0, "GM_low_dB": 0.0, "DM_s": 0.0, "GM_at_limit": False, "DM_at_limit": False}
+        return {"method": "empirical", "stable": False, "GM_dB": 0.0, "GM_low_dB": 0.0, "DM_s": 0.0, "GM_at_limit": False, "DM_at_limit": False,
+                "reason": NO_MARGIN}
     db_tol = 0.1
     k_up, up_limit = _bisect(
         lambda k: stable_with(k, 0.0), 1.0, lambda k: k * 2.0, gain_limit,

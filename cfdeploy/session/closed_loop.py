@@ -10,7 +10,8 @@ bisection on loops with a gain or an input delay put in (docs/metrics.md).
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Callable
 
 import numpy as np
 
@@ -44,17 +45,85 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
         )
 
 
-def _holds(result: LoopResult, spec: PlantSpec, size: float) -> bool:
-    """The empirical margin tests' verdict on one loop: it ran to the end and neither e nor u keeps swinging.
+LIMIT_CYCLE_GROWTH = 2.0  # a loop that already oscillates loses stability where its swing passes twice its own
+
+
+@dataclass(frozen=True)
+class Floors:
+    """The swings of the error and of the command below which the margin test ignores an oscillation."""
+
+    e: float
+    u: float
+    e_max: float  # the largest error the last quarter may hold: the step's size (the loop came back to its reference)
+    limit_cycle: dict[str, float] | None = None  # the nominal loop's own sustained swings, where it has one
+
+
+def _default_floors(spec: PlantSpec, size: float) -> Floors:
+    return Floors(SETTLING_BAND * size * 0.1, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0]), size)
+
+
+def _swings(result: LoopResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return result.array("t"), result.array("r") - result.array("y"), result.array("u")
+
+
+def _holds(result: LoopResult, floors: Floors) -> bool:
+    """The empirical margin tests' verdict on one loop: it ran to the end, neither e nor u keeps swinging, and it came back.
 
     An oscillation the plant filters out of y (a command chattering at the
-    Nyquist rate) is still a loss of stability: u is looked at too.
+    Nyquist rate) is still a loss of stability: u is looked at too. A loop
+    whose saturated command has lost the reference, wandering with a swing
+    that neither grows nor shrinks, is caught by its error: over the last
+    quarter it must stay within the step's size.
     """
     if result.status != "complete":
         return False
-    t, e, u = result.array("t"), result.array("r") - result.array("y"), result.array("u")
-    return not (oscillation_growing(t, e, SETTLING_BAND * size * 0.1)
-                or oscillation_growing(t, u, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0])))
+    t, e, u = _swings(result)
+    if float(np.max(np.abs(e[-(len(e) // 4 or 1):]))) > floors.e_max:
+        return False
+    return not (oscillation_growing(t, e, floors.e) or oscillation_growing(t, u, floors.u))
+
+
+def _floors_of(nominal: LoopResult, spec: PlantSpec, size: float) -> Floors:
+    """The margin test's floors for this loop: raised past a limit cycle the nominal loop already holds.
+
+    A policy that is not smooth at its operating point (a kink, a dead zone)
+    can hold a small sustained oscillation at the nominal gain, which no gain
+    or delay need have caused: then the loop loses stability where that
+    swing grows past ``LIMIT_CYCLE_GROWTH`` times its own, or it diverges.
+    """
+    floors = _default_floors(spec, size)
+    if nominal.status != "complete" or _holds(nominal, floors):
+        return floors
+    t, e, u = _swings(nominal)
+    q = len(t) // 4
+    e_swing, u_swing = float(np.ptp(e[-q:])), float(np.ptp(u[-q:]))
+    return Floors(max(floors.e, LIMIT_CYCLE_GROWTH * e_swing), max(floors.u, LIMIT_CYCLE_GROWTH * u_swing), floors.e_max,
+                  {"e_swing": e_swing, "u_swing": u_swing})
+
+
+def _search(run: SimRun, loop_with: Callable[[float, float], LoopResult], spec: PlantSpec, size: float,
+            allow: Callable[[float, float], bool] | None = None) -> dict[str, Any]:
+    """The empirical margins of the loop ``loop_with(gain, delay_s)`` runs; its nominal loop is run first."""
+    nominal = loop_with(1.0, 0.0)
+    floors = _floors_of(nominal, spec, size)
+
+    def stable_with(gain: float, delay_s: float) -> bool:
+        if allow is not None and allow(gain, delay_s):
+            return True
+        return _holds(nominal if (gain, delay_s) == (1.0, 0.0) else loop_with(gain, delay_s), floors)
+
+    margins = empirical_margins(stable_with, period_s=1.0 / run.rate_hz)
+    if floors.limit_cycle is not None:
+        unit, input_unit = spec.output_unit, spec.input_unit
+        margins["limit_cycle"] = floors.limit_cycle
+        margins["note"] = (f"the nominal loop already holds a limit cycle of its own (error swing {floors.limit_cycle['e_swing']:.3g} "
+                           f"{unit}, command swing {floors.limit_cycle['u_swing']:.3g} {input_unit}, peak to peak): the margins "
+                           f"are where that swing grows past {LIMIT_CYCLE_GROWTH:g} times, or the loop diverges")
+    return margins
+
+
+PLANNER_NOT_DEFINED = ("not defined: a sampling planner draws its command anew at every tick, so its loop never comes to "
+                       "rest and a gain or delay at which it stops doing so does not exist")
 
 
 def realistic_margins(run: SimRun) -> dict[str, Any]:
@@ -71,15 +140,15 @@ def realistic_margins(run: SimRun) -> dict[str, Any]:
     size = abs(test.references[0]) or 1.0
     calibration = noise_free(run.vehicle_calibration or default_calibration())
 
-    def stable_with(gain: float, delay_s: float) -> bool:
+    def loop_with(gain: float, delay_s: float) -> LoopResult:
         extra: list[Any] = [(InputGain, {"gain": gain})]
         if delay_s > 0:
             extra.append((InputDelay, {"delay_s": delay_s}))
-        return _holds(closed_loop(run, compose(RealisticVehicle(calibration), extra), test), spec, size)
+        return closed_loop(run, compose(RealisticVehicle(calibration), extra), test)
 
     # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
     # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
-    margins = empirical_margins(lambda gain, delay_s: gain < 1.0 or stable_with(gain, delay_s), period_s=1.0 / run.rate_hz)
+    margins = _search(run, loop_with, spec, size, allow=lambda gain, delay_s: gain < 1.0)
     margins["GM_low_dB"] = None
     return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
             "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
@@ -105,14 +174,17 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
     test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
     size = abs(test.references[0]) or 1.0
 
-    def stable_with(gain: float, delay_s: float) -> bool:
-        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
-        if base_delay + delay_s > 0:
-            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
-        plant = compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
-        return _holds(closed_loop(run, plant, test), spec, size)
-
-    margins: dict[str, Any] = {"empirical": empirical_margins(stable_with, period_s=1.0 / run.rate_hz), "linear": None}
+    plant_with = _plant_with(run, spec, structural, base_delay)
+    prior_policy = getattr(run.controller, "smooth_policy", None)  # a sampling planner: its policy prior
+    if prior_policy is not None:
+        # Not defined for the planner; the prior's (a smooth policy, the planner's starting point) are given beside.
+        prior = replace(run, controller=prior_policy)
+        empirical = {"method": "empirical", "stable": None, "GM_dB": None, "DM_s": None, "GM_low_dB": None,
+                     "not_defined": PLANNER_NOT_DEFINED,
+                     "prior": _search(prior, lambda gain, delay_s: closed_loop(prior, plant_with(gain, delay_s), test), spec, size)}
+    else:
+        empirical = _search(run, lambda gain, delay_s: closed_loop(run, plant_with(gain, delay_s), test), spec, size)
+    margins: dict[str, Any] = {"empirical": empirical, "linear": None}
     gain = run.controller.linear_gain()
     note = "of the linear model; input delay, actuator limits and dynamics are not in it"
     if gain is None:
@@ -133,4 +205,16 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
     margins["GM_dB"] = margins["empirical"]["GM_dB"]
     margins["DM_s"] = margins["empirical"]["DM_s"]
     margins["headline"] = "empirical"
+    if "not_defined" in empirical:
+        margins["not_defined"] = empirical["not_defined"]
     return margins
+
+
+def _plant_with(run: SimRun, spec: PlantSpec, structural: list[Perturbation], base_delay: float) -> Callable[[float, float], Plant]:
+    """The margin test's plant with a gain and an added input delay at its input."""
+    def plant_with(gain: float, delay_s: float) -> Plant:
+        extra: list[Perturbation] = [(InputGain, {"gain": gain})]
+        if base_delay + delay_s > 0:
+            extra.append((InputDelay, {"delay_s": base_delay + delay_s}))
+        return compose(make_plant(spec.name, scale=run.config.perturb.scale), structural + extra)
+    return plant_with
