@@ -37,7 +37,6 @@ import numpy as np
 from cfdeploy.runtime.card import ObservationSpec
 from sim.plants.base import LinearModel
 
-
 NO_MARGIN = "the loop is unstable at the nominal gain and delay: it has no margin (0, measured, not a fallback)"
 
 

@@ -43,12 +43,14 @@ from typing import Any, Callable
 import numpy as np
 
 from cfdeploy.analysis.compare import spread
-from cfdeploy.analysis.metrics import METRIC_KEYS
+from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.record import write_json
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
+from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text, response_cell, study_table
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.study_tables import bound_note, study_nominal
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration
@@ -224,21 +226,18 @@ def run_job(job: Job) -> dict[str, Any]:
     started = time.perf_counter()
     out: dict[str, Any] = {"kind": job.kind, "test": job.test.key, "controller": job.controller, "seed": job.seed}
     if job.kind == "margins":
-        # A sampling planner's command always chatters a little, which the empirical test reads as a loss of
-        # stability at every gain: the margins of a TD-MPC2 model are those of its policy prior, and say so.
+        # A sampling planner's margins are not defined (cfdeploy.session.closed_loop.PLANNER_NOT_DEFINED): its policy
+        # prior's are measured instead (the prior runs alone, without the planner) and reported beside, as the prior's.
         plan = not _has_planner(job.model)
         scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))
         margins = margin_tests(_sim_run(scenario_job, plan=plan))  # the realistic vehicle's own, on it
-        out["margins"] = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
-        if not plan:
-            out["margins"]["of"] = "the policy prior (the planner samples; its empirical margins are not defined)"
-        out["margins"]["GM_low_dB"] = (margins.get("empirical") or {}).get("GM_low_dB")
-        out["margins"]["at_limit"] = {k: (margins.get("empirical") or {}).get(k) for k in ("GM_at_limit", "DM_at_limit")}
+        out["margins"] = margin_summary(margins, planner=not plan)
     else:
         run = _sim_run(job, seed=job.seed)
         result = closed_loop(run, run.plant, run.profile)
         metrics = measure(run, result, margins=False)
-        out.update({"status": metrics["status"], "stable": metrics["stable"], "overall": metrics.get("overall"),
+        out.update({"status": metrics["status"], "stable": metrics["stable"], "settled": metrics.get("settled"),
+                    "instability": metrics.get("instability"), "overall": metrics.get("overall"),
                     "segments": metrics.get("segments")})
         if job.trace:
             out["trace"] = _trace(result)
@@ -308,6 +307,7 @@ def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
                 else:
                     row[key] = spread((i.get("overall") or {}).get(key) for i in items)
             row["stable"] = (sum(1 for i in items if i.get("stable")), len(items))
+            row["responses"] = [response_label(i.get("status"), i.get("stable"), i.get("settled")) for i in items]
             row["margins"] = m
             row["seeds"] = len(items)
             table.setdefault(test.key, {})[controller] = row
@@ -334,7 +334,7 @@ def _figure(test: BenchTest, result: BenchResult) -> bytes | None:
 
 
 def bench_document(result: BenchResult) -> Any:
-    """The report: one table per plant and test (a row per controller), and a figure of each."""
+    """The report: one table per plant and test (a row per controller), the study's figures beside the nominal one's, figures."""
     from cfdeploy import __version__
     from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table
 
@@ -352,7 +352,8 @@ def bench_document(result: BenchResult) -> Any:
     setup = [Paragraph(margins_text),
              Paragraph("A noisy test (measurement noise, or the realistic vehicle's estimator) is run once per seed: a cell is "
                        "the mean ± the sample standard deviation over the seeds, and (k/n) says the metric exists in only k of "
-                       "the n seeds (a step that did not settle has no t_s). 'stable' counts the stable runs.")]
+                       "the n seeds (a step that did not settle has no t_s). 'response' says how the runs ended.")]
+    setup += [Paragraph(RESPONSE_LEGEND), Paragraph(MARGIN_LEGEND), Paragraph(bound_note())]
     setup += [Paragraph(note) for note in result.plan.notes]
     doc.sections.append(Section("Setup", setup))
     for plant in PLANTS:
@@ -364,11 +365,15 @@ def bench_document(result: BenchResult) -> Any:
         for test in tests:
             rows = []
             for controller, row in summary.get(test.key, {}).items():
-                k, n = row["stable"]
-                rows.append([controller, *[row[key].text() for key in METRIC_KEYS], f"{k}/{n}" if n > 1 else ("yes" if k else "NO")])
+                cells = [margin_text(row["margins"], key) if key in ("GM_dB", "DM_s") else row[key].text() for key in METRIC_KEYS]
+                rows.append([controller, *cells, response_cell(row["responses"])])
             seeds = f"{config.seeds} seeds" if test.noisy else "noise-free: one run"
-            section.blocks.append(Table(f"{plant}, {test.title} ({seeds})", ["controller", *METRIC_KEYS, "stable"], rows,
+            section.blocks.append(Table(f"{plant}, {test.title} ({seeds})", ["controller", *METRIC_KEYS, "response"], rows,
                                         test.description))
+            if test.scenario == "nominal" and test.vehicle == "reduced":
+                table, data = study_table(plant, test, summary, tests)
+                section.blocks.append(table)
+                doc.data.setdefault("study", {})[plant] = data
             png = _figure(test, result)
             if png is not None:
                 section.blocks.append(Figure(png, f"{plant}, {test.title}: every controller's output and command",
@@ -394,7 +399,7 @@ def write_bench(result: BenchResult, out_dir: Path, doc: Any = None) -> list[Pat
     config["models_root"] = str(config["models_root"]) if config["models_root"] else None
     data = {
         "config": config, "started_utc": result.started_utc, "wall_s": result.wall_s, "notes": result.plan.notes,
-        "summary": doc.data["summary"],
+        "summary": doc.data["summary"], "study": {**study_nominal().to_dict(), "verdicts": doc.data.get("study", {})},
         "results": [{k: v for k, v in item.items() if k != "trace"} for item in result.results],
     }
     write_json(out_dir / "bench.json", data)

@@ -1,0 +1,101 @@
+"""The cells of the bench's tables that need words, not just numbers: how runs ended, margins, the study's figures.
+
+- ``response_cell``: settled, not settled or unstable over a test's seeds
+  (``cfdeploy.analysis.metrics.response_label``); unstable is marked.
+- ``margin_summary`` and ``margin_text``: a margin job's result as the bench
+  keeps it, and its cell: a number, "n/d" where the margin is not defined
+  (a sampling planner), "none" where the nominal loop is already unstable,
+  and "(lc)" after a number measured from a limit cycle the loop already
+  holds (``cfdeploy.session.closed_loop``).
+- ``study_table``: each controller's nominal M_p and t_s beside the study's
+  (``cfdeploy.study.study_tables``), with the verdict.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+from cfdeploy.reporting.document import Cell, Table
+from cfdeploy.reporting.format import fmt
+from cfdeploy.study.study_tables import COMPARISON_COLUMNS, WORSE_MARK, compare, comparison_cells
+
+RESPONSE_LEGEND = ("response: 'settled', every step entered and stayed in its band of 2 % around the reference; "
+                   "'not settled', the loop is stable (its response stays bounded and its error's swing dies down "
+                   "below what the step made it) but some step ends outside the band, e.g. held out of it by "
+                   "measurement noise or still recovering from a late disturbance; 'unstable', the output diverged past "
+                   "the plant's bound, or its error kept swinging as wide as the step made it (a limit cycle) or wider. "
+                   "Over several seeds, how many of them ended each way.")
+MARGIN_LEGEND = ("Margins: 'n/d', not defined (a sampling planner draws its command anew every tick, so its loop never "
+                 "comes to rest: the policy prior's margins are in bench.json under 'prior'); 'none', the loop is "
+                 "already unstable at the nominal gain; '(lc)', the nominal loop holds a small limit cycle of its own "
+                 "(a policy not smooth at its operating point), and the margin is where that swing doubles or the "
+                 "loop diverges.")
+
+
+def response_cell(labels: list[str]) -> Any:
+    """How a test's runs ended: one label, or each label with its count; marked where any was unstable."""
+    counts = Counter(labels)
+    if len(counts) == 1:
+        text = labels[0]
+    else:
+        text = ", ".join(f"{label} {k}/{len(labels)}" for label, k in counts.most_common())
+    return Cell(text, True) if "unstable" in counts or "fault" in counts else text
+
+
+def margin_summary(margins: dict[str, Any], planner: bool) -> dict[str, Any]:
+    """What the bench keeps of ``margin_tests``' result (the empirical margins), plain data.
+
+    ``planner``: the margins were measured on a sampling planner's policy
+    prior: the planner's own are not defined, the prior's go under "prior".
+    """
+    from cfdeploy.session.closed_loop import PLANNER_NOT_DEFINED
+
+    empirical = margins.get("empirical") or {}
+    measured = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
+    measured["GM_low_dB"] = empirical.get("GM_low_dB")
+    measured["at_limit"] = {k: empirical.get(k) for k in ("GM_at_limit", "DM_at_limit")}
+    for key in ("limit_cycle", "note", "reason"):
+        if empirical.get(key) is not None:
+            measured[key] = empirical[key]
+    if not planner:
+        return measured
+    return {"GM_dB": None, "DM_s": None, "headline": measured["headline"], "plant": measured["plant"], "GM_low_dB": None,
+            "not_defined": PLANNER_NOT_DEFINED, "prior": measured}
+
+
+def margin_text(margins: dict[str, Any] | None, key: str) -> str:
+    """A margin's cell: the number, 'n/d' (not defined), 'none' (unstable at the nominal gain), '(lc)' after a limit cycle's."""
+    if margins is None:
+        return "-"
+    if margins.get("not_defined"):
+        return "n/d"
+    if margins.get("reason"):
+        return "none"
+    text = fmt(margins.get(key))
+    return f"{text} (lc)" if margins.get("limit_cycle") else text
+
+
+def _mean(spread: Any) -> float | None:
+    """The mean of a metric over the seeds, where every seed has it (a step unsettled in any has no t_s)."""
+    return spread.mean if spread.mean is not None and spread.n == spread.of else None
+
+
+def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], tests: list[Any]) -> tuple[Table, dict[str, Any]]:
+    """The nominal test's M_p and t_s beside the study's, a row per controller; and the same for bench.json."""
+    others = [t for t in tests if t.plant == plant and t.vehicle == nominal.vehicle and t.key != nominal.key]
+    rows, data = [], {}
+    for controller, row in summary.get(nominal.key, {}).items():
+        holds = {}
+        for test in others:
+            other = summary.get(test.key, {}).get(controller)
+            if other is not None:
+                k, n = other["stable"]
+                holds[test.scenario] = k == n
+        item = compare(plant, controller, _mean(row["M_p"]), _mean(row["t_s"]), holds)
+        cells = comparison_cells(item, fmt)
+        worse = item.verdict is not None and not item.verdict.within
+        rows.append([*cells[:-1], Cell(cells[-1], worse)])
+        data[controller] = item.to_dict()
+    note = f"The study's figures, the bound and {WORSE_MARK}: see Setup."
+    return Table(f"{plant}, {nominal.title}: ours beside the study's", COMPARISON_COLUMNS, rows, note), data
