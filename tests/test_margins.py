@@ -81,6 +81,8 @@ def test_loop_unstable_at_gain_one_is_reported_unstable_with_zero_margins() -> N
     assert empirical["stable"] is False
     assert empirical["GM_dB"] == 0.0 and empirical["DM_s"] == 0.0
     assert calls == [(1.0, 0.0)]  # nothing to bisect
+    # 0 here is a measurement (the loop is past its limit), and both say so.
+    assert "unstable at the nominal gain" in result["reason"] and empirical["reason"] == result["reason"]
 
 
 # --- the Crazyflie's LQI: the loop rebuilt by hand from docs/study.md
@@ -282,3 +284,44 @@ def test_policy_jacobian_of_a_linear_map_is_its_gain():
     gain = np.array([0.5, -2.0, 3.0])
     jac = policy_jacobian(lambda obs: float(gain @ np.asarray(obs)), np.array([1.0, 2.0, -1.0]), np.full(3, 1e-3))
     assert np.allclose(jac, gain, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_a_sampling_planners_margins_are_not_defined_never_zero(tmp_path):
+    from cfdeploy.session.simulate import SimConfig, execute, prepare
+    from cfdeploy.study.bench_rows import margin_summary, margin_text
+
+    metrics = execute(prepare(SimConfig(plant="nmp", policy="tdmpc2", out=tmp_path / "run"))).metrics
+    margins = metrics["margins"]
+    assert metrics["overall"]["GM_dB"] is None and metrics["overall"]["DM_s"] is None
+    assert margins["GM_dB"] is None and margins["not_defined"].startswith("not defined: a sampling planner")
+    prior = margins["empirical"]["prior"]  # the policy prior, a smooth policy, has margins of its own
+    assert prior["stable"] and prior["GM_dB"] > 0.0 and prior["DM_s"] > 0.0
+    assert margin_text(margin_summary(margins, planner=False), "GM_dB") == "n/d"
+
+
+@pytest.mark.slow
+def test_a_loop_that_already_holds_a_limit_cycle_gets_the_margin_where_the_cycle_grows():
+    # The shipped AUV DDPG is not smooth at its operating point: its nominal loop chatters a little, for ever.
+    from cfdeploy.runtime.profiles import Profile, builtin_profile
+    from cfdeploy.session.closed_loop import closed_loop, margin_tests
+    from cfdeploy.session.simulate import SimConfig, prepare
+    from sim.perturbations import InputDelay, compose
+    from sim.plants import make_plant
+
+    run = prepare(SimConfig(plant="auv", policy="ddpg"))
+    empirical = margin_tests(run)["empirical"]
+    cycle = empirical["limit_cycle"]
+    assert empirical["stable"] and "limit cycle" in empirical["note"]
+    assert 0.0 < cycle["e_swing"] < 0.02 * 10.0  # small: inside the settling band of the 10 deg step
+    assert empirical["GM_dB"] > 0.0 and empirical["DM_s"] > 0.0  # not the 0 dB / 0 s of a test that gave up
+    step = builtin_profile("step", run.spec)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+
+    def error_swing(delay_s: float) -> float:
+        result = closed_loop(run, compose(make_plant("auv"), [(InputDelay, {"delay_s": delay_s})]), test)
+        e = result.array("r") - result.array("y")
+        return float(np.ptp(e[-len(e) // 4:])) if result.status == "complete" else float("inf")
+
+    # Below the delay margin the loop still holds its reference to within the band; half as much again and it swings wide.
+    assert error_swing(0.9 * empirical["DM_s"]) < 0.02 * 10.0 < 100.0 * cycle["e_swing"] < error_swing(1.5 * empirical["DM_s"])

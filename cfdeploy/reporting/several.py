@@ -37,6 +37,8 @@ def several_report(runs: list[RunData]) -> Document:
     rows = groups_rows(values)
     rows.append(["stable", *[fmt(r.metrics.stable) for r in runs],
                  *[f"{sum(1 for g in group if g.metrics.stable)}/{len(group)}" for _, group in summaries]])
+    rows.append(["response", *[r.metrics.response for r in runs],
+                 *[f"{sum(1 for g in group if g.metrics.response == 'settled')}/{len(group)} settled" for _, group in summaries]])
     note = ("Runs repeat one another when they share kind (simulated or real), controller, scenario and profile; "
             "sd is the sample standard deviation; (k/n): the metric exists in k of the n runs.") if summaries else ""
     doc.sections.append(Section("Metrics", [Table("overall", columns, rows, note)]))

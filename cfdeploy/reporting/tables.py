@@ -32,8 +32,12 @@ def groups_rows(values: dict[str, list[Any]]) -> list[list[Any]]:
 
 def _margin_note(run: RunData) -> str:
     margins = run.metrics.margins
+    if isinstance(margins, dict) and margins.get("not_defined"):
+        return f"GM_dB and DM_s: {margins['not_defined']} (the policy prior's are in metrics.json, margins.empirical.prior)."
     if isinstance(margins, dict) and margins.get("headline"):
-        return f"GM_dB and DM_s: the {margins['headline']} margins of the simulated loop."
+        empirical = margins.get("empirical") or {}
+        why = empirical.get("reason") or empirical.get("note")
+        return f"GM_dB and DM_s: the {margins['headline']} margins of the simulated loop" + (f"; {why}." if why else ".")
     if run.real:
         return "GM_dB and DM_s: a flight has no margin test (margins are measured in simulation)."
     return "GM_dB and DM_s: not computed for this run (--no-margins)."
@@ -48,7 +52,7 @@ def metrics_table(run: RunData) -> Table:
         columns += [f"step {i + 1}: {fmt(s.get('r_from'))} -> {fmt(s.get('r_to'))}" for i, s in enumerate(segments)]
     values = {key: [fmt(overall.get(key)), *([fmt(s.get(key)) for s in segments] if len(segments) > 1 else [])] for key in METRIC_KEYS}
     stable = run.metrics.stable
-    note = _margin_note(run) + (f" Stable: {fmt(stable)}." if stable is not None else "")
+    note = _margin_note(run) + (f" Stable: {fmt(stable)}; response: {run.metrics.response}." if stable is not None else "")
     return Table("metrics", columns, groups_rows(values), note)
 
 

@@ -55,7 +55,7 @@ def margin_summary(margins: dict[str, Any], planner: bool) -> dict[str, Any]:
     measured = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
     measured["GM_low_dB"] = empirical.get("GM_low_dB")
     measured["at_limit"] = {k: empirical.get(k) for k in ("GM_at_limit", "DM_at_limit")}
-    for key in ("limit_cycle", "note", "reason"):
+    for key in ("limit_cycle", "note", "reason", "not_defined"):
         if empirical.get(key) is not None:
             measured[key] = empirical[key]
     if not planner:

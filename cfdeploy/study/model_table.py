@@ -5,12 +5,14 @@ from __future__ import annotations
 import datetime as _dt
 from pathlib import Path
 
-from cfdeploy.analysis.metrics import METRIC_KEYS
+from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.controllers.load import trained_models_dir
 from cfdeploy.reporting.format import fmt
 from cfdeploy.session.simulate import default_profile
 from cfdeploy.study.acceptance import ModelRuns, acceptance
+from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text
 from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
+from cfdeploy.study.study_tables import COMPARISON_COLUMNS, bound_note, compare, comparison_cells
 from sim.plants import PLANTS
 from sim.scenarios import SCENARIOS
 
@@ -46,6 +48,12 @@ def catalog_markdown(root: Path | None = None) -> str:
         "20 ms delay and 0.01 m noise.",
         f"The Crazyflie's are also measured on the realistic vehicle; {NOTES} (kept by hand) is appended at the end.",
         "",
+        RESPONSE_LEGEND.replace(" Over several seeds, how many of them ended each way.", ""),
+        "",
+        MARGIN_LEGEND.replace("in bench.json under 'prior'", "in the run's metrics.json, margins.empirical.prior"),
+        "",
+        "Each plant's nominal test is set beside the study's own figures (\"beside the study\"). " + bound_note(),
+        "",
         f"Generated {_dt.date.today().isoformat()}.",
     ]
     for plant, paths in shipped_models(root).items():
@@ -56,13 +64,16 @@ def catalog_markdown(root: Path | None = None) -> str:
         profile = default_profile(plant)
         for scenario in tests:
             margins_note = "margins on the nominal plant" if scenario == "nominal" else "margins: see nominal"
-            lines += [f"### {scenario} ({profile} profile; {margins_note})", "", "| controller | " + " | ".join(METRIC_KEYS) + " | stable |",
+            lines += [f"### {scenario} ({profile} profile; {margins_note})", "", "| controller | " + " | ".join(METRIC_KEYS) + " | response |",
                       "|---" * (len(METRIC_KEYS) + 2) + "|"]
             for path in paths:
                 metrics = runs[path].metrics(scenario=scenario, margins=scenario == "nominal")
-                row = [fmt(metrics["overall"].get(k)) for k in METRIC_KEYS]
-                lines.append(f"| {path.stem} | " + " | ".join(row) + f" | {'yes' if metrics['stable'] else 'NO'} |")
+                margins = margin_summary(metrics["margins"], planner=False) if metrics.get("margins") else None
+                row = [margin_text(margins, k) if margins and k in ("GM_dB", "DM_s") else fmt(metrics["overall"].get(k)) for k in METRIC_KEYS]
+                response = response_label(metrics["status"], metrics.get("stable"), metrics.get("settled"))
+                lines.append(f"| {path.stem} | " + " | ".join(row) + f" | {response} |")
             lines.append("")
+        lines += study_lines(plant, paths, runs, tests[1:])
         lines += ["### acceptance and training", "", "| controller | acceptance | steps | seed | wall time [s] | parity error | trained with |",
                   "|---|---|---|---|---|---|---|"]
         for path in paths:
@@ -84,3 +95,16 @@ def catalog_markdown(root: Path | None = None) -> str:
             lines += realistic_section(paths)
     lines += notes_section(root)
     return "\n".join(lines) + "\n"
+
+
+def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], others: list[str]) -> list[str]:
+    """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, and the verdict."""
+    held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
+    lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
+             "| " + " | ".join(COMPARISON_COLUMNS) + " |", "|---" * len(COMPARISON_COLUMNS) + "|"]
+    for path in paths:
+        overall = runs[path].metrics(scenario="nominal", margins=True)["overall"]
+        holds = {scenario: bool(runs[path].metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
+        item = compare(plant, path.stem, overall.get("M_p"), overall.get("t_s"), holds)
+        lines.append("| " + " | ".join(comparison_cells(item, fmt)) + " |")
+    return [*lines, ""]

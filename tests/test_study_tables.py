@@ -1,0 +1,78 @@
+"""The study's own figures beside ours: the data file, the verdict, and the bench's tables that show them."""
+
+from __future__ import annotations
+
+import json
+import math
+from importlib import resources
+
+import pytest
+
+from cfdeploy.study.bench import BenchConfig, run_bench, write_bench
+from cfdeploy.study.study_tables import LEARNED, StudyFigure, compare, study_nominal, verdict
+from sim.plants import PLANTS
+
+
+def test_the_data_file_ships_with_the_package_and_covers_every_plant_and_learned_algorithm():
+    assert (resources.files("cfdeploy.study") / "data" / "study_nominal.json").is_file()
+    table = study_nominal()
+    assert "Agyei, Sarhadi, Polani" in table.source and "nominal" in table.test
+    assert table.units == {"M_p": "% of the step", "t_s": "s"}
+    for plant in PLANTS:
+        for algorithm in LEARNED:
+            figure = table.figure(plant, algorithm)
+            assert figure is not None, (plant, algorithm)
+            assert math.isfinite(figure.M_p) and figure.M_p >= 0.0 and figure.t_s > 0.0
+    assert table.figure("nmp", "lqi") is None  # the study's table has no LQI
+
+
+def test_the_bound_is_five_points_of_overshoot_and_a_tenth_more_settling_time():
+    table = study_nominal()
+    study = StudyFigure(M_p=10.0, t_s=4.0)
+    assert verdict(table, study, M_p=15.0, t_s=4.4, holds={"perturbed": True}).within
+    over = verdict(table, study, M_p=17.5, t_s=4.0, holds={"perturbed": True})
+    assert not over.within and over.M_p_excess == pytest.approx(2.5) and "2.5 points" in over.text
+    slow = verdict(table, study, M_p=0.0, t_s=6.0, holds={})
+    assert not slow.within and slow.t_s_ratio == pytest.approx(1.5) and "1.50 x" in slow.text
+    unsettled = verdict(table, study, M_p=0.0, t_s=None, holds={})
+    assert not unsettled.within and "never settles" in unsettled.text
+    lost = verdict(table, study, M_p=0.0, t_s=1.0, holds={"perturbed": True, "operational": False})
+    assert not lost.within and lost.short == ["operational not held"]
+    assert compare("nmp", "lqi", 0.0, 7.8, {}).verdict is None  # nothing to compare with
+
+
+@pytest.fixture(scope="module")
+def nmp_bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench-study")
+    result = run_bench(BenchConfig(plants=["nmp"], controllers=["lqi", "ddpg"], seeds=1, jobs=1))
+    write_bench(result, out)
+    return out
+
+
+@pytest.mark.slow
+def test_the_bench_puts_the_study_beside_ours_and_marks_what_is_worse(nmp_bench):
+    data = json.loads((nmp_bench / "bench.json").read_text())
+    table = study_nominal()
+    study = data["study"]
+    assert study["source"] == table.source and study["figures"]["nmp"]["ddpg"] == {"M_p": 0.0, "t_s": 6.1}
+    verdicts = study["verdicts"]["nmp"]
+    nominal = data["summary"]["nmp/nominal/step"]
+    for controller in ("lqi", "ddpg"):
+        assert verdicts[controller]["ours"]["M_p"] == nominal[controller]["M_p"]["mean"]
+        assert verdicts[controller]["holds"] == {"perturbed": data["summary"]["nmp/perturbed/step"][controller]["stable"] == [1, 1]}
+    assert verdicts["lqi"]["verdict"] is None and verdicts["lqi"]["study"] is None
+    ddpg = verdicts["ddpg"]
+    worse = (ddpg["ours"]["M_p"] > 0.0 + 5.0 or ddpg["ours"]["t_s"] > 1.1 * 6.1 or not all(ddpg["holds"].values()))
+    assert ddpg["verdict"] == ("worse" if worse else "within")
+    assert worse  # the shipped DDPG overshoots the nominal step by more than the study's 0 % + 5 points
+    assert ddpg["M_p_over_bound_points"] == pytest.approx(ddpg["ours"]["M_p"] - 5.0)
+    text = (nmp_bench / "bench.md").read_text()
+    rows = text.split("**nmp, nominal, step profile: ours beside the study's**")[1].split("\n\n")[1].splitlines()
+    ddpg_row = next(row for row in rows if row.startswith("| ddpg |"))
+    lqi_row = next(row for row in rows if row.startswith("| lqi |"))
+    assert "| 0 | " in ddpg_row and "| 6.1 |" in ddpg_row  # the study's figures beside ours
+    assert "✗ worse: M_p +" in ddpg_row and ddpg_row.endswith("** ! |")  # marked in every rendering
+    assert "✗" not in lqi_row and lqi_row.endswith("| - |")
+    assert "Agyei, Sarhadi, Polani" in text and "at most 1.1 times" in text
+    html = (nmp_bench / "bench.html").read_text()
+    assert html.count('<td class="matters" title="a difference that matters">✗ worse: M_p +') == 1
