@@ -66,13 +66,14 @@ class ModelRuns:
 def judge(name: str, metrics: dict[str, Any]) -> Check:
     """Stable, every step settled within its segment, e_ss under 2 % of each step."""
     if not metrics.get("stable") or metrics["status"] != "complete":
-        return Check(name, False, f"not stable ({metrics['status']})", metrics)
+        why = metrics.get("instability") if metrics["status"] == "complete" else None
+        return Check(name, False, f"unstable ({why or metrics['status']})", metrics)
     for i, seg in enumerate(metrics["segments"]):
         step = abs(seg["r_to"] - seg["r_from"])
         if step == 0:
             continue
         if seg["t_s"] is None:
-            return Check(name, False, f"step {i + 1} did not settle", metrics)
+            return Check(name, False, f"step {i + 1} did not settle (the loop is stable: not settled)", metrics)
         if seg["e_ss"] > E_SS_LIMIT * step:
             return Check(name, False, f"step {i + 1}: e_ss {seg['e_ss']:.3g} is over 2 % of the step", metrics)
     return Check(name, True, "ok", metrics)
