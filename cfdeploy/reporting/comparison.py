@@ -131,6 +131,8 @@ def comparison_report(a: RunData, b: RunData) -> Document:
     rows.append(["stable", fmt(a.metrics.stable), fmt(b.metrics.stable),
                  Cell("-" if a.metrics.stable == b.metrics.stable else "differs",
                       a.metrics.stable != b.metrics.stable), "", ""])
+    ra, rb = a.metrics.response, b.metrics.response
+    rows.append(["response", ra, rb, Cell("-" if ra == rb else "differs", ra != rb), "", ""])
     note = (f"B - A and (B - A) / |A|. A difference matters (marked {MATTERS_MARK}) when it is beyond the metric's "
             f"tolerance and, except for GM_dB, beyond 20 % of |A| (docs/reports.md): here t_r {tol['t_r']:.3g} s, "
             f"t_s {tol['t_s']:.3g} s, M_p and M_u 2 points, e_ss {tol['e_ss']:.3g}, u_max {tol['u_max']:.3g}, GM 3 dB, "

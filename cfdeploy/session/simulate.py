@@ -270,7 +270,8 @@ def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
 def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metrics:
     """The metrics of a finished loop: metrics, margins, timing and events."""
     status = result.status
-    metrics = Metrics(status=status, stable=status != "unstable")
+    # Diverged, or stopped on a non-finite command: not a loop anyone may call stable.
+    metrics = Metrics(status=status, stable=status not in ("unstable", "fault"))
     # A loop stopped for a diverged or non-finite signal has integrals that overflow to inf: the right figure
     # for it, not something for numpy to warn about on stderr.
     stopped = np.errstate(over="ignore", invalid="ignore") if status in ("unstable", "fault") else contextlib.nullcontext()
