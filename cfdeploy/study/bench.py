@@ -9,6 +9,11 @@ What runs (``bench_tests``), per plant:
 - nmp, tms: the unit step, nominal and perturbed;
 - auv: the step, nominal, perturbed and the operational test.
 
+Each plant's nominal table is followed by the study's own figures beside
+ours, with a verdict against the bound of "as good as the study's"
+(``cfdeploy.study.study_tables``, ``cfdeploy.study.bench_rows``); every
+table says how each test's runs ended (settled, not settled, unstable).
+
 Every shipped controller (trained_models/<plant>/*.onnx: LQI, DDPG, TD3, PPO,
 TD-MPC2, as far as each is shipped) runs every test of its plant through the
 one loop (``cfdeploy.session.simulate``). A test with noise (measurement noise, or
