@@ -13,7 +13,15 @@ import control
 import numpy as np
 import pytest
 
-from cfdeploy.analysis.metrics import json_safe, oscillation_growing, run_metrics, segment_bounds, step_info
+from cfdeploy.analysis.metrics import (
+    json_safe,
+    lost_stability,
+    oscillation_growing,
+    response_label,
+    run_metrics,
+    segment_bounds,
+    step_info,
+)
 
 
 def test_first_order_rise_time_is_tau_ln9() -> None:
@@ -259,3 +267,28 @@ def test_run_is_unstable_when_the_error_keeps_swinging() -> None:
     growing = 1.0 - np.exp(0.05 * t) * np.cos(2.0 * t)
     assert run_metrics(t, r, decaying, np.zeros_like(t))["stable"] is True
     assert run_metrics(t, r, growing, np.zeros_like(t))["stable"] is False
+
+
+def test_noise_after_the_step_has_settled_is_not_a_loss_of_stability() -> None:
+    # A first-order step response, then from 80 % of the run a jitter of +-10 % of the step (never inside the band):
+    # bounded and smaller than what the step made, so stable; out of the band at the end, so not settled.
+    t = T_OSC
+    y = 1.0 - np.exp(-t)
+    late = t >= 32.0
+    y[late] += 0.1 * np.where(np.random.default_rng(0).standard_normal(int(np.sum(late))) > 0, 1.0, -1.0)
+    result = run_metrics(t, np.ones_like(t), y, np.zeros_like(t))
+    assert lost_stability(1.0 - y, 1.0) is None
+    assert result["stable"] is True and result["settled"] is False and result["instability"] is None
+    assert response_label("complete", result["stable"], result["settled"]) == "not settled"
+
+
+def test_an_oscillation_as_wide_as_the_step_that_never_dies_down_is_a_loss_of_stability() -> None:
+    t = T_OSC
+    assert lost_stability(np.cos(0.5 * t), 1.0) == "sustained"  # a limit cycle the size of the step
+    assert lost_stability(np.exp(0.05 * t) * np.cos(2.0 * t), 1.0) == "growing"
+    assert lost_stability(np.exp(-0.1 * t) * np.cos(2.0 * t), 1.0) is None  # decaying
+    result = run_metrics(t, np.ones_like(t), 1.0 - np.cos(0.5 * t), np.zeros_like(t))
+    assert result["stable"] is False and "sustained" in result["instability"]
+    assert response_label("complete", result["stable"], result["settled"]) == "unstable"
+    assert response_label("unstable", True, True) == "unstable"  # diverged past the bound, whatever the rest says
+    assert response_label("complete", True, True) == "settled"
