@@ -96,6 +96,8 @@ def _floors_of(nominal: LoopResult, spec: PlantSpec, size: float) -> Floors:
         return floors
     t, e, u = _swings(nominal)
     q = len(t) // 4
+    if float(np.max(np.abs(e[-q:]))) > floors.e_max:
+        return floors  # not a small cycle about the reference: the loop is lost at the nominal gain already
     e_swing, u_swing = float(np.ptp(e[-q:])), float(np.ptp(u[-q:]))
     return Floors(max(floors.e, LIMIT_CYCLE_GROWTH * e_swing), max(floors.u, LIMIT_CYCLE_GROWTH * u_swing), floors.e_max,
                   {"e_swing": e_swing, "u_swing": u_swing})
