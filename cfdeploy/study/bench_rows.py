@@ -28,9 +28,9 @@ RESPONSE_LEGEND = ("response: 'settled', every step entered and stayed in its ba
                    "Over several seeds, how many of them ended each way.")
 MARGIN_LEGEND = ("Margins: 'n/d', not defined (a sampling planner draws its command anew every tick, so its loop never "
                  "comes to rest: the policy prior's margins are in bench.json under 'prior'); 'none', the loop is "
-                 "already unstable at the nominal gain; '(lc)', the nominal loop holds a small limit cycle of its own "
-                 "(a policy not smooth at its operating point), and the margin is where that swing doubles or the "
-                 "loop diverges.")
+                 "already unstable at the nominal gain; '(lc)', the nominal loop holds a limit cycle of its own "
+                 "(a policy not smooth at its operating point; the margins' note gives its swings), and the margin is "
+                 "where that swing doubles or the loop diverges.")
 
 
 def response_cell(labels: list[str]) -> Any:

@@ -50,7 +50,8 @@ def catalog_markdown(root: Path | None = None) -> str:
         "",
         RESPONSE_LEGEND.replace(" Over several seeds, how many of them ended each way.", ""),
         "",
-        MARGIN_LEGEND.replace("in bench.json under 'prior'", "in the run's metrics.json, margins.empirical.prior"),
+        MARGIN_LEGEND.replace("in bench.json under 'prior'", "in the run's metrics.json, margins.empirical.prior")
+        .replace("the margins' note", "metrics.json's margins.empirical.note"),
         "",
         "Each plant's nominal test is set beside the study's own figures (\"beside the study\"). " + bound_note(),
         "",
