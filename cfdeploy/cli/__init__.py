@@ -5,4 +5,4 @@ as it is imported, so this import's order is the order ``cfdeploy --help``
 lists them in (commands first, then the ``models`` group).
 """
 
-from cfdeploy.cli import sim, train, models, fly, emulate, report, bench, replay, calibrate  # noqa: F401  # isort: skip
+from cfdeploy.cli import sim, train, sweep, models, fly, emulate, report, bench, replay, calibrate  # noqa: F401  # isort: skip

@@ -16,7 +16,8 @@ def bench(
     plant: list[str] = typer.Option([], help="plants to run (repeatable, or comma-separated; default: every plant)"),
     controllers: Optional[str] = typer.Option(None, help="comma-separated shipped controllers, e.g. lqi,td3 (default: every one)"),
     seeds: Optional[int] = typer.Option(None, help="seeds of each noisy test (default: 5)"),
-    jobs: Optional[int] = typer.Option(None, help="worker processes (default: 2, both cores of the reference machine)"),
+    jobs: Optional[int] = typer.Option(None, help="worker processes (default: the machine's CPU count)"),
+    address: Optional[str] = typer.Option(None, help="run the jobs as Ray tasks on the Ray cluster whose head is at HOST:PORT instead of a process pool (the sweep extra); the figures are the same"),
     test_margins: bool = typer.Option(False, "--test-margins", help="margins of each test's own loop (its delay, actuator limits and dynamics) instead of the nominal plant's; minutes for the AUV's operational test"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="report directory (default: runs/<time>-bench): bench.html, bench.md with its PNGs, bench.json"),
 ) -> None:
@@ -32,6 +33,12 @@ def bench(
         config.seeds = seeds
     if jobs is not None:
         config.jobs = jobs
+    if address is not None:
+        from cfdeploy.study.ray_engine import check_address, require_ray
+
+        require_ray()
+        check_address(address)
+        config.address = address
     the_plan = plan(config)  # checks every option before anything is written
     target = claim_run_dir(out_dir) if out_dir is not None else new_run_dir(Path("runs"), "bench")
     with Progress(TextColumn("bench"), BarColumn(), TextColumn("{task.completed}/{task.total} jobs"), TextColumn("{task.description}"),
@@ -41,6 +48,7 @@ def bench(
     document = bench_document(result)
     write_bench(result, target, document)
     print_document(document, out)
-    err.print(f"bench: {len(the_plan.jobs)} jobs in {result.wall_s:.1f} s on {config.jobs} worker process(es); "
+    where = f"as Ray tasks on {address}" if address is not None else f"on {config.jobs} worker process(es)"
+    err.print(f"bench: {len(the_plan.jobs)} jobs in {result.wall_s:.1f} s {where}; "
               f"report: {target / 'bench.html'}, {target / 'bench.md'}, {target / 'bench.json'}", highlight=False, markup=False,
               soft_wrap=True)

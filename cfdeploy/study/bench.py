@@ -23,8 +23,11 @@ plant repeats them; ``test_margins`` computes them per test instead, with the
 test's structural perturbations (its delay, actuator limits and dynamics),
 which costs minutes for the AUV's operational test.
 
-Jobs run in a process pool (``jobs`` workers, both cores by default), the
-longest first.
+Jobs run in a process pool (``jobs`` workers, one per CPU by default), the
+longest first; or, given ``address``, as Ray tasks on that cluster
+(``cfdeploy.study.ray_engine``, the sweep extra). Each job is deterministic
+(its seed is its own), and the results are kept in the plan's order, so the
+figures do not depend on where or in which order the jobs ran.
 """
 
 from __future__ import annotations
@@ -49,13 +52,14 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.ray_engine import cpu_count
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration
 from sim.scenarios import SCENARIOS
 
 DEFAULT_SEEDS = 5
-DEFAULT_JOBS = 2
+DEFAULT_JOBS = cpu_count()
 TRACE_POINTS = 1500  # samples kept of each seed-0 run for the figures
 # -- what runs -----------------------------------------------------------------------------------------
 
@@ -137,6 +141,7 @@ class BenchConfig:
     jobs: int = DEFAULT_JOBS
     test_margins: bool = False
     models_root: Path | None = None
+    address: str | None = None  # a Ray cluster's head (HOST:PORT): the jobs run there as Ray tasks
 
 
 @dataclass
@@ -259,26 +264,35 @@ class BenchResult:
 
 
 def run_bench(config: BenchConfig, progress: Callable[[int, int, str], None] | None = None) -> BenchResult:
-    """Run every job of the plan, in ``config.jobs`` worker processes (in this one for jobs = 1)."""
+    """Run every job of the plan: in ``config.jobs`` worker processes (in this one for jobs = 1), or as Ray tasks
+    on the cluster at ``config.address``; the results in the plan's order either way."""
     the_plan = plan(config)
     started = time.perf_counter()
     stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    results: list[dict[str, Any]] = []
-    total = len(the_plan.jobs)
-    if config.jobs == 1:
-        for job in the_plan.jobs:
-            results.append(run_job(job))
-            if progress:
-                progress(len(results), total, f"{job.test.key} {job.controller}")
+    jobs = the_plan.jobs
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    finished = 0
+
+    def done(index: int, result: dict[str, Any]) -> None:
+        nonlocal finished
+        results[index], finished = result, finished + 1
+        if progress:
+            progress(finished, len(jobs), f"{jobs[index].test.key} {jobs[index].controller}")
+
+    if config.address is not None:
+        from cfdeploy.study.ray_engine import ray_session, run_tasks
+
+        with ray_session(config.address) as ray:
+            run_tasks(ray, run_job, jobs, done)
+    elif config.jobs == 1:
+        for i, job in enumerate(jobs):
+            done(i, run_job(job))
     else:
         with ProcessPoolExecutor(max_workers=config.jobs) as pool:
-            futures = {pool.submit(run_job, job): job for job in the_plan.jobs}
+            futures = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
-                job = futures[future]
-                results.append(future.result())
-                if progress:
-                    progress(len(results), total, f"{job.test.key} {job.controller}")
-    return BenchResult(config, the_plan, results, time.perf_counter() - started, stamp)
+                done(futures[future], future.result())
+    return BenchResult(config, the_plan, [r for r in results if r is not None], time.perf_counter() - started, stamp)
 
 
 def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
@@ -333,6 +347,12 @@ def _figure(test: BenchTest, result: BenchResult) -> bytes | None:
     return overlay_png(traces, reference, f"{test.plant}: {test.title}{seed}", spec.output_unit, spec.input_name, spec.input_unit)
 
 
+def _where(config: BenchConfig) -> str:
+    if config.address is not None:
+        return f"as Ray tasks on the cluster at {config.address}"
+    return f"on {config.jobs} worker process{'es' if config.jobs > 1 else ''}"
+
+
 def bench_document(result: BenchResult) -> Any:
     """The report: one table per plant and test (a row per controller), and a figure of each."""
     from cfdeploy import __version__
@@ -342,7 +362,7 @@ def bench_document(result: BenchResult) -> Any:
     summary = summarise(result)
     doc = Document("Benchmark study", subtitle=(
         f"cfdeploy {__version__}, {result.started_utc}, {platform.node()} ({os.cpu_count()} CPUs); {len(result.plan.jobs)} runs "
-        f"and margin tests in {result.wall_s:.1f} s on {config.jobs} worker process{'es' if config.jobs > 1 else ''}; "
+        f"and margin tests in {result.wall_s:.1f} s {_where(config)}; "
         f"noisy tests over {config.seeds} seed{'s' if config.seeds > 1 else ''}."
     ))
     margins_text = ("GM_dB and DM_s: the empirical margins of each test's own loop (its structural perturbations included)."

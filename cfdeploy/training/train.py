@@ -181,11 +181,14 @@ class TrainResult:
 
 
 def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
-          init: Path | None = None) -> TrainResult:
+          init: Path | None = None, episodes: Callable[[int, float], None] | None = None) -> TrainResult:
     """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths.
 
     ``init``: a training saved by this function (its ``<algo>.zip``) to go on
     from, on this training's environment; the record says so (``continued_from``).
+    ``progress(done, total)``: every 500 steps; ``episodes(done, mean_return)``: at
+    the end of every episode, with the mean return of the last ten (what a
+    sweep's early stopping reads).
     """
     if settings.plant not in TRAINING:
         raise BadInput(f"unknown plant {settings.plant!r}; choose one of {', '.join(TRAINING)}")
@@ -196,7 +199,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
-        result = train_tdmpc2(settings, out_dir, progress=progress, init=init)
+        result = train_tdmpc2(settings, out_dir, progress=progress, init=init, episodes=episodes)
         return TrainResult(result.onnx_path, result.config_path, result.curve_path, result.wall_time_s, result.parity_error)
     import stable_baselines3
     import torch
@@ -223,6 +226,8 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
                 if "episode" in info:
                     curve_steps.append(self.num_timesteps)
                     curve_returns.append(float(info["episode"]["r"]))
+                    if episodes is not None:
+                        episodes(self.num_timesteps, float(np.mean(curve_returns[-10:])))
             if progress is not None and self.num_timesteps % 500 == 0:
                 progress(self.num_timesteps, settings.steps)
             return True

@@ -52,8 +52,12 @@ def _previous_record(checkpoint: Path) -> dict[str, Any]:
 
 
 def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
-                 sizes=None, opt=None, log: Callable[[str], None] | None = None, init: Path | None = None) -> TdMpc2Result:
-    """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc)."""
+                 sizes=None, opt=None, log: Callable[[str], None] | None = None, init: Path | None = None,
+                 episodes: Callable[[int, float], None] | None = None) -> TdMpc2Result:
+    """Train on ``settings.plant`` for ``settings.steps`` environment steps, then export (see the module doc).
+
+    ``episodes(done, mean_return)``: at the end of every episode, the mean return of the last ten.
+    """
     torch.set_num_threads(1)
     sizes = sizes or TdMpc2Sizes()
     opt = opt or TdMpc2Training(seed_steps=min(TdMpc2Training().seed_steps, max(settings.steps // 5, 10)))
@@ -90,6 +94,8 @@ def train_tdmpc2(settings, out_dir: Path, progress: Callable[[int, int], None] |
         if terminated or truncated:
             curve_steps.append(step + 1)
             curve_returns.append(ep_return)
+            if episodes is not None:
+                episodes(step + 1, float(np.mean(curve_returns[-10:])))
             if log is not None:
                 log(f"episode {episode} step {step + 1} return {ep_return:.2f} {last_losses}")
             obs, _ = env.reset()
