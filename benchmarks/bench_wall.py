@@ -1,6 +1,6 @@
 """Wall time of `cfdeploy bench` as a user runs it: a fresh process, the whole default study.
 
-    python benchmarks/bench_wall.py                      # the default bench (every plant, 5 seeds, 2 jobs)
+    python benchmarks/bench_wall.py                      # the default bench (every plant, 5 seeds, a job per CPU)
     python benchmarks/bench_wall.py --plant nmp --jobs 1 # any bench options pass through
 
 Prints the wall time, the machine's CPU count and its load average before and

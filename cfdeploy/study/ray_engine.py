@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import ipaddress
 import logging
 import os
 import socket
@@ -27,6 +28,8 @@ from cfdeploy.runtime.errors import BadInput
 SWEEP_EXTRA = "pip install -e '.[sweep]'"
 LOCAL_OBJECT_STORE_BYTES = 128 * 1024**2  # the jobs pass small dicts: the store needs little
 ADDRESS_TIMEOUT_S = 5.0
+GCS_CONNECT_TRIES = 3
+CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # 0: every Ray address on this host is 127.0.0.1
 
 
 def require_ray(search: bool = False) -> None:
@@ -62,6 +65,16 @@ def check_address(address: str) -> None:
         raise BadInput(f"--address: no Ray head answers at {address} ({exc.strerror or exc.__class__.__name__})") from None
 
 
+def _is_loopback(address: str) -> bool:
+    host = address.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _source_root() -> str:
     import cfdeploy
 
@@ -74,15 +87,25 @@ def ray_session(address: str | None, cpus: int | None = None) -> Iterator[Any]:
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     if address is not None:
         check_address(address)
+    # Ray swaps 127.0.0.1 (a local instance's, or a head's on this host) for the host's outward address unless told
+    # there is no cluster beyond this host: its switch is read from the environment as ray is imported.
+    loopback = address is None or _is_loopback(address)
+    os.environ[CLUSTER_SWITCH] = "0" if loopback else "1"
     import ray
+    import ray._private.ray_constants as ray_constants
+
+    ray_constants.ENABLE_RAY_CLUSTER = not loopback  # where ray was imported before (a test run): the same switch
 
     python_path = os.pathsep.join(p for p in (_source_root(), os.environ.get("PYTHONPATH", "")) if p)
     common = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
-                  runtime_env={"env_vars": {"PYTHONPATH": python_path, "RAY_USAGE_STATS_ENABLED": "0"}})
+                  runtime_env={"env_vars": {"PYTHONPATH": python_path, "RAY_USAGE_STATS_ENABLED": "0",
+                                            CLUSTER_SWITCH: os.environ[CLUSTER_SWITCH]}})
     if address is None:
         ray.init(address="local", num_cpus=cpus, object_store_memory=LOCAL_OBJECT_STORE_BYTES, _node_ip_address="127.0.0.1",
                  **common)
     else:
+        # Something that answers at the address but is not a Ray head: a few tries, not Ray's twenty of 35 s each.
+        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(GCS_CONNECT_TRIES))
         try:
             ray.init(address=address, **common)
         except (ConnectionError, RuntimeError) as exc:

@@ -33,6 +33,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -203,6 +204,7 @@ def trial_name(config: dict[str, Any], trial_id: str) -> str:
 
 def run_trial(config: dict[str, Any]) -> None:
     """One trial: train, export, score on the bench's tests; reports to Tune as it goes (a Tune function trainable)."""
+    import ray
     from ray import tune
 
     from cfdeploy.training.train import TrainSettings, train
@@ -222,7 +224,8 @@ def run_trial(config: dict[str, Any]) -> None:
     record = json.loads(result.config_path.read_text())
     scored = score_policy(result.onnx_path, config["plant"], config["algo"], config["metric"], config["eval_seeds"])
     summary = {"trial_dir": str(trial_dir), "onnx": str(result.onnx_path), "final_mean_return": record.get("final_mean_return"),
-               "train_wall_s": result.wall_time_s, "wall_s": time.perf_counter() - started, **scored}
+               "train_wall_s": result.wall_time_s, "wall_s": time.perf_counter() - started,
+               "ray": {"cluster": ray.get_runtime_context().gcs_address, "node": ray.get_runtime_context().get_node_id()}, **scored}
     (trial_dir / "score.json").write_text(json.dumps(summary, indent=1) + "\n")
     score = scored["score"] if scored["score"] is not None else -math.inf
     tune.report({"score": score, "final_mean_return": record.get("final_mean_return") or math.nan, "scored": 1})
@@ -330,6 +333,7 @@ def run_sweep(config: SweepConfig, watch: Callable[[str, dict[str, Any]], None] 
     config.check()
     config.out = Path(config.out).resolve()
     config.out.mkdir(parents=True, exist_ok=True)
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's older reporter, silent at verbose 0: the terminal is the CLI's
     started = time.perf_counter()
     with ray_session(config.address, cpus=config.jobs) as ray:
         from ray import tune
@@ -377,7 +381,7 @@ def _trial_record(result: Any) -> dict[str, Any]:
     if result.error is not None:
         item["error"] = " ".join(str(result.error).split())[-500:]
     if scored is not None:
-        item.update({k: scored[k] for k in ("score", "rejected", "tests", "final_mean_return", "train_wall_s", "wall_s")})
+        item.update({k: scored[k] for k in ("score", "rejected", "tests", "final_mean_return", "train_wall_s", "wall_s", "ray")})
     return item
 
 
