@@ -146,6 +146,29 @@ def test_a_sweep_runs_on_the_ray_head_at_its_address(tmp_path, ray_head):
     assert (out / "best" / "nmp" / "td3.onnx").is_file() and record["config"]["address"] == ray_head
 
 
+@pytest.mark.slow  # imports Ray
+def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials():
+    from ray.tune.experiment import Trial
+
+    from cfdeploy.study.sweep import SweepConfig, _per_group_scheduler
+
+    scheduler = _per_group_scheduler(SweepConfig(plants=["nmp", "tms"], algos=["td3"], out=Path("unused"), steps=3000))
+
+    def trial(plant: str, i: int) -> Trial:
+        made = Trial("run_trial", config={"plant": plant, "algo": "td3"}, stub=True, trial_id=f"{plant}{i}")
+        scheduler.on_trial_add(None, made)
+        return made
+
+    def at_grace(made: Trial, mean_return: float) -> str:  # the first rung: a quarter of the steps
+        return scheduler.on_trial_result(None, made, {"timesteps": 750, "mean_return": mean_return})
+
+    nmp_first, tms_first, nmp_second = trial("nmp", 0), trial("tms", 0), trial("nmp", 1)
+    assert at_grace(nmp_first, -100.0) == "CONTINUE"
+    assert at_grace(tms_first, -1000.0) == "CONTINUE"  # far worse than nmp's, but the first of its kind
+    assert at_grace(nmp_second, -200.0) == "STOP"  # below the nmp trials' median at that rung
+    assert scheduler.on_trial_result(None, trial("nmp", 2), {"timesteps": 600, "mean_return": -900.0}) == "CONTINUE"  # before grace
+
+
 def _figures(path: Path) -> dict:
     data = json.loads(path.read_text())
     results = [{k: v for k, v in item.items() if k != "wall_s"} for item in data["results"]]
@@ -170,7 +193,8 @@ def test_nothing_that_flies_imports_ray_or_torch(tmp_path):
     code = ("import sys\n"
             "import cfdeploy.cli, cfdeploy.vehicles, cfdeploy.session.flight, cfdeploy.session.flight_loop, cfdeploy.safety\n"
             "from cfdeploy.cli.app import main\n"
-            f"assert main(['sim', '--plant', 'nmp', '--policy', {str(MODELS / 'nmp' / 'td3.onnx')!r}, '--out', {str(tmp_path / 'run')!r}]) == 0\n"
+            f"args = ['sim', '--plant', 'nmp', '--policy', {str(MODELS / 'nmp' / 'td3.onnx')!r}, '--no-margins']\n"
+            f"assert main(args + ['--out', {str(tmp_path / 'run')!r}]) == 0\n"
             "print(sorted(m for m in ('ray', 'torch', 'optuna', 'stable_baselines3') if m in sys.modules))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT,
                           env={**os.environ, "PYTHONPATH": str(ROOT)})

@@ -93,6 +93,7 @@ def sweep(
             out.print(f"best {plant_name}/{algo_name}: {chosen['trial']} (score {chosen['score']:.4g}) -> {chosen['onnx']}",
                       highlight=False, markup=False, soft_wrap=True)
     missing = [f"{p}/{a}" for p in config.plants for a in config.algos if a not in record["best"].get(p, {})]
-    if missing:
-        err.print(f"no trial of {', '.join(missing)} passed the bench's tests (sweep.json says why)", highlight=False, markup=False)
     err.print(f"sweep: {config.out / 'sweep.json'}", highlight=False, markup=False, soft_wrap=True)
+    if missing:  # nothing to export for them: every trial failed, was stopped, or did not pass the bench's tests
+        err.print(f"no trial of {', '.join(missing)} passed the bench's tests (sweep.json says why)", highlight=False, markup=False)
+        raise typer.Exit(1)

@@ -188,7 +188,7 @@ def score_policy(onnx: Path, plant: str, algo: str, metric: str, eval_seeds: int
             value = (run.get("overall") or {}).get(metric)
             stable += bool(run.get("stable"))
             if not run.get("stable"):
-                rejected = rejected or f"{test.key} seed {seed}: not stable ({run.get('status')})"
+                rejected = rejected or f"{test.key} seed {seed}: not stable (run {run.get('status')})"
             elif value is None or not math.isfinite(value):
                 rejected = rejected or f"{test.key} seed {seed}: no {metric}"
             else:
@@ -280,8 +280,11 @@ def _per_group_scheduler(config: SweepConfig):
 
 def _searcher(config: SweepConfig):
     """Optuna over the experiment's ``hyper`` ranges, told each trial's final score only (early stopping is the scheduler's)."""
+    import optuna
     from ray.tune.search import ConcurrencyLimiter
     from ray.tune.search.optuna import OptunaSearch
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # the terminal is the sweep's
 
     class FinalScoreOptuna(OptunaSearch):
         def on_trial_result(self, trial_id, result):  # intermediate results carry no score
@@ -341,7 +344,11 @@ def run_sweep(config: SweepConfig, watch: Callable[[str, dict[str, Any]], None] 
         from cfdeploy.study.ray_engine import cluster_cpus
 
         concurrent = config.jobs if config.address is None else min(config.jobs, cluster_cpus(ray))
-        callbacks = [_watch_callback(watch)] if watch is not None else []
+        from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
+        # Tune's own records, without its TensorBoard logger (which complains of every NaN score of a report in progress).
+        os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"
+        callbacks = [JsonLoggerCallback(), CSVLoggerCallback(), *([_watch_callback(watch)] if watch is not None else [])]
         grids = []
         for i, (space, samples) in enumerate(experiments(config)):
             tuner = tune.Tuner(
@@ -376,8 +383,9 @@ def _trial_record(result: Any) -> dict[str, Any]:
         status = "rejected" if scored["score"] is None else "done"
     item = {"trial": trial_dir.name, "status": status, "plant": trial_config["plant"], "algo": trial_config["algo"],
             "seed": trial_config["seed"], "steps": trial_config["steps"], "hyperparameters": trial_config["hyper"],
-            "timesteps_reached": trial_config["steps"] if scored else metrics.get("timesteps"),
-            "last_mean_return": metrics.get("mean_return"), "dir": str(trial_dir)}
+            "timesteps_reached": trial_config["steps"] if scored else metrics.get("timesteps"), "dir": str(trial_dir)}
+    if scored is None:
+        item["last_mean_return"] = metrics.get("mean_return")  # what it was stopped on
     if result.error is not None:
         item["error"] = " ".join(str(result.error).split())[-500:]
     if scored is not None:
