@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 
 import numpy as np
@@ -122,3 +123,7 @@ def test_bad_bench_options_are_one_line(tmp_path, args, words):
     for word in words:
         assert word in lines[0]
     assert not (tmp_path / "b").exists()
+
+
+def test_the_bench_runs_a_worker_per_cpu_by_default():
+    assert BenchConfig().jobs == len(os.sched_getaffinity(0))

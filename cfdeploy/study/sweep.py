@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.study.ray_engine import cpu_count, ray_session
+from cfdeploy.study.ray_engine import cluster_cpus, cpu_count, ray_session
 
 LOWER_IS_BETTER = ("ISE", "ITAE", "IACE", "IACER", "t_s", "t_r", "e_ss", "M_p", "M_u")
 EARLY_STOPS = ("asha", "median", "none")
@@ -278,7 +278,7 @@ def _per_group_scheduler(config: SweepConfig):
     return FIFOScheduler() if config.early_stop == "none" else PerGroup()
 
 
-def _searcher(config: SweepConfig):
+def _searcher(concurrent: int):
     """Optuna over the experiment's ``hyper`` ranges, told each trial's final score only (early stopping is the scheduler's)."""
     import optuna
     from ray.tune.search import ConcurrencyLimiter
@@ -290,7 +290,7 @@ def _searcher(config: SweepConfig):
         def on_trial_result(self, trial_id, result):  # intermediate results carry no score
             return None
 
-    return ConcurrencyLimiter(FinalScoreOptuna(metric="score", mode="max", seed=0), max_concurrent=max(1, config.jobs))
+    return ConcurrencyLimiter(FinalScoreOptuna(metric="score", mode="max", seed=0), max_concurrent=concurrent)
 
 
 def _ranges(config: SweepConfig) -> dict[str, Any]:
@@ -338,23 +338,20 @@ def run_sweep(config: SweepConfig, watch: Callable[[str, dict[str, Any]], None] 
     config.out.mkdir(parents=True, exist_ok=True)
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's older reporter, silent at verbose 0: the terminal is the CLI's
     started = time.perf_counter()
+    # Tune's own records, without its TensorBoard logger (which complains of every NaN score of a report in progress).
+    os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"
     with ray_session(config.address, cpus=config.jobs) as ray:
         from ray import tune
-
-        from cfdeploy.study.ray_engine import cluster_cpus
-
-        concurrent = config.jobs if config.address is None else min(config.jobs, cluster_cpus(ray))
         from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
 
-        # Tune's own records, without its TensorBoard logger (which complains of every NaN score of a report in progress).
-        os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"
+        concurrent = config.jobs if config.address is None else min(config.jobs, cluster_cpus(ray))
         callbacks = [JsonLoggerCallback(), CSVLoggerCallback(), *([_watch_callback(watch)] if watch is not None else [])]
         grids = []
         for i, (space, samples) in enumerate(experiments(config)):
             tuner = tune.Tuner(
                 tune.with_resources(run_trial, {"cpu": 1}), param_space=space,
                 tune_config=tune.TuneConfig(num_samples=samples, scheduler=_per_group_scheduler(config),
-                                            search_alg=_searcher(config) if config.search else None,
+                                            search_alg=_searcher(concurrent) if config.search else None,
                                             max_concurrent_trials=concurrent if config.search is None else None),
                 run_config=tune.RunConfig(name=f"experiment{i}", storage_path=str(config.out / "tune"), verbose=0,
                                           callbacks=callbacks),
