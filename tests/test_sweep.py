@@ -152,7 +152,8 @@ def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials()
 
     from cfdeploy.study.sweep import SweepConfig, _per_group_scheduler
 
-    scheduler = _per_group_scheduler(SweepConfig(plants=["nmp", "tms"], algos=["td3"], out=Path("unused"), steps=3000))
+    config = SweepConfig(plants=["nmp", "tms"], algos=["td3"], out=Path("unused"), steps=3000, seeds=3)
+    scheduler = _per_group_scheduler(config)
 
     def trial(plant: str, i: int) -> Trial:
         made = Trial("run_trial", config={"plant": plant, "algo": "td3"}, stub=True, trial_id=f"{plant}{i}")
@@ -167,6 +168,8 @@ def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials()
     assert at_grace(tms_first, -1000.0) == "CONTINUE"  # far worse than nmp's, but the first of its kind
     assert at_grace(nmp_second, -200.0) == "STOP"  # below the nmp trials' median at that rung
     assert scheduler.on_trial_result(None, trial("nmp", 2), {"timesteps": 600, "mean_return": -900.0}) == "CONTINUE"  # before grace
+    config.seeds = 2  # a pair of trials per plant and algorithm: neither is stopped for starting slower
+    assert type(_per_group_scheduler(config)).__name__ == "FIFOScheduler"
 
 
 def _figures(path: Path) -> dict:

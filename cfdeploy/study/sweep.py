@@ -24,7 +24,7 @@ settings from ``space`` (ranges per hyperparameter), told each trial's score.
 Hopeless trials are stopped early (``early_stop``): ASHA, or the median
 stopping rule, on the mean return of the last ten episodes, reported at every
 episode's end, each (plant, algorithm) compared only with its own kind (returns
-of different plants do not compare). Ray is imported inside these functions only.
+of different plants do not compare), and only where it has three trials or more. Ray is imported inside these functions only.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from cfdeploy.study.ray_engine import cluster_cpus, cpu_count, ray_session
 LOWER_IS_BETTER = ("ISE", "ITAE", "IACE", "IACER", "t_s", "t_r", "e_ss", "M_p", "M_u")
 EARLY_STOPS = ("asha", "median", "none")
 SEARCHES = ("optuna",)
+MIN_TRIALS_TO_STOP = 3  # trials of one plant and algorithm before any is stopped early
 NOT_HYPERPARAMETERS = ("plant", "algo", "steps", "seed", "env")
 
 
@@ -235,7 +236,11 @@ def run_trial(config: dict[str, Any]) -> None:
 
 
 def _per_group_scheduler(config: SweepConfig):
-    """A scheduler that stops hopeless trials, each (plant, algorithm) judged against its own kind only."""
+    """A scheduler that stops hopeless trials, each (plant, algorithm) judged against its own kind only.
+
+    None is stopped where a plant and algorithm have fewer than ``MIN_TRIALS_TO_STOP`` trials: halving a pair
+    stops whichever seed starts slower, which says nothing of its hopes.
+    """
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler, MedianStoppingRule
 
     def make():
@@ -275,7 +280,8 @@ def _per_group_scheduler(config: SweepConfig):
         def debug_string(self) -> str:
             return "; ".join(f"{p}/{a}: {s.debug_string()}" for (p, a), s in self.groups.items())
 
-    return FIFOScheduler() if config.early_stop == "none" else PerGroup()
+    per_group = total_trials(config) // (len(config.plants) * len(config.algos))
+    return FIFOScheduler() if config.early_stop == "none" or per_group < MIN_TRIALS_TO_STOP else PerGroup()
 
 
 def _searcher(concurrent: int):
