@@ -32,15 +32,19 @@ GCS_CONNECT_TRIES = 3
 CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # 0: every Ray address on this host is 127.0.0.1
 
 
+def missing_extra(name: str) -> BadInput:
+    return BadInput(f"this needs the sweep extra ({SWEEP_EXTRA}): {name} is missing")
+
+
 def require_ray(search: bool = False) -> None:
     """BadInput naming the missing module of the sweep extra (found, not imported: cheap)."""
-    for name in ("ray", "ray.tune", *(("optuna",) if search else ())):
+    for name in ("ray", *(("optuna",) if search else ())):
         try:
             found = importlib.util.find_spec(name) is not None
         except (ImportError, ValueError):
             found = False
         if not found:
-            raise BadInput(f"this needs the sweep extra ({SWEEP_EXTRA}): {name} is missing")
+            raise missing_extra(name)
 
 
 def cpu_count() -> int:

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.study.ray_engine import cluster_cpus, cpu_count, ray_session
+from cfdeploy.study.ray_engine import cluster_cpus, cpu_count, missing_extra, ray_session
 
 LOWER_IS_BETTER = ("ISE", "ITAE", "IACE", "IACER", "t_s", "t_r", "e_ss", "M_p", "M_u")
 EARLY_STOPS = ("asha", "median", "none")
@@ -347,8 +347,11 @@ def run_sweep(config: SweepConfig, watch: Callable[[str, dict[str, Any]], None] 
     # Tune's own records, without its TensorBoard logger (which complains of every NaN score of a report in progress).
     os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"
     with ray_session(config.address, cpus=config.jobs) as ray:
-        from ray import tune
-        from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+        try:
+            from ray import tune
+            from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+        except ImportError as exc:  # ray without its tune extra's packages
+            raise missing_extra(f"ray[tune] ({exc.name or exc})") from None
 
         concurrent = config.jobs if config.address is None else min(config.jobs, cluster_cpus(ray))
         callbacks = [JsonLoggerCallback(), CSVLoggerCallback(), *([_watch_callback(watch)] if watch is not None else [])]
