@@ -122,7 +122,7 @@ def test_a_local_sweep_trains_every_seed_and_exports_the_best_by_the_bench(tmp_p
     for item in trials:
         _check_trial(item)
         assert set(item["tests"]) == {t.key for t in bench_tests("nmp")}
-    best = max(trials, key=lambda t: t["score"])
+    best = max(trials, key=lambda t: (t["stable_fraction"], t["score"]))  # the most stable, then the highest score
     chosen = record["best"]["nmp"]["td3"]
     assert chosen["trial"] == best["trial"] and f"best nmp/td3: {best['trial']}" in proc.stdout
     exported = out / "best" / "nmp" / "td3.onnx"

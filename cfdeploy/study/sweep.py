@@ -8,13 +8,14 @@ the bench's own code (``cfdeploy.study.bench``: ``bench_tests`` and ``run_job``,
 the nominal and perturbed tests, the AUV's operational one, the Crazyflie's
 realistic vehicle; a noisy test over ``eval_seeds`` seeds) and reports its
 score: minus the mean, over those tests, of the selection metric (ISE by
-default; lower is better). A trial with an unstable run, or without the
-metric on some run (a step that never settled has no t_s), is rejected. The
-bench's tests rank controllers by what they do in closed loop, which the
+default; lower is better), and the fraction of its runs the bench calls
+stable. A trial with a run the loop stopped (diverged, faulted), or without
+the metric on some run (a step that never settled has no t_s), is rejected.
+The bench's tests rank controllers by what they do in closed loop, which the
 training return (a discounted, clipped reward on random references) does not.
 
-The best trial per plant and algorithm is the one with the highest score; its
-files are copied to ``<out>/best/<plant>/``; ``<out>/sweep.json`` holds every
+The best trial per plant and algorithm is the one with the most stable runs,
+and among those the highest score; its files are copied to ``<out>/best/<plant>/``; ``<out>/sweep.json`` holds every
 trial's settings, status and figures.
 
 A grid (``grid``: a list of values per hyperparameter) runs as one Tune
@@ -176,11 +177,17 @@ class SweepConfig:
 
 
 def score_policy(onnx: Path, plant: str, algo: str, metric: str, eval_seeds: int) -> dict[str, Any]:
-    """The exported policy on its plant's bench tests: per test the mean of ``metric`` and the stable runs; the score."""
+    """The exported policy on its plant's bench tests: per test the mean of ``metric`` and the stable runs; the score.
+
+    Rejected: a run the loop stopped (the output diverged, the policy faulted) or one without the metric.
+    A run that completed but that the bench calls not stable (its error's oscillation grows in the last
+    segment) is counted in ``stable_fraction``, which ranks before the score.
+    """
     from cfdeploy.study.bench import Job, bench_tests, run_job
 
     figures: dict[str, dict[str, Any]] = {}
     rejected = None
+    stable_runs = runs = 0
     for test in bench_tests(plant):
         values, stable = [], 0
         seeds = range(eval_seeds) if test.noisy else range(1)
@@ -188,15 +195,16 @@ def score_policy(onnx: Path, plant: str, algo: str, metric: str, eval_seeds: int
             run = run_job(Job("run", test, algo, str(onnx), seed))
             value = (run.get("overall") or {}).get(metric)
             stable += bool(run.get("stable"))
-            if not run.get("stable"):
-                rejected = rejected or f"{test.key} seed {seed}: not stable (run {run.get('status')})"
+            if run.get("status") != "complete":
+                rejected = rejected or f"{test.key} seed {seed}: the run stopped ({run.get('status')})"
             elif value is None or not math.isfinite(value):
                 rejected = rejected or f"{test.key} seed {seed}: no {metric}"
             else:
                 values.append(float(value))
         figures[test.key] = {metric: (sum(values) / len(values)) if values else None, "stable": [stable, len(seeds)]}
+        stable_runs, runs = stable_runs + stable, runs + len(seeds)
     score = None if rejected else -sum(f[metric] for f in figures.values()) / len(figures)
-    return {"score": score, "rejected": rejected, "tests": figures}
+    return {"score": score, "stable_fraction": stable_runs / runs, "rejected": rejected, "tests": figures}
 
 
 def trial_name(config: dict[str, Any], trial_id: str) -> str:
@@ -395,14 +403,16 @@ def _trial_record(result: Any) -> dict[str, Any]:
     if result.error is not None:
         item["error"] = " ".join(str(result.error).split())[-500:]
     if scored is not None:
-        item.update({k: scored[k] for k in ("score", "rejected", "tests", "final_mean_return", "train_wall_s", "wall_s", "ray")})
+        item.update({k: scored[k] for k in ("score", "stable_fraction", "rejected", "tests", "final_mean_return", "train_wall_s",
+                                            "wall_s", "ray")})
     return item
 
 
 def _export_best(trials: list[dict[str, Any]], best_dir: Path) -> dict[str, dict[str, Any]]:
-    """The highest score per plant and algorithm, its files copied to best/<plant>/ (the lowest seed on a tie)."""
+    """Per plant and algorithm the most stable runs, then the highest score (then the lowest seed); copied to best/<plant>/."""
     best: dict[str, dict[str, Any]] = {}
-    for item in sorted((t for t in trials if t["status"] == "done"), key=lambda t: (-t["score"], t["seed"], t["trial"])):
+    ranked = sorted((t for t in trials if t["status"] == "done"), key=lambda t: (-t["stable_fraction"], -t["score"], t["seed"], t["trial"]))
+    for item in ranked:
         if item["algo"] in best.get(item["plant"], {}):
             continue
         target = best_dir / item["plant"]
@@ -410,6 +420,7 @@ def _export_best(trials: list[dict[str, Any]], best_dir: Path) -> dict[str, dict
         for path in Path(item["dir"]).glob(f"{item['algo']}.*"):
             shutil.copy2(path, target / path.name)
         best.setdefault(item["plant"], {})[item["algo"]] = {"trial": item["trial"], "score": item["score"],
+                                                          "stable_fraction": item["stable_fraction"],
                                                           "onnx": str(target / f"{item['algo']}.onnx")}
     return best
 
@@ -418,7 +429,8 @@ def _config_record(config: SweepConfig) -> dict[str, Any]:
     data = dataclasses.asdict(config)
     data["out"] = str(config.out)
     data["space"] = {k: {"low": lo, "high": hi, "log": log} for k, (lo, hi, log) in config.space.items()}
-    data["selection"] = f"max score = -(mean over the plant's bench tests of {config.metric}); unstable trials rejected"
+    data["selection"] = (f"the most stable bench runs, then the highest score = -(mean over the plant's bench tests of {config.metric}); "
+                         "a trial with a run that diverged or faulted is rejected")
     return data
 
 
