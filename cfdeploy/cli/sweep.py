@@ -30,7 +30,7 @@ def sweep(
     space: list[str] = typer.Option([], help="--search: a hyperparameter's range, NAME=LOW:HIGH or NAME=LOW:HIGH:log (repeatable)"),
     early_stop: str = typer.Option("asha", help="stop hopeless trials on their training return, each (plant, algorithm) against its own: asha, median or none"),
     grace: Optional[int] = typer.Option(None, help="no trial is stopped early before this many steps (default: a quarter of --steps)"),
-    select: str = typer.Option("ISE", help="the bench metric that chooses the best trial (its mean over the plant's bench tests; lower is better)"),
+    select: str = typer.Option("ISE", help="the bench metric that ranks the trials (its mean over the plant's bench tests; lower is better), after their share of stable runs"),
     eval_seeds: int = typer.Option(2, help="seeds of each noisy bench test in a trial's score"),
     address: Optional[str] = typer.Option(None, help="the Ray cluster's head, HOST:PORT (default: a local Ray instance of --jobs CPUs)"),
     jobs: Optional[int] = typer.Option(None, help="trials at once (default: the machine's CPU count; with --address, at most the cluster's CPUs)"),
