@@ -90,7 +90,8 @@ def sweep(
               highlight=False, markup=False, soft_wrap=True)
     for plant_name, algos in record["best"].items():
         for algo_name, chosen in algos.items():
-            out.print(f"best {plant_name}/{algo_name}: {chosen['trial']} (score {chosen['score']:.4g}) -> {chosen['onnx']}",
+            out.print(f"best {plant_name}/{algo_name}: {chosen['trial']} (score {chosen['score']:.4g}, "
+                      f"{chosen['stable_fraction']:.0%} of its bench runs stable) -> {chosen['onnx']}",
                       highlight=False, markup=False, soft_wrap=True)
     missing = [f"{p}/{a}" for p in config.plants for a in config.algos if a not in record["best"].get(p, {})]
     err.print(f"sweep: {config.out / 'sweep.json'}", highlight=False, markup=False, soft_wrap=True)
