@@ -26,9 +26,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cfdeploy.controllers.onnx_io import OPSET, attach_card, strip_provenance
 from cfdeploy.runtime.card import ActionSpec, ModelCard
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.controllers.onnx_io import OPSET, attach_card, strip_provenance
 
 PARITY_SAMPLES = 10_000
 PARITY_TOLERANCE = 1e-5

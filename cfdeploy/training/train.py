@@ -291,14 +291,10 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
                 if "episode" in info:
                     curve_steps.append(self.num_timesteps)
                     curve_returns.append(float(info["episode"]["r"]))
-<<<<<<< HEAD
-            if progress is not None and self.num_timesteps // 500 > self.reported:
-                self.reported = self.num_timesteps // 500
-=======
                     if episodes is not None:
                         episodes(self.num_timesteps, float(np.mean(curve_returns[-10:])))
-            if progress is not None and self.num_timesteps % 500 == 0:
->>>>>>> sweep
+            if progress is not None and self.num_timesteps // 500 > self.reported:
+                self.reported = self.num_timesteps // 500
                 progress(self.num_timesteps, settings.steps)
             return True
 
