@@ -53,14 +53,24 @@ class ModelRuns:
         perturb = perturb or PerturbationOptions()
         key = (scenario, profile or default_profile(self.plant), repr(perturb))
         if (key, margins) not in self._metrics:
-            if key not in self._loops:
-                config = SimConfig(plant=self.plant, policy=str(self.path), scenario=scenario, profile=profile, margins=margins,
-                                   perturb=perturb)
-                run = prepare(config)
-                self._loops[key] = (run, closed_loop(run, run.plant, run.profile))
-            run, result = self._loops[key]
+            run, result = self._loop(key, scenario, profile, perturb, margins)
             self._metrics[(key, margins)] = measure(run, result, margins=margins)
         return self._metrics[(key, margins)]
+
+    def result(self, scenario: str = "nominal", profile: str | None = None, perturb: PerturbationOptions | None = None) -> LoopResult:
+        """The run's loop (its log's rows), made once as for ``metrics``."""
+        perturb = perturb or PerturbationOptions()
+        key = (scenario, profile or default_profile(self.plant), repr(perturb))
+        return self._loop(key, scenario, profile, perturb, margins=False)[1]
+
+    def _loop(self, key: tuple[str, str, str], scenario: str, profile: str | None, perturb: PerturbationOptions,
+              margins: bool) -> tuple[SimRun, LoopResult]:
+        if key not in self._loops:
+            config = SimConfig(plant=self.plant, policy=str(self.path), scenario=scenario, profile=profile, margins=margins,
+                               perturb=perturb)
+            run = prepare(config)
+            self._loops[key] = (run, closed_loop(run, run.plant, run.profile))
+        return self._loops[key]
 
 
 def judge(name: str, metrics: dict[str, Any]) -> Check:

@@ -11,6 +11,7 @@ from cfdeploy.reporting.format import fmt
 from cfdeploy.session.simulate import default_profile
 from cfdeploy.study.acceptance import ModelRuns, acceptance
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text
+from cfdeploy.study.objective import training_cost
 from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
 from cfdeploy.study.study_tables import COMPARISON_COLUMNS, bound_note, compare, comparison_cells
 from sim.plants import PLANTS
@@ -101,11 +102,23 @@ def catalog_markdown(root: Path | None = None) -> str:
 def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], others: list[str]) -> list[str]:
     """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, and the verdict."""
     held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
+    columns = [*COMPARISON_COLUMNS, "J (training cost)", "integral of e at the end"]
     lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
-             "| " + " | ".join(COMPARISON_COLUMNS) + " |", "|---" * len(COMPARISON_COLUMNS) + "|"]
+             "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for path in paths:
         overall = runs[path].metrics(scenario="nominal", margins=True)["overall"]
         holds = {scenario: bool(runs[path].metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
         item = compare(plant, path.stem, overall.get("M_p"), overall.get("t_s"), holds)
-        lines.append("| " + " | ".join(comparison_cells(item, fmt)) + " |")
-    return [*lines, ""]
+        cost = training_cost(plant, runs[path].result(scenario="nominal"))
+        cost_cells = ["-", "-"] if cost is None else [fmt(cost.J), fmt(cost.integral_e_end)]
+        lines.append("| " + " | ".join([*comparison_cells(item, fmt), *cost_cells]) + " |")
+    return [*lines, "", COST_NOTE, ""]
+
+
+COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/study/objective.py): the "
+             "plant's quadratic cost in deviations from the reference's equilibrium, the integral of the error as it is. "
+             "It grows for as long as that integral stays away from zero, so under it an overshoot that returns the "
+             "integral to zero is part of the optimum, and a response that never overshoots pays its lag's area squared "
+             "for every second left. The LQI is designed on the same weights for the integral's deviation from its own "
+             "equilibrium, so its J here is large by design. A learned controller with a lower J than another is better "
+             "at what it was trained for, whatever its M_p.")
