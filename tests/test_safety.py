@@ -11,6 +11,7 @@ effect, on the realistic plant.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.profiles import Profile
 from cfdeploy.safety import (
     AIRBORNE,
+    BLIND,
     COMMAND,
     PREFLIGHT,
     TICK,
@@ -69,6 +71,8 @@ class Flight:
         self.z, self.vz, self.vbat, self.var = 0.0, 0.0, 3.9, 1e-5
         self.stops = 0
         self.last = None
+        self.frozen: Telemetry | None = None  # a telemetry gap: the newest sample stays this one
+        self.uplink_age_s: float | None = None  # how long since the vehicle answered (None: the backend cannot tell)
 
     def telemetry(self, age_s: float = 0.004, **over) -> Telemetry:
         values = dict(t_s=self.t - age_s, z_m=self.z, vz_m_s=self.vz, vbat_v=self.vbat, var_z_m2=self.var)
@@ -79,18 +83,23 @@ class Flight:
         return self.m.preflight(self.t, self.telemetry(**over) if telemetry == "nominal" else telemetry, link_alive=link_alive, card=card,
                                 round_trip_s=round_trip_s)
 
-    def tick(self, *, link_alive=True, thrust_n=None, overruns=0, stop=False, telemetry="nominal", **over):
+    def tick(self, *, link_alive=True, thrust_n=None, overruns=0, stop=False, telemetry="nominal", uplink_age_s="nominal", **over):
         self.t += DT
         if stop:
             self.stops += 1
         if thrust_n is None:
             thrust_n = HOVER_N if self.m.reference_m(self.t) is not None else math.nan
-        tel = self.telemetry(**over) if telemetry == "nominal" else telemetry
-        self.last = self.m.step(self.t, tel, link_alive=link_alive, thrust_n=thrust_n, overruns=overruns, stop_requests=self.stops)
+        if telemetry == "nominal":
+            telemetry = self.frozen if self.frozen is not None and not over else self.telemetry(**over)
+        uplink = self.uplink_age_s if uplink_age_s == "nominal" else uplink_age_s
+        self.last = self.m.step(self.t, telemetry, link_alive=link_alive, thrust_n=thrust_n, overruns=overruns,
+                                stop_requests=self.stops, uplink_age_s=uplink)
         self._follow(self.last)
         return self.last
 
     def _follow(self, command) -> None:
+        if self.frozen is not None:
+            return  # a gap: the vehicle flies on, but nothing of it is seen (the dead reckoning is the machine's)
         if command.phase in (Phase.TAKEOFF, Phase.FLYING):
             self.z = self.m.reference_m(self.t + DT)
         elif command.phase in (Phase.LANDING, Phase.FAILSAFE_LANDING):
@@ -114,16 +123,29 @@ class Flight:
             Phase.LANDING: ["preflight", "takeoff", "takeoff_done", "profile_done"],
             Phase.FAILSAFE_LANDING: ["preflight", "takeoff", "takeoff_done", "stop"],
             Phase.LANDED: ["preflight", "takeoff", "takeoff_done", "profile_done", "touchdown"],
+            Phase.HOLD: ["preflight", "takeoff", "takeoff_done", "gap"],
+            Phase.BLIND_DESCENT: ["preflight", "takeoff", "takeoff_done", "gap", "gap_too_long"],
         }[phase]
         for step in path:
             if step == "preflight":
                 assert self.preflight().ok
             elif step == "stop":
                 self.tick(stop=True)
+            elif step == "gap":
+                self.gap()
+                self.until("telemetry_gap")
             else:
                 self.until(step)
         assert self.m.phase is phase
         return self
+
+    def gap(self, uplink_age_s: float = 0.002) -> None:
+        """From now on the telemetry stops (the newest sample stays), and the vehicle answers ``uplink_age_s`` late."""
+        self.frozen, self.uplink_age_s = self.telemetry(), uplink_age_s
+
+    def back(self) -> None:
+        """The telemetry is back."""
+        self.frozen = None
 
 
 # -- the table, row by row ------------------------------------------------------------------------
@@ -153,10 +175,33 @@ def _after_a_stall(f: Flight):
     return f.tick()
 
 
+def _blind_climb(f: Flight) -> None:
+    """Make the dead reckoning say the vehicle falls fast, so the blind command asks for its most thrust."""
+    f.m._state.reckoning.vz_m_s = -1.0
+
+
+def _blind_limit(f: Flight, kind: str, ticks: int = 10):
+    """In HOLD or BLIND_DESCENT: the dead-reckoned vehicle falling, until ``kind`` limits the blind command (for the
+    clamp, the calibration's maximum just over hover: a heavy vehicle)."""
+    if kind == "thrust_clamp":
+        f.m._state.calibration = replace(CAL, max_thrust_n=HOVER_N * 1.05)
+    for _ in range(ticks):
+        _blind_climb(f)
+        command = f.tick()
+        if kind in command.limited:
+            break
+    return command
+
+
 TRIGGERS = {
     "host_stalled": _after_a_stall,
     "link_lost": lambda f: f.tick(link_alive=False),
     "stale_telemetry": lambda f: f.tick(age_s=0.15),
+    "telemetry_gap": lambda f: f.tick(age_s=0.15, uplink_age_s=0.002),
+    "link_silent": lambda f: f.tick(uplink_age_s=0.06),
+    "telemetry_back": lambda f: (f.back(), f.tick())[1],
+    "gap_too_long": lambda f: f.until("gap_too_long"),
+    "blind_touchdown": lambda f: f.until("blind_touchdown"),
     "estimate_not_finite": lambda f: f.tick(z_m=math.nan),
     "geofence_floor": lambda f: f.tick(z_m=-0.2),
     "ceiling": lambda f: f.tick(z_m=2.6),
@@ -171,9 +216,13 @@ TRIGGERS = {
     "profile_done": lambda f: f.until("profile_done"),
     "touchdown": lambda f: f.until("touchdown", max_ticks=20, z_m=0.01, vz_m_s=0.0),  # held for touchdown_hold_s
     "disarm": lambda f: f.tick(),
-    "thrust_clamp": lambda f: f.tick(thrust_n=10.0) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING) else _landing_overload(f),
+    "thrust_clamp": lambda f: (
+        f.tick(thrust_n=10.0) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING)
+        else _blind_limit(f, "thrust_clamp") if f.m.phase in BLIND else _landing_overload(f)
+    ),
     "thrust_rate_limit": lambda f: (
-        f.tick(thrust_n=f.last.thrust_n + 0.1) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING) else _landing_overload(f)
+        f.tick(thrust_n=f.last.thrust_n + 0.1) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING)
+        else _blind_limit(f, "thrust_rate_limit") if f.m.phase in BLIND else _landing_overload(f)
     ),
     "dead_man_envelope": lambda f: _held_back(f),
 }
@@ -182,6 +231,8 @@ TRIGGERS = {
 def _held_back(f: Flight):
     """Ask for a climb (the policy, or a landing under its reference) until the envelope holds it back: the rate
     limit lets the thrust rise 0.05 N a tick, and the envelope's 3 s hold allows only a few mN over hover."""
+    if f.m.phase in BLIND:
+        return _blind_limit(f, "dead_man_envelope", ticks=30)
     for _ in range(10):
         if f.m.phase in (Phase.TAKEOFF, Phase.FLYING):
             command = f.tick(thrust_n=HOVER_N + 0.05)

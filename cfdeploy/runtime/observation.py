@@ -38,6 +38,11 @@ class ObservationBuilder:
         self._t_prev: float | None = None
         self.obs = [0.0] * len(self.spec)
 
+    def skip_gap(self) -> None:
+        """The next tick integrates one nominal period, not the time since the last one: over a gap the controller
+        was not asked (a flight's telemetry gap), and its integral goes on from where it was."""
+        self._t_prev = None
+
     def build(self, signals: dict[str, float], reference: float, t: float) -> list[float]:
         """The observation at tick time ``t`` (s), as a list of floats; also updates the integral state.
 

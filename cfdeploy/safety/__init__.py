@@ -16,6 +16,7 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
 - ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
 - ``landing.py``: the built-in landing controller;
+- ``blind.py``: dead reckoning, what HOLD and BLIND_DESCENT fly on through a telemetry gap;
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
 - ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
 
@@ -29,7 +30,9 @@ Phases (docs/safety.md has the full diagram, generated from the table)::
 
     PREFLIGHT -> ARMED -> TAKEOFF -> FLYING -> LANDING -> LANDED -> DISARMED       the normal path
     TAKEOFF, FLYING, LANDING --a fault, Ctrl-C--> FAILSAFE_LANDING --touchdown--> LANDED
-    ARMED ... FAILSAFE_LANDING --host stalled, link lost, stale telemetry, no estimate--> EMERGENCY_STOP
+    TAKEOFF, FLYING --telemetry gap, uplink works--> HOLD --back--> (the phase held)
+    HOLD --too long--> BLIND_DESCENT --back--> FAILSAFE_LANDING;  BLIND_DESCENT --estimate on the floor--> LANDED
+    ARMED ... FAILSAFE_LANDING --host stalled, link lost, stale telemetry and silent uplink, no estimate--> EMERGENCY_STOP
 
 Driving it, per tick (every time on the measurement's clock)::
 
@@ -48,28 +51,32 @@ Driving it, per tick (every time on the measurement's clock)::
     sys.exit(machine.exit_code)                       # 0, or 1 after any failsafe
 """
 
+from cfdeploy.safety.blind import DeadReckoning
 from cfdeploy.safety.docs import envelope_table_markdown, limits_table_markdown, state_diagram_mermaid, transition_table_markdown
 from cfdeploy.safety.envelope import DeadManEnvelope, WorstCase, crazyflie_dead_man_envelope, worst_case
 from cfdeploy.safety.inputs import HasPlant, ReferenceProfile, Telemetry
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import G0_M_S2, SafetyLimits, ThrustCalibration, crazyflie_thrust_calibration
 from cfdeploy.safety.machine import Command, PreflightResult, SafetyMachine, preflight_refusals
-from cfdeploy.safety.phases import AIRBORNE, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
+from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, SEEN, TERMINAL, Action, Phase
 from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
 
 __all__ = [
     "AIRBORNE",
+    "BLIND",
     "COMMAND",
     "G0_M_S2",
     "LANDING_PHASES",
     "POLICY_PHASES",
     "PREFLIGHT",
+    "SEEN",
     "TERMINAL",
     "TICK",
     "TRANSITIONS",
     "Action",
     "Command",
     "DeadManEnvelope",
+    "DeadReckoning",
     "HasPlant",
     "LandingController",
     "Phase",

@@ -19,10 +19,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+from cfdeploy.safety.blind import DeadReckoning
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
-from cfdeploy.safety.phases import LANDING_PHASES, POLICY_PHASES, Phase
+from cfdeploy.safety.phases import BLIND, LANDING_PHASES, POLICY_PHASES, Phase
 
 PreflightCheck = Callable[[PreflightInputs], "str | None"]
 TickCondition = Callable[["FlightState", Tick], "str | None"]
@@ -58,6 +59,12 @@ class FlightState:
     last_t_s: float | None = None
     last_thrust_n: float = 0.0
     rotor_thrust_n: float = 0.0
+    # a telemetry gap: the dead-reckoned state, the newest sample before the gap, and the hold or descent under way
+    reckoning: DeadReckoning | None = None
+    gap_sample_t_s: float | None = None  # the newest sample's time when the gap was taken (a newer one ends it)
+    hold: tuple[float, Phase, float] | None = None  # when the hold began, the phase it holds, the altitude it holds
+    blind: tuple[float, float] | None = None  # when the blind descent began, and the dead-reckoned altitude then
+    reckoning_error_m: float | None = None  # the sample that ended a gap minus the reckoning's altitude then
 
 
 # -- the trackers --------------------------------------------------------------------------------
@@ -101,6 +108,26 @@ def track_rotor_thrust(s: FlightState, k: Tick) -> None:
     """The rotor thrust now, by the envelope's lag, under the command held since the last tick."""
     if s.envelope is not None and s.last_t_s is not None:
         s.rotor_thrust_n = s.envelope.rotor_after_n(s.rotor_thrust_n, s.last_thrust_n, k.t_s - s.last_t_s)
+
+
+def track_dead_reckoning(s: FlightState, phase: Phase, k: Tick) -> None:
+    """The dead-reckoned state now: reset by each new sample (dated back by the estimator's delay), carried on under
+    the thrust sent since. Kept in every airborne phase, so a gap starts from the state just before it; a sample that
+    ends a gap first says how far off the reckoning was (``reckoning_error_m``)."""
+    if s.calibration is None:
+        return
+    if s.reckoning is None:
+        s.reckoning = DeadReckoning(s.calibration.hover_thrust_n, s.envelope)
+    r, tel = s.reckoning, k.telemetry
+    if (tel is not None and tel.t_s != r.sample_t_s and math.isfinite(tel.z_m) and math.isfinite(tel.vz_m_s)
+            and k.age_s <= s.limits.stale_telemetry_s):
+        sampled_s = min(tel.t_s - s.calibration.state_delay_s, k.t_s)
+        if phase in BLIND and r.t_s is not None and sampled_s >= r.t_s:
+            r.advance(sampled_s, s.last_thrust_n)
+            s.reckoning_error_m = tel.z_m - r.z_m
+        r.observe(sampled_s, tel.z_m, tel.vz_m_s, s.rotor_thrust_n)
+        r.sample_t_s = tel.t_s
+    r.advance(k.t_s, s.last_thrust_n)
 
 
 # -- preflight checks ------------------------------------------------------------------------------
@@ -197,6 +224,55 @@ def stale_telemetry(s: FlightState, k: Tick) -> str | None:
     if not age <= s.limits.stale_telemetry_s:
         return f"the newest telemetry is {age * 1e3:.0f} ms old (limit {s.limits.stale_telemetry_s * 1e3:.0f} ms)"
     return None
+
+
+def _uplink_heard(s: FlightState, k: Tick) -> bool:
+    return k.uplink_age_s is not None and k.uplink_age_s <= s.limits.max_uplink_silence_s
+
+
+def telemetry_gap(s: FlightState, k: Tick) -> str | None:
+    if k.telemetry is None or k.age_s <= s.limits.stale_telemetry_s or not _uplink_heard(s, k):
+        return None
+    r = s.reckoning
+    where = f"; dead-reckoned z = {r.z_m:.3f} m, vz = {r.vz_m_s:+.3f} m/s" if r is not None else ""
+    return (f"the newest telemetry is {k.age_s * 1e3:.0f} ms old (limit {s.limits.stale_telemetry_s * 1e3:.0f} ms), but the "
+            f"vehicle answered {k.uplink_age_s * 1e3:.0f} ms ago: the uplink works{where}")
+
+
+def link_silent(s: FlightState, k: Tick) -> str | None:
+    if _uplink_heard(s, k):
+        return None
+    heard = "the backend cannot tell" if k.uplink_age_s is None else f"nothing for {k.uplink_age_s * 1e3:.0f} ms"
+    return (f"no telemetry for {k.age_s * 1e3:.0f} ms and the vehicle silent too ({heard}, limit "
+            f"{s.limits.max_uplink_silence_s * 1e3:.0f} ms): the link is gone, nothing sent arrives; the vehicle's own "
+            "watchdog and the dead-man envelope bound what it does")
+
+
+def telemetry_back(s: FlightState, k: Tick) -> str | None:
+    tel = k.telemetry
+    if tel is None or s.gap_sample_t_s is None or tel.t_s <= s.gap_sample_t_s or k.age_s > s.limits.stale_telemetry_s:
+        return None
+    if not (math.isfinite(tel.z_m) and math.isfinite(tel.vz_m_s)):
+        return None
+    error = s.reckoning_error_m
+    off = f" (dead reckoning was {error:+.3f} m off)" if error is not None else ""
+    return f"telemetry back after {tel.t_s - s.gap_sample_t_s:.2f} s without: z = {tel.z_m:.3f} m, vz = {tel.vz_m_s:+.3f} m/s{off}"
+
+
+def gap_too_long(s: FlightState, k: Tick) -> str | None:
+    if s.hold is None or k.t_s - s.hold[0] < s.limits.gap_hold_s - 1e-9:
+        return None
+    r = s.reckoning
+    return (f"held {k.t_s - s.hold[0]:.2f} s without telemetry (limit {s.limits.gap_hold_s:g} s): descending blind at "
+            f"{s.limits.landing_rate_m_s:g} m/s from the dead-reckoned z = {r.z_m:.3f} m")
+
+
+def blind_touchdown(s: FlightState, k: Tick) -> str | None:
+    r = s.reckoning
+    if r is None or r.z_m > -s.limits.blind_overshoot_m:
+        return None
+    return (f"the dead-reckoned altitude is {r.z_m:.3f} m, {s.limits.blind_overshoot_m:g} m under the floor: on the floor "
+            "whatever the estimate's error, motors off")
 
 
 def estimate_not_finite(s: FlightState, k: Tick) -> str | None:
@@ -327,7 +403,8 @@ PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
     preflight_calibration,
 )
 TICK_CONDITIONS: tuple[TickCondition, ...] = (
-    host_stalled, link_lost, stale_telemetry, estimate_not_finite, geofence_floor, ceiling, stop_requested, non_finite_action,
-    geofence_z, geofence_vz, low_battery, overruns, takeoff, takeoff_done, profile_done, touchdown, disarm,
+    host_stalled, link_lost, telemetry_gap, link_silent, stale_telemetry, estimate_not_finite, geofence_floor, ceiling,
+    stop_requested, non_finite_action, geofence_z, geofence_vz, low_battery, overruns, telemetry_back, gap_too_long,
+    blind_touchdown, takeoff, takeoff_done, profile_done, touchdown, disarm,
 )
 COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit, dead_man_envelope)

@@ -12,7 +12,7 @@ from dataclasses import fields
 from cfdeploy.safety.envelope import crazyflie_dead_man_envelope, worst_case
 from cfdeploy.safety.limits import SafetyLimits, crazyflie_thrust_calibration
 from cfdeploy.safety.phases import Action
-from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS
+from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, resume_targets
 
 
 def _markdown_row(cells: list[str]) -> str:
@@ -29,7 +29,10 @@ def transition_table_markdown(limits: SafetyLimits | None = None) -> str:
     decided = {PREFLIGHT: "preflight()", TICK: "step()", COMMAND: "step(), on the command"}
     for i, row in enumerate(TRANSITIONS, start=1):
         sources = ", ".join(p.name for p in row.sources)
-        target = row.target.name if row.target is not None else "(unchanged)"
+        targets = resume_targets(row)
+        target = " or ".join(p.name for p in targets) if targets else "(unchanged)"
+        if row.action is Action.RESUME:
+            target += " (the phase held)"
         cells = [str(i), f"`{row.kind}`", decided[row.when], sources, row.condition.format(**values),
                  f"`{row.action.value}`", target, "yes" if row.failsafe else ""]
         lines.append(_markdown_row(cells))
@@ -51,7 +54,8 @@ def state_diagram_mermaid() -> str:
         if row.target is None or row.action is Action.REFUSE:
             continue
         for source in row.sources:
-            edges.setdefault((source.name, row.target.name), []).append(row.kind)
+            for target in resume_targets(row):
+                edges.setdefault((source.name, target.name), []).append(row.kind)
     lines = ["stateDiagram-v2", "    [*] --> PREFLIGHT"]
     for (a, b), kinds in edges.items():
         lines.append(f"    {a} --> {b}: {', '.join(kinds)}")

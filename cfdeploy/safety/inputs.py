@@ -78,6 +78,7 @@ class Tick:
     policy_asked: bool  # the phase was the policy's when the caller asked reference_m()
     link_lost_reason: str | None = None
     round_trip_s: float | None = None  # the link's latest measured round trip (None: not measured)
+    uplink_age_s: float | None = None  # how long since the vehicle last answered anything (None: the backend cannot tell)
 
     @property
     def age_s(self) -> float:

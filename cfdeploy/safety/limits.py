@@ -94,6 +94,26 @@ class SafetyLimits:
     low_battery_hold_s: float = _limit(
         0.5, "Thrust transients sag the loaded voltage for tens of ms; a flat battery stays low. 0.5 s tells them apart."
     )
+    # a telemetry gap
+    max_uplink_silence_s: float = _limit(
+        0.05,
+        "While the telemetry is missing, the vehicle counts as hearing us only if it answered within this long (a radio "
+        "acknowledgement, or any packet; the backend probes it every control period once the telemetry is 30 ms old, and "
+        "a live link answers within a round trip): half stale_telemetry_s, so a link silent both ways is still cut at "
+        "stale_telemetry_s, as before, and a hold whose link then goes is cut within this.",
+    )
+    gap_hold_s: float = _limit(
+        0.5,
+        "How long a hold waits for the telemetry before it descends blind: a radio's bursts of loss (interference, a "
+        "USB hiccup, a host pause) last tens to a few hundred ms, and dead reckoning from the last sample drifts with "
+        "the square of the time (a 2 % hover-thrust error: 2.5 cm and 0.12 m/s after the 0.6 s of gap this allows).",
+    )
+    blind_overshoot_m: float = _limit(
+        0.05,
+        "A blind descent cuts the motors once the dead-reckoned altitude is this far under the floor (0.17 s more at "
+        "landing_rate_m_s): an estimate that ran ahead of the vehicle by up to 5 cm still finds it on the floor, and a "
+        "vehicle already down rests there meanwhile on a thrust under its weight.",
+    )
     # phases
     arm_s: float = _limit(
         0.1,
@@ -164,7 +184,7 @@ class SafetyLimits:
             if f.name not in ("min_rest_z_m", "min_z_m") and value < 0:
                 raise BadInput(f"safety limits: {f.name} must be >= 0, not {value!r}")
         for name in ("takeoff_rate_m_s", "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
-                     "max_round_trip_periods", "max_touchdown_m_s", "landing_brake_m_s2"):
+                     "max_round_trip_periods", "max_touchdown_m_s", "landing_brake_m_s2", "max_uplink_silence_s"):
             if getattr(self, name) <= 0:
                 raise BadInput(f"safety limits: {name} must be > 0")
         if not self.min_z_m < self.touchdown_z_m < self.max_z_m < self.ceiling_z_m:

@@ -18,12 +18,19 @@ from dataclasses import dataclass
 from typing import Any
 
 from cfdeploy.runtime.events import Event
-from cfdeploy.safety.conditions import FlightState, track_battery, track_overruns, track_rotor_thrust, track_touchdown
+from cfdeploy.safety.conditions import (
+    FlightState,
+    track_battery,
+    track_dead_reckoning,
+    track_overruns,
+    track_rotor_thrust,
+    track_touchdown,
+)
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
-from cfdeploy.safety.phases import AIRBORNE, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
+from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
 from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
 
 # The rows each phase evaluates, in table order (the order is the precedence).
@@ -188,6 +195,16 @@ class SafetyMachine:
             return float(self.profile.reference(t_s - s.fly_t_s))
         return None
 
+    def _blind_reference(self, t_s: float) -> tuple[float, float]:
+        """The dead-reckoned state's reference (z, vz) in HOLD (where the hold began, at rest) and BLIND_DESCENT (a ramp
+        down at the landing's rate from where the descent began, with no floor)."""
+        s = self._state
+        if self.phase is Phase.HOLD:
+            return s.hold[2], 0.0
+        t0, z0 = s.blind
+        rate = self.limits.landing_rate_m_s
+        return z0 - rate * (t_s - t0), -rate
+
     def step(
         self,
         t_s: float,
@@ -200,6 +217,7 @@ class SafetyMachine:
         stop_source: str = "SIGINT (Ctrl-C)",
         link_lost_reason: str | None = None,
         round_trip_s: float | None = None,
+        uplink_age_s: float | None = None,
     ) -> Command:
         """One tick: take at most one transition of the table, then form the command.
 
@@ -213,14 +231,19 @@ class SafetyMachine:
         link_lost_reason : the backend's word on why its link is lost, for the event (optional).
         round_trip_s : the link's latest measured round trip (optional): the landing predicts the
             vehicle that far ahead, with the estimator's delay and the telemetry's age.
+        uplink_age_s : how long since the vehicle last answered anything (a radio acknowledgement, an
+            echo), on a backend that can tell; None (the default): it cannot, and a telemetry gap is
+            then the link's (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         """
         tick = Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
-                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s)
+                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s,
+                    uplink_age_s=uplink_age_s)
         self._stops_seen = max(self._stops_seen, stop_requests)
         track_battery(self._state, self.phase, tick)
         track_overruns(self._state, tick)
         track_rotor_thrust(self._state, tick)
         track_touchdown(self._state, self.phase, tick)
+        track_dead_reckoning(self._state, self.phase, tick)
         raised: list[Event] = []
         for row in _TICK_ROWS[self.phase]:
             reason = row.check(self._state, tick)
@@ -271,9 +294,14 @@ class SafetyMachine:
         event = Event(t_s, row.kind, reason, row.action.value)
         self.events.append(event)
         self.failsafe = self.failsafe or row.failsafe
-        previous, self.phase = self.phase, row.target
         s = self._state
-        if self.phase is Phase.TAKEOFF:
+        previous = self.phase
+        self.phase = s.hold[1] if row.action is Action.RESUME else row.target
+        if row.action is Action.RESUME:
+            s.hold = None  # back to the phase held: its clocks (the ramp, the profile) ran on through the hold
+        elif self.phase in BLIND:
+            self._enter_gap(previous, t_s)
+        elif self.phase is Phase.TAKEOFF:
             r1 = float(self.profile.reference(0.0))
             s.takeoff = (t_s, z, r1, abs(r1 - z) / self.limits.takeoff_rate_m_s)
         elif self.phase is Phase.FLYING:
@@ -286,6 +314,17 @@ class SafetyMachine:
             self._landing.sent(s.last_t_s if s.last_t_s is not None else t_s, s.last_thrust_n)  # what the rotors have now
             s.landing_deadline_s = t_s + max(z, 0.0) / lim.landing_rate_m_s + lim.landing_timeout_margin_s
         return event
+
+    def _enter_gap(self, previous: Phase, t_s: float) -> None:
+        s = self._state
+        if previous not in BLIND:
+            s.gap_sample_t_s = s.reckoning.sample_t_s
+            s.reckoning_error_m = None
+        z = s.reckoning.z_m
+        if self.phase is Phase.HOLD:
+            s.hold = (t_s, previous, z)
+        else:
+            s.hold, s.blind = None, (t_s, z)
 
     def _state_age_s(self, tick: Tick) -> float:
         """How old the telemetry's state is when a command based on it reaches the vehicle: the estimator's delay,
@@ -301,11 +340,19 @@ class SafetyMachine:
             return Command(tick.t_s, phase, 0.0, False, False, "none", None, math.nan, (), events)
         if phase not in AIRBORNE:
             return Command(tick.t_s, phase, 0.0, True, phase is Phase.EMERGENCY_STOP, "none", None, math.nan, (), events)
-        if phase in POLICY_PHASES and not tick.policy_asked:
+        blind = phase in BLIND or (phase in POLICY_PHASES and not tick.policy_asked and any(e.action == Action.RESUME.value
+                                                                                           for e in events))
+        if blind:
+            # No telemetry (or back this tick, the policy not yet asked): fly the dead-reckoned state.
+            z_ref, vz_ref = self._blind_reference(tick.t_s) if phase in BLIND else (self._state.reckoning.z_m, 0.0)
+            lim = self.limits
+            source, reference = "dead_reckoning", z_ref
+            requested = self._state.reckoning.thrust_n(z_ref, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
+        elif phase in POLICY_PHASES and not tick.policy_asked:
             # Entered TAKEOFF this tick: the policy was not asked (reference_m was None), so its
             # thrust_n means nothing; one more unlock setpoint, and the policy flies from the next tick.
             return Command(tick.t_s, phase, 0.0, False, False, "none", self.reference_m(tick.t_s), math.nan, (), events)
-        if phase in POLICY_PHASES:
+        elif phase in POLICY_PHASES:
             source, requested, reference = "policy", tick.thrust_n, self.reference_m(tick.t_s)
         else:
             source, reference = "landing", self._landing.reference_m(tick.t_s)

@@ -19,6 +19,8 @@ class Phase(str, Enum):
     DISARMED = "disarmed"
     FAILSAFE_LANDING = "failsafe_landing"
     EMERGENCY_STOP = "emergency_stop"
+    HOLD = "hold"  # no telemetry, the uplink works: hold where the vehicle was (dead-reckoned), wait for it to return
+    BLIND_DESCENT = "blind_descent"  # no telemetry for longer: sink at the landing's rate on the dead-reckoned altitude
 
 
 class Action(str, Enum):
@@ -35,9 +37,14 @@ class Action(str, Enum):
     EMERGENCY_STOP = "emergency_stop"  # motors off now and the vehicle's emergency stop: the link does not
     CLAMP = "clamp"
     RATE_LIMIT = "rate_limit"
+    HOLD = "hold"  # a telemetry gap while the uplink works: the hold thrust (hover, corrected by the dead-reckoned vz)
+    RESUME = "resume"  # telemetry back during a hold: the phase held (TAKEOFF or FLYING) again, the policy in control
+    DESCEND_BLIND = "descend_blind"  # the gap outlasts the hold (or comes in a landing): sink blind, cut on the estimate
 
 
-AIRBORNE = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)
+SEEN = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)  # airborne, with telemetry
+BLIND = (Phase.HOLD, Phase.BLIND_DESCENT)  # airborne, without telemetry: flown on the dead-reckoned state
+AIRBORNE = (*SEEN, *BLIND)
 POLICY_PHASES = (Phase.TAKEOFF, Phase.FLYING)
 LANDING_PHASES = (Phase.LANDING, Phase.FAILSAFE_LANDING)
 TERMINAL = (Phase.DISARMED, Phase.EMERGENCY_STOP)

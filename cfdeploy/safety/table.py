@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from cfdeploy.safety import conditions as detect
 from cfdeploy.safety.conditions import CommandLimit, PreflightCheck, TickCondition
-from cfdeploy.safety.phases import AIRBORNE, LANDING_PHASES, POLICY_PHASES, Action, Phase
+from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, SEEN, Action, Phase
 
 # When a row is decided: by preflight(), by step() before the command is formed
 # (phase changes, one per tick, first row in table order wins), or on the command.
@@ -46,6 +46,9 @@ class Transition:
 
 P = Phase
 _EMERGENCY_FROM = (P.ARMED, *AIRBORNE)
+_SEEN_FROM = (P.ARMED, *SEEN)  # where the machine reads the telemetry (HOLD and BLIND_DESCENT fly without it)
+_GAP = ("no telemetry for {stale_telemetry_s:g} s, but the vehicle answered within {max_uplink_silence_s:g} s (the uplink "
+        "works: a backend that can tell)")
 
 #: The table. Order is priority: within a tick, the first row that holds for the phase wins.
 #: Each row: kind, when, from which phases, the condition in words; then its check, action, target, failsafe.
@@ -81,15 +84,21 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.host_stalled, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("link_lost", TICK, _EMERGENCY_FROM, "the backend reports the link lost",
                detect.link_lost, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
-    Transition("stale_telemetry", TICK, _EMERGENCY_FROM, "no telemetry, or the newest sample older than {stale_telemetry_s:g} s",
+    # a telemetry gap while the uplink works (before stale_telemetry, which then takes only a link silent both ways)
+    Transition("telemetry_gap", TICK, POLICY_PHASES, _GAP, detect.telemetry_gap, Action.HOLD, P.HOLD),
+    Transition("telemetry_gap", TICK, LANDING_PHASES, _GAP, detect.telemetry_gap, Action.DESCEND_BLIND, P.BLIND_DESCENT, True),
+    Transition("link_silent", TICK, BLIND, "nothing heard from the vehicle for {max_uplink_silence_s:g} s either (the link is gone)",
+               detect.link_silent, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
+    Transition("stale_telemetry", TICK, _SEEN_FROM, "no telemetry, or the newest sample older than {stale_telemetry_s:g} s",
                detect.stale_telemetry, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
-    Transition("estimate_not_finite", TICK, _EMERGENCY_FROM, "z or vz not finite",
+    Transition("estimate_not_finite", TICK, _SEEN_FROM, "z or vz not finite",
                detect.estimate_not_finite, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("geofence_floor", TICK, POLICY_PHASES, "z under {min_z_m:g} m (an estimate below the floor)",
                detect.geofence_floor, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
-    Transition("ceiling", TICK, AIRBORNE, "z over {ceiling_z_m:g} m (the landing did not stop the climb)",
+    Transition("ceiling", TICK, SEEN, "z over {ceiling_z_m:g} m (the landing did not stop the climb)",
                detect.ceiling, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
-    Transition("stop_requested", TICK, (P.FAILSAFE_LANDING,), "Ctrl-C or SIGTERM again during a failsafe landing (the operator's kill)",
+    Transition("stop_requested", TICK, (P.FAILSAFE_LANDING, P.BLIND_DESCENT),
+               "Ctrl-C or SIGTERM again during a failsafe landing or a blind descent (the operator's kill)",
                detect.stop_requested, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     # failsafe landing: the link lives, so land under control
     Transition("non_finite_action", TICK, POLICY_PHASES, "the controller's thrust is not finite (replaced by the landing's)",
@@ -106,6 +115,18 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.stop_requested, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("stop_requested", TICK, (P.PREFLIGHT, P.ARMED), "Ctrl-C or SIGTERM before takeoff",
                detect.stop_requested, Action.DISARM, P.DISARMED, True),
+    # through a telemetry gap: hold, then descend blind; a landing under control once the telemetry is back
+    Transition("stop_requested", TICK, (P.HOLD,), "Ctrl-C or SIGTERM during a hold (no telemetry to land on)",
+               detect.stop_requested, Action.DESCEND_BLIND, P.BLIND_DESCENT, True),
+    Transition("telemetry_back", TICK, (P.HOLD,), "a sample newer than the gap, within {stale_telemetry_s:g} s",
+               detect.telemetry_back, Action.RESUME, P.FLYING),
+    Transition("telemetry_back", TICK, (P.BLIND_DESCENT,), "a sample newer than the gap, within {stale_telemetry_s:g} s",
+               detect.telemetry_back, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
+    Transition("gap_too_long", TICK, (P.HOLD,), "held for {gap_hold_s:g} s without telemetry",
+               detect.gap_too_long, Action.DESCEND_BLIND, P.BLIND_DESCENT, True),
+    Transition("blind_touchdown", TICK, (P.BLIND_DESCENT,),
+               "the dead-reckoned altitude {blind_overshoot_m:g} m under the floor (sinking at {landing_rate_m_s:g} m/s)",
+               detect.blind_touchdown, Action.MOTORS_OFF, P.LANDED),
     # the normal path
     Transition("takeoff", TICK, (P.ARMED,), "zero thrust (the unlock setpoint) sent for {arm_s:g} s",
                detect.takeoff, Action.TAKE_OFF, P.TAKEOFF),
@@ -131,6 +152,13 @@ TRANSITIONS: tuple[Transition, ...] = (
                "{ceiling_z_m:g} m or to the floor faster than {max_impact_m_s:g} m/s (a vehicle with an envelope)",
                detect.dead_man_envelope, Action.CLAMP, None),
 )
+
+
+def resume_targets(row: Transition) -> tuple[Phase, ...]:
+    """Where a row can take the machine: a RESUME row back to the phase held, any other to its target."""
+    if row.action is Action.RESUME:
+        return POLICY_PHASES
+    return () if row.target is None else (row.target,)
 
 
 def row_for(kind: str, phase: Phase) -> Transition:

@@ -32,8 +32,8 @@ from cfdeploy.runtime.clock import RealTimeClock
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
-from cfdeploy.safety import Phase, SafetyMachine, Telemetry
-from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s
+from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine, Telemetry
+from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, uplink_age_s
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
@@ -41,7 +41,6 @@ PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "ph
 # the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, and the link.
 FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link")
 FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive"}
-AIRBORNE = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)
 
 
 class StopRequests:
@@ -100,7 +99,10 @@ class SafetySupervisor:
     two after the throttle rises, and an integral grown meanwhile throws the
     vehicle past the first reference once it lifts. It holds it too where a limit
     held the policy's thrust against its error (``Command.windup``: the dead-man
-    envelope holding a climb back, the clamp): the same wind-up.
+    envelope holding a climb back, the clamp): the same wind-up. Through a
+    telemetry gap (HOLD, BLIND_DESCENT) the policy is not asked, and its
+    integral is neither grown over the gap nor reset: a hold that resumes hands
+    the policy back the integral it had (``ObservationBuilder.skip_gap``).
     """
 
     def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
@@ -124,6 +126,7 @@ class SafetySupervisor:
             start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
             link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=measured_round_trip_s(backend),
+            uplink_age_s=uplink_age_s(backend, start),
         )
         if command.emergency_stop:
             backend.emergency_stop()
@@ -137,6 +140,8 @@ class SafetySupervisor:
         if self.builder is not None:
             # _on_the_floor first: it keeps track of the take-off every tick.
             self.builder.hold_integral = self._on_the_floor(command.phase, z) or command.windup
+            if command.phase in BLIND:
+                self.builder.skip_gap()  # the policy resumes where it left off: no integral over the gap
         extras = (
             PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),

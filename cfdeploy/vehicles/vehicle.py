@@ -96,6 +96,12 @@ def measured_round_trip_s(backend: Any) -> float | None:
     return measure() if measure is not None else None
 
 
+def uplink_age_s(backend: Any, now: float) -> float | None:
+    """How long since the vehicle last answered anything (``uplink_age_s(now)``), or None where the backend cannot tell."""
+    measure = getattr(backend, "uplink_age_s", None)
+    return measure(now) if measure is not None else None
+
+
 def own_failsafe(backend: Any, timeout_s: float = 0.5) -> str | None:
     """What the vehicle's own failsafe did while the host could not see it, in words (``own_failsafe()``), or None."""
     report = getattr(backend, "own_failsafe", None)

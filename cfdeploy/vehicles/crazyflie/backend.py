@@ -18,6 +18,14 @@ time and the safety machine owns every decision. What it adds to cflib
   state: ``own_failsafe.py``);
 - its own watchdog on the age of the newest sample: cflib notices a dead
   link only through socket errors and never notices a mute one;
+- whether the vehicle still hears us when the telemetry stops (``uplink_age_s``):
+  the time since anything last came from it, a radio's acknowledgement
+  (cflib's ``link_quality_updated``, one per acknowledged packet) or any packet;
+  once the newest sample is ``PROBE_AFTER_S`` old, every setpoint goes with an
+  echo probe, so a vehicle that hears us answers within a round trip even over
+  a link without acknowledgements (UDP). The link counts as alive
+  (``link_alive``) while either the telemetry or that is fresh: a gap in the
+  telemetry alone is the safety machine's to hold (docs/safety.md);
 - thrust in newtons turned into the firmware's command units through the
   vehicle's calibration (``newtons_per_cmd``), with the firmware's 60000 clip
   applied here and the unlock setpoint (thrust 0) sent by the safety machine's
@@ -47,7 +55,13 @@ from typing import Any, Callable
 
 from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.vehicles.crazyflie.link_timing import SampleClock, connect_timeout_message, measure_round_trip, ping_round_trip_s
+from cfdeploy.vehicles.crazyflie.link_timing import (
+    SampleClock,
+    connect_timeout_message,
+    echo_probe,
+    measure_round_trip,
+    ping_round_trip_s,
+)
 from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
@@ -58,6 +72,7 @@ OPTIONAL_LOG_VARIABLES = ("acc.z",)
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
 FIRMWARE_INFO_TIMEOUT_S = 0.3
+PROBE_AFTER_S = 0.03  # the newest sample this old (three log periods): each setpoint goes with an echo probe
 
 _RADIO_URI = re.compile(r"^radio://(?P<dev>\d+|\*)/(?P<channel>\d+)(?:/(?P<rate>250K|1M|2M))?(?:/(?P<address>[0-9A-Fa-f]{1,10}))?(?:\?.*)?$")
 _UDP_URI = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-]+):(?P<port>\d+)$")
@@ -193,6 +208,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self._closed = False
         self.last_cmd = 0
         self.setpoints_sent = 0
+        self._heard_s: float | None = None  # when anything last came from the vehicle (loop's clock)
+        self.probes_sent = 0
 
     # -- connecting ----------------------------------------------------------------------
     def open(self) -> None:
@@ -243,6 +260,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self._read_firmware_info()
         self._round_trip_s = measure_round_trip(cf, deadline)
         self.cf.add_header_callback(self._on_ping, CRTPPort.LINKCTRL, 0)  # from now on, the round trip as it is
+        self.cf.packet_received.add_callback(self._on_heard)  # any packet: the vehicle hears us and answers
+        self.cf.link_statistics.link_quality_updated.add_callback(self._on_heard)  # a radio: one per acknowledgement
         self._start_log(deadline)
 
     def round_trip_s(self) -> float | None:
@@ -323,6 +342,9 @@ class CrazyflieBackend(SampledLink, Backend):
             self._lost_reason = self._lost_reason or first
             self._cond.notify_all()
 
+    def _on_heard(self, *_: Any) -> None:
+        self._heard_s = self.clock.now()
+
     def _on_latency(self, latency_ms: float) -> None:
         self._latency_ms.append(float(latency_ms))
 
@@ -338,6 +360,18 @@ class CrazyflieBackend(SampledLink, Backend):
             return None
         return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v,
                                         "acc_z": sample.acc_z_g})
+
+    def uplink_age_s(self, now: float) -> float | None:
+        """How long since anything came from the vehicle (an acknowledgement, any packet); None before connecting."""
+        heard = self._heard_s
+        return None if heard is None else max(now - heard, 0.0)
+
+    def link_alive(self, now: float) -> bool:
+        """False once the link is lost, or when neither a sample nor anything else came within ``watchdog_s``."""
+        if self._lost_reason is not None:
+            return False
+        sample, heard = self._sample, self._heard_s
+        return (sample is not None and now - sample.t_s <= self.watchdog_s) or (heard is not None and now - heard <= self.watchdog_s)
 
     def own_failsafe(self, timeout_s: float = 0.5) -> str | None:
         """What the vehicle's own failsafe did, in words (``own_failsafe``), once a fresh sample is in (within
@@ -373,6 +407,10 @@ class CrazyflieBackend(SampledLink, Backend):
         try:
             self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
             self.setpoints_sent += 1
+            sample = self._sample
+            if self._armed and sample is not None and now - sample.t_s >= PROBE_AFTER_S:
+                self.cf.send_packet(echo_probe(now))  # no telemetry: does the vehicle still hear us?
+                self.probes_sent += 1
             self._own.setpoint(now, self._sample.z_m if self._sample is not None else None)
             self._feed_keepalive(now)
         except Exception as exc:  # the link went away between the check and the send
@@ -472,6 +510,7 @@ class CrazyflieBackend(SampledLink, Backend):
             "round_trip_ms": (float(sorted(latency)[len(latency) // 2]) if latency else None),
             "round_trip_note": "cflib's link statistics (a 95th percentile of its echo pings, every 0.1 s), median over the flight",
             "setpoints_sent": self.setpoints_sent,
+            "uplink_probes_sent": self.probes_sent,
             "link_lost_reason": self._lost_reason,
         }
 

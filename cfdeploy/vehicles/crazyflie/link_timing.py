@@ -79,6 +79,16 @@ def measure_round_trip(cf: Any, deadline: float) -> float | None:
     return sorted(times)[len(times) // 2] if times else None
 
 
+def echo_probe(now_s: float) -> Any:
+    """One echo packet laid out as ours (``ECHO_MARK``, then a double): the vehicle's answer says it hears us."""
+    from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
+
+    pk = CRTPPacket()
+    pk.set_header(CRTPPort.LINKCTRL, 0)
+    pk.data = struct.pack("<Bd", ECHO_MARK, now_s)
+    return pk
+
+
 def ping_round_trip_s(pk: Any) -> float | None:
     """The round trip (s) of one answer to cflib's own latency ping (link port, echo channel); None for other packets."""
     data = bytes(pk.data)
