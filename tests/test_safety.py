@@ -208,7 +208,7 @@ TRIGGERS = {
     "stop_requested": lambda f: f.tick(stop=True),
     "non_finite_action": lambda f: f.tick(thrust_n=math.nan),
     "geofence_z": lambda f: f.tick(z_m=2.1),
-    "geofence_vz": lambda f: f.tick(vz_m_s=-1.6),
+    "geofence_vz": lambda f: f.tick(vz_m_s=-2.1),
     "low_battery": lambda f: f.until("low_battery", vbat_v=3.2),
     "overruns": lambda f: f.tick(overruns=LIMITS.max_overruns + 1),
     "takeoff": lambda f: f.until("takeoff"),

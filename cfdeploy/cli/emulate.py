@@ -36,6 +36,8 @@ def emulate(
     jitter_ms: float = typer.Option(0.0, help="latency jitter, +/- ms"),
     mute_at: Optional[float] = typer.Option(None, help="go mute at this time, s (socket open, no traffic)"),
     die_at: Optional[float] = typer.Option(None, help="die at this time, s (socket closed)"),
+    telemetry_gap_at: Optional[float] = typer.Option(None, help="a Crazyflie: its telemetry goes silent at this time, s, the uplink working (with --telemetry-gap)"),
+    telemetry_gap: float = typer.Option(0.0, help="a Crazyflie: how long its telemetry stays silent from --telemetry-gap-at, s"),
     calibration: Optional[Path] = typer.Option(None, help="the plant's calibration JSON (default: cf21plus_default.json, or quad250_plant.json with --mavlink)"),
     sag: Optional[float] = typer.Option(None, help="a Crazyflie's battery sag: extra volts dropped at full thrust (default: the calibration's)"),
     seed: int = typer.Option(0, min=0, help="seed of the noise, loss and jitter"),
@@ -45,6 +47,8 @@ def emulate(
     if mavlink:
         if sag is not None:
             raise BadInput("--sag applies to the virtual Crazyflie only, not with --mavlink")
+        if telemetry_gap_at is not None or telemetry_gap:
+            raise BadInput("--telemetry-gap-at and --telemetry-gap apply to the virtual Crazyflie only, not with --mavlink")
         _emulate_mavlink(port, gcs_port, autopilot, None if no_origin else origin_at, duration, loss, loss_from, latency_ms, jitter_ms,
                          mute_at, die_at, calibration, seed, log)
         return
@@ -62,7 +66,8 @@ def emulate(
         if sag is not None:  # checked where the vehicle takes it: one line if it is not a number >= 0
             vehicle = replace(vehicle, vbat_sag_v=sag)
         faults = LinkFaults(loss=loss, loss_from_s=loss_from, latency_ms=latency_ms, jitter_ms=jitter_ms,
-                            mute_at_s=mute_at, die_at_s=die_at, seed=seed)
+                            mute_at_s=mute_at, die_at_s=die_at, seed=seed, telemetry_gap_at_s=telemetry_gap_at,
+                            telemetry_gap_s=telemetry_gap)
         vcf = VirtualCrazyflie(port, calibration=vehicle, faults=faults, duration_s=duration, seed=seed, log_path=log)
         vcf.start()
     except (ValueError, OSError) as exc:

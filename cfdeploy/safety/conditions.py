@@ -122,9 +122,9 @@ def track_dead_reckoning(s: FlightState, phase: Phase, k: Tick) -> None:
     if (tel is not None and tel.t_s != r.sample_t_s and math.isfinite(tel.z_m) and math.isfinite(tel.vz_m_s)
             and k.age_s <= s.limits.stale_telemetry_s):
         sampled_s = min(tel.t_s - s.calibration.state_delay_s, k.t_s)
-        if phase in BLIND and r.t_s is not None and sampled_s >= r.t_s:
-            r.advance(sampled_s, s.last_thrust_n)
-            s.reckoning_error_m = tel.z_m - r.z_m
+        if phase in BLIND and r.t_s is not None:
+            r.advance(max(sampled_s, r.t_s), s.last_thrust_n)
+            s.reckoning_error_m = tel.z_m - r.z_m  # (the sample is a tick old at most: a few mm at a hold's speeds)
         r.observe(sampled_s, tel.z_m, tel.vz_m_s, s.rotor_thrust_n)
         r.sample_t_s = tel.t_s
     r.advance(k.t_s, s.last_thrust_n)

@@ -71,7 +71,13 @@ class SafetyLimits:
         "shipped TD3 into its vertical-speed failsafe), and the dead-man envelope counts the state's way up and the "
         "command's way down as this long.",
     )
-    max_abs_vz_m_s: float = _limit(1.5, "The profiles never need 1 m/s; from 1.5 m/s the landing controller stops within about 0.15 m.")
+    max_abs_vz_m_s: float = _limit(
+        2.0,
+        "Over what any normal flight reaches: the shipped TD3 dives at 1.43 to 1.48 m/s on the multistep profile's "
+        "0.5 m steps (benchmarks/fifty_flights.py), so the 1.5 m/s of before sat two or three noise sigmas (10 mm/s) "
+        "over a normal peak and ended a normal flight in a failsafe now and then; full thrust (5.4 m/s^2 over the "
+        "default calibration's weight) stops 2 m/s within 0.4 m.",
+    )
     max_thrust_rate_n_s: float = _limit(
         5.0,
         "About the rotors' own fastest change (0.44 N over a 0.08 s lag): it costs the vehicle nothing, "

@@ -38,9 +38,11 @@ from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, upli
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
 # What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
-# the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, and the link.
-FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link")
-FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive"}
+# the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, the link, and how long
+# since the vehicle last answered anything (an acknowledgement, any packet: NaN where the backend cannot tell).
+FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link", "heard_age")
+FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive",
+                "heard_age": "ms"}
 
 
 class StopRequests:
@@ -122,11 +124,12 @@ class SafetySupervisor:
         backend, machine, start = self.backend, self.machine, tick[1]
         telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
         link_alive = backend.link_alive(start)
+        heard_age_s = uplink_age_s(backend, start)
         command = machine.step(
             start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
             link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=measured_round_trip_s(backend),
-            uplink_age_s=uplink_age_s(backend, start),
+            uplink_age_s=heard_age_s,
         )
         if command.emergency_stop:
             backend.emergency_stop()
@@ -147,6 +150,7 @@ class SafetySupervisor:
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
             float(measurement.signals.get("acc_z", math.nan)) if measurement is not None else math.nan,
             command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
+            heard_age_s * 1e3 if heard_age_s is not None else math.nan,
         )
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)

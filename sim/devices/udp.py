@@ -39,6 +39,7 @@ This module never imports ``cfdeploy``.
 from __future__ import annotations
 
 import math
+import os
 import random
 import select
 import socket
@@ -78,6 +79,10 @@ class LinkFaults:
         latency + U(-jitter, +jitter) ms (never below 0), in order.
     mute_at_s : from then on nothing is received or sent; the socket stays open.
     die_at_s : then the socket closes and the vehicle stops.
+    telemetry_gap_at_s, telemetry_gap_s : the downlink's telemetry silent for ``telemetry_gap_s`` from
+        ``telemetry_gap_at_s`` on, the uplink working: the vehicle still receives and acts on every packet
+        and answers every request, but streams none of its telemetry (the virtual Crazyflie's log
+        blocks; the virtual MAVLink vehicle refuses the fault).
     seed : seed of the loss and jitter draws.
     """
 
@@ -88,18 +93,42 @@ class LinkFaults:
     mute_at_s: float | None = None
     die_at_s: float | None = None
     seed: int = 0
+    telemetry_gap_at_s: float | None = None
+    telemetry_gap_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss <= 1.0:
             raise ValueError(f"packet loss must be between 0 and 1, not {self.loss}")
-        for name in ("loss_from_s", "latency_ms", "jitter_ms"):
+        for name in ("loss_from_s", "latency_ms", "jitter_ms", "telemetry_gap_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, not {value}")
-        for name in ("mute_at_s", "die_at_s"):
+        for name in ("mute_at_s", "die_at_s", "telemetry_gap_at_s"):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite time >= 0 s, not {value}")
+        if (self.telemetry_gap_at_s is None) != (self.telemetry_gap_s == 0.0):
+            raise ValueError("a telemetry gap needs both its start (telemetry_gap_at_s) and its length (telemetry_gap_s > 0)")
+
+    def telemetry_silent(self, now: float) -> bool:
+        """Whether the telemetry is silent at ``now`` (the downlink's gap, the uplink working)."""
+        at = self.telemetry_gap_at_s
+        return at is not None and at <= now < at + self.telemetry_gap_s
+
+
+def _keep_own_time(priority: int = 10) -> bool:
+    """Run the calling thread (the serve loop) at SCHED_FIFO where the OS allows it; True if it took.
+
+    A real vehicle's firmware keeps its own time whatever the host does, and a flight's loop runs at
+    SCHED_FIFO itself (``cfdeploy.runtime.clock.realtime_thread``): at normal priority on a loaded
+    machine, the virtual vehicle was the one starved, silent both ways for 100 ms and more, and the
+    flight lost its link to it. The loop sleeps in ``select`` between passes, so it starves no one.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 class VirtualDevice:
@@ -146,6 +175,7 @@ class VirtualDevice:
         self._record = VehicleRecord(log_path, self._record_columns) if log_path is not None else None
         self._recorded_events: tuple[list[Any] | None, int] = (None, 0)  # the event list last recorded from, and how far
         self._recorded_t_s = -math.inf
+        self.realtime = False  # the serve loop runs at SCHED_FIFO (set when it starts)
 
     # -- lifetime --------------------------------------------------------------------------
     def start(self: _Device) -> _Device:
@@ -307,6 +337,7 @@ class VirtualDevice:
 
     # -- the loop ---------------------------------------------------------------------------
     def _run(self) -> None:
+        self.realtime = _keep_own_time()
         try:
             self._loop()
         finally:

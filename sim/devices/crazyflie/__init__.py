@@ -34,7 +34,9 @@ Link faults (``LinkFaults``; they and the UDP server are ``sim.devices.udp``'s):
 packet loss (seeded, each datagram in each direction, from ``loss_from_s`` on),
 added one-way latency and jitter (each direction; order kept), going mute at a
 time (socket open, nothing received or sent), dying at a time (socket closed:
-cflib sees the link fail). Battery sag through ``set_battery_sag`` or the param
+cflib sees the link fail), a telemetry gap (``telemetry_gap_at_s`` for
+``telemetry_gap_s``: the log blocks stream nothing, every packet is still
+received, acted on and answered). Battery sag through ``set_battery_sag`` or the param
 ``sim.vbatSag``.
 
 Packet loss and cflib: cflib's UDP driver never resends, and connecting is a

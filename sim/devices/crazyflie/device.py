@@ -121,6 +121,7 @@ class VirtualCrazyflie(VirtualDevice):
         self._plant_time_s = 0.0
         self._acc_z_g = 1.0  # the accelerometer's z (g): 1 at rest
         self._range_rng = random.Random(self._seed + 1)
+        self._telemetry_silent = False  # inside a telemetry gap (LinkFaults.telemetry_gap_at_s) now
         # One object per CRTP service, as cflib's client has them (cf.log, cf.param, cf.commander...).
         self.log = LogService(self._log_values)
         self.param = ParamService(self.protocol_version, self._param_written)
@@ -239,8 +240,14 @@ class VirtualCrazyflie(VirtualDevice):
     def _serve(self, now: float) -> None:
         self._advance_plant(now)
         self._process_incoming(now)
+        silent = self.faults.telemetry_silent(now)
+        if silent != self._telemetry_silent:
+            self._telemetry_silent = silent
+            self.firmware.note(now, "telemetry silent: the log blocks stream nothing, every request still answered" if silent
+                               else "telemetry back: the log blocks stream again")
         for packet in self.log.stream(now):
-            self._send(packet, now)
+            if not silent:  # the blocks keep their schedule through a gap: they resume on it
+                self._send(packet, now)
 
     def _streams_due(self) -> float:
         return self.log.next_due_s()

@@ -126,6 +126,8 @@ class VirtualMavlinkVehicle(VirtualDevice):
         heading_rad: float = 0.0,
         log_path: str | Path | None = None,
     ) -> None:
+        if faults is not None and faults.telemetry_gap_at_s is not None:
+            raise ValueError("a telemetry gap (telemetry_gap_at_s) is a fault of the virtual Crazyflie only")
         super().__init__(port, faults=faults, duration_s=duration_s, log_path=log_path)
         if gcs is not None and not 1 <= int(gcs[1]) <= 65535:
             raise ValueError(f"a GCS port is between 1 and 65535, not {gcs[1]}")
