@@ -5,7 +5,8 @@ check and refuses with all that hold; a tick takes at most one phase change,
 the first row in table order that holds from the phase; the command limits
 act after, in table order), what each phase sends (zero thrust to unlock,
 the policy's thrust, the landing controller's, motors off, the emergency
-stop), the phase clocks the conditions read, and the exit code. Which
+stop, the hold and the blind descent on the dead-reckoned state: ``blind.py``),
+the phase clocks the conditions read, and the exit code. Which
 condition triggers what is the table's; whether a condition holds is
 conditions.py's. The package docstring (``cfdeploy.safety``) shows how to
 drive it.
@@ -85,7 +86,8 @@ class Command:
     ``thrust_n`` is what to send (total thrust, N; 0 when ``motors_off``).
     ``emergency_stop``: send the vehicle's emergency stop (and stop any
     keepalive), best effort, since the link may be gone. ``source``: "policy",
-    "landing" or "none". ``requested_thrust_n``: what the source asked for,
+    "landing", "dead_reckoning" (HOLD, BLIND_DESCENT, and the tick a hold resumes
+    on, before the policy is asked) or "none". ``requested_thrust_n``: what the source asked for,
     before the limits (NaN where it is not finite, or none). ``limited``: the
     limit rows that changed it. ``windup``: a limit moved the policy's thrust
     against its error (cut it while the reference is above the vehicle, or

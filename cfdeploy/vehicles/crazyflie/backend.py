@@ -18,14 +18,9 @@ time and the safety machine owns every decision. What it adds to cflib
   state: ``own_failsafe.py``);
 - its own watchdog on the age of the newest sample: cflib notices a dead
   link only through socket errors and never notices a mute one;
-- whether the vehicle still hears us when the telemetry stops (``uplink_age_s``):
-  the time since anything last came from it, a radio's acknowledgement
-  (cflib's ``link_quality_updated``, one per acknowledged packet) or any packet;
-  once the newest sample is ``PROBE_AFTER_S`` old, every setpoint goes with an
-  echo probe, so a vehicle that hears us answers within a round trip even over
-  a link without acknowledgements (UDP). The link counts as alive
-  (``link_alive``) while either the telemetry or that is fresh: a gap in the
-  telemetry alone is the safety machine's to hold (docs/safety.md);
+- whether the vehicle still hears us when the telemetry stops (``uplink_age_s``,
+  ``uplink.py``); ``link_alive`` while either that or the telemetry is fresh:
+  a gap in the telemetry alone is the safety machine's to hold (docs/safety.md);
 - thrust in newtons turned into the firmware's command units through the
   vehicle's calibration (``newtons_per_cmd``), with the firmware's 60000 clip
   applied here and the unlock setpoint (thrust 0) sent by the safety machine's
@@ -45,16 +40,16 @@ time and the safety machine owns every decision. What it adds to cflib
 
 from __future__ import annotations
 
-import logging
 import math
 import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.vehicles.crazyflie.cflib_quirks import deferred_link_errors, init_drivers_once, quiet_cflib
 from cfdeploy.vehicles.crazyflie.link_timing import (
     SampleClock,
     connect_timeout_message,
@@ -63,6 +58,7 @@ from cfdeploy.vehicles.crazyflie.link_timing import (
     ping_round_trip_s,
 )
 from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch
+from cfdeploy.vehicles.crazyflie.uplink import UplinkWatch
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
 LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
@@ -72,7 +68,6 @@ OPTIONAL_LOG_VARIABLES = ("acc.z",)
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
 FIRMWARE_INFO_TIMEOUT_S = 0.3
-PROBE_AFTER_S = 0.03  # the newest sample this old (three log periods): each setpoint goes with an echo probe
 
 _RADIO_URI = re.compile(r"^radio://(?P<dev>\d+|\*)/(?P<channel>\d+)(?:/(?P<rate>250K|1M|2M))?(?:/(?P<address>[0-9A-Fa-f]{1,10}))?(?:\?.*)?$")
 _UDP_URI = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-]+):(?P<port>\d+)$")
@@ -95,35 +90,6 @@ def check_uri(uri: str) -> str:
         f"--uri {uri!r} is not a Crazyflie URI; expected radio://DONGLE/CHANNEL/RATE/ADDRESS "
         f"(e.g. {DEFAULT_URI}) or udp://HOST:PORT (e.g. udp://127.0.0.1:19850)"
     )
-
-
-def deferred_link_errors(handler: Callable[[str], None]) -> Callable[[str], None]:
-    """``handler`` run on its own thread for the first link error; later ones are dropped (the link is gone)."""
-    taken = threading.Lock()
-
-    def on_error(message: str) -> None:
-        if taken.acquire(blocking=False):
-            threading.Thread(target=handler, args=(message,), name="cflib-link-error", daemon=True).start()
-
-    return on_error
-
-
-def init_drivers_once() -> None:
-    """cflib.crtp.init_drivers() appends its drivers on every call: call it once per process."""
-    import cflib.crtp
-    from cflib.crtp.udpdriver import UdpDriver
-
-    if not any(cls is UdpDriver for cls in cflib.crtp.CLASSES):
-        cflib.crtp.init_drivers()
-
-
-def quiet_cflib() -> None:
-    """cflib logs link errors with tracebacks through Python's last-resort handler (stderr); the
-    backend reports every one of them itself, in one line, so cflib's own go nowhere."""
-    log = logging.getLogger("cflib")
-    if not any(isinstance(h, logging.NullHandler) for h in log.handlers):
-        log.addHandler(logging.NullHandler())
-    log.propagate = False
 
 
 @dataclass
@@ -208,8 +174,7 @@ class CrazyflieBackend(SampledLink, Backend):
         self._closed = False
         self.last_cmd = 0
         self.setpoints_sent = 0
-        self._heard_s: float | None = None  # when anything last came from the vehicle (loop's clock)
-        self.probes_sent = 0
+        self._uplink = UplinkWatch(clock)
 
     # -- connecting ----------------------------------------------------------------------
     def open(self) -> None:
@@ -260,8 +225,7 @@ class CrazyflieBackend(SampledLink, Backend):
         self._read_firmware_info()
         self._round_trip_s = measure_round_trip(cf, deadline)
         self.cf.add_header_callback(self._on_ping, CRTPPort.LINKCTRL, 0)  # from now on, the round trip as it is
-        self.cf.packet_received.add_callback(self._on_heard)  # any packet: the vehicle hears us and answers
-        self.cf.link_statistics.link_quality_updated.add_callback(self._on_heard)  # a radio: one per acknowledgement
+        self._uplink.attach(self.cf)  # from now on, when anything last came from the vehicle
         self._start_log(deadline)
 
     def round_trip_s(self) -> float | None:
@@ -342,9 +306,6 @@ class CrazyflieBackend(SampledLink, Backend):
             self._lost_reason = self._lost_reason or first
             self._cond.notify_all()
 
-    def _on_heard(self, *_: Any) -> None:
-        self._heard_s = self.clock.now()
-
     def _on_latency(self, latency_ms: float) -> None:
         self._latency_ms.append(float(latency_ms))
 
@@ -363,15 +324,14 @@ class CrazyflieBackend(SampledLink, Backend):
 
     def uplink_age_s(self, now: float) -> float | None:
         """How long since anything came from the vehicle (an acknowledgement, any packet); None before connecting."""
-        heard = self._heard_s
-        return None if heard is None else max(now - heard, 0.0)
+        return self._uplink.age_s(now)
 
     def link_alive(self, now: float) -> bool:
         """False once the link is lost, or when neither a sample nor anything else came within ``watchdog_s``."""
         if self._lost_reason is not None:
             return False
-        sample, heard = self._sample, self._heard_s
-        return (sample is not None and now - sample.t_s <= self.watchdog_s) or (heard is not None and now - heard <= self.watchdog_s)
+        sample, heard = self._sample, self._uplink.age_s(now)
+        return (sample is not None and now - sample.t_s <= self.watchdog_s) or (heard is not None and heard <= self.watchdog_s)
 
     def own_failsafe(self, timeout_s: float = 0.5) -> str | None:
         """What the vehicle's own failsafe did, in words (``own_failsafe``), once a fresh sample is in (within
@@ -408,9 +368,9 @@ class CrazyflieBackend(SampledLink, Backend):
             self.cf.commander.send_setpoint(0.0, 0.0, 0.0, cmd)
             self.setpoints_sent += 1
             sample = self._sample
-            if self._armed and sample is not None and now - sample.t_s >= PROBE_AFTER_S:
+            if self._armed and self._uplink.probe_due(now, sample.t_s if sample is not None else None):
                 self.cf.send_packet(echo_probe(now))  # no telemetry: does the vehicle still hear us?
-                self.probes_sent += 1
+                self._uplink.probes_sent += 1
             self._own.setpoint(now, self._sample.z_m if self._sample is not None else None)
             self._feed_keepalive(now)
         except Exception as exc:  # the link went away between the check and the send
@@ -510,7 +470,7 @@ class CrazyflieBackend(SampledLink, Backend):
             "round_trip_ms": (float(sorted(latency)[len(latency) // 2]) if latency else None),
             "round_trip_note": "cflib's link statistics (a 95th percentile of its echo pings, every 0.1 s), median over the flight",
             "setpoints_sent": self.setpoints_sent,
-            "uplink_probes_sent": self.probes_sent,
+            "uplink_probes_sent": self._uplink.probes_sent,
             "link_lost_reason": self._lost_reason,
         }
 
