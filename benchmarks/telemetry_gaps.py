@@ -35,10 +35,20 @@ def fly_with_a_gap(folder: Path, gap_s: float, seed: int) -> dict:
     outcome: list = []
     with VirtualCrazyflie(port=0, duration_s=90.0, seed=seed, log_path=record_path) as vcf:
         flight = prepare_flight(FlightConfig(policy="td3", profile=str(profile), duration_s=5.0, uri=vcf.uri, out=out))
-        pilot = threading.Thread(target=lambda: outcome.append(fly(flight)), daemon=True)
+        failed: list[BaseException] = []
+
+        def pilot_flies() -> None:
+            try:
+                outcome.append(fly(flight))
+            except BaseException as exc:  # reported below, with what the vehicle saw
+                failed.append(exc)
+
+        pilot = threading.Thread(target=pilot_flies, daemon=True)
         pilot.start()
-        if not vcf.wait_for(lambda s: s.z_m > HOVER_M - 0.03, 20.0):
-            raise SystemExit("the flight never reached its hover")
+        if not vcf.wait_for(lambda s: s.z_m > HOVER_M - 0.03 or not pilot.is_alive(), 30.0) or not pilot.is_alive():
+            pilot.join(10.0)
+            why = failed[0] if failed else (outcome[0].metrics["events"][-3:] if outcome else "still flying")
+            raise SystemExit(f"the flight never reached its hover: {why!r}; the vehicle: {vcf.state().events[-5:]}")
         time.sleep(1.5)
         gap_at = vcf.elapsed_s()
         vcf.set_faults(telemetry_gap_at_s=gap_at, telemetry_gap_s=gap_s)

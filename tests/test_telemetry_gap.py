@@ -72,8 +72,7 @@ def test_a_100_ms_gap_is_held_and_the_flight_completes_its_profile(tmp_path):
     z, vz, cmd = held(record, gap_at, 0.1)
     assert (cmd > 0).all() and z.min() > HOVER_M - 0.1 and np.abs(vz).max() < 0.3  # held: motors on, near 1 m
     assert result.exit_code == 0, result.metrics["events"]
-    assert phases(log)[-3:] == ["flying", "landed", "disarmed"] or phases(log)[-4:-2] == ["flying", "landing"]
-    assert "emergency_stop" not in log.get("phase", []).astype(str).tolist()
+    assert phases(log)[-4:] == ["flying", "landing", "landed", "disarmed"]
     kinds = gap_events(result)
     assert "profile_done" in kinds and "touchdown" in kinds and "disarm" in kinds
     assert not {"stale_telemetry", "link_lost", "link_silent", "gap_too_long"} & set(kinds), kinds

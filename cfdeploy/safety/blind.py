@@ -8,15 +8,17 @@ machine sent through the vehicle's model, the same one the dead-man envelope
 bounds (``DeadManEnvelope``: mass, the rotors' lag, ground effect, drag), or,
 for a vehicle without one, the thrust calibration alone (mass = hover / g).
 
-The commands it gives are a critically damped PD on that state, the landing
-controller's gains (omega^2, 2 omega), with the model's ground effect and drag
+The commands it gives come from that state, with the landing controller's
+gains (omega^2, 2 omega), with the model's ground effect and drag
 taken out of the thrust, and the acceleration asked for bounded by the landing's
 brake (``landing_brake_m_s2``):
 
 - the hold: back to the altitude where the hold began, at vz 0: the hover
   thrust, corrected by the last known vertical speed;
-- the blind descent: a reference that starts at the dead-reckoned altitude
-  and sinks at ``landing_rate_m_s`` with no floor, as the landing's does.
+- the blind descent: the landing's rate (``landing_rate_m_s``), on the velocity
+  term alone: nothing is measured, so there is no altitude to catch up with, and
+  a PD on a ramp started from rest would overshoot the rate (0.34 m/s for 0.3)
+  catching up with it.
 
 Open loop, its error grows with the square of the time (a thrust error of
 1 % of hover is 5 cm after a second), which is why a hold is short
@@ -81,11 +83,14 @@ class DeadReckoning:
             remaining -= dt
         self.t_s = t_s
 
-    def thrust_n(self, z_ref_m: float, vz_ref_m_s: float, omega_rad_s: float, max_accel_m_s2: float) -> float:
-        """The thrust that brings the dead-reckoned state onto (z_ref, vz_ref): a critically damped PD, the model's
-        ground effect and drag taken out, the acceleration bounded by ``max_accel_m_s2``."""
+    def thrust_n(self, z_ref_m: float | None, vz_ref_m_s: float, omega_rad_s: float, max_accel_m_s2: float) -> float:
+        """The thrust that brings the dead-reckoned state onto (z_ref, vz_ref): a critically damped PD (without a
+        z_ref, its velocity term alone), the model's ground effect and drag taken out, the acceleration bounded by
+        ``max_accel_m_s2``."""
         w = omega_rad_s
-        accel = w * w * (z_ref_m - self.z_m) + 2.0 * w * (vz_ref_m_s - self.vz_m_s)
+        accel = 2.0 * w * (vz_ref_m_s - self.vz_m_s)
+        if z_ref_m is not None:
+            accel += w * w * (z_ref_m - self.z_m)
         accel = min(max(accel, -max_accel_m_s2), max_accel_m_s2)
         force = self.hover_n + self.drag_n_per_mps() * self.vz_m_s + self.mass_kg * accel
         return force / (1.0 + self.ground_effect(self.z_m))

@@ -198,8 +198,8 @@ class SafetyMachine:
         return None
 
     def _blind_reference(self, t_s: float) -> tuple[float, float]:
-        """The dead-reckoned state's reference (z, vz) in HOLD (where the hold began, at rest) and BLIND_DESCENT (a ramp
-        down at the landing's rate from where the descent began, with no floor)."""
+        """The dead-reckoned state's reference (z, vz) in HOLD (where the hold began, at rest) and BLIND_DESCENT (the
+        landing's rate; z, a ramp down from where the descent began, is only logged)."""
         s = self._state
         if self.phase is Phase.HOLD:
             return s.hold[2], 0.0
@@ -349,7 +349,8 @@ class SafetyMachine:
             z_ref, vz_ref = self._blind_reference(tick.t_s) if phase in BLIND else (self._state.reckoning.z_m, 0.0)
             lim = self.limits
             source, reference = "dead_reckoning", z_ref
-            requested = self._state.reckoning.thrust_n(z_ref, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
+            hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (blind.py)
+            requested = self._state.reckoning.thrust_n(hold_at, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
         elif phase in POLICY_PHASES and not tick.policy_asked:
             # Entered TAKEOFF this tick: the policy was not asked (reference_m was None), so its
             # thrust_n means nothing; one more unlock setpoint, and the policy flies from the next tick.
