@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -38,22 +37,15 @@ from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 class TimedVirtualCrazyflie(VirtualCrazyflie):
     """The virtual Crazyflie, noting when (its own clock, s) each legacy setpoint was handled.
 
-    Its thread runs SCHED_FIFO where allowed: a real vehicle's firmware keeps its
-    own time whatever the host does, and on a loaded 2-core host the emulator's
-    thread would otherwise be the jitter being measured.
+    Its thread runs SCHED_FIFO where allowed, as every virtual vehicle's does
+    (``sim.devices.udp``): a real vehicle's firmware keeps its own time whatever
+    the host does, and on a loaded 2-core host the emulator's thread would
+    otherwise be the jitter being measured.
     """
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.setpoint_times_s: list[float] = []
-
-    def _run(self) -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
-            self.realtime = True
-        except (OSError, AttributeError):
-            self.realtime = False
-        super()._run()
 
     def _commander(self, pk, now):
         if pk.channel == 0:

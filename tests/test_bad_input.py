@@ -279,6 +279,19 @@ def test_mavlink_options_without_mavlink_are_refused(args, option):
     assert_one_line_error(cfdeploy("emulate", *args, "--port", "0", "--duration", "0.1"), option, "--mavlink")
 
 
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--telemetry-gap-at", "5"], ("telemetry gap", "telemetry_gap_s")),  # a start without a length
+        (["--telemetry-gap", "0.3"], ("telemetry gap", "telemetry_gap_at_s")),  # a length without a start
+        (["--telemetry-gap-at", "5", "--telemetry-gap", "-1"], ("telemetry_gap_s",)),
+        (["--mavlink", "--telemetry-gap-at", "5", "--telemetry-gap", "0.3"], ("--telemetry-gap", "virtual Crazyflie only")),
+    ],
+)
+def test_a_telemetry_gap_needs_its_start_and_its_length_and_a_crazyflie(args, words):
+    assert_one_line_error(cfdeploy("emulate", *args, "--port", "0", "--duration", "0.1"), *words)
+
+
 def test_report_refuses_its_out_name_before_printing_anything(tmp_path):
     proc = cfdeploy("report", SIM_RUN, "--out", tmp_path / "x.txt")
     assert_one_line_error(proc, "x.txt", ".html", ".md")
