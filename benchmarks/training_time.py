@@ -29,16 +29,21 @@ from rich.console import Console
 from rich.table import Table
 
 
-def _throughput(plant: str, algo: str, fast: bool, steps: int) -> float:
-    """Control periods per second of a short training of ``steps`` agent steps (the export included)."""
+def _throughput(plant: str, algo: str, fast: bool, steps: int) -> tuple[float, str]:
+    """Control periods per second of a short training of ``steps`` agent steps, and a note (an export that failed)."""
+    from cfdeploy.training.records import TrainingFailed
     from cfdeploy.training.train import FAST, TrainSettings, train
 
     settings = TrainSettings(plant=plant, algo=algo, steps=steps, learning_starts=min(1000, steps // 4))
     if fast:
         settings = FAST.apply(settings, steps)
+    periods = steps * settings.env.get("action_repeat", 1)
     with tempfile.TemporaryDirectory() as out:
-        result = train(settings, Path(out))
-    return steps * settings.env.get("action_repeat", 1) / result.wall_time_s
+        t0 = time.perf_counter()
+        try:
+            return periods / train(settings, Path(out)).wall_time_s, ""
+        except TrainingFailed as exc:  # the training ran; only its export failed: time it with the export
+            return periods / (time.perf_counter() - t0), f"export failed ({exc})"[:90]
 
 
 def _accepted_td3(seed: int) -> tuple[float, bool, str]:
@@ -65,14 +70,12 @@ def main() -> None:
     args = parser.parse_args()
     console = Console(width=160)
     console.print(f"{os.cpu_count()} CPU(s); load average {os.getloadavg()[0]:.1f} at the start")
-    table = Table(title=f"training throughput on {args.plant} ({args.steps} agent steps each)")
-    for column in ("algorithm", "settings", "control periods/s", "projected 200k periods [min]"):
-        table.add_column(column, justify="right")
+    console.print(f"training throughput on {args.plant} ({args.steps} agent steps each); projected: 200k control periods")
     for algo in ("ddpg", "td3", "ppo", "tdmpc2"):
         for fast in (False, True):
-            rate = _throughput(args.plant, algo, fast, args.steps)
-            table.add_row(algo, "fast (--fast)" if fast else "study", f"{rate:,.0f}", f"{200_000 / rate / 60:.1f}")
-    console.print(table)
+            rate, note = _throughput(args.plant, algo, fast, args.steps)
+            console.print(f"  {algo:7s} {'fast (--fast)' if fast else 'study':14s} {rate:8,.0f} control periods/s   "
+                          f"projected {200_000 / rate / 60:6.1f} min  {note}", highlight=False)
     if args.skip_accept:
         return
     accepted = Table(title="time to an accepted Crazyflie TD3: cfdeploy train --fast, then cfdeploy models accept")
