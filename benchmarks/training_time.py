@@ -10,7 +10,7 @@ wall time to a Crazyflie TD3 that passes its acceptance, measured from the comma
    ``cfdeploy models accept`` on what it wrote, as a user runs them, for each of ``--seeds``; the
    wall time of both commands together, and whether the model passed.
 
-    python benchmarks/training_time.py [--plant crazyflie] [--steps 3000] [--seeds 1] [--skip-accept]
+    python benchmarks/training_time.py [--plant crazyflie] [--steps 3000] [--seeds 1] [--skip-accept | --skip-throughput]
 
 Run it on a quiet machine: the figures are wall times on whatever shares the cores.
 """
@@ -67,11 +67,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="environment steps of each throughput training")
     parser.add_argument("--seeds", type=int, default=1, help="seeds of the time-to-accepted TD3")
     parser.add_argument("--skip-accept", action="store_true", help="throughput only")
+    parser.add_argument("--skip-throughput", action="store_true", help="the time to an accepted TD3 only")
     args = parser.parse_args()
     console = Console(width=160)
     console.print(f"{os.cpu_count()} CPU(s); load average {os.getloadavg()[0]:.1f} at the start")
-    console.print(f"training throughput on {args.plant} ({args.steps} agent steps each); projected: 200k control periods")
-    for algo in ("ddpg", "td3", "ppo", "tdmpc2"):
+    if not args.skip_throughput:
+        console.print(f"training throughput on {args.plant} ({args.steps} agent steps each); projected: 200k control periods")
+    for algo in () if args.skip_throughput else ("ddpg", "td3", "ppo", "tdmpc2"):
         for fast in (False, True):
             rate, note = _throughput(args.plant, algo, fast, args.steps)
             console.print(f"  {algo:7s} {'fast (--fast)' if fast else 'study':14s} {rate:8,.0f} control periods/s   "

@@ -377,7 +377,7 @@ def test_fast_decides_every_40_ms_on_every_plant_and_keeps_what_the_user_gave():
 
     assert {plant: FAST.action_repeat(plant) for plant in TRAINING} == {"crazyflie": 4, "nmp": 1, "tms": 1, "auv": 1}
     fast = FAST.apply(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.05))
-    assert fast.steps == 20_000 and fast.exploration_std == 0.05 and fast.env["action_repeat"] == 4
+    assert fast.steps == 30_000 and fast.exploration_std == 0.05 and fast.env["action_repeat"] == 4 and fast.train_freq == 2
     assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo"), steps=5000).steps == 5000
     assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo")).ppo_initial_std == pytest.approx(0.3)
 
@@ -391,7 +391,7 @@ def test_fast_trains_on_side_by_side_envs_with_held_actions_and_records_it(tmp_p
     settings = record["settings"]
     assert record["steps"] == 600 and settings["n_envs"] == 2
     assert settings["env"]["action_repeat"] == 1 and settings["env"]["shaping_discount"] == pytest.approx(0.99)
-    assert settings["exploration_std"] == pytest.approx(0.3)
+    assert settings["exploration_std"] == pytest.approx(0.3) and settings["train_freq"] == 2
     # Two environments side by side: both ran whole episodes (25 s at 0.1 s a decision is 250 decisions each).
     assert record["episodes"] == 2
     # The exported policy runs every control period, as any other.

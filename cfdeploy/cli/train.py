@@ -35,8 +35,8 @@ def require_train_extra() -> None:
 def train(
     plant: str = typer.Option(..., help="crazyflie, nmp, tms or auv"),
     algo: str = typer.Option(..., help="ddpg, td3, ppo or tdmpc2"),
-    steps: Optional[int] = typer.Option(None, help="agent steps (default: 200,000, the study's; with --fast 20,000)"),
-    fast: bool = typer.Option(False, "--fast", help="train in minutes: a decision every 4 control periods, shaping, wide exploration (docs/training.md)"),
+    steps: Optional[int] = typer.Option(None, help="agent steps (default: 200,000, the study's; with --fast 30,000)"),
+    fast: bool = typer.Option(False, "--fast", help="train in minutes: a decision every 40 ms, shaping, wide exploration, a gradient step every second decision (docs/training.md)"),
     action_repeat: int = typer.Option(1, help="the agent decides every this many control periods, its action held between (training only)"),
     seed: int = typer.Option(0, min=0, help="seed of the environment, the networks and the exploration"),
     out_dir: Path = typer.Option(Path("training"), "--out", help="where <algo>.onnx, its learning curve and config go"),

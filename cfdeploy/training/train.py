@@ -69,14 +69,16 @@ class FastPreset:
     Within the study's cost and networks, three changes (docs/training.md): the agent decides every
     ``decision_s`` (a whole number of control periods, its action held between; the exported policy still
     runs every period), the potential-based shaping of the same cost (``--shaping``), and exploration wide enough to
-    find the thrust that holds a height (TD3, DDPG; PPO's initial std likewise). Fewer decisions, each
-    worth more, so ``steps`` agent steps (``action_repeat`` times as many control periods).
+    find the thrust that holds a height (TD3, DDPG; PPO's initial std likewise); and TD3 and DDPG take a
+    gradient step every second decision. Fewer decisions, each worth more, so ``steps`` agent steps
+    (``action_repeat`` times as many control periods).
     """
 
-    steps: int = 20_000
+    steps: int = 30_000
     decision_s: float = 0.04  # the agent's decision period: 4 of the Crazyflie's 10 ms periods, 1 of the others' 100 ms
     exploration_std: float = 0.3
     ppo_initial_std: float = 0.3
+    train_freq: int = 2  # TD3, DDPG: a gradient step every second decision
 
     def action_repeat(self, plant: str) -> int:
         from sim.plants import PLANTS
@@ -89,8 +91,11 @@ class FastPreset:
 
         env = {**settings.env, "action_repeat": self.action_repeat(settings.plant), "shaping_discount": settings.gamma}
         changes: dict[str, Any] = {"env": env, "steps": steps or self.steps}
-        if settings.algo in ("td3", "ddpg") and settings.exploration_std is None:
-            changes["exploration_std"] = self.exploration_std
+        if settings.algo in ("td3", "ddpg"):
+            if settings.exploration_std is None:
+                changes["exploration_std"] = self.exploration_std
+            if settings.train_freq == 1:
+                changes["train_freq"] = self.train_freq
         if settings.algo == "ppo" and settings.ppo_initial_std is None:
             changes["ppo_initial_std"] = self.ppo_initial_std
         return replace(settings, **changes)
