@@ -367,6 +367,8 @@ def test_a_bad_speed_setting_is_one_line_and_exit_2(tmp_path):
         proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", option, value, "--out", tmp_path / "m")
         assert proc.returncode == 2, (option, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and option.lstrip("-").split("-")[0] in proc.stderr
+    proc = cfdeploy("train", "--plant", "nmpx", "--algo", "td3", "--fast", "--out", tmp_path / "m")
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "nmpx" in proc.stderr
     proc = cfdeploy("train", "--plant", "nmp", "--algo", "tdmpc2", "--envs", 2, "--out", tmp_path / "m")
     assert proc.returncode == 2 and "TD-MPC2" in proc.stderr
     assert not (tmp_path / "m").exists()

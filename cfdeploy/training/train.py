@@ -83,6 +83,8 @@ class FastPreset:
     def action_repeat(self, plant: str) -> int:
         from sim.plants import PLANTS
 
+        if plant not in PLANTS:
+            raise BadInput(f"unknown plant {plant!r}; choose one of {', '.join(PLANTS)}")
         return max(1, round(self.decision_s / PLANTS[plant].spec.period_s))
 
     def apply(self, settings: TrainSettings, steps: int | None = None) -> TrainSettings:
