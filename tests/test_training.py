@@ -381,6 +381,7 @@ def test_fast_decides_every_40_ms_on_every_plant_and_keeps_what_the_user_gave():
     fast = FAST.apply(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.05))
     assert fast.steps == 30_000 and fast.exploration_std == 0.05 and fast.env["action_repeat"] == 4 and fast.train_freq == 2
     assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo"), steps=5000).steps == 5000
+    assert FAST.apply(TrainSettings(plant="crazyflie", algo="td3", env={"action_repeat": 2})).env["action_repeat"] == 2
     assert FAST.apply(TrainSettings(plant="crazyflie", algo="ppo")).ppo_initial_std == pytest.approx(0.3)
 
 

@@ -87,8 +87,6 @@ def train(
         from cfdeploy.training.train import FAST
 
         settings = FAST.apply(settings, steps)
-        if action_repeat != 1:
-            settings.env["action_repeat"] = action_repeat
 
     # The bar starts with the training's first report: an error before it (an unknown plant) stays one line.
     bar = Progress(TextColumn(f"training {plant}/{algo}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),

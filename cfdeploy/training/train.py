@@ -66,12 +66,12 @@ class TrainSettings:
 class FastPreset:
     """``cfdeploy train --fast``: the settings that train in minutes what the study's take tens of minutes for.
 
-    Within the study's cost and networks, three changes (docs/training.md): the agent decides every
+    Within the study's cost and networks, five changes (docs/training.md): the agent decides every
     ``decision_s`` (a whole number of control periods, its action held between; the exported policy still
     runs every period), the potential-based shaping of the same cost (``--shaping``), and exploration wide enough to
     find the thrust that holds a height (TD3, DDPG; PPO's initial std likewise); and TD3 and DDPG take a
     gradient step every second decision. Fewer decisions, each worth more, so ``steps`` agent steps
-    (``action_repeat`` times as many control periods).
+    (``action_repeat`` times as many control periods). What the settings already say wins over the preset.
     """
 
     steps: int = 30_000
@@ -91,7 +91,7 @@ class FastPreset:
         """``settings`` with the preset's; ``steps`` given by the user wins over the preset's."""
         from dataclasses import replace
 
-        env = {**settings.env, "action_repeat": self.action_repeat(settings.plant), "shaping_discount": settings.gamma}
+        env = {"action_repeat": self.action_repeat(settings.plant), "shaping_discount": settings.gamma, **settings.env}
         changes: dict[str, Any] = {"env": env, "steps": steps or self.steps}
         if settings.algo in ("td3", "ddpg"):
             if settings.exploration_std is None:
