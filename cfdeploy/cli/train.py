@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -46,7 +46,9 @@ def train(
     init: Optional[Path] = typer.Option(None, help="go on from a saved training (its <algo>.zip), on this command's environment"),
     exploration_std: Optional[float] = typer.Option(None, help="TD3, DDPG: exploration noise std, fraction of half the action range (default: 0.1 x half the range, in stable-baselines3's scaled space)"),
     vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic), randomised per episode over its calibration's uncertainty"),
-    calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
+    calibration: Optional[List[Path]] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json); given more than once, each episode flies one of them ('default' names the shipped one)"),
+    select_by: Optional[str] = typer.Option(None, help="measure the policy every --select-every steps and export the best: acceptance, study (the study's nominal bound) or flight (the Crazyflie's flight targets on the realistic vehicle of every --calibration)"),
+    select_every: int = typer.Option(5000, help="--select-by: steps between the checkpoints measured"),
     envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
@@ -100,8 +102,21 @@ def train(
             task = bar.add_task("train", total=settings.steps)
         bar.update(task, completed=done)
 
+    selection = None
+    if select_by is not None:
+        from cfdeploy.training.selection import Selection
+
+        selection = Selection(select_by, select_every, calibrations=_calibrations(calibration))
+        selection.check(plant)
+        if algo == "tdmpc2":
+            raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
+
+    def checkpoint(measured, best) -> None:
+        err.print(f"checkpoint {measured.step:,}: {measured.summary}  (best so far: {best.step:,})", highlight=False)
+
     try:
-        result = run_training(settings, out_dir, progress=progress, **({} if init is None else {"init": init}))
+        result = run_training(settings, out_dir, progress=progress, selection=selection, checkpoint=checkpoint,
+                              **({} if init is None else {"init": init}))
     except TrainingFailed as exc:
         error_line(str(exc))
         raise typer.Exit(1) from None
@@ -113,10 +128,17 @@ def train(
         if task is not None:
             bar.stop()
     err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
+    if selection is not None and (best := selection.best()) is not None:
+        err.print(f"exported the checkpoint of step {best.step:,} ({'meets' if best.meets else 'best of'} --select-by {select_by}): {best.summary}")
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
 
 
-def _vehicle_options(plant: str, vehicle: str, calibration: Path | None) -> dict:
+def _calibrations(given: list[Path] | None) -> list[str | None]:
+    """``--calibration`` as given: file names, ``default`` (None) for the shipped one; [None] where none is given."""
+    return [None if str(p) == "default" else str(p) for p in given] if given else [None]
+
+
+def _vehicle_options(plant: str, vehicle: str, calibration: list[Path] | None) -> dict:
     """The environment's vehicle options, checked before any training starts (nothing for the reduced model)."""
     from cfdeploy.training.vehicle_randomisation import VEHICLES, read_calibration
 
@@ -128,8 +150,10 @@ def _vehicle_options(plant: str, vehicle: str, calibration: Path | None) -> dict
         return {}
     if plant != "crazyflie":
         raise BadInput(f"--vehicle realistic is the Crazyflie's; the {plant} plant has one model")
-    try:
-        read_calibration(calibration)
-    except ValueError as exc:
-        raise BadInput(f"--calibration: {exc}") from None
-    return {"vehicle": vehicle, "calibration": None if calibration is None else str(calibration)}
+    files = _calibrations(calibration)
+    for path in files:
+        try:
+            read_calibration(path)
+        except ValueError as exc:
+            raise BadInput(f"--calibration: {exc}") from None
+    return {"vehicle": vehicle, "calibration": files[0] if len(files) == 1 else files}

@@ -68,7 +68,7 @@ class EnvOptions:
     fixed_reference: float | None = None  # with random_references False: the benchmark step
     shaping_discount: float | None = None  # the agent's discount: add the potential-based shaping term (None: none)
     vehicle: str = "reduced"  # the Crazyflie: "realistic" trains on the realistic vehicle
-    calibration: str | None = None  # its calibration JSON (None: the Crazyflie 2.1+ defaults)
+    calibration: str | list[str | None] | None = None  # its calibration JSON (None: the Crazyflie 2.1+ defaults); a list: a mixture
     # The agent decides every action_repeat control periods and its action is held meanwhile (training only: the
     # exported policy is the same map from observation to command, and the loop runs it every period).
     action_repeat: int = 1
@@ -249,12 +249,14 @@ def shaping_matrix(plant: str, discount: float, period_s: float) -> np.ndarray:
 
 
 def _vehicle_randomisation(plant: str, options: EnvOptions):
-    from cfdeploy.training.vehicle_randomisation import VEHICLES, VehicleRandomisation
+    from cfdeploy.training.vehicle_randomisation import VEHICLES, VehicleMixture, VehicleRandomisation
 
     if options.vehicle not in VEHICLES:
         raise ValueError(f"unknown vehicle {options.vehicle!r}; choose one of {', '.join(VEHICLES)}")
     if plant != "crazyflie":
         raise ValueError(f"--vehicle realistic is the Crazyflie's; the {plant} plant has one model")
+    if isinstance(options.calibration, (list, tuple)):
+        return VehicleMixture.from_files(list(options.calibration), randomise=options.randomise_parameters)
     return VehicleRandomisation.from_file(options.calibration, randomise=options.randomise_parameters)
 
 

@@ -94,9 +94,13 @@ def _graph_module(model, obs_scale: np.ndarray, low: float, high: float, dtype: 
 
 def onnx_graph(module, args: tuple, input_names=("obs",), output_names=("action",)):
     """``module`` exported by torch's dynamo exporter, provenance stripped (no paths of this machine)."""
+    import logging
+
     import onnx
     import torch
 
+    # The exporter warns, once per export, of torchvision's operators it skips: nothing of ours uses them.
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as tmp:
         raw_path = Path(tmp) / "raw.onnx"
         torch.onnx.export(module, args, str(raw_path), input_names=list(input_names), output_names=list(output_names),

@@ -21,6 +21,7 @@ import numpy as np
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.config import TRAINING
 from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
+from cfdeploy.training.selection import Evaluation, Selection
 
 ALGORITHMS = ("ddpg", "td3", "ppo", "tdmpc2")  # tdmpc2: cfdeploy.training.tdmpc2.train
 
@@ -249,7 +250,9 @@ class TrainResult:
 
 
 def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int], None] | None = None,
-          init: Path | None = None, episodes: Callable[[int, float], None] | None = None) -> TrainResult:
+          init: Path | None = None, episodes: Callable[[int, float], None] | None = None,
+          selection: Selection | None = None,
+          checkpoint: Callable[[Evaluation, Evaluation], None] | None = None) -> TrainResult:
     """Train, save the learning curve and the config, export to ONNX with parity gate; returns the paths.
 
     ``init``: a training saved by this function (its ``<algo>.zip``) to go on
@@ -257,6 +260,9 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     ``progress(done, total)``: every 500 steps; ``episodes(done, mean_return)``: at
     the end of every episode, with the mean return of the last ten (what a
     sweep's early stopping reads).
+    ``selection``: measure the policy every ``selection.every`` steps and at
+    the end, and export the best (:mod:`cfdeploy.training.selection`);
+    ``checkpoint(measured, best)`` after each.
     """
     if settings.plant not in TRAINING:
         raise BadInput(f"unknown plant {settings.plant!r}; choose one of {', '.join(TRAINING)}")
@@ -269,6 +275,10 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
             raise BadInput(f"{option} must be at least 1, not {value}")
     if settings.algo == "tdmpc2" and (settings.n_envs, settings.train_freq, settings.gradient_steps) != (1, 1, 1):
         raise BadInput("--envs, --train-freq and --gradient-steps are stable-baselines3's (DDPG, TD3, PPO); TD-MPC2 has its own loop")
+    if selection is not None:
+        selection.check(settings.plant)
+        if settings.algo == "tdmpc2":
+            raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
@@ -289,9 +299,28 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     model = _make_model(settings, env) if init is None else _continued_model(settings, env, Path(init))
     curve_steps: list[int] = []
     curve_returns: list[float] = []
+    algo = settings.algo
+
+    def measure_checkpoint(step: int) -> None:
+        """Export the policy as it is now, measure it, and keep its model where it is the best so far."""
+        assert selection is not None
+        folder = out_dir / "checkpoints"
+        folder.mkdir(exist_ok=True)
+        path = folder / f"{algo}-{step:07d}.onnx"
+        try:
+            export_policy(model, PlantEnv(settings.plant, env_options), path, {"algorithm": algo, "checkpoint_step": step})
+        except ExportFailed:
+            return  # a checkpoint that does not export is not a candidate
+        measured = selection.measure(path, settings.plant, algo, step)
+        best = selection.best()
+        if best is measured:
+            model.save(out_dir / f"{algo}.zip")
+        if checkpoint is not None and best is not None:
+            checkpoint(measured, best)
 
     class Record(BaseCallback):
         reported = 0
+        next_checkpoint = selection.every if selection is not None else None
 
         def _on_step(self) -> bool:
             for info in self.locals.get("infos", []):
@@ -303,6 +332,9 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
             if progress is not None and self.num_timesteps // 500 > self.reported:
                 self.reported = self.num_timesteps // 500
                 progress(self.num_timesteps, settings.steps)
+            if self.next_checkpoint is not None and self.num_timesteps >= self.next_checkpoint and self.num_timesteps < settings.steps:
+                self.next_checkpoint += selection.every
+                measure_checkpoint(self.num_timesteps)
             return True
 
     t0 = time.perf_counter()
@@ -310,7 +342,6 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     wall = time.perf_counter() - t0
     if progress is not None:
         progress(settings.steps, settings.steps)
-    algo = settings.algo
     curve_path = out_dir / f"{algo}.curve.png"
     plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / {algo}: learning curve")
     training_record = {
@@ -327,9 +358,19 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,
         **env.envs[0].unwrapped.vehicle_record(),
     }
-    # Save the trained model first: a failed export must not lose the training.
-    model.save(out_dir / f"{algo}.zip")
     config_path = out_dir / f"{algo}.train.json"
+    if selection is None:
+        # Save the trained model first: a failed export must not lose the training.
+        model.save(out_dir / f"{algo}.zip")
+    else:
+        model.save(out_dir / f"{algo}.last.zip")  # the last policy is a candidate as well
+        measure_checkpoint(settings.steps)
+        best = selection.best()
+        if best is None:
+            raise TrainingFailed(f"no checkpoint of {out_dir} could be exported; the last model is {out_dir / (algo + '.last.zip')}")
+        training_record["selection"] = selection.record()
+        if best.step != settings.steps:
+            model = algorithm_class(algo).load(str(out_dir / f"{algo}.zip"), device="cpu")
     record = {**training_record, "curve": [curve_steps, curve_returns]}
     config_path.write_text(json.dumps(record, indent=1) + "\n")
     onnx_path = out_dir / f"{algo}.onnx"

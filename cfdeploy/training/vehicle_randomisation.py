@@ -211,3 +211,36 @@ class VehicleRandomisation:
             "randomisation": {name: spread.describe() for name, spread in self.spreads.items()},
             "thrust_law": "cmd = round((hover + u) / newtons_per_cmd) of the calibration, clipped to [0, 60000]; below 1000 is 0",
         }
+
+
+class VehicleMixture:
+    """Draws each episode's vehicle from one of several calibrations (each with its own uncertainty and thrust law).
+
+    ``cfdeploy train --vehicle realistic --calibration a.json --calibration
+    b.json``: a controller meant to fly vehicles as far apart as two
+    calibrations (the shipped default and one fitted to a real log) trains on
+    both; every episode picks one, uniformly, and draws its vehicle about it,
+    flown through that calibration's thrust law, as ``cfdeploy fly
+    --calibration`` would. ``calibration`` is the one of the present episode.
+    """
+
+    def __init__(self, parts: list[VehicleRandomisation]):
+        if not parts:
+            raise ValueError("a mixture needs at least one calibration")
+        self.parts = parts
+        self.calibration = parts[0].calibration
+
+    @classmethod
+    def from_files(cls, paths: list[str | Path | None], randomise: bool = True) -> "VehicleMixture":
+        return cls([VehicleRandomisation.from_file(p, randomise) for p in paths])
+
+    def vehicle(self, rng: np.random.Generator, seed: int) -> tuple[RealisticVehicle, dict[str, float]]:
+        index = int(rng.integers(len(self.parts)))
+        part = self.parts[index]
+        self.calibration = part.calibration
+        vehicle, drawn = part.vehicle(rng, seed)
+        return vehicle, {"calibration": float(index), **drawn}
+
+    def describe(self) -> dict[str, Any]:
+        return {"model": "realistic", "mixture": "each episode one of these calibrations, uniformly, then its own draw",
+                "calibrations": [part.describe() for part in self.parts]}

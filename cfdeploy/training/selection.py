@@ -1,0 +1,190 @@
+"""Checkpoint selection: the policy is measured on the plant's own tests while it trains, and the best is kept.
+
+A training's last policy is not its best: TD3 and DDPG wander from one
+policy to the next as the critic moves, and the return they are trained on
+is not the figure a user judges a controller by. With ``--select-by``,
+``cfdeploy train`` exports the policy every ``--select-every`` steps (and at
+the end), measures it as the chosen criterion says, and exports the best one
+as ``<algo>.onnx`` (its model saved as ``<algo>.zip``; the last one as
+``<algo>.last.zip``). Every checkpoint's ONNX stays in ``checkpoints/``, and
+the card records each one's figures (``training.selection``).
+
+Each criterion gives a checkpoint a *shortfall*: 0 where it meets everything
+the criterion asks, more the further it is from it, so that a checkpoint that
+misses by a little ranks before one that misses by much. Ties among those
+that meet it are broken by the ISE of the nominal test. Every criterion
+counts a failed acceptance check (``cfdeploy models accept``) as a whole unit:
+a controller that is not accepted is not shipped, whatever else it does.
+
+- ``acceptance``: the acceptance checks alone.
+- ``study``: the study's nominal figures (``cfdeploy bench``'s comparison):
+  M_p at most the study's plus 5 points, t_s at most 1.1 times the study's,
+  the plant's other tests held.
+- ``flight`` (the Crazyflie): the targets of a controller fit to fly, on the
+  dry run of the multi-step profile on the realistic vehicle of every
+  calibration trained on: each step's M_p at most 25 %, t_s at most 4 s,
+  IACER at most 1.5 times the LQI's on the same vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from cfdeploy.runtime.errors import BadInput
+
+CRITERIA = ("acceptance", "study", "flight")
+
+# The targets of a Crazyflie controller fit to fly (docs/training.md, "Checkpoint selection").
+FLIGHT_MAX_MP = 25.0  # % of each step
+FLIGHT_MAX_TS = 4.0  # s
+FLIGHT_MAX_IACER_RATIO = 1.5  # x the LQI's on the same vehicle
+
+
+@dataclass
+class Evaluation:
+    """One checkpoint's figures under the criterion."""
+
+    step: int
+    shortfall: float  # 0: meets the criterion; the larger, the further from it
+    meets: bool
+    tiebreak: float  # the nominal ISE: among equal shortfalls, the lower wins
+    summary: str
+    onnx: str
+
+    def key(self) -> tuple[float, float]:
+        return (round(self.shortfall, 9), self.tiebreak)
+
+
+@dataclass
+class Selection:
+    """What ``--select-by`` and ``--select-every`` asked for, and the checkpoints measured so far."""
+
+    criterion: str
+    every: int
+    calibrations: list[str | None] = field(default_factory=lambda: [None])  # the flight criterion's vehicles
+    evaluations: list[Evaluation] = field(default_factory=list)
+
+    def check(self, plant: str) -> None:
+        if self.criterion not in CRITERIA:
+            raise BadInput(f"--select-by: unknown criterion {self.criterion!r}; choose one of {', '.join(CRITERIA)}")
+        if self.every < 1:
+            raise BadInput(f"--select-every must be at least 1, not {self.every}")
+        if self.criterion == "flight" and plant != "crazyflie":
+            raise BadInput(f"--select-by flight is the Crazyflie's (its dry run on the realistic vehicle); the {plant} plant has none")
+        if self.criterion == "study":
+            from cfdeploy.study.study_tables import study_nominal
+
+            if plant not in study_nominal().figures:
+                raise BadInput(f"--select-by study: the study has no figures for the {plant} plant")
+
+    def best(self) -> Evaluation | None:
+        return min(self.evaluations, key=Evaluation.key) if self.evaluations else None
+
+    def measure(self, onnx: Path, plant: str, algo: str, step: int) -> Evaluation:
+        """Measure the checkpoint at ``onnx`` and keep its figures; True in ``meets`` where it meets the criterion."""
+        shortfall, tiebreak, summary = _CRITERION[self.criterion](self, Path(onnx), plant, algo)
+        evaluation = Evaluation(step, shortfall, shortfall == 0.0, tiebreak, summary, str(onnx))
+        self.evaluations.append(evaluation)
+        return evaluation
+
+    def record(self) -> dict[str, Any]:
+        best = self.best()
+        return {"criterion": self.criterion, "every": self.every,
+                "calibrations": [c or "default" for c in self.calibrations] if self.criterion == "flight" else None,
+                "best_step": None if best is None else best.step,
+                "checkpoints": [{**asdict(e), "onnx": Path(e.onnx).name} for e in self.evaluations]}
+
+
+def _acceptance_part(onnx: Path, plant: str) -> tuple[int, float, list[str], Any]:
+    """Failed acceptance checks, the nominal ISE, the names of the failed checks, and the runs (to reuse)."""
+    from cfdeploy.study.acceptance import ModelRuns, acceptance
+
+    runs = ModelRuns(onnx, plant)
+    checks = acceptance(onnx, plant, runs)
+    failed = [c.name for c in checks if not c.passed]
+    ise = (runs.metrics(profile="step").get("overall") or {}).get("ISE")
+    tiebreak = float(ise) if ise is not None and math.isfinite(ise) else math.inf
+    return len(failed), tiebreak, failed, runs
+
+
+def _acceptance(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
+    failed, tiebreak, names, _ = _acceptance_part(onnx, plant)
+    return float(failed), tiebreak, "accepted" if not failed else "not accepted: " + ", ".join(names)
+
+
+def _study(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
+    from cfdeploy.study.bench import bench_tests
+    from cfdeploy.study.study_tables import compare
+
+    failed, tiebreak, names, runs = _acceptance_part(onnx, plant)
+    nominal = runs.metrics(scenario="nominal").get("overall") or {}
+    others = [t.scenario for t in bench_tests(plant) if t.scenario != "nominal" and t.vehicle != "realistic"]
+    holds = {scenario: bool(runs.metrics(scenario=scenario).get("stable")) for scenario in others}
+    item = compare(plant, algo, nominal.get("M_p"), nominal.get("t_s"), holds)
+    shortfall = float(failed)
+    if item.verdict is not None:
+        v = item.verdict
+        # A unit per 10 points over (at most 5), and per 110 % of the study's t_s over (at most 2: not settled).
+        shortfall += 5.0 if v.M_p_excess is None else min(5.0, max(0.0, v.M_p_excess) / 10.0)
+        shortfall += 2.0 if v.t_s_ratio is None else min(2.0, max(0.0, v.t_s_ratio / 1.1 - 1.0))
+        shortfall += sum(1.0 for held in holds.values() if not held)
+    mp, ts = nominal.get("M_p"), nominal.get("t_s")
+    text = f"M_p {_fmt(mp)} %, t_s {_fmt(ts)} s: " + ("within the study's bound" if item.verdict and item.verdict.within
+                                                      else (item.verdict.cell if item.verdict else "no study figure"))
+    return shortfall, tiebreak, text + ("" if not failed else "; not accepted: " + ", ".join(names))
+
+
+_LQI_IACER: dict[str | None, float] = {}
+
+
+def _dry_run(policy: str, calibration: str | None) -> dict[str, Any]:
+    from cfdeploy.session.closed_loop import closed_loop
+    from cfdeploy.session.simulate import SimConfig, measure, prepare
+
+    run = prepare(SimConfig(plant="crazyflie", policy=policy, profile="multistep", vehicle="realistic", margins=False,
+                            calibration=calibration))
+    return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
+
+
+def lqi_iacer(calibration: str | None) -> float:
+    """The shipped LQI's IACER on the dry run of the multi-step profile on the realistic vehicle of ``calibration``."""
+    if calibration not in _LQI_IACER:
+        _LQI_IACER[calibration] = float(_dry_run("lqi", calibration)["overall"]["IACER"])
+    return _LQI_IACER[calibration]
+
+
+def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
+    """How far one dry run is from the flight targets, and the figures as text."""
+    if metrics.get("status") != "complete":
+        return 4.0 * 3 + 2.0, f"the run stopped ({metrics.get('status')})"
+    steps = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
+    shortfall = 0.0
+    for s in steps:  # a unit per target's worth over, at most 2 each (a step that does not settle: 2)
+        shortfall += min(2.0, max(0.0, (s["M_p"] or 0.0) / FLIGHT_MAX_MP - 1.0))
+        shortfall += 2.0 if s["t_s"] is None else min(2.0, max(0.0, s["t_s"] / FLIGHT_MAX_TS - 1.0))
+    ratio = float(metrics["overall"]["IACER"]) / lqi
+    shortfall += min(2.0, max(0.0, ratio / FLIGHT_MAX_IACER_RATIO - 1.0))
+    text = ("M_p " + "/".join(_fmt(s["M_p"]) for s in steps) + " %, t_s " + "/".join(_fmt(s["t_s"]) for s in steps)
+            + f" s, IACER {ratio:.2f} x LQI")
+    return shortfall, text
+
+
+def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
+    failed, tiebreak, names, _ = _acceptance_part(onnx, plant)
+    shortfall, texts = float(failed), []
+    for calibration in selection.calibrations:
+        part, text = flight_shortfall(_dry_run(str(onnx), calibration), lqi_iacer(calibration))
+        shortfall += part
+        texts.append(f"{Path(calibration).stem if calibration else 'default'}: {text}")
+    return shortfall, tiebreak, "; ".join(texts) + ("" if not failed else "; not accepted: " + ", ".join(names))
+
+
+_CRITERION: dict[str, Callable[[Selection, Path, str, str], tuple[float, float, str]]] = {
+    "acceptance": _acceptance, "study": _study, "flight": _flight}
+
+
+def _fmt(value: Any) -> str:
+    return "-" if value is None else f"{value:.3g}"
