@@ -56,11 +56,28 @@ def test_the_exported_policy_is_the_best_checkpoint_and_the_card_lists_each(tmp_
     assert run.returncode == 0 and "selection" in run.stdout
 
 
+@pytest.mark.train
+def test_until_met_stops_at_the_first_checkpoint_that_meets_and_exports_it(tmp_path):
+    out = tmp_path / "until"
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", "--fast", "--steps", 8000, "--select-by", "acceptance",
+                    "--select-every", 1000, "--until-met", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((out / "td3.train.json").read_text())
+    selection = record["selection"]
+    met = [c for c in selection["checkpoints"] if c["meets"]]
+    assert len(met) == 1 and selection["checkpoints"][-1] is not None and selection["checkpoints"][-1]["meets"]
+    assert record["steps"] == selection["stopped_at"] == selection["best_step"] == met[0]["step"] < 8000
+    assert "--until-met: stopped there" in proc.stderr
+    accepted = cfdeploy("models", "accept", out / "td3.onnx")
+    assert accepted.returncode == 0, accepted.stdout
+
+
 @pytest.mark.parametrize("args, words", [
     (["--select-by", "reward"], ["--select-by", "reward", "acceptance"]),
     (["--select-by", "flight"], ["flight", "crazyflie", "nmp"]),
     (["--select-by", "acceptance", "--select-every", "0"], ["--select-every", "at least 1"]),
     (["--algo", "tdmpc2", "--select-by", "acceptance"], ["--select-by", "TD-MPC2"]),
+    (["--until-met"], ["--until-met", "--select-by"]),
 ])
 def test_a_bad_selection_is_one_line_and_exit_2(args, words, tmp_path):
     base = ["train", "--plant", "nmp", "--steps", 100, "--out", tmp_path / "x"]

@@ -49,6 +49,7 @@ def train(
     calibration: Optional[List[Path]] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json); given more than once, each episode flies one of them ('default' names the shipped one)"),
     select_by: Optional[str] = typer.Option(None, help="measure the policy every --select-every steps and export the best: acceptance, study (the study's nominal bound) or flight (the Crazyflie's flight targets on the realistic vehicle of every --calibration)"),
     select_every: int = typer.Option(5000, help="--select-by: steps between the checkpoints measured"),
+    until_met: bool = typer.Option(False, "--until-met", help="--select-by: stop at the first checkpoint that meets the criterion"),
     envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
@@ -103,10 +104,12 @@ def train(
         bar.update(task, completed=done)
 
     selection = None
+    if until_met and select_by is None:
+        raise BadInput("--until-met stops at a checkpoint that meets --select-by: give --select-by")
     if select_by is not None:
         from cfdeploy.training.selection import Selection
 
-        selection = Selection(select_by, select_every, calibrations=_calibrations(calibration))
+        selection = Selection(select_by, select_every, until_met=until_met, calibrations=_calibrations(calibration))
         selection.check(plant)
         if algo == "tdmpc2":
             raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
@@ -129,7 +132,9 @@ def train(
             bar.stop()
     err.print(f"trained in {result.wall_time_s:.0f} s; ONNX parity error {result.parity_error:.2g}")
     if selection is not None and (best := selection.best()) is not None:
-        err.print(f"exported the checkpoint of step {best.step:,} ({'meets' if best.meets else 'best of'} --select-by {select_by}): {best.summary}")
+        stopped = " (--until-met: stopped there)" if until_met and best.meets else ""
+        err.print(f"exported the checkpoint of step {best.step:,}{stopped} ({'meets' if best.meets else 'best of'} --select-by {select_by}): "
+                  f"{best.summary}", highlight=False)
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
 
 

@@ -64,6 +64,7 @@ class Selection:
 
     criterion: str
     every: int
+    until_met: bool = False  # stop the training at the first checkpoint that meets the criterion
     calibrations: list[str | None] = field(default_factory=lambda: [None])  # the flight criterion's vehicles
     evaluations: list[Evaluation] = field(default_factory=list)
 
@@ -92,7 +93,7 @@ class Selection:
 
     def record(self) -> dict[str, Any]:
         best = self.best()
-        return {"criterion": self.criterion, "every": self.every,
+        return {"criterion": self.criterion, "every": self.every, "until_met": self.until_met,
                 "calibrations": [c or "default" for c in self.calibrations] if self.criterion == "flight" else None,
                 "best_step": None if best is None else best.step,
                 "checkpoints": [{**asdict(e), "onnx": Path(e.onnx).name} for e in self.evaluations]}

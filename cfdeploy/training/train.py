@@ -300,8 +300,9 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     curve_steps: list[int] = []
     curve_returns: list[float] = []
     algo = settings.algo
+    stopped_at: list[int] = []  # --until-met: the step the training stopped at
 
-    def measure_checkpoint(step: int) -> None:
+    def measure_checkpoint(step: int) -> bool:
         """Export the policy as it is now, measure it, and keep its model where it is the best so far."""
         assert selection is not None
         folder = out_dir / "checkpoints"
@@ -310,13 +311,14 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         try:
             export_policy(model, PlantEnv(settings.plant, env_options), path, {"algorithm": algo, "checkpoint_step": step})
         except ExportFailed:
-            return  # a checkpoint that does not export is not a candidate
+            return False  # a checkpoint that does not export is not a candidate
         measured = selection.measure(path, settings.plant, algo, step)
         best = selection.best()
         if best is measured:
             model.save(out_dir / f"{algo}.zip")
         if checkpoint is not None and best is not None:
             checkpoint(measured, best)
+        return measured.meets
 
     class Record(BaseCallback):
         reported = 0
@@ -334,21 +336,23 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
                 progress(self.num_timesteps, settings.steps)
             if self.next_checkpoint is not None and self.num_timesteps >= self.next_checkpoint and self.num_timesteps < settings.steps:
                 self.next_checkpoint += selection.every
-                measure_checkpoint(self.num_timesteps)
+                if measure_checkpoint(self.num_timesteps) and selection.until_met:
+                    stopped_at.append(self.num_timesteps)
+                    return False  # --until-met: this one will do
             return True
 
     t0 = time.perf_counter()
     model.learn(total_timesteps=settings.steps, callback=Record())
     wall = time.perf_counter() - t0
     if progress is not None:
-        progress(settings.steps, settings.steps)
+        progress(stopped_at[0] if stopped_at else settings.steps, settings.steps)
     curve_path = out_dir / f"{algo}.curve.png"
     plot_curve(curve_path, curve_steps, curve_returns, f"{settings.plant} / {algo}: learning curve")
     training_record = {
         "algorithm": algo,
         "library": f"stable-baselines3 {stable_baselines3.__version__}",
         "torch": torch.__version__,
-        "steps": settings.steps,
+        "steps": stopped_at[0] if stopped_at else settings.steps,
         "seed": settings.seed,
         "wall_time_s": round(wall, 1),
         "code_version": code_version(),
@@ -364,12 +368,13 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         model.save(out_dir / f"{algo}.zip")
     else:
         model.save(out_dir / f"{algo}.last.zip")  # the last policy is a candidate as well
-        measure_checkpoint(settings.steps)
+        if not stopped_at:
+            measure_checkpoint(settings.steps)
         best = selection.best()
         if best is None:
             raise TrainingFailed(f"no checkpoint of {out_dir} could be exported; the last model is {out_dir / (algo + '.last.zip')}")
-        training_record["selection"] = selection.record()
-        if best.step != settings.steps:
+        training_record["selection"] = {**selection.record(), "stopped_at": stopped_at[0] if stopped_at else None}
+        if best.step != (stopped_at[0] if stopped_at else settings.steps):
             model = algorithm_class(algo).load(str(out_dir / f"{algo}.zip"), device="cpu")
     record = {**training_record, "curve": [curve_steps, curve_returns]}
     config_path.write_text(json.dumps(record, indent=1) + "\n")
