@@ -3,12 +3,17 @@
 **What is fitted** (``FITTED``): the hover command at the log's start (with
 the vehicle's mass held, the thrust gain ``motor_thrust_full_n`` follows from
 it), the thrust map's exponent, the thrust's drift with the load drawn (the
-battery's sag), the thrust lag, the command delay and the ground effect's
-strength (``ground_effect_floor``, the curve's shape held). Everything else is
-held at the prior calibration (``--calibration``, default
-``cf21plus_default.json``): the mass (only thrust over mass shows in a log),
-drag, the ground-effect curve's shape, the estimate's delay and noise, the
-battery model.
+battery's sag) along a discharge curve of ``DRIFT_SEGMENTS`` segments of
+``DRIFT_KNOT_S`` hover-seconds (a loss rate each; a segment the logs do not
+reach at least half-way is tied to the last one they do), the thrust lag,
+the command delay, the ground effect's strength (``ground_effect_floor``, the
+curve's shape held) and the lag of the voltage reading the firmware's battery
+compensation uses (``vbat_compensation_lag_s``). Everything else is held at
+the prior calibration (``--calibration``, default ``cf21plus_default.json``):
+the mass (only thrust over mass shows in a log), drag, the ground-effect
+curve's shape, the estimate's delay and noise, the battery model (its
+internal-resistance drop sets how far the compensation's lag moves the
+thrust).
 
 **The objective.** Windows start every ``FIT_STRIDE_S`` from lift-off; each is
 restarted from the logged z and vz and predicted ``FIT_HORIZONS_S`` ahead
@@ -38,14 +43,15 @@ from scipy.optimize import least_squares
 
 from cfdeploy.identification.check import window_errors
 from cfdeploy.identification.logs import FlightLog
-from cfdeploy.identification.model import AltitudeModel, IntegrationGrid
+from cfdeploy.identification.model import AltitudeModel, IntegrationGrid, ThrustHistory
 from cfdeploy.runtime.errors import BadInput
-from sim.plants.crazyflie_realistic import CMD_FULL, CrazyflieCalibration
+from sim.plants.crazyflie_realistic import CMD_FULL, DRIFT_FIELDS, CrazyflieCalibration
 
 FIT_STRIDE_S = 0.05
 FIT_HORIZONS_S = (0.5, 1.0)
 BLOCK_S = 1.0
 BOOTSTRAP = 30  # replicas, by default
+DRIFT_KNOT_S = 3.0  # the discharge curve's knot spacing, hover-seconds (held: the prior's, where it has one)
 DIFF_STEP = 1e-6  # the Jacobian's step, relative to the (scaled) parameter; the model is smooth in every one
 
 
@@ -65,13 +71,19 @@ FITTED = (
     Fitted("hover_cmd", "cmd", 1000.0, float(CMD_FULL), 1e4, "hover at the log's start"),
     Fitted("thrust_exponent", "-", 0.2, 3.0, 1.0, "p of (cmd / 65535)^p"),
     # A battery's sag only lowers the gain; a negative drift fitted to part of a flight extrapolates badly.
-    Fitted("thrust_drift_per_s", "1/s", 0.0, 0.05, 1e-3, "gain lost per hover-second"),
+    Fitted("thrust_drift_per_s", "1/s", 0.0, 0.05, 1e-3, "gain lost per hover-second, first segment"),
+    Fitted("thrust_drift_2_per_s", "1/s", 0.0, 0.05, 1e-3, "... second segment"),
+    Fitted("thrust_drift_3_per_s", "1/s", 0.0, 0.05, 1e-3, "... third segment"),
+    Fitted("thrust_drift_4_per_s", "1/s", 0.0, 0.05, 1e-3, "... fourth segment"),
+    Fitted("thrust_drift_5_per_s", "1/s", 0.0, 0.05, 1e-3, "... fifth segment, on"),
     Fitted("thrust_tau_s", "s", 0.01, 0.5, 0.1, "thrust lag"),
     Fitted("command_delay_s", "s", 0.0, 0.3, 0.1, "command delay"),
     Fitted("ground_effect_floor", "-", 0.0, 3.0, 1.0, "ground effect g(0)"),
+    Fitted("vbat_compensation_lag_s", "s", 0.0, 0.5, 0.1, "battery reading's lag"),
 )
+_INDEX = {f.name: i for i, f in enumerate(FITTED)}
 HELD = ("mass_kg", "drag_n_per_mps", "ground_effect_height_m", "ground_effect_exponent", "estimate_delay_s",
-        "estimate_noise_z_m", "estimate_noise_vz_mps", "vbat_*")
+        "estimate_noise_z_m", "estimate_noise_vz_mps", "thrust_drift_knot_s", "vbat_* (but the compensation's lag)")
 
 
 @dataclass
@@ -85,6 +97,7 @@ class FitResult:
     residual_rms_m: float  # over the fit's residuals
     logs: list[FlightLog] = field(default_factory=list)
     until_s: float | None = None  # each log was used up to this time (None: whole)
+    tied: dict[str, str] = field(default_factory=dict)  # drift segments the logs do not reach -> the segment they copy
 
     def in_sample(self, horizon_s: float = 1.0) -> list[dict[str, np.ndarray]]:
         """The --check window errors of the fitted calibration on each log, over the part of it the fit used."""
@@ -92,14 +105,17 @@ class FitResult:
 
 
 def calibration_with(prior: CrazyflieCalibration, values: dict[str, float]) -> CrazyflieCalibration:
-    """``prior`` with the fitted values; the thrust gain is the one that makes ``hover_cmd`` hover with the prior's mass."""
+    """``prior`` with the fitted values; the thrust gain is the one that makes ``hover_cmd`` hover with the prior's mass.
+
+    A value not given keeps the prior's; any drift segment beyond the first given sets the discharge curve's knot
+    spacing (the prior's, or ``DRIFT_KNOT_S``).
+    """
     p = values["thrust_exponent"]
     full = prior.weight_n / (values["hover_cmd"] / CMD_FULL) ** p
-    return dataclasses.replace(
-        prior, motor_thrust_full_n=full / prior.motor_count, thrust_exponent=p,
-        thrust_drift_per_s=values["thrust_drift_per_s"], thrust_tau_s=values["thrust_tau_s"],
-        command_delay_s=values["command_delay_s"], ground_effect_floor=values["ground_effect_floor"],
-    )
+    others = {f.name: values[f.name] for f in FITTED if f.name in values and f.name != "hover_cmd"}
+    if any(name in values for name in DRIFT_FIELDS[1:]):
+        others["thrust_drift_knot_s"] = prior.thrust_drift_knot_s or DRIFT_KNOT_S
+    return dataclasses.replace(prior, motor_thrust_full_n=full / prior.motor_count, **others)
 
 
 class _Windows:
@@ -151,15 +167,21 @@ def fit_calibration(
     progress : called with (done, total, what) as the work goes on.
     """
     sets = [_Windows(log, until_s) for log in logs]
-    if sum(len(w.starts) for w in sets) < 2 * len(FITTED):
+    start = _start(logs, prior)
+    tied = _tied_segments(sets, calibration_with(prior, start))
+    free = [f for f in FITTED if f.name not in tied]
+    if sum(len(w.starts) for w in sets) < 2 * len(free):
         raise BadInput("the logs hold too few windows of flight to fit (at least about 1.5 s after lift-off is needed)")
-    scale = np.array([f.scale for f in FITTED])
-    lower = np.array([f.lower for f in FITTED]) / scale
-    upper = np.array([f.upper for f in FITTED]) / scale
+    scale = np.array([f.scale for f in free])
+    lower = np.array([f.lower for f in free]) / scale
+    upper = np.array([f.upper for f in free]) / scale
 
     def values_of(x: np.ndarray) -> dict[str, float]:
         x = np.where(x - lower < 1e-9, lower, np.where(upper - x < 1e-9, upper, x))  # on a bound is on it, not 1e-30 off
-        return {f.name: float(v) for f, v in zip(FITTED, x * scale)}
+        values = {f.name: float(v) for f, v in zip(free, x * scale)}
+        for name, copied in tied.items():
+            values[name] = values[copied]
+        return values
 
     def stacked(xs: list[np.ndarray], weights: list[np.ndarray] | None) -> np.ndarray:
         """(len(xs), residuals): the residuals at each parameter vector, all predicted in one pass per log."""
@@ -182,8 +204,7 @@ def fit_calibration(
     total = 1 + bootstrap
     if progress:
         progress(0, total, "fitting")
-    start = _start(logs, prior)
-    x0 = np.clip(np.array([start[f.name] for f in FITTED]) / scale, lower, upper)
+    x0 = np.clip(np.array([start[f.name] for f in free]) / scale, lower, upper)
     best = least_squares(residuals, x0, jac=jacobian, bounds=(lower, upper), args=(None,), x_scale=1.0)
     rng = np.random.default_rng(seed)
     replicas = []
@@ -193,7 +214,8 @@ def fit_calibration(
         weights = [w.block_weights(rng) for w in sets]
         refit = least_squares(residuals, best.x, jac=jacobian, bounds=(lower, upper), args=(weights,), x_scale=1.0, xtol=1e-4,
                               ftol=1e-4)
-        replicas.append(refit.x * scale)
+        replica = values_of(refit.x)
+        replicas.append([replica[f.name] for f in FITTED])
     if progress:
         progress(total, total, "done")
     values = values_of(best.x)
@@ -201,22 +223,50 @@ def fit_calibration(
     values["effective_lag_s"] = fitted.effective_lag_s()
     draws = np.array(replicas).reshape(-1, len(FITTED))
     sd = {f.name: float(np.std(draws[:, i], ddof=1)) if len(draws) > 1 else 0.0 for i, f in enumerate(FITTED)}
+    for name in tied:  # a copy is not a fit: no uncertainty of its own
+        sd[name] = 0.0
     if len(draws) > 1:
-        lags = draws[:, 3] + draws[:, 4] + prior.estimate_delay_s
+        lags = draws[:, _INDEX["thrust_tau_s"]] + draws[:, _INDEX["command_delay_s"]] + prior.estimate_delay_s
         sd["effective_lag_s"] = float(np.std(lags, ddof=1))
     else:
         sd["effective_lag_s"] = 0.0
     rms = float(np.sqrt(np.mean(best.fun**2)))
-    return FitResult(fitted, values, sd, draws, rms, list(logs), until_s)
+    return FitResult(fitted, values, sd, draws, rms, list(logs), until_s, tied)
+
+
+def _tied_segments(sets: list[_Windows], start: CrazyflieCalibration) -> dict[str, str]:
+    """The drift segments the logs do not reach at least half-way into, each tied to the last segment they do.
+
+    How far the logs reach is the load drawn (hover-seconds) by the last row any fit window uses, as the starting
+    vehicle draws it: the prior's curve is what a log says nothing about, and the last rate it saw is the stated prior
+    for the rest.
+    """
+    knot = start.thrust_drift_knot_s
+    reach = 0.0
+    for w in sets:
+        if len(w.starts):
+            history = ThrustHistory(w.log.t_s, w.log.cmd, start)
+            reach = max(reach, float(history.drawn_s[int(w.at.max())]))
+    tied: dict[str, str] = {}
+    last = DRIFT_FIELDS[0]
+    for i, name in enumerate(DRIFT_FIELDS[1:], start=1):
+        if reach > (i + 0.5) * knot:
+            last = name
+        else:
+            tied[name] = last
+    return tied
 
 
 def _start(logs: list[FlightLog], prior: CrazyflieCalibration) -> dict[str, float]:
     """Where the optimiser starts: the median command in flight as the hover command, the rest at the prior."""
     flying = np.concatenate([log.cmd[log.liftoff:] for log in logs])
+    rates = prior.drift_rates()
     return {
         "hover_cmd": float(np.median(flying)), "thrust_exponent": prior.thrust_exponent,
-        "thrust_drift_per_s": prior.thrust_drift_per_s, "thrust_tau_s": prior.thrust_tau_s,
-        "command_delay_s": max(prior.command_delay_s, 0.01), "ground_effect_floor": prior.ground_effect_floor,
+        **{name: max(rate, 0.001) for name, rate in zip(DRIFT_FIELDS, rates)},  # off the bound at 0: a gradient to follow
+        "thrust_tau_s": prior.thrust_tau_s, "command_delay_s": max(prior.command_delay_s, 0.01),
+        "ground_effect_floor": prior.ground_effect_floor,
+        "vbat_compensation_lag_s": max(prior.vbat_compensation_lag_s, 0.2),
     }
 
 
@@ -229,17 +279,18 @@ def recorded(result: FitResult, prior: CrazyflieCalibration, name: str, sources:
     used = "" if result.until_s is None else f" up to {result.until_s:g} s"
     check = (f" On the fitted logs{used}, 1 s ahead (the method of cfdeploy calibrate --check): {_cm(model)} cm RMSE, "
              f"constant vz {_cm(naive)} cm." if len(model) else "")
+    names = [f.name for f in FITTED if f.name not in result.tied]
+    ties = "".join(f"; {name} = {copied} (the logs do not reach its segment)" for name, copied in result.tied.items())
+    knot = result.calibration.thrust_drift_knot_s
     notes = (f"Fitted by cfdeploy calibrate to {', '.join(sources)}, from the prior {prior.name}: "
-             f"{', '.join(f.name for f in FITTED)} fitted (motor_thrust_full_n from the hover command and the prior's mass); "
+             f"{', '.join(names)} fitted (motor_thrust_full_n from the hover command and the prior's mass; the drift's "
+             f"segments {knot:g} hover-seconds long{ties}); "
              f"held at the prior: {', '.join(HELD)}. Uncertainties (the *_sd fields) are one standard deviation over a "
              f"block bootstrap of the logs.{check} See docs/calibration.md.")
     return dataclasses.replace(
         result.calibration, name=name, notes=notes,
-        fitted=",".join(f.name for f in FITTED), fitted_from=", ".join(sources),
-        hover_cmd_sd=sd["hover_cmd"], thrust_exponent_sd=sd["thrust_exponent"],
-        thrust_drift_per_s_sd=sd["thrust_drift_per_s"], thrust_tau_s_sd=sd["thrust_tau_s"],
-        command_delay_s_sd=sd["command_delay_s"], effective_lag_s_sd=sd["effective_lag_s"],
-        ground_effect_floor_sd=sd["ground_effect_floor"],
+        fitted=",".join(names), fitted_from=", ".join(sources),
+        effective_lag_s_sd=sd["effective_lag_s"], **{f"{f.name}_sd": sd[f.name] for f in FITTED},
     )
 
 

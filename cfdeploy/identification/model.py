@@ -2,8 +2,9 @@
 
 The equations are those of ``sim.plants.crazyflie_realistic`` (its module
 docstring): the firmware's low-thrust cut and clip, the thrust map with its
-exponent, drift and battery cap, the command delay, the first-order thrust
-lag, ground effect, drag and the floor. Two things make them a predictor of a
+exponent, drift (linear, or along the discharge curve) and battery cap, the
+battery compensation's lagging voltage reading, the command delay, the
+first-order thrust lag, ground effect, drag and the floor. Two things make them a predictor of a
 log rather than a simulation:
 
 - **Restartable from the log.** A prediction starts at any row from the
@@ -54,6 +55,11 @@ class IntegrationGrid:
         return cls(t, row_at)
 
 
+def durations_of(switch_s: np.ndarray) -> np.ndarray:
+    """How long each command holds: to the next switch (the last one: 0)."""
+    return np.append(np.diff(switch_s), 0.0)
+
+
 def firmware_command(cmd: np.ndarray) -> np.ndarray:
     """The command the motors get: the firmware sets below 1000 to 0 and clips at 60000."""
     cmd = np.minimum(np.asarray(cmd, dtype=float), MAX_THRUST)
@@ -67,26 +73,37 @@ class ThrustHistory:
         delay = cal.command_delay_s + cal.estimate_delay_s
         self.switch_s = np.asarray(t_rows, dtype=float) + delay
         self.tau_s = tau = cal.thrust_tau_s
-        full, p, drift = cal.thrust_full_n, cal.thrust_exponent, cal.thrust_drift_per_s
+        full, p = cal.thrust_full_n, cal.thrust_exponent
+        drifting = cal.thrust_drift_per_s != 0.0 or cal.thrust_drift_knot_s > 0.0
+        gain_of = cal.thrust_gain
+        lag_c = cal.vbat_compensation_lag_s
+        read_decays = np.exp(-durations_of(self.switch_s) / lag_c).tolist() if lag_c > 0.0 else None
         drop, discharge = cal.vbat_drop_full_v + cal.vbat_sag_v, cal.vbat_discharge_v_per_s / full
         per_weight, compensation, empty = 1.0 / cal.weight_n, cal.vbat_compensation_v, cal.vbat_empty_v
-        durations = np.append(np.diff(self.switch_s), 0.0)
+        durations = durations_of(self.switch_s)
         decays = np.exp(-durations / tau).tolist()
         ratios = np.clip(firmware_command(cmd) / CMD_FULL, 0.0, 1.0).tolist()
-        starts, targets = [], []
+        starts, targets, drawn_s = [], [], []
         thrust, drawn, rest = 0.0, 0.0, cal.vbat_full_v  # the motors at rest at the log's first row
-        for ratio, dt, decay in zip(ratios, durations.tolist(), decays):  # a plain loop: each step needs the last
-            gain = 1.0 - drift * drawn if drift else 1.0
-            available = (rest - drop * (thrust if thrust > 0.0 else 0.0) / full) / compensation
+        read = rest  # the voltage the compensation reads, the motors at rest
+        for k, (ratio, dt, decay) in enumerate(zip(ratios, durations.tolist(), decays)):  # a plain loop: each step needs the last
+            gain = gain_of(drawn) if drifting else 1.0
+            vbat = rest - drop * (thrust if thrust > 0.0 else 0.0) / full
+            available = vbat / compensation
+            if read_decays is not None:  # compensated by the lagging reading: the motors see vbat / read of the command
+                ratio = ratio * (vbat if vbat > 0.0 else 0.0) / read
+                read = vbat + (read - vbat) * read_decays[k]
             level = ratio if ratio < available else (available if available > 0.0 else 0.0)
             target = full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
             starts.append(thrust)
             targets.append(target)
+            drawn_s.append(drawn)
             integral_n_s = target * dt + (thrust - target) * tau * (1.0 - decay)  # the thrust's integral over the step
             drawn += integral_n_s * per_weight
             rest = max(empty, rest - discharge * integral_n_s)
             thrust = target + (thrust - target) * decay
         self.start_n, self.target_n = np.array(starts), np.array(targets)
+        self.drawn_s = np.array(drawn_s)  # hover-seconds of load drawn by each row's switch (the drift's clock)
 
     def at(self, t_s: np.ndarray) -> np.ndarray:
         """The thrust at instants ``t_s`` (0 before the first command acts)."""

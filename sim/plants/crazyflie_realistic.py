@@ -13,7 +13,18 @@ plant adds what the reduced model leaves out:
   saturate at ``cmd / 65535 = vbat / vbat_compensation_v``;
 - the thrust gain's drift as the battery sags beyond what the firmware
   compensates (``thrust_drift_per_s``: the fraction lost per second of
-  hover-load drawn, 0 by default);
+  hover-load drawn, 0 by default), optionally along a discharge curve: with
+  ``thrust_drift_knot_s`` K > 0 the loss rate is piecewise constant in the
+  load drawn, ``thrust_drift_per_s`` over the first K hover-seconds,
+  ``thrust_drift_2_per_s`` to ``thrust_drift_4_per_s`` over the next three,
+  and ``thrust_drift_5_per_s`` from 4 K on (a LiPo's voltage is not linear
+  in the charge drawn: it falls fast from full, flattens, and falls fast
+  again towards empty);
+- the firmware's battery compensation reading a low-passed voltage
+  (``vbat_compensation_lag_s``, 0 by default: the voltage under the present
+  load): the motors get the command scaled by vbat / vbat_read, so a change of
+  load, which moves vbat at once through the internal resistance, moves the
+  thrust until the reading catches up;
 - a pure delay of the command (``command_delay_s``, 0 by default) and a
   first-order thrust lag (time constant ``thrust_tau_s``);
 - linear vertical drag;
@@ -28,8 +39,11 @@ plant adds what the reduced model leaves out:
 Model, with T the lagged rotor thrust (N), x = [z, vz, T]::
 
     T'  = (T_cmd - T) / tau
-    T_cmd = N F_motor (1 - k_drift E) min(cmd(t - D) / 65535, vbat / V_comp)^p
+    T_cmd = N F_motor G(E) min(cmd(t - D) / 65535 * vbat / V_read, vbat / V_comp)^p
+    G(E) = 1 - k_drift E                            (K = 0; else the integral of the
+                                                     piecewise rates k_1..k_5 up to E)
     E' = T / (m g)                                  (hover-seconds of load drawn)
+    V_read' = (vbat - V_read) / tau_c               (V_read = vbat when tau_c = 0)
     m z'' = T (1 + g(z)) - m g - c vz + d          (d: external force, N)
     g(z) = G0 / (1 + (z / z_h)^n)                   (ground effect)
     vbat = V_rest - (R_drop + sag) T / T_full,   V_rest' = -k_dis T / T_full
@@ -63,6 +77,9 @@ DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "cf21plus_default.json"
 
 # The three ground-effect points of docs/crazyflie.md: height (m) -> extra thrust fraction.
 DESIGN_GROUND_EFFECT = ((0.04, 0.27), (0.10, 0.04), (0.20, 0.01))
+DRIFT_SEGMENTS = 5  # the discharge curve's segments: thrust_drift_per_s, thrust_drift_2_per_s .. thrust_drift_5_per_s
+DRIFT_FIELDS = ("thrust_drift_per_s", "thrust_drift_2_per_s", "thrust_drift_3_per_s", "thrust_drift_4_per_s",
+                "thrust_drift_5_per_s")
 
 
 @dataclass(frozen=True)
@@ -98,6 +115,14 @@ class CrazyflieCalibration:
     thrust_exponent: float = 1.0  # p of the thrust map, thrust = full (cmd / 65535)^p; 1 = the firmware's linear map
     command_delay_s: float = 0.0  # pure delay between a command and the motors acting on it
     thrust_drift_per_s: float = 0.0  # fraction of the thrust gain lost per second of hover-load drawn (battery sag)
+    # The discharge curve: with a knot spacing K > 0 (hover-seconds), the loss rate is thrust_drift_per_s over [0, K),
+    # thrust_drift_2_per_s over [K, 2K), and so on, thrust_drift_5_per_s from 4K on.
+    thrust_drift_knot_s: float = 0.0  # 0: the linear drift alone
+    thrust_drift_2_per_s: float = 0.0
+    thrust_drift_3_per_s: float = 0.0
+    thrust_drift_4_per_s: float = 0.0
+    thrust_drift_5_per_s: float = 0.0
+    vbat_compensation_lag_s: float = 0.0  # time constant of the voltage the firmware's compensation reads; 0 = instant
     notes: str = ""
     # What an identification (cfdeploy calibrate) adds: which fields it fitted, from which logs, and one
     # standard deviation of each fitted value (0 = not known: not fitted, or fitted without a bootstrap).
@@ -106,6 +131,11 @@ class CrazyflieCalibration:
     hover_cmd_sd: float = 0.0  # of hover_cmd(), the command that hovers at the start of the log
     thrust_exponent_sd: float = 0.0
     thrust_drift_per_s_sd: float = 0.0
+    thrust_drift_2_per_s_sd: float = 0.0
+    thrust_drift_3_per_s_sd: float = 0.0
+    thrust_drift_4_per_s_sd: float = 0.0
+    thrust_drift_5_per_s_sd: float = 0.0
+    vbat_compensation_lag_s_sd: float = 0.0
     thrust_tau_s_sd: float = 0.0
     command_delay_s_sd: float = 0.0
     effective_lag_s_sd: float = 0.0  # of effective_lag_s(): tau + command and estimate delays
@@ -139,6 +169,27 @@ class CrazyflieCalibration:
             return self.weight_n / self.newtons_per_cmd
         return CMD_FULL * (self.weight_n / self.thrust_full_n) ** (1.0 / self.thrust_exponent)
 
+    def drift_rates(self) -> tuple[float, ...]:
+        """The drift's loss rates per hover-second over the discharge curve's segments (all equal: linear)."""
+        if self.thrust_drift_knot_s > 0.0:
+            return (self.thrust_drift_per_s, self.thrust_drift_2_per_s, self.thrust_drift_3_per_s, self.thrust_drift_4_per_s,
+                    self.thrust_drift_5_per_s)
+        return (self.thrust_drift_per_s,) * DRIFT_SEGMENTS
+
+    def thrust_gain(self, drawn_s: float) -> float:
+        """G(E): the thrust gain left after ``drawn_s`` hover-seconds of load (1 at the start, never below 0)."""
+        knot = self.thrust_drift_knot_s
+        if knot <= 0.0:
+            lost = self.thrust_drift_per_s * drawn_s
+        else:
+            lost = 0.0
+            for i, rate in enumerate(self.drift_rates()):
+                span = drawn_s - i * knot if i == DRIFT_SEGMENTS - 1 else min(drawn_s - i * knot, knot)
+                if span <= 0.0:
+                    break
+                lost += rate * span
+        return max(0.0, 1.0 - lost)
+
     def effective_lag_s(self) -> float:
         """The total lag between a command and the estimate's response: thrust lag plus command and estimate delays (s)."""
         return self.thrust_tau_s + self.command_delay_s + self.estimate_delay_s
@@ -154,8 +205,9 @@ class CrazyflieCalibration:
 
 
 _TEXT_FIELDS = ("name", "notes", "fitted", "fitted_from")
-UNCERTAINTY_FIELDS = ("hover_cmd_sd", "thrust_exponent_sd", "thrust_drift_per_s_sd", "thrust_tau_s_sd",
-                      "command_delay_s_sd", "effective_lag_s_sd", "ground_effect_floor_sd")
+UNCERTAINTY_FIELDS = ("hover_cmd_sd", "thrust_exponent_sd", "thrust_drift_per_s_sd", "thrust_drift_2_per_s_sd",
+                      "thrust_drift_3_per_s_sd", "thrust_drift_4_per_s_sd", "thrust_drift_5_per_s_sd", "thrust_tau_s_sd", "command_delay_s_sd",
+                      "effective_lag_s_sd", "ground_effect_floor_sd", "vbat_compensation_lag_s_sd")
 _POSITIVE = (
     "mass_kg", "gravity_mps2", "motor_count", "motor_thrust_full_n", "thrust_tau_s",
     "ground_effect_height_m", "ground_effect_exponent", "vbat_full_v", "vbat_compensation_v", "thrust_exponent",
@@ -163,7 +215,7 @@ _POSITIVE = (
 _NON_NEGATIVE = (
     "drag_n_per_mps", "ground_effect_floor", "estimate_noise_z_m", "estimate_noise_vz_mps",
     "estimate_delay_s", "vbat_drop_full_v", "vbat_discharge_v_per_s", "vbat_empty_v", "vbat_sag_v",
-    "command_delay_s", *UNCERTAINTY_FIELDS,
+    "command_delay_s", "thrust_drift_knot_s", "vbat_compensation_lag_s", *UNCERTAINTY_FIELDS,
 )
 
 
@@ -292,7 +344,8 @@ class CrazyflieRealistic(Plant):
         self.vbat_rest_v = p.vbat_full_v
         self.sag_v = p.vbat_sag_v
         self.load_drawn_s = 0.0  # hover-seconds of load drawn since the reset (the drift's clock)
-        self._gain = 1.0  # 1 - thrust_drift_per_s * load_drawn_s
+        self._gain = 1.0  # thrust_gain(load_drawn_s)
+        self.vbat_read_v = self.vbat_for(0.0)  # what the firmware's compensation reads (the motors at rest)
         self._pending: deque[tuple[float, float]] = deque()  # (time it acts, command) behind the command delay
         self._acting_cmd = 0.0  # the command the motors act on now (delayed)
         self._cache_ground_effect()
@@ -324,6 +377,8 @@ class CrazyflieRealistic(Plant):
         ratio = min(max(cmd / CMD_FULL, 0.0), 1.0)
         vbat = self.vbat_for(self._thrust if thrust_n is None else thrust_n)
         available = max(vbat, 0.0) / p.vbat_compensation_v
+        if p.vbat_compensation_lag_s > 0.0 and self.vbat_read_v > 0.0:  # compensated by a reading that lags the load
+            ratio *= max(vbat, 0.0) / self.vbat_read_v
         if p.thrust_exponent == 1.0 and self._gain == 1.0:
             return p.thrust_full_n * min(ratio, available)
         return p.thrust_full_n * self._gain * min(ratio, available) ** p.thrust_exponent
@@ -352,7 +407,8 @@ class CrazyflieRealistic(Plant):
         f = self._derivative
         z, vz, thrust = self._z, self._vz, self._thrust
         discharge = p.vbat_discharge_v_per_s / p.thrust_full_n
-        drift, per_weight = p.thrust_drift_per_s, 1.0 / p.weight_n
+        drifting, per_weight = p.thrust_drift_per_s != 0.0 or p.thrust_drift_knot_s > 0.0, 1.0 / p.weight_n
+        lagged = p.vbat_compensation_lag_s > 0.0
         t0 = self.t
         for i in range(n):
             if delayed:
@@ -373,9 +429,11 @@ class CrazyflieRealistic(Plant):
                     vz = 0.0
             # The battery's rest voltage falls slowly with the charge drawn (Euler is plenty).
             self.vbat_rest_v = max(p.vbat_empty_v, self.vbat_rest_v - discharge * max(thrust, 0.0) * h)
-            if drift != 0.0:  # the gain the firmware's compensation leaves uncorrected drifts with the load drawn
+            if drifting:  # the gain the firmware's compensation leaves uncorrected drifts with the load drawn
                 self.load_drawn_s += max(thrust, 0.0) * per_weight * h
-                self._gain = max(0.0, 1.0 - drift * self.load_drawn_s)
+                self._gain = p.thrust_gain(self.load_drawn_s)
+            if lagged:  # the compensation's reading follows the voltage under load
+                self.vbat_read_v += (self.vbat_for(thrust) - self.vbat_read_v) * (1.0 - math.exp(-h / p.vbat_compensation_lag_s))
             self._z, self._vz, self._thrust = z, vz, thrust
             self.t = t0 + (i + 1) * h
             self._push_estimate()
@@ -460,6 +518,8 @@ __all__ = [
     "CMD_FULL",
     "DEFAULT_CALIBRATION",
     "CrazyflieCalibration",
+    "DRIFT_FIELDS",
+    "DRIFT_SEGMENTS",
     "CrazyflieRealistic",
     "SPEC",
     "UNCERTAINTY_FIELDS",
