@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cfdeploy.identification import FlightLog, calibration_with
+from cfdeploy.identification import FlightLog, calibration_with, fit_calibration
 from cfdeploy.identification.model import AltitudeModel
 from cfdeploy.record.columns import guess_columns, parse_columns_option
 from cfdeploy.runtime.errors import BadInput
@@ -43,6 +43,7 @@ def _check(log: Path, calibration: Path, *extra) -> dict:
 # -- the plant's new terms ------------------------------------------------------------------------
 def test_a_calibration_without_the_new_terms_is_the_vehicle_it_was():
     assert (CAL.thrust_exponent, CAL.command_delay_s, CAL.thrust_drift_per_s) == (1.0, 0.0, 0.0)
+    assert (CAL.thrust_drift_knot_s, CAL.vbat_compensation_lag_s) == (0.0, 0.0) and CAL.thrust_gain(10.0) == 1.0
     assert CAL.newtons_per_cmd == CAL.thrust_full_n / 65535 and CAL.fitted == "" and CAL.uncertainty() == {}
     assert "hover_cmd_sd" not in CAL.numbers() and "thrust_exponent" in CAL.numbers()
 
@@ -74,6 +75,36 @@ def test_the_command_delay_holds_the_old_command_and_the_drift_lowers_the_gain()
         drifting.advance(CAL.hover_cmd(), 0.01)
     assert drifting.load_drawn_s == pytest.approx(10.0, rel=0.05)  # ten seconds at about hover load
     assert drifting.thrust_target_n(CAL.hover_cmd()) == pytest.approx(CAL.weight_n * (1 - 0.002 * drifting.load_drawn_s), rel=1e-3)
+
+
+def test_the_discharge_curve_loses_the_gain_segment_by_segment():
+    curve = dataclasses.replace(CAL, thrust_drift_knot_s=3.0, thrust_drift_per_s=0.01, thrust_drift_2_per_s=0.0,
+                                thrust_drift_3_per_s=0.001, thrust_drift_4_per_s=0.002, thrust_drift_5_per_s=0.004)
+    assert curve.thrust_gain(2.0) == pytest.approx(0.98)  # the fast first drop
+    assert curve.thrust_gain(5.0) == pytest.approx(0.97)  # flat
+    assert curve.thrust_gain(14.0) == pytest.approx(1 - 0.03 - 0.003 - 0.006 - 0.004 * 2)  # the last rate holds on
+    linear = dataclasses.replace(CAL, thrust_drift_per_s=0.002, thrust_drift_2_per_s=0.05)  # no knots: the rest unused
+    assert linear.thrust_gain(14.0) == pytest.approx(1 - 0.028) and linear.drift_rates() == (0.002,) * 5
+    plant = CrazyflieRealistic(curve)
+    plant.reset([1.0, 0.0, CAL.weight_n])
+    for _ in range(500):
+        plant.advance(CAL.hover_cmd() / 0.98, 0.01)
+    assert plant.thrust_target_n(CAL.hover_cmd()) == pytest.approx(CAL.weight_n * curve.thrust_gain(plant.load_drawn_s), rel=1e-3)
+
+
+def test_a_lagging_battery_reading_dips_the_thrust_after_a_load_step():
+    lagged = CrazyflieRealistic(dataclasses.replace(CAL, vbat_compensation_lag_s=0.3))
+    instant = CrazyflieRealistic(CAL)
+    thrust = {}
+    for name, plant in (("lagged", lagged), ("instant", instant)):
+        plant.reset([1.0, 0.0, 0.0])
+        plant.advance(0.8 * 65535, 0.1)  # the load rises; the reading still says the battery at rest
+        early = plant.signals_true()["thrust_n"]
+        plant.advance(0.8 * 65535, 2.0)
+        thrust[name] = (early, plant.signals_true()["thrust_n"])
+    assert thrust["lagged"][0] < 0.97 * thrust["instant"][0]  # under-compensated while the reading lags
+    assert thrust["lagged"][1] == pytest.approx(thrust["instant"][1], rel=2e-3)  # and the same once it has caught up
+    assert lagged.vbat_read_v == pytest.approx(lagged.vbat, rel=1e-3)
 
 
 # -- the column mapping, shared with report --import ------------------------------------------------
@@ -110,10 +141,18 @@ def _flight_log(cal, seconds: float = 12.0, seed: int = 3) -> FlightLog:
     return FlightLog("sim", "-", r[:, 0], r[:, 1], r[:, 2], r[:, 3], {}, liftoff=int(np.argmax(r[:, 1] > 0.05)))
 
 
-def test_the_fitting_model_predicts_the_plant_it_copies():
+CURVE = {"thrust_drift_per_s": 0.006, "thrust_drift_2_per_s": 0.0, "thrust_drift_3_per_s": 0.001,
+         "thrust_drift_4_per_s": 0.004, "thrust_drift_5_per_s": 0.004, "vbat_compensation_lag_s": 0.3}
+
+
+@pytest.mark.parametrize("terms", ["linear drift", "discharge curve and lagging reading"])
+def test_the_fitting_model_predicts_the_plant_it_copies(terms):
+    extra = CURVE if terms != "linear drift" else {}
     cal = dataclasses.replace(calibration_with(CAL, {"hover_cmd": 52000.0, "thrust_exponent": 0.66, "thrust_drift_per_s": 0.002,
-                                                      "thrust_tau_s": 0.06, "command_delay_s": 0.03, "ground_effect_floor": 1.0}),
+                                                      "thrust_tau_s": 0.06, "command_delay_s": 0.03, "ground_effect_floor": 1.0,
+                                                      **extra}),
                               estimate_noise_z_m=0.0, estimate_noise_vz_mps=0.0)
+    assert (cal.thrust_drift_knot_s > 0.0) == bool(extra)
     log = _flight_log(cal, 10.0)
     starts = np.arange(log.liftoff, len(log.t_s) - 100, 7)
     ends = np.searchsorted(log.t_s, log.t_s[starts] + 1.0)
@@ -144,15 +183,38 @@ def test_a_fit_recovers_a_known_vehicle_from_its_simulated_flight(tmp_path):
     assert "hover_cmd" in proc.stdout and "+-" in proc.stdout
 
 
+def test_a_fit_recovers_a_discharge_curve_and_a_lagging_reading(tmp_path):
+    truth = {"hover_cmd": 52000.0, "thrust_exponent": 0.7, "thrust_tau_s": 0.04, "command_delay_s": 0.02,
+             "ground_effect_floor": 1.0, **CURVE}
+    known = dataclasses.replace(calibration_with(CAL, truth), name="known")
+    log = _flight_log(known, 15.0)
+    fit = fit_calibration([log], CAL, bootstrap=0).calibration
+    assert fit.thrust_drift_knot_s == known.thrust_drift_knot_s == 3.0
+    for drawn in (1.5, 3.0, 6.0, 9.0, 12.0):  # the curve, point by point: the gain lost to within a few tenths of a percent
+        assert fit.thrust_gain(drawn) * fit.thrust_full_n == pytest.approx(known.thrust_gain(drawn) * known.thrust_full_n,
+                                                                           rel=0.004), drawn
+    assert fit.vbat_compensation_lag_s == pytest.approx(0.3, abs=0.1)
+    assert fit.effective_lag_s() == pytest.approx(known.effective_lag_s(), rel=0.2)
+
+
+def test_a_log_that_stops_early_ties_the_segments_it_does_not_reach():
+    log = _flight_log(dataclasses.replace(calibration_with(CAL, {"hover_cmd": 52000.0, "thrust_exponent": 0.7, **CURVE}),
+                                          name="known"), 7.0)
+    result = fit_calibration([log], CAL, bootstrap=0)
+    assert result.tied == {"thrust_drift_3_per_s": "thrust_drift_2_per_s", "thrust_drift_4_per_s": "thrust_drift_2_per_s",
+                           "thrust_drift_5_per_s": "thrust_drift_2_per_s"}
+    rates = result.calibration.drift_rates()
+    assert rates[2:] == (rates[1],) * 3
+
+
 def test_the_real_log_is_predicted_better_than_by_constant_vz(real_fit):
     one_s = _check(REAL_FLIGHT, real_fit)["windows"]["1.0"]
     assert one_s["n"] == 14
     assert one_s["constant_vz_rmse_m"] / one_s["rmse_m"] >= 1.3  # the target: at least 1.3 times better
-    assert one_s["rmse_m"] <= 0.035  # measured: 3.3 cm (docs/calibration.md)
+    assert one_s["rmse_m"] <= 0.026  # measured: 2.48 cm (docs/calibration.md)
     assert one_s["default_rmse_m"] > 1.0  # the default vehicle hovers at 38.8k, this one at 52k
 
 
-@pytest.mark.xfail(strict=True, reason="the 2.5 cm target is not met: 3.3 cm at 1 s, see docs/calibration.md")
 def test_the_real_log_meets_the_2_5_cm_target(real_fit):
     assert _check(REAL_FLIGHT, real_fit)["windows"]["1.0"]["rmse_m"] <= 0.025
 

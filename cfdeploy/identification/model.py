@@ -90,11 +90,17 @@ class ThrustHistory:
             gain = gain_of(drawn) if drifting else 1.0
             vbat = rest - drop * (thrust if thrust > 0.0 else 0.0) / full
             available = vbat / compensation
-            if read_decays is not None:  # compensated by the lagging reading: the motors see vbat / read of the command
-                ratio = ratio * (vbat if vbat > 0.0 else 0.0) / read
-                read = vbat + (read - vbat) * read_decays[k]
             level = ratio if ratio < available else (available if available > 0.0 else 0.0)
             target = full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
+            if read_decays is not None:  # compensated by the lagging reading: the motors see vbat / read of the command
+                # vbat under the step's mean thrust (one correction of the target's first guess), as the plant's substeps see it
+                mean = target + (thrust - target) * tau * (1.0 - decay) / dt if dt > 0.0 else thrust
+                vbat = rest - drop * (mean if mean > 0.0 else 0.0) / full
+                available = vbat / compensation
+                ratio = ratio * (vbat if vbat > 0.0 else 0.0) / read
+                level = ratio if ratio < available else (available if available > 0.0 else 0.0)
+                target = full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
+                read = vbat + (read - vbat) * read_decays[k]
             starts.append(thrust)
             targets.append(target)
             drawn_s.append(drawn)
