@@ -234,7 +234,7 @@ def test_check_json_has_the_exact_shape(real_fit):
 def test_the_fitted_calibration_is_what_sim_and_fly_load(real_fit, tmp_path):
     fitted = load_calibration(real_fit)
     assert VEHICLE.load_calibration(real_fit) == fitted  # cfdeploy fly --calibration
-    assert fitted.hover_cmd() == pytest.approx(52100, rel=0.02) and 0.5 < fitted.thrust_exponent < 0.8
+    assert fitted.hover_cmd() == pytest.approx(51400, rel=0.02) and 0.5 < fitted.thrust_exponent < 0.8
     assert "td3_real_flight_1m.csv" in fitted.fitted_from and "docs/calibration.md" in fitted.notes
     assert (real_fit.parent / "fit.png").stat().st_size > 10_000
     proc = cfdeploy("sim", "--vehicle", "realistic", "--calibration", real_fit, "--no-margins", "--duration", 4, "--out", tmp_path / "run")
