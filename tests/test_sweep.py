@@ -146,6 +146,45 @@ def test_a_sweep_runs_on_the_ray_head_at_its_address(tmp_path, ray_head):
     assert (out / "best" / "nmp" / "td3.onnx").is_file() and record["config"]["address"] == ray_head
 
 
+@pytest.mark.train
+@pytest.mark.timeout(300)
+def test_an_optuna_search_draws_each_trial_within_its_space_and_exports_the_best(tmp_path):
+    out = tmp_path / "optuna"
+    proc, record = _sweep(out, "--search", "optuna", "--trials", "2", "--space", "tau=0.001:0.02:log",
+                          "--space", "actor_lr=1e-5:1e-3:log", "--early-stop", "none")
+    trials = record["trials"]
+    assert len(trials) == 2 and record["config"]["search"] == "optuna"
+    drawn = []
+    for item in trials:
+        _check_trial(item)
+        settings = json.loads((Path(item["dir"]) / "td3.train.json").read_text())["settings"]
+        assert 0.001 <= settings["tau"] <= 0.02 and 1e-5 <= settings["actor_lr"] <= 1e-3
+        assert settings["tau"] == pytest.approx(item["hyperparameters"]["tau"])  # what Optuna drew is what trained
+        drawn.append((settings["tau"], settings["actor_lr"]))
+    assert drawn[0] != drawn[1]  # the searcher proposes, it does not repeat
+    # The sweep's ranking: the most stable, the highest score, then the lowest seed and trial (600 steps train
+    # nothing yet, learning starts at 1000: the two policies may tie).
+    best = min(trials, key=lambda t: (-t["stable_fraction"], -t["score"], t["seed"], t["trial"]))
+    assert record["best"]["nmp"]["td3"]["trial"] == best["trial"]
+    assert (out / "best" / "nmp" / "td3.onnx").read_bytes() == (Path(best["dir"]) / "td3.onnx").read_bytes()
+
+
+@pytest.mark.train
+@pytest.mark.timeout(600)
+def test_a_sweep_trains_td_mpc2_and_exports_its_planner(tmp_path):
+    out = tmp_path / "tdmpc2"
+    proc = cfdeploy("sweep", "--plant", "nmp", "--algo", "tdmpc2", "--steps", "400", "--eval-seeds", "1", "--jobs", "1",
+                    "--early-stop", "none", "--out", out)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    record = json.loads((out / "sweep.json").read_text())
+    (item,) = record["trials"]
+    assert item["status"] == "done" and item["score"] is not None, item
+    card = read_card(out / "best" / "nmp" / "tdmpc2.onnx")
+    assert card.plant == "nmp" and card.algorithm == "tdmpc2"
+    sim = cfdeploy("sim", "--plant", "nmp", "--policy", out / "best" / "nmp" / "tdmpc2.onnx", "--out", tmp_path / "sim")
+    assert sim.returncode == 0, sim.stderr
+
+
 @pytest.mark.slow  # imports Ray
 def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials():
     from ray.tune.experiment import Trial

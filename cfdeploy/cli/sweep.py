@@ -34,6 +34,9 @@ def sweep(
     eval_seeds: int = typer.Option(2, help="seeds of each noisy bench test in a trial's score"),
     address: Optional[str] = typer.Option(None, help="the Ray cluster's head, HOST:PORT (default: a local Ray instance of --jobs CPUs)"),
     jobs: Optional[int] = typer.Option(None, help="trials at once (default: the machine's CPU count; with --address, at most the cluster's CPUs)"),
+    fast: bool = typer.Option(False, "--fast", help="every trial on cfdeploy train --fast's settings (docs/training.md); what --grid or --space sets wins"),
+    select_by: Optional[str] = typer.Option(None, help="every trial exports its best checkpoint by this criterion (acceptance, study, flight: docs/training.md), and the trials rank by it first"),
+    select_every: int = typer.Option(5000, help="--select-by: steps between the checkpoints of a trial"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="sweep directory (default: runs/<time>-sweep): trials/, best/<plant>/<algo>.onnx, sweep.json"),
 ) -> None:
     """Train a sweep on Ray Tune; choose the best trial per plant and algorithm by the bench's metrics, and export it."""
@@ -46,7 +49,8 @@ def sweep(
     require_ray(search=search is not None)
     config = SweepConfig(plants=_names(plant), algos=_names(algo), out=Path("."), seeds=seeds, steps=steps, grid=parse_grid(grid),
                          search=search, trials=trials, space=parse_space(space), early_stop=early_stop, grace_steps=grace,
-                         metric=select, eval_seeds=eval_seeds, address=address)
+                         metric=select, eval_seeds=eval_seeds, address=address, fast=fast, select_by=select_by,
+                         select_every=select_every)
     if jobs is not None:
         config.jobs = jobs
     config.check()
@@ -93,6 +97,11 @@ def sweep(
             out.print(f"best {plant_name}/{algo_name}: {chosen['trial']} (score {chosen['score']:.4g}, "
                       f"{chosen['stable_fraction']:.0%} of its bench runs stable) -> {chosen['onnx']}",
                       highlight=False, markup=False, soft_wrap=True)
+            if "selection" in chosen:
+                picked = chosen["selection"]
+                out.print(f"  --select-by {picked['criterion']}: step {picked['step']:,}, "
+                          f"{'meets it' if picked['meets'] else 'shortfall %.3g' % picked['shortfall']}: {picked['summary']}",
+                          highlight=False, markup=False, soft_wrap=True)
     missing = [f"{p}/{a}" for p in config.plants for a in config.algos if a not in record["best"].get(p, {})]
     err.print(f"sweep: {config.out / 'sweep.json'}", highlight=False, markup=False, soft_wrap=True)
     if missing:  # nothing to export for them: every trial failed, was stopped, or did not pass the bench's tests

@@ -136,6 +136,9 @@ class SweepConfig:
     eval_seeds: int = 2  # seeds of each noisy bench test in a trial's score
     address: str | None = None
     jobs: int = field(default_factory=cpu_count)  # trials at once (a local instance's CPUs)
+    fast: bool = False  # every trial on cfdeploy train --fast's settings (what the grid or space sets wins)
+    select_by: str | None = None  # every trial exports its best checkpoint by this criterion, which then ranks the trials
+    select_every: int = 5000
 
     def check(self) -> None:
         """BadInput for anything a sweep cannot run, before Ray starts."""
@@ -166,6 +169,13 @@ class SweepConfig:
             raise BadInput("--space is a search's: give --search optuna with it")
         if self.search is not None and self.grid:
             raise BadInput("--grid and --search: choose one (a search samples its --space)")
+        if self.select_by is not None:
+            from cfdeploy.training.selection import Selection
+
+            for plant in self.plants:
+                Selection(self.select_by, self.select_every).check(plant)
+            if "tdmpc2" in self.algos:
+                raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
         if self.grace_steps is not None and not 0 < self.grace_steps <= self.steps:
             raise BadInput(f"--grace must be between 1 and --steps ({self.steps}), not {self.grace_steps}")
 
@@ -223,15 +233,27 @@ def run_trial(config: dict[str, Any]) -> None:
     hyper = {k: (tuple(v) if k == "hidden" else v) for k, v in config["hyper"].items()}
     settings = TrainSettings(plant=config["plant"], algo=config["algo"], steps=steps, seed=config["seed"],
                              env={"random_references": True}, **hyper)
+    if config.get("fast"):
+        from cfdeploy.training.train import FAST
+
+        settings = FAST.apply(settings, steps)
+    selection = None
+    if config.get("select_by"):
+        from cfdeploy.training.selection import Selection
+
+        selection = Selection(config["select_by"], config["select_every"])
 
     def episodes(done: int, mean_return: float) -> None:
         if done < steps:  # the last report is the score's: no scheduler stops a trial at its end
             tune.report({"timesteps": done, "mean_return": mean_return, "score": math.nan})
 
     started = time.perf_counter()
-    result = train(settings, trial_dir, episodes=episodes)
+    result = train(settings, trial_dir, episodes=episodes, selection=selection)
     record = json.loads(result.config_path.read_text())
     scored = score_policy(result.onnx_path, config["plant"], config["algo"], config["metric"], config["eval_seeds"])
+    if selection is not None and (best := selection.best()) is not None:
+        scored["selection"] = {"criterion": selection.criterion, "step": best.step, "shortfall": best.shortfall,
+                               "meets": best.meets, "summary": best.summary}
     summary = {"trial_dir": str(trial_dir), "onnx": str(result.onnx_path), "final_mean_return": record.get("final_mean_return"),
                "train_wall_s": result.wall_time_s, "wall_s": time.perf_counter() - started,
                "ray": {"cluster": ray.get_runtime_context().gcs_address, "node": ray.get_runtime_context().get_node_id()}, **scored}
@@ -320,7 +342,8 @@ def _ranges(config: SweepConfig) -> dict[str, Any]:
 
 
 def _fixed(config: SweepConfig) -> dict[str, Any]:
-    return {"out": str(config.out), "steps": config.steps, "metric": config.metric, "eval_seeds": config.eval_seeds}
+    return {"out": str(config.out), "steps": config.steps, "metric": config.metric, "eval_seeds": config.eval_seeds,
+            "fast": config.fast, "select_by": config.select_by, "select_every": config.select_every}
 
 
 def experiments(config: SweepConfig) -> list[tuple[dict[str, Any], int]]:
@@ -405,13 +428,18 @@ def _trial_record(result: Any) -> dict[str, Any]:
     if scored is not None:
         item.update({k: scored[k] for k in ("score", "stable_fraction", "rejected", "tests", "final_mean_return", "train_wall_s",
                                             "wall_s", "ray")})
+        if "selection" in scored:
+            item["selection"] = scored["selection"]
     return item
 
 
 def _export_best(trials: list[dict[str, Any]], best_dir: Path) -> dict[str, dict[str, Any]]:
-    """Per plant and algorithm the most stable runs, then the highest score (then the lowest seed); copied to best/<plant>/."""
+    """Per plant and algorithm (after the --select-by shortfall, where given) the most stable runs, then the highest score
+    (then the lowest seed); copied to best/<plant>/."""
     best: dict[str, dict[str, Any]] = {}
-    ranked = sorted((t for t in trials if t["status"] == "done"), key=lambda t: (-t["stable_fraction"], -t["score"], t["seed"], t["trial"]))
+    # With --select-by, the criterion's shortfall of each trial's exported checkpoint ranks first.
+    ranked = sorted((t for t in trials if t["status"] == "done"),
+                    key=lambda t: ((t.get("selection") or {}).get("shortfall", 0.0), -t["stable_fraction"], -t["score"], t["seed"], t["trial"]))
     for item in ranked:
         if item["algo"] in best.get(item["plant"], {}):
             continue
@@ -421,6 +449,7 @@ def _export_best(trials: list[dict[str, Any]], best_dir: Path) -> dict[str, dict
             shutil.copy2(path, target / path.name)
         best.setdefault(item["plant"], {})[item["algo"]] = {"trial": item["trial"], "score": item["score"],
                                                           "stable_fraction": item["stable_fraction"],
+                                                          **({"selection": item["selection"]} if "selection" in item else {}),
                                                           "onnx": str(target / f"{item['algo']}.onnx")}
     return best
 
@@ -429,7 +458,8 @@ def _config_record(config: SweepConfig) -> dict[str, Any]:
     data = dataclasses.asdict(config)
     data["out"] = str(config.out)
     data["space"] = {k: {"low": lo, "high": hi, "log": log} for k, (lo, hi, log) in config.space.items()}
-    data["selection"] = (f"the most stable bench runs, then the highest score = -(mean over the plant's bench tests of {config.metric}); "
+    data["selection"] = ((f"the lowest --select-by {config.select_by} shortfall of the trial's exported checkpoint, then " if config.select_by else "")
+                         + f"the most stable bench runs, then the highest score = -(mean over the plant's bench tests of {config.metric}); "
                          "a trial with a run that diverged or faulted is rejected")
     return data
 
