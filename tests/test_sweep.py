@@ -170,6 +170,23 @@ def test_an_optuna_search_draws_each_trial_within_its_space_and_exports_the_best
 
 
 @pytest.mark.train
+@pytest.mark.timeout(300)
+def test_a_fast_sweep_exports_each_trials_best_checkpoint_and_ranks_by_it(tmp_path):
+    out = tmp_path / "selected"
+    proc, record = _sweep(out, "--seeds", "1", "--fast", "--select-by", "acceptance", "--select-every", "300",
+                          "--early-stop", "none")
+    (item,) = record["trials"]
+    train_record = json.loads((Path(item["dir"]) / "td3.train.json").read_text())
+    settings = train_record["settings"]
+    assert settings["exploration_std"] == pytest.approx(0.3) and settings["env"]["shaping_discount"] == pytest.approx(0.99)
+    selection = train_record["selection"]
+    assert [c["step"] for c in selection["checkpoints"]] == [300, 600]
+    assert item["selection"]["step"] == selection["best_step"] and item["selection"]["criterion"] == "acceptance"
+    assert record["best"]["nmp"]["td3"]["selection"] == item["selection"]
+    assert "--select-by acceptance: step" in proc.stdout
+
+
+@pytest.mark.train
 @pytest.mark.timeout(600)
 def test_a_sweep_trains_td_mpc2_and_exports_its_planner(tmp_path):
     out = tmp_path / "tdmpc2"
