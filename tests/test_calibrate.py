@@ -286,3 +286,13 @@ def test_bad_input_is_one_line_and_exit_2(case, tmp_path):
     }[case]
     assert_one_line_error(cfdeploy(*args), *words)
     assert not (tmp_path / "cal.json").exists()
+
+
+def test_the_fitted_vehicle_holds_its_thrust_gain_past_the_load_the_log_reaches(real_fit):
+    fitted = load_calibration(real_fit)
+    assert 13.0 < fitted.thrust_drift_until_s < 15.5  # the shared log: about 14.6 hover-seconds of flight
+    end = fitted.thrust_drift_until_s
+    assert fitted.thrust_gain(end) < fitted.thrust_gain(end - 3.0) < 1.0  # it drifts within the log
+    assert fitted.thrust_gain(end + 20.0) == fitted.thrust_gain(end)  # and is held after it
+    going_on = dataclasses.replace(fitted, thrust_drift_until_s=0.0)  # 0: the last rate goes on, as before
+    assert going_on.thrust_gain(end + 20.0) < fitted.thrust_gain(end) - 0.05

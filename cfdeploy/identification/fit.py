@@ -98,6 +98,7 @@ class FitResult:
     logs: list[FlightLog] = field(default_factory=list)
     until_s: float | None = None  # each log was used up to this time (None: whole)
     tied: dict[str, str] = field(default_factory=dict)  # drift segments the logs do not reach -> the segment they copy
+    reach_s: float = 0.0  # the load the logs' fit windows reach (hover-seconds): the drift is known up to here
 
     def in_sample(self, horizon_s: float = 1.0) -> list[dict[str, np.ndarray]]:
         """The --check window errors of the fitted calibration on each log, over the part of it the fit used."""
@@ -168,7 +169,7 @@ def fit_calibration(
     """
     sets = [_Windows(log, until_s) for log in logs]
     start = _start(logs, prior)
-    tied = _tied_segments(sets, calibration_with(prior, start))
+    tied, reach = _tied_segments(sets, calibration_with(prior, start))
     free = [f for f in FITTED if f.name not in tied]
     if sum(len(w.starts) for w in sets) < 2 * len(free):
         raise BadInput("the logs hold too few windows of flight to fit (at least about 1.5 s after lift-off is needed)")
@@ -231,11 +232,11 @@ def fit_calibration(
     else:
         sd["effective_lag_s"] = 0.0
     rms = float(np.sqrt(np.mean(best.fun**2)))
-    return FitResult(fitted, values, sd, draws, rms, list(logs), until_s, tied)
+    return FitResult(fitted, values, sd, draws, rms, list(logs), until_s, tied, reach)
 
 
-def _tied_segments(sets: list[_Windows], start: CrazyflieCalibration) -> dict[str, str]:
-    """The drift segments the logs do not reach at least half-way into, each tied to the last segment they do.
+def _tied_segments(sets: list[_Windows], start: CrazyflieCalibration) -> tuple[dict[str, str], float]:
+    """The drift segments the logs do not reach at least half-way into, each tied to the last segment they do; the reach.
 
     How far the logs reach is the load drawn (hover-seconds) by the last row any fit window uses, as the starting
     vehicle draws it: the prior's curve is what a log says nothing about, and the last rate it saw is the stated prior
@@ -254,7 +255,7 @@ def _tied_segments(sets: list[_Windows], start: CrazyflieCalibration) -> dict[st
             last = name
         else:
             tied[name] = last
-    return tied
+    return tied, reach
 
 
 def _start(logs: list[FlightLog], prior: CrazyflieCalibration) -> dict[str, float]:
@@ -287,8 +288,11 @@ def recorded(result: FitResult, prior: CrazyflieCalibration, name: str, sources:
              f"segments {knot:g} hover-seconds long{ties}); "
              f"held at the prior: {', '.join(HELD)}. Uncertainties (the *_sd fields) are one standard deviation over a "
              f"block bootstrap of the logs.{check} See docs/calibration.md.")
+    # Past the load the logs reach the gain is held: the last rate a short log sees is its battery's first minute,
+    # not its plateau (docs/calibration.md).
+    notes = notes.replace("; held at the prior:", f"; the gain held past the {result.reach_s:.3g} hover-seconds the logs reach; held at the prior:", 1)
     return dataclasses.replace(
-        result.calibration, name=name, notes=notes,
+        result.calibration, name=name, notes=notes, thrust_drift_until_s=round(result.reach_s, 3),
         fitted=",".join(names), fitted_from=", ".join(sources),
         effective_lag_s_sd=sd["effective_lag_s"], **{f"{f.name}_sd": sd[f.name] for f in FITTED},
     )

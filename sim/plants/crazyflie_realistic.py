@@ -19,7 +19,9 @@ plant adds what the reduced model leaves out:
   ``thrust_drift_2_per_s`` to ``thrust_drift_4_per_s`` over the next three,
   and ``thrust_drift_5_per_s`` from 4 K on (a LiPo's voltage is not linear
   in the charge drawn: it falls fast from full, flattens, and falls fast
-  again towards empty);
+  again towards empty); past ``thrust_drift_until_s`` hover-seconds (where
+  it is > 0: ``cfdeploy calibrate`` sets it to the load its logs reach) the
+  gain is held;
 - the firmware's battery compensation reading a low-passed voltage
   (``vbat_compensation_lag_s``, 0 by default: the voltage under the present
   load): the motors get the command scaled by vbat / vbat_read, so a change of
@@ -122,6 +124,7 @@ class CrazyflieCalibration:
     thrust_drift_3_per_s: float = 0.0
     thrust_drift_4_per_s: float = 0.0
     thrust_drift_5_per_s: float = 0.0
+    thrust_drift_until_s: float = 0.0  # past this load (hover-seconds) the gain is held; 0: the last rate goes on
     vbat_compensation_lag_s: float = 0.0  # time constant of the voltage the firmware's compensation reads; 0 = instant
     notes: str = ""
     # What an identification (cfdeploy calibrate) adds: which fields it fitted, from which logs, and one
@@ -177,7 +180,12 @@ class CrazyflieCalibration:
         return (self.thrust_drift_per_s,) * DRIFT_SEGMENTS
 
     def thrust_gain(self, drawn_s: float) -> float:
-        """G(E): the thrust gain left after ``drawn_s`` hover-seconds of load (1 at the start, never below 0)."""
+        """G(E): the thrust gain left after ``drawn_s`` hover-seconds of load (1 at the start, never below 0).
+
+        Past ``thrust_drift_until_s`` (where it is > 0) the gain is held at its value there.
+        """
+        if self.thrust_drift_until_s > 0.0:
+            drawn_s = min(drawn_s, self.thrust_drift_until_s)
         knot = self.thrust_drift_knot_s
         if knot <= 0.0:
             lost = self.thrust_drift_per_s * drawn_s
@@ -215,7 +223,7 @@ _POSITIVE = (
 _NON_NEGATIVE = (
     "drag_n_per_mps", "ground_effect_floor", "estimate_noise_z_m", "estimate_noise_vz_mps",
     "estimate_delay_s", "vbat_drop_full_v", "vbat_discharge_v_per_s", "vbat_empty_v", "vbat_sag_v",
-    "command_delay_s", "thrust_drift_knot_s", "vbat_compensation_lag_s", *UNCERTAINTY_FIELDS,
+    "command_delay_s", "thrust_drift_knot_s", "thrust_drift_until_s", "vbat_compensation_lag_s", *UNCERTAINTY_FIELDS,
 )
 
 
