@@ -78,6 +78,7 @@ def test_until_met_stops_at_the_first_checkpoint_that_meets_and_exports_it(tmp_p
     (["--select-by", "acceptance", "--select-every", "0"], ["--select-every", "at least 1"]),
     (["--algo", "tdmpc2", "--select-by", "acceptance"], ["--select-by", "TD-MPC2"]),
     (["--until-met"], ["--until-met", "--select-by"]),
+    (["--select-by", "acceptance", "--select-calibration", "default"], ["--select-calibration", "flight"]),
 ])
 def test_a_bad_selection_is_one_line_and_exit_2(args, words, tmp_path):
     base = ["train", "--plant", "nmp", "--steps", 100, "--out", tmp_path / "x"]
@@ -117,6 +118,12 @@ def test_several_calibrations_train_on_each_in_turn_through_its_own_thrust_law(t
     assert seen == {0, 1}
     described = env.vehicle_record()["vehicle"]
     assert [c["calibration"] for c in described["calibrations"]] == [read_calibration(None)[0].name, "heavier"]
+
+
+def test_a_missing_calibration_to_select_by_is_one_line(tmp_path):
+    proc = cfdeploy("train", "--plant", "crazyflie", "--algo", "td3", "--select-by", "flight", "--select-calibration",
+                    tmp_path / "nowhere.json", "--steps", 10, "--out", tmp_path / "x")
+    assert_one_line_error(proc, "--select-calibration", "nowhere.json")
 
 
 def test_cli_takes_several_calibrations_and_default_names_the_shipped_one(tmp_path):

@@ -50,6 +50,7 @@ def train(
     select_by: Optional[str] = typer.Option(None, help="measure the policy every --select-every steps and export the best: acceptance, study (the study's nominal bound) or flight (the Crazyflie's flight targets on the realistic vehicle of every --calibration)"),
     select_every: int = typer.Option(5000, help="--select-by: steps between the checkpoints measured"),
     until_met: bool = typer.Option(False, "--until-met", help="--select-by: stop at the first checkpoint that meets the criterion"),
+    select_calibration: Optional[List[Path]] = typer.Option(None, help="--select-by flight: the calibrations of the vehicles dry-run (repeatable; 'default': the shipped one; default: the --calibration trained on)"),
     envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
@@ -103,13 +104,23 @@ def train(
             task = bar.add_task("train", total=settings.steps)
         bar.update(task, completed=done)
 
+    from cfdeploy.training.vehicle_randomisation import read_calibration
+
     selection = None
     if until_met and select_by is None:
         raise BadInput("--until-met stops at a checkpoint that meets --select-by: give --select-by")
     if select_by is not None:
         from cfdeploy.training.selection import Selection
 
-        selection = Selection(select_by, select_every, until_met=until_met, calibrations=_calibrations(calibration))
+        flown = _calibrations(select_calibration or calibration)
+        if select_calibration and select_by != "flight":
+            raise BadInput("--select-calibration is the flight criterion's: give it with --select-by flight")
+        for path in flown:
+            try:
+                read_calibration(path)
+            except ValueError as exc:
+                raise BadInput(f"--select-calibration: {exc}") from None
+        selection = Selection(select_by, select_every, until_met=until_met, calibrations=flown)
         selection.check(plant)
         if algo == "tdmpc2":
             raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
