@@ -94,7 +94,7 @@ class Selection:
     def record(self) -> dict[str, Any]:
         best = self.best()
         return {"criterion": self.criterion, "every": self.every, "until_met": self.until_met,
-                "calibrations": [c or "default" for c in self.calibrations] if self.criterion == "flight" else None,
+                "calibrations": [_named(c) for c in self.calibrations] if self.criterion == "flight" else None,
                 "best_step": None if best is None else best.step,
                 "checkpoints": [{**asdict(e), "onnx": Path(e.onnx).name} for e in self.evaluations]}
 
@@ -185,6 +185,15 @@ def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[fl
 
 _CRITERION: dict[str, Callable[[Selection, Path, str, str], tuple[float, float, str]]] = {
     "acceptance": _acceptance, "study": _study, "flight": _flight}
+
+
+def _named(calibration: str | None) -> str:
+    """A calibration as the card records it: the repository's path where it is one of its files, else its file name."""
+    if calibration is None:
+        return "default"
+    path = Path(calibration).resolve()
+    root = Path(__file__).resolve().parents[2]
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else path.name
 
 
 def _fmt(value: Any) -> str:
