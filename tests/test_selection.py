@@ -94,7 +94,7 @@ def test_the_lqi_meets_the_flight_targets_on_the_dry_run_and_the_shipped_td3_doe
     lqi = lqi_iacer(None)
     assert flight_shortfall(_dry_run("lqi", None), lqi)[0] == 0.0
     shortfall, text = flight_shortfall(_dry_run(str(MODELS / "crazyflie" / "td3.onnx"), None), lqi)
-    assert shortfall > 0.5 and "M_p" in text  # it overshoots the 0.5 -> 1 m step by about 69 %
+    assert shortfall > 0.5 and "M_p" in text  # it misses the targets (trained_models/NOTES.md)
 
 
 def _fitted_like(tmp_path):
