@@ -12,6 +12,7 @@ import math
 import control
 import numpy as np
 import pytest
+from repo_paths import ROOT
 
 from cfdeploy.analysis.margins import empirical_margins, linear_margins
 from cfdeploy.analysis.metrics import oscillation_growing
@@ -302,14 +303,15 @@ def test_a_sampling_planners_margins_are_not_defined_never_zero(tmp_path):
 
 @pytest.mark.slow
 def test_a_loop_that_already_holds_a_limit_cycle_gets_the_margin_where_the_cycle_grows():
-    # The shipped AUV DDPG is not smooth at its operating point: its nominal loop chatters a little, for ever.
+    # An AUV DDPG shipped before (tests/data/models/) is not smooth at its operating point: its nominal loop chatters a
+    # little, for ever.
     from cfdeploy.runtime.profiles import Profile, builtin_profile
     from cfdeploy.session.closed_loop import closed_loop, margin_tests
     from cfdeploy.session.simulate import SimConfig, prepare
     from sim.perturbations import InputDelay, compose
     from sim.plants import make_plant
 
-    run = prepare(SimConfig(plant="auv", policy="ddpg"))
+    run = prepare(SimConfig(plant="auv", policy=str(ROOT / "tests" / "data" / "models" / "auv_ddpg_limit_cycle.onnx")))
     empirical = margin_tests(run)["empirical"]
     cycle = empirical["limit_cycle"]
     assert empirical["stable"] and "limit cycle" in empirical["note"]

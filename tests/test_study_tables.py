@@ -44,7 +44,7 @@ def test_the_bound_is_five_points_of_overshoot_and_a_tenth_more_settling_time():
 @pytest.fixture(scope="module")
 def nmp_bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench-study")
-    result = run_bench(BenchConfig(plants=["nmp"], controllers=["lqi", "ddpg"], seeds=1, jobs=1))
+    result = run_bench(BenchConfig(plants=["nmp"], controllers=["lqi", "ddpg", "td3"], seeds=1, jobs=1))
     write_bench(result, out)
     return out
 
@@ -57,21 +57,26 @@ def test_the_bench_puts_the_study_beside_ours_and_marks_what_is_worse(nmp_bench)
     assert study["source"] == table.source and study["figures"]["nmp"]["ddpg"] == {"M_p": 0.0, "t_s": 6.1}
     verdicts = study["verdicts"]["nmp"]
     nominal = data["summary"]["nmp/nominal/step"]
-    for controller in ("lqi", "ddpg"):
+    for controller in ("lqi", "ddpg", "td3"):
         assert verdicts[controller]["ours"]["M_p"] == nominal[controller]["M_p"]["mean"]
         assert verdicts[controller]["holds"] == {"perturbed": data["summary"]["nmp/perturbed/step"][controller]["stable"] == [1, 1]}
     assert verdicts["lqi"]["verdict"] is None and verdicts["lqi"]["study"] is None
-    ddpg = verdicts["ddpg"]
-    worse = (ddpg["ours"]["M_p"] > 0.0 + 5.0 or ddpg["ours"]["t_s"] > 1.1 * 6.1 or not all(ddpg["holds"].values()))
-    assert ddpg["verdict"] == ("worse" if worse else "within")
-    assert worse  # the shipped DDPG overshoots the nominal step by more than the study's 0 % + 5 points
-    assert ddpg["M_p_over_bound_points"] == pytest.approx(ddpg["ours"]["M_p"] - 5.0)
+    for controller, figure in (("ddpg", table.figure("nmp", "ddpg")), ("td3", table.figure("nmp", "td3"))):
+        ours = verdicts[controller]
+        worse = (ours["ours"]["M_p"] > figure.M_p + 5.0 or ours["ours"]["t_s"] > 1.1 * figure.t_s or not all(ours["holds"].values()))
+        assert ours["verdict"] == ("worse" if worse else "within"), controller
+        assert ours["M_p_over_bound_points"] == pytest.approx(ours["ours"]["M_p"] - (figure.M_p + 5.0))
+    # The shipped DDPG is within the study's bound (0.6 %, 3.5 s against 0 % and 6.1 s); the TD3 is not (6.4 %, 6.4 s
+    # against 0.1 % and 3.3 s).
+    assert verdicts["ddpg"]["verdict"] == "within" and verdicts["td3"]["verdict"] == "worse"
     text = (nmp_bench / "bench.md").read_text()
     rows = text.split("**nmp, nominal, step profile: ours beside the study's**")[1].split("\n\n")[1].splitlines()
     ddpg_row = next(row for row in rows if row.startswith("| ddpg |"))
+    td3_row = next(row for row in rows if row.startswith("| td3 |"))
     lqi_row = next(row for row in rows if row.startswith("| lqi |"))
     assert "| 0 | " in ddpg_row and "| 6.1 |" in ddpg_row  # the study's figures beside ours
-    assert "✗ worse: M_p +" in ddpg_row and ddpg_row.endswith("** ! |")  # marked in every rendering
+    assert "within" in ddpg_row and "✗" not in ddpg_row
+    assert "✗ worse: M_p +" in td3_row and td3_row.endswith("** ! |")  # marked in every rendering
     assert "✗" not in lqi_row and lqi_row.endswith("| - |")
     assert "Agyei, Sarhadi, Polani" in text and "at most 1.1 times" in text
     html = (nmp_bench / "bench.html").read_text()
