@@ -13,7 +13,7 @@ from cfdeploy.study.acceptance import ModelRuns, acceptance
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text
 from cfdeploy.study.objective import training_cost
 from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
-from cfdeploy.study.study_tables import COMPARISON_COLUMNS, bound_note, compare, comparison_cells
+from cfdeploy.study.study_tables import COMPARISON_COLUMNS, Comparison, bound_note, compare, comparison_cells
 from sim.plants import PLANTS
 from sim.scenarios import SCENARIOS
 
@@ -60,7 +60,7 @@ def catalog_markdown(root: Path | None = None) -> str:
     ]
     for plant, paths in shipped_models(root).items():
         spec = PLANTS[plant].spec
-        tests = ["nominal", *[s for s in SCENARIOS[plant] if s != "nominal"]]
+        tests = ["nominal", *other_tests(plant)]
         runs = {path: ModelRuns(path, plant) for path in paths}  # the nominal row is also an acceptance check: run once
         lines += ["", f"## {plant}: {spec.title}", ""]
         profile = default_profile(plant)
@@ -99,6 +99,21 @@ def catalog_markdown(root: Path | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def beside_the_study(plant: str, controller: str, runs: ModelRuns, others: list[str], margins: bool = False) -> Comparison:
+    """The controller's nominal M_p and t_s and whether it held each of ``others`` (stable), against the study's figure.
+
+    ``margins``: take the nominal figures from the run measured with margins (the table's), the same loop either way.
+    """
+    overall = runs.metrics(scenario="nominal", margins=margins)["overall"]
+    holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
+    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds)
+
+
+def other_tests(plant: str) -> list[str]:
+    """The plant's tests besides the nominal one, which a controller as good as the study's must hold."""
+    return [s for s in SCENARIOS[plant] if s != "nominal"]
+
+
 def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], others: list[str]) -> list[str]:
     """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, and the verdict."""
     held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
@@ -106,9 +121,7 @@ def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], othe
     lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
              "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for path in paths:
-        overall = runs[path].metrics(scenario="nominal", margins=True)["overall"]
-        holds = {scenario: bool(runs[path].metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
-        item = compare(plant, path.stem, overall.get("M_p"), overall.get("t_s"), holds)
+        item = beside_the_study(plant, path.stem, runs[path], others, margins=True)
         cost = training_cost(plant, runs[path].result(scenario="nominal"))
         cost_cells = ["-", "-"] if cost is None else [fmt(cost.J), fmt(cost.integral_e_end)]
         lines.append("| " + " | ".join([*comparison_cells(item, fmt), *cost_cells]) + " |")

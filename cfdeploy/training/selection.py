@@ -117,22 +117,18 @@ def _acceptance(selection: Selection, onnx: Path, plant: str, algo: str) -> tupl
 
 
 def _study(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
-    from cfdeploy.study.bench import bench_tests
-    from cfdeploy.study.study_tables import compare
+    from cfdeploy.study.model_table import beside_the_study, other_tests
 
     failed, tiebreak, names, runs = _acceptance_part(onnx, plant)
-    nominal = runs.metrics(scenario="nominal").get("overall") or {}
-    others = [t.scenario for t in bench_tests(plant) if t.scenario != "nominal" and t.vehicle != "realistic"]
-    holds = {scenario: bool(runs.metrics(scenario=scenario).get("stable")) for scenario in others}
-    item = compare(plant, algo, nominal.get("M_p"), nominal.get("t_s"), holds)
+    item = beside_the_study(plant, algo, runs, other_tests(plant))
     shortfall = float(failed)
     if item.verdict is not None:
         v = item.verdict
         # A unit per 10 points over (at most 5), and per 110 % of the study's t_s over (at most 2: not settled).
         shortfall += 5.0 if v.M_p_excess is None else min(5.0, max(0.0, v.M_p_excess) / 10.0)
         shortfall += 2.0 if v.t_s_ratio is None else min(2.0, max(0.0, v.t_s_ratio / 1.1 - 1.0))
-        shortfall += sum(1.0 for held in holds.values() if not held)
-    mp, ts = nominal.get("M_p"), nominal.get("t_s")
+        shortfall += sum(1.0 for held in item.holds.values() if not held)
+    mp, ts = item.M_p, item.t_s
     text = f"M_p {_fmt(mp)} %, t_s {_fmt(ts)} s: " + ("within the study's bound" if item.verdict and item.verdict.within
                                                       else (item.verdict.cell if item.verdict else "no study figure"))
     return shortfall, tiebreak, text + ("" if not failed else "; not accepted: " + ", ".join(names))
