@@ -89,11 +89,11 @@ def test_a_bad_selection_is_one_line_and_exit_2(args, words, tmp_path):
 
 
 def test_the_lqi_meets_the_flight_targets_on_the_dry_run_and_the_shipped_td3_does_not():
-    from cfdeploy.training.selection import _dry_run
+    from cfdeploy.study.realistic_table import realistic_metrics
 
     lqi = lqi_iacer(None)
-    assert flight_shortfall(_dry_run("lqi", None), lqi)[0] == 0.0
-    shortfall, text = flight_shortfall(_dry_run(str(MODELS / "crazyflie" / "td3.onnx"), None), lqi)
+    assert flight_shortfall(realistic_metrics("lqi"), lqi)[0] == 0.0
+    shortfall, text = flight_shortfall(realistic_metrics(MODELS / "crazyflie" / "td3.onnx"), lqi)
     assert shortfall > 0.5 and "M_p" in text  # it misses the targets (trained_models/NOTES.md)
 
 

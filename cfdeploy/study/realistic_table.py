@@ -26,9 +26,11 @@ COMMAND = "cfdeploy sim --policy {name} --vehicle realistic --profile multistep"
 NOTES = "NOTES.md"  # trained_models/NOTES.md: kept by hand, appended below the generated part
 
 
-def realistic_metrics(path: Path) -> dict[str, Any]:
-    """metrics.json's content of the dry run of ``path`` on the realistic vehicle (multistep, no margins)."""
-    run = prepare(SimConfig(plant="crazyflie", policy=str(path), profile="multistep", vehicle="realistic", margins=False))
+def realistic_metrics(path: Path | str, calibration: str | None = None) -> dict[str, Any]:
+    """metrics.json's content of the dry run of ``path`` (or a shipped model's name) on the realistic vehicle of
+    ``calibration`` (None: the default; multistep, no margins)."""
+    run = prepare(SimConfig(plant="crazyflie", policy=str(path), profile="multistep", vehicle="realistic", margins=False,
+                            calibration=calibration))
     return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
 
 

@@ -37,10 +37,6 @@ from cfdeploy.runtime.errors import BadInput
 
 CRITERIA = ("acceptance", "study", "flight")
 
-# The targets of a Crazyflie controller fit to fly (docs/training.md, "Checkpoint selection").
-FLIGHT_MAX_MP = 25.0  # % of each step
-FLIGHT_MAX_TS = 4.0  # s
-FLIGHT_MAX_IACER_RATIO = 1.5  # x the LQI's on the same vehicle
 
 
 @dataclass
@@ -137,43 +133,40 @@ def _study(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[flo
 _LQI_IACER: dict[str | None, float] = {}
 
 
-def _dry_run(policy: str, calibration: str | None) -> dict[str, Any]:
-    from cfdeploy.session.closed_loop import closed_loop
-    from cfdeploy.session.simulate import SimConfig, measure, prepare
-
-    run = prepare(SimConfig(plant="crazyflie", policy=policy, profile="multistep", vehicle="realistic", margins=False,
-                            calibration=calibration))
-    return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
-
-
 def lqi_iacer(calibration: str | None) -> float:
     """The shipped LQI's IACER on the dry run of the multi-step profile on the realistic vehicle of ``calibration``."""
+    from cfdeploy.study.realistic_table import realistic_metrics
+
     if calibration not in _LQI_IACER:
-        _LQI_IACER[calibration] = float(_dry_run("lqi", calibration)["overall"]["IACER"])
+        _LQI_IACER[calibration] = float(realistic_metrics("lqi", calibration)["overall"]["IACER"])
     return _LQI_IACER[calibration]
 
 
 def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
-    """How far one dry run is from the flight targets, and the figures as text."""
+    """How far one dry run is from the flight targets (``cfdeploy.study.realistic_table``), and the figures as text."""
+    from cfdeploy.study.realistic_table import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S
+
     if metrics.get("status") != "complete":
         return 4.0 * 3 + 2.0, f"the run stopped ({metrics.get('status')})"
     steps = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
     shortfall = 0.0
     for s in steps:  # a unit per target's worth over, at most 2 each (a step that does not settle: 2)
-        shortfall += min(2.0, max(0.0, (s["M_p"] or 0.0) / FLIGHT_MAX_MP - 1.0))
-        shortfall += 2.0 if s["t_s"] is None else min(2.0, max(0.0, s["t_s"] / FLIGHT_MAX_TS - 1.0))
+        shortfall += min(2.0, max(0.0, (s["M_p"] or 0.0) / MAX_OVERSHOOT_PCT - 1.0))
+        shortfall += 2.0 if s["t_s"] is None else min(2.0, max(0.0, s["t_s"] / MAX_SETTLING_S - 1.0))
     ratio = float(metrics["overall"]["IACER"]) / lqi
-    shortfall += min(2.0, max(0.0, ratio / FLIGHT_MAX_IACER_RATIO - 1.0))
+    shortfall += min(2.0, max(0.0, ratio / MAX_IACER_RATIO - 1.0))
     text = ("M_p " + "/".join(_fmt(s["M_p"]) for s in steps) + " %, t_s " + "/".join(_fmt(s["t_s"]) for s in steps)
             + f" s, IACER {ratio:.2f} x LQI")
     return shortfall, text
 
 
 def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
+    from cfdeploy.study.realistic_table import realistic_metrics
+
     failed, tiebreak, names, _ = _acceptance_part(onnx, plant)
     shortfall, texts = float(failed), []
     for calibration in selection.calibrations:
-        part, text = flight_shortfall(_dry_run(str(onnx), calibration), lqi_iacer(calibration))
+        part, text = flight_shortfall(realistic_metrics(onnx, calibration), lqi_iacer(calibration))
         shortfall += part
         texts.append(f"{Path(calibration).stem if calibration else 'default'}: {text}")
     return shortfall, tiebreak, "; ".join(texts) + ("" if not failed else "; not accepted: " + ", ".join(names))
