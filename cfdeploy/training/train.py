@@ -301,6 +301,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     curve_returns: list[float] = []
     algo = settings.algo
     stopped_at: list[int] = []  # --until-met: the step the training stopped at
+    export_env = PlantEnv(settings.plant, env_options)  # every export's parity rollouts (each reseeds it)
 
     def measure_checkpoint(step: int) -> bool:
         """Export the policy as it is now, measure it, and keep its model where it is the best so far."""
@@ -309,7 +310,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         folder.mkdir(exist_ok=True)
         path = folder / f"{algo}-{step:07d}.onnx"
         try:
-            export_policy(model, PlantEnv(settings.plant, env_options), path, {"algorithm": algo, "checkpoint_step": step})
+            export_policy(model, export_env, path, {"algorithm": algo, "checkpoint_step": step})
         except ExportFailed:
             return False  # a checkpoint that does not export is not a candidate
         measured = selection.measure(path, settings.plant, algo, step)
@@ -380,7 +381,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     config_path.write_text(json.dumps(record, indent=1) + "\n")
     onnx_path = out_dir / f"{algo}.onnx"
     try:
-        parity = export_policy(model, PlantEnv(settings.plant, env_options), onnx_path, training_record)
+        parity = export_policy(model, export_env, onnx_path, training_record)
     except ExportFailed as exc:
         raise TrainingFailed(f"export of {out_dir / (algo + '.zip')} failed: {exc}") from None
     record["parity_max_abs_error"] = parity
