@@ -104,26 +104,17 @@ def train(
             task = bar.add_task("train", total=settings.steps)
         bar.update(task, completed=done)
 
-    from cfdeploy.training.vehicle_randomisation import read_calibration
-
     selection = None
     if until_met and select_by is None:
         raise BadInput("--until-met stops at a checkpoint that meets --select-by: give --select-by")
     if select_by is not None:
         from cfdeploy.training.selection import Selection
 
-        flown = _calibrations(select_calibration or calibration)
         if select_calibration and select_by != "flight":
             raise BadInput("--select-calibration is the flight criterion's: give it with --select-by flight")
-        for path in flown:
-            try:
-                read_calibration(path)
-            except ValueError as exc:
-                raise BadInput(f"--select-calibration: {exc}") from None
+        flown = _checked_calibrations(select_calibration, "--select-calibration") if select_calibration else _calibrations(calibration)
         selection = Selection(select_by, select_every, until_met=until_met, calibrations=flown)
-        selection.check(plant)
-        if algo == "tdmpc2":
-            raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
+        selection.check(plant, algo)
 
     def checkpoint(measured, best) -> None:
         err.print(f"checkpoint {measured.step:,}: {measured.summary}  (best so far: {best.step:,})", highlight=False)
@@ -154,9 +145,22 @@ def _calibrations(given: list[Path] | None) -> list[str | None]:
     return [None if str(p) == "default" else str(p) for p in given] if given else [None]
 
 
+def _checked_calibrations(given: list[Path] | None, option: str) -> list[str | None]:
+    """``_calibrations(given)``, each file read: a bad one is one line naming ``option``."""
+    from cfdeploy.training.vehicle_randomisation import read_calibration
+
+    files = _calibrations(given)
+    for path in files:
+        try:
+            read_calibration(path)
+        except ValueError as exc:
+            raise BadInput(f"{option}: {exc}") from None
+    return files
+
+
 def _vehicle_options(plant: str, vehicle: str, calibration: list[Path] | None) -> dict:
     """The environment's vehicle options, checked before any training starts (nothing for the reduced model)."""
-    from cfdeploy.training.vehicle_randomisation import VEHICLES, read_calibration
+    from cfdeploy.training.vehicle_randomisation import VEHICLES
 
     if vehicle not in VEHICLES:
         raise BadInput(f"--vehicle: unknown vehicle {vehicle!r}; choose one of {', '.join(VEHICLES)}")
@@ -166,10 +170,5 @@ def _vehicle_options(plant: str, vehicle: str, calibration: list[Path] | None) -
         return {}
     if plant != "crazyflie":
         raise BadInput(f"--vehicle realistic is the Crazyflie's; the {plant} plant has one model")
-    files = _calibrations(calibration)
-    for path in files:
-        try:
-            read_calibration(path)
-        except ValueError as exc:
-            raise BadInput(f"--calibration: {exc}") from None
+    files = _checked_calibrations(calibration, "--calibration")
     return {"vehicle": vehicle, "calibration": files[0] if len(files) == 1 else files}

@@ -173,9 +173,8 @@ class SweepConfig:
             from cfdeploy.training.selection import Selection
 
             for plant in self.plants:
-                Selection(self.select_by, self.select_every).check(plant)
-            if "tdmpc2" in self.algos:
-                raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
+                for algo in self.algos:
+                    Selection(self.select_by, self.select_every).check(plant, algo)
         if self.grace_steps is not None and not 0 < self.grace_steps <= self.steps:
             raise BadInput(f"--grace must be between 1 and --steps ({self.steps}), not {self.grace_steps}")
 

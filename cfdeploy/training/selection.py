@@ -64,7 +64,8 @@ class Selection:
     calibrations: list[str | None] = field(default_factory=lambda: [None])  # the flight criterion's vehicles
     evaluations: list[Evaluation] = field(default_factory=list)
 
-    def check(self, plant: str) -> None:
+    def check(self, plant: str, algo: str) -> None:
+        """BadInput for a selection that cannot run on ``plant`` with ``algo``, before any training starts."""
         if self.criterion not in CRITERIA:
             raise BadInput(f"--select-by: unknown criterion {self.criterion!r}; choose one of {', '.join(CRITERIA)}")
         if self.every < 1:
@@ -76,6 +77,8 @@ class Selection:
 
             if plant not in study_nominal().figures:
                 raise BadInput(f"--select-by study: the study has no figures for the {plant} plant")
+        if algo == "tdmpc2":
+            raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
 
     def best(self) -> Evaluation | None:
         return min(self.evaluations, key=Evaluation.key) if self.evaluations else None

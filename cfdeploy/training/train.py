@@ -276,9 +276,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     if settings.algo == "tdmpc2" and (settings.n_envs, settings.train_freq, settings.gradient_steps) != (1, 1, 1):
         raise BadInput("--envs, --train-freq and --gradient-steps are stable-baselines3's (DDPG, TD3, PPO); TD-MPC2 has its own loop")
     if selection is not None:
-        selection.check(settings.plant)
-        if settings.algo == "tdmpc2":
-            raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
+        selection.check(settings.plant, settings.algo)
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
