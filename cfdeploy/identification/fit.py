@@ -286,11 +286,11 @@ def recorded(result: FitResult, prior: CrazyflieCalibration, name: str, sources:
     notes = (f"Fitted by cfdeploy calibrate to {', '.join(sources)}, from the prior {prior.name}: "
              f"{', '.join(names)} fitted (motor_thrust_full_n from the hover command and the prior's mass; the drift's "
              f"segments {knot:g} hover-seconds long{ties}); "
+             # Past the load the logs reach the gain is held: the last rate a short log sees is its battery's first
+             # minute, not its plateau (docs/calibration.md).
+             f"the gain held past the {result.reach_s:.3g} hover-seconds the logs reach; "
              f"held at the prior: {', '.join(HELD)}. Uncertainties (the *_sd fields) are one standard deviation over a "
              f"block bootstrap of the logs.{check} See docs/calibration.md.")
-    # Past the load the logs reach the gain is held: the last rate a short log sees is its battery's first minute,
-    # not its plateau (docs/calibration.md).
-    notes = notes.replace("; held at the prior:", f"; the gain held past the {result.reach_s:.3g} hover-seconds the logs reach; held at the prior:", 1)
     return dataclasses.replace(
         result.calibration, name=name, notes=notes, thrust_drift_until_s=round(result.reach_s, 3),
         fitted=",".join(names), fitted_from=", ".join(sources),

@@ -74,32 +74,32 @@ class ThrustHistory:
         self.switch_s = np.asarray(t_rows, dtype=float) + delay
         self.tau_s = tau = cal.thrust_tau_s
         full, p = cal.thrust_full_n, cal.thrust_exponent
-        drifting = cal.thrust_drift_per_s != 0.0 or cal.thrust_drift_knot_s > 0.0
-        gain_of = cal.thrust_gain
+        drifting, gain_of = cal.drifting, cal.thrust_gain
         lag_c = cal.vbat_compensation_lag_s
-        read_decays = np.exp(-durations_of(self.switch_s) / lag_c).tolist() if lag_c > 0.0 else None
         drop, discharge = cal.vbat_drop_full_v + cal.vbat_sag_v, cal.vbat_discharge_v_per_s / full
         per_weight, compensation, empty = 1.0 / cal.weight_n, cal.vbat_compensation_v, cal.vbat_empty_v
         durations = durations_of(self.switch_s)
+        read_decays = np.exp(-durations / lag_c).tolist() if lag_c > 0.0 else None
         decays = np.exp(-durations / tau).tolist()
         ratios = np.clip(firmware_command(cmd) / CMD_FULL, 0.0, 1.0).tolist()
         starts, targets, drawn_s = [], [], []
         thrust, drawn, rest = 0.0, 0.0, cal.vbat_full_v  # the motors at rest at the log's first row
         read = rest  # the voltage the compensation reads, the motors at rest
-        for k, (ratio, dt, decay) in enumerate(zip(ratios, durations.tolist(), decays)):  # a plain loop: each step needs the last
-            gain = gain_of(drawn) if drifting else 1.0
-            vbat = rest - drop * (thrust if thrust > 0.0 else 0.0) / full
+
+        def target_of(ratio: float, vbat: float, gain: float) -> float:
+            """The rotor thrust a command ratio asks for, capped by what the battery at ``vbat`` delivers."""
             available = vbat / compensation
             level = ratio if ratio < available else (available if available > 0.0 else 0.0)
-            target = full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
+            return full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
+
+        for k, (ratio, dt, decay) in enumerate(zip(ratios, durations.tolist(), decays)):  # a plain loop: each step needs the last
+            gain = gain_of(drawn) if drifting else 1.0
+            target = target_of(ratio, rest - drop * (thrust if thrust > 0.0 else 0.0) / full, gain)
             if read_decays is not None:  # compensated by the lagging reading: the motors see vbat / read of the command
                 # vbat under the step's mean thrust (one correction of the target's first guess), as the plant's substeps see it
                 mean = target + (thrust - target) * tau * (1.0 - decay) / dt if dt > 0.0 else thrust
                 vbat = rest - drop * (mean if mean > 0.0 else 0.0) / full
-                available = vbat / compensation
-                ratio = ratio * (vbat if vbat > 0.0 else 0.0) / read
-                level = ratio if ratio < available else (available if available > 0.0 else 0.0)
-                target = full * (gain if gain > 0.0 else 0.0) * (level if p == 1.0 else level**p)
+                target = target_of(ratio * (vbat if vbat > 0.0 else 0.0) / read, vbat, gain)
                 read = vbat + (read - vbat) * read_decays[k]
             starts.append(thrust)
             targets.append(target)

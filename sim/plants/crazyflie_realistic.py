@@ -179,6 +179,11 @@ class CrazyflieCalibration:
                     self.thrust_drift_5_per_s)
         return (self.thrust_drift_per_s,) * DRIFT_SEGMENTS
 
+    @property
+    def drifting(self) -> bool:
+        """Whether the thrust gain drifts with the load drawn at all (a linear drift, or a discharge curve)."""
+        return self.thrust_drift_per_s != 0.0 or self.thrust_drift_knot_s > 0.0
+
     def thrust_gain(self, drawn_s: float) -> float:
         """G(E): the thrust gain left after ``drawn_s`` hover-seconds of load (1 at the start, never below 0).
 
@@ -415,8 +420,9 @@ class CrazyflieRealistic(Plant):
         f = self._derivative
         z, vz, thrust = self._z, self._vz, self._thrust
         discharge = p.vbat_discharge_v_per_s / p.thrust_full_n
-        drifting, per_weight = p.thrust_drift_per_s != 0.0 or p.thrust_drift_knot_s > 0.0, 1.0 / p.weight_n
+        drifting, per_weight = p.drifting, 1.0 / p.weight_n
         lagged = p.vbat_compensation_lag_s > 0.0
+        read_follows = 1.0 - math.exp(-h / p.vbat_compensation_lag_s) if lagged else 0.0  # per substep of h
         t0 = self.t
         for i in range(n):
             if delayed:
@@ -441,7 +447,7 @@ class CrazyflieRealistic(Plant):
                 self.load_drawn_s += max(thrust, 0.0) * per_weight * h
                 self._gain = p.thrust_gain(self.load_drawn_s)
             if lagged:  # the compensation's reading follows the voltage under load
-                self.vbat_read_v += (self.vbat_for(thrust) - self.vbat_read_v) * (1.0 - math.exp(-h / p.vbat_compensation_lag_s))
+                self.vbat_read_v += (self.vbat_for(thrust) - self.vbat_read_v) * read_follows
             self._z, self._vz, self._thrust = z, vz, thrust
             self.t = t0 + (i + 1) * h
             self._push_estimate()
