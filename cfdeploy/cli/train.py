@@ -54,6 +54,8 @@ def train(
     envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
+    warm_start: Optional[str] = typer.Option(None, help="DDPG, TD3, PPO: begin where the LQI is (lqi): the actor imitates it on the training environment, the critic learns with the actor held, then the training goes on (docs/training.md)"),
+    warm_start_hold: int = typer.Option(3000, help="--warm-start: agent steps with the actor held while the critic learns"),
     actor_lr: Optional[float] = typer.Option(None, help="the actor's learning rate (default: 1e-4, the study's)"),
     critic_lr: Optional[float] = typer.Option(None, help="the critic's learning rate (default: 1e-3, the study's)"),
 ) -> None:
@@ -86,6 +88,7 @@ def train(
     rates = {k: v for k, v in (("actor_lr", actor_lr), ("critic_lr", critic_lr)) if v is not None}
     settings = TrainSettings(plant=plant, algo=algo, steps=steps or 200_000, seed=seed, env=env, ppo_initial_std=ppo_initial_std,
                              exploration_std=exploration_std, n_envs=envs, train_freq=train_freq, gradient_steps=gradient_steps,
+                             warm_start=None if warm_start is None else {"controller": warm_start, "hold_steps": warm_start_hold},
                              **rates)
     if fast:
         from cfdeploy.training.train import FAST
@@ -117,7 +120,8 @@ def train(
         selection.check(plant, algo)
 
     def checkpoint(measured, best) -> None:
-        err.print(f"checkpoint {measured.step:,}: {measured.summary}  (best so far: {best.step:,})", highlight=False)
+        where = "the warm start, not a candidate" if not measured.candidate else f"best so far: {best.step:,}"
+        err.print(f"checkpoint {measured.step:,}: {measured.summary}  ({where})", highlight=False)
 
     try:
         result = run_training(settings, out_dir, progress=progress, selection=selection, checkpoint=checkpoint,

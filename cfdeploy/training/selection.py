@@ -49,6 +49,7 @@ class Evaluation:
     tiebreak: float  # the nominal ISE: among equal shortfalls, the lower wins
     summary: str
     onnx: str
+    candidate: bool = True  # False: measured and recorded only (a warm start's policy before any training)
 
     def key(self) -> tuple[float, float]:
         return (round(self.shortfall, 9), self.tiebreak)
@@ -81,12 +82,13 @@ class Selection:
             raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
 
     def best(self) -> Evaluation | None:
-        return min(self.evaluations, key=Evaluation.key) if self.evaluations else None
+        candidates = [e for e in self.evaluations if e.candidate]
+        return min(candidates, key=Evaluation.key) if candidates else None
 
-    def measure(self, onnx: Path, plant: str, algo: str, step: int) -> Evaluation:
+    def measure(self, onnx: Path, plant: str, algo: str, step: int, candidate: bool = True) -> Evaluation:
         """Measure the checkpoint at ``onnx`` and keep its figures; True in ``meets`` where it meets the criterion."""
         shortfall, tiebreak, summary = _CRITERION[self.criterion](self, Path(onnx), plant, algo)
-        evaluation = Evaluation(step, shortfall, shortfall == 0.0, tiebreak, summary, str(onnx))
+        evaluation = Evaluation(step, shortfall, shortfall == 0.0 and candidate, tiebreak, summary, str(onnx), candidate)
         self.evaluations.append(evaluation)
         return evaluation
 

@@ -58,6 +58,8 @@ class TrainSettings:
     train_freq: int = 1
     gradient_steps: int = 1
     env: dict[str, Any] = field(default_factory=dict)
+    # Begin where the LQI is (cfdeploy.training.warm_start.WarmStart's fields; None: from scratch, as the study).
+    warm_start: dict[str, Any] | None = None
 
     def resolved_batch(self) -> int:
         return self.batch_size or (64 if self.algo == "ppo" else 256)
@@ -130,9 +132,12 @@ def algorithm_class(algo: str) -> type:
             actor_lr = 1e-4
             critic_lr = 1e-3
 
+            actor_hold_steps = 0  # a warm start's first steps: the actor held while the critic learns
+
             def _update_learning_rate(self, optimizers):  # stable-baselines3 hook
-                self.logger.record("train/actor_lr", self.actor_lr)
-                update_learning_rate(self.actor.optimizer, self.actor_lr)
+                rate = 0.0 if self.num_timesteps < self.actor_hold_steps else self.actor_lr
+                self.logger.record("train/actor_lr", rate)
+                update_learning_rate(self.actor.optimizer, rate)
                 update_learning_rate(self.critic.optimizer, self.critic_lr)
 
         cls: type = SplitLR
@@ -152,9 +157,12 @@ def algorithm_class(algo: str) -> type:
                     [{"params": actor_params, "lr": self.actor_lr}, {"params": value_params, "lr": self.critic_lr}], eps=1e-5
                 )
 
+            actor_hold_steps = 0
+
             def _update_learning_rate(self, optimizers):
                 groups = self.policy.optimizer.param_groups
-                groups[0]["lr"], groups[1]["lr"] = self.actor_lr, self.critic_lr
+                groups[0]["lr"] = 0.0 if self.num_timesteps < self.actor_hold_steps else self.actor_lr
+                groups[1]["lr"] = self.critic_lr
 
         cls = SplitPPO
     else:
@@ -277,6 +285,17 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         raise BadInput("--envs, --train-freq and --gradient-steps are stable-baselines3's (DDPG, TD3, PPO); TD-MPC2 has its own loop")
     if selection is not None:
         selection.check(settings.plant, settings.algo)
+    warm = None
+    if settings.warm_start is not None:
+        from cfdeploy.training.warm_start import WarmStart
+
+        try:
+            warm = WarmStart(**settings.warm_start)
+        except TypeError as exc:
+            raise BadInput(f"--warm-start: {exc}") from None
+        warm.check(settings.algo)
+        if init is not None:
+            raise BadInput("--warm-start begins a training; --init goes on from one: give one of the two")
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
@@ -301,7 +320,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     stopped_at: list[int] = []  # --until-met: the step the training stopped at
     export_env = PlantEnv(settings.plant, env_options)  # every export's parity rollouts (each reseeds it)
 
-    def measure_checkpoint(step: int) -> bool:
+    def measure_checkpoint(step: int, candidate: bool = True) -> bool:
         """Export the policy as it is now, measure it, and keep its model where it is the best so far."""
         assert selection is not None
         folder = out_dir / "checkpoints"
@@ -311,13 +330,21 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
             export_policy(model, export_env, path, {"algorithm": algo, "checkpoint_step": step})
         except ExportFailed:
             return False  # a checkpoint that does not export is not a candidate
-        measured = selection.measure(path, settings.plant, algo, step)
+        measured = selection.measure(path, settings.plant, algo, step, candidate=candidate)
         best = selection.best()
         if best is measured:
             model.save(out_dir / f"{algo}.zip")
-        if checkpoint is not None and best is not None:
+        if checkpoint is not None:
             checkpoint(measured, best)
         return measured.meets
+
+    warm_record = None
+    if warm is not None:
+        from cfdeploy.training.warm_start import warm_start
+
+        warm_record = warm_start(model, PlantEnv(settings.plant, env_options), warm, algo, settings.gamma, settings.seed)
+        if selection is not None:
+            measure_checkpoint(0, candidate=False)  # what the training begins from: recorded, never exported
 
     class Record(BaseCallback):
         reported = 0
@@ -356,6 +383,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         "wall_time_s": round(wall, 1),
         "code_version": code_version(),
         **({} if init is None else {"continued_from": _previous_record(Path(init))}),
+        **({} if warm_record is None else {"warm_start": warm_record}),
         "settings": {**asdict(settings), "batch_size": settings.resolved_batch(), "hidden": list(settings.hidden)},
         "episodes": len(curve_returns),
         "final_mean_return": float(np.mean(curve_returns[-10:])) if curve_returns else None,

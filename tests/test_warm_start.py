@@ -1,0 +1,108 @@
+"""Warm start from the LQI (``cfdeploy train --warm-start lqi``).
+
+The actor first imitates the LQI on demonstrations flown in the training
+environment, the critic learns while the actor is held, then the training
+goes on. What a user sees: a policy that flies as the LQI does before the
+algorithm has moved it, a card that says how it began, a held actor that
+really is held, and the warm start measured but never exported by
+``--select-by``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from cli_helpers import assert_one_line_error, cfdeploy
+
+from cfdeploy.training.envs import EnvOptions, PlantEnv
+from cfdeploy.training.warm_start import WarmStart, demonstrations, lqi_gains
+
+
+def _actions(path, observations):
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
+    return np.array([session.run(None, {name: o.reshape(1, -1)})[0].reshape(-1)[0] for o in observations])
+
+
+def _lqi_observations(plant: str, episodes: int = 4):
+    """Physical observations the LQI meets in the plant's training environment, and its commands there."""
+    env = PlantEnv(plant, EnvOptions(action_repeat=4 if plant == "crazyflie" else 1))
+    demos = demonstrations(env, WarmStart(episodes=episodes, noise=0.0), 0.99, seed=7)
+    physical = (demos.obs * env.obs_scale).astype(np.float32)
+    return physical[::5], demos.label[::5], env.plant_spec.u_bounds
+
+
+def test_the_demonstrations_are_the_lqi_flying_the_training_environment():
+    env = PlantEnv("crazyflie", EnvOptions(action_repeat=4))
+    demos = demonstrations(env, WarmStart(episodes=2, noise=0.3), 0.99, seed=1)
+    gains = lqi_gains("crazyflie", [o.name for o in env.obs_spec])
+    assert gains[0] == 0.0 and gains[-1] > 0  # the LQI does not look at e; a positive integral asks for thrust
+    expected = np.clip((demos.obs * env.obs_scale) @ gains, -0.2, 0.2)
+    assert np.allclose(demos.label, expected, atol=1e-6)
+    n = len(demos.obs) // 2
+    assert np.allclose(demos.sent[:n], demos.label[:n])  # the first episode clean, the second explores
+    assert np.abs(demos.sent[n:] - demos.label[n:]).max() > 1e-3
+    # The LQI holds the training's references: late in each episode the error is small.
+    assert np.abs(demos.obs[n - 20:n, 0]).max() * env.obs_scale[0] < 0.05
+
+
+@pytest.mark.train
+@pytest.mark.parametrize("algo", ["td3", "ppo"])
+def test_a_warm_started_policy_flies_as_the_lqi_until_the_actor_is_let_go(tmp_path, algo):
+    out = tmp_path / algo
+    proc = cfdeploy("train", "--plant", "crazyflie", "--algo", algo, "--fast", "--steps", 600, "--warm-start", "lqi",
+                    "--warm-start-hold", 600, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    observations, lqi, (low, high) = _lqi_observations("crazyflie")
+    policy = _actions(out / f"{algo}.onnx", observations)
+    # Behaviour cloning fits the LQI's command to a few per cent of the thrust range on the states it flies.
+    assert np.sqrt(np.mean((policy - lqi) ** 2)) < 0.03 * (high - low)
+    record = json.loads((out / f"{algo}.train.json").read_text())
+    warm = record["warm_start"]
+    assert warm["controller"] == "lqi" and warm["hold_steps"] == 600 and warm["transitions"] > 1000
+    run = cfdeploy("inspect", out / f"{algo}.onnx")
+    assert run.returncode == 0 and "warm_start" in run.stdout
+    if algo == "ppo":
+        return
+    # The held actor did not move while the critic learnt: a training with the actor let go at once moves it.
+    free = tmp_path / "free"
+    proc = cfdeploy("train", "--plant", "crazyflie", "--algo", algo, "--fast", "--steps", 600, "--warm-start", "lqi",
+                    "--warm-start-hold", 0, "--out", free)
+    assert proc.returncode == 0, proc.stderr
+    moved = _actions(free / f"{algo}.onnx", observations)
+    assert np.abs(moved - policy).max() > 1e-4
+
+
+@pytest.mark.train
+def test_select_by_measures_the_warm_start_and_never_exports_it(tmp_path):
+    out = tmp_path / "sel"
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", "--fast", "--steps", 1000, "--warm-start", "lqi",
+                    "--warm-start-hold", 200, "--select-by", "acceptance", "--select-every", 500, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    selection = json.loads((out / "td3.train.json").read_text())["selection"]
+    steps = [(c["step"], c["candidate"]) for c in selection["checkpoints"]]
+    assert steps == [(0, False), (500, True), (1000, True)]
+    assert selection["best_step"] != 0 and "the warm start, not a candidate" in proc.stderr
+    accepted = cfdeploy("models", "accept", out / "td3.onnx")
+    assert accepted.returncode == 0, accepted.stdout
+
+
+@pytest.mark.parametrize("algo, args, words", [
+    ("td3", ["--warm-start", "pid"], ["--warm-start", "pid", "lqi"]),
+    ("tdmpc2", ["--warm-start", "lqi"], ["--warm-start", "TD-MPC2"]),
+    ("td3", ["--warm-start", "lqi", "--warm-start-hold", "-1"], ["--warm-start", "negative"]),
+])
+def test_bad_warm_start_options_are_one_line(tmp_path, algo, args, words):
+    proc = cfdeploy("train", "--plant", "crazyflie", "--algo", algo, "--steps", 100, *args, "--out", tmp_path / "x")
+    assert_one_line_error(proc, *words)
+
+
+def test_warm_start_and_init_together_are_refused(tmp_path):
+    saved = tmp_path / "td3.zip"
+    saved.write_bytes(b"not a model")
+    proc = cfdeploy("train", "--plant", "crazyflie", "--algo", "td3", "--steps", 100, "--warm-start", "lqi", "--init", saved,
+                    "--out", tmp_path / "x")
+    assert_one_line_error(proc, "--warm-start", "--init")
