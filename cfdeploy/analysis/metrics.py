@@ -3,7 +3,9 @@
 Pure functions over arrays (time in s, reference and output in the output's
 unit, command in the actuator's unit). A run is split into segments at every
 change of the reference; each segment is a step from ``r_from`` (the output
-at the start of the run, or the previous reference) to ``r_to``.
+at the start of the run, or the previous reference) to ``r_to``. A caller
+that knows where the first step really began (a flight: the floor, where its
+take-off began, before the profile's first sample) gives it as ``first_from``.
 
     >>> import numpy as np
     >>> t = np.linspace(0.0, 10.0, 10001)
@@ -195,6 +197,17 @@ def all_settled(segments: list[dict[str, Any]]) -> bool:
     return all(s.get("t_s") is not None for s in segments if s.get("r_from") != s.get("r_to"))
 
 
+def takeoff_floor(phase: np.ndarray, y: np.ndarray, takeoff_code: float) -> float | None:
+    """Where a flight's take-off began: y at the first TAKEOFF row (``phase == takeoff_code``) with a finite y.
+
+    A flight's first step is measured from there (``run_metrics``' ``first_from``);
+    None where no TAKEOFF row has a finite y (a flight that never took off).
+    """
+    phase, y = np.asarray(phase, dtype=float), np.asarray(y, dtype=float)
+    rows = np.nonzero((phase == takeoff_code) & np.isfinite(y))[0]
+    return float(y[rows[0]]) if rows.size else None
+
+
 def run_metrics(
     t: np.ndarray,
     r: np.ndarray,
@@ -202,8 +215,21 @@ def run_metrics(
     u: np.ndarray,
     period_s: float | None = None,
     margins: dict[str, Any] | None = None,
+    first_from: float | None = None,
 ) -> dict[str, Any]:
     """The metrics of a whole run: {"overall": {...}, "segments": [...], "stable": bool, "settled": bool, "instability": ...}.
+
+    ``first_from``: the level the first step starts from (default: ``y[0]``,
+    the output at the run's first sample). Only the first segment's ``r_from``
+    changes, and with it what ``step_info`` makes of the step's size: its
+    M_p, M_u and the 10 % and 90 % levels of t_r in percent of the step from
+    ``first_from``, its t_s band 2 % of that step. Times stay from the
+    segment's start. A flight gives the floor where its take-off began: its
+    profile begins with the vehicle already part of the way up (the take-off
+    ramp took it there), and measured from that hand-over height its first
+    step would be 5 to 30 cm, its band of 2 % under the estimate's noise. An
+    output already past 10 % at the first sample has its 10 % time there, so
+    its t_r is from the run's start to 90 %.
 
     ``stable`` is False when the error over the last segment keeps swinging
     (``lost_stability``: a sustained or growing oscillation; "instability"
@@ -227,7 +253,10 @@ def run_metrics(
     ise_total = itae_total = 0.0
     for n, (i0, i1) in enumerate(bounds):
         j1 = min(i1 + 1, len(t)) if n < len(bounds) - 1 else i1  # integrals run to the next segment's start
-        r_from = float(y[0]) if n == 0 else float(r[i0 - 1])
+        if n == 0:
+            r_from = float(y[0]) if first_from is None else float(first_from)
+        else:
+            r_from = float(r[i0 - 1])
         r_to = float(r[i0])
         info = step_info(t[i0:i1], y[i0:i1], r_from, r_to)
         tau = t[i0:j1] - t[i0]

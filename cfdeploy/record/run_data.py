@@ -18,7 +18,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from cfdeploy.analysis.compare import METRIC_GROUPS
-from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.analysis.metrics import run_metrics, takeoff_floor
 from cfdeploy.analysis.timing import timing_integrity
 from cfdeploy.record.reader import read_run
 from cfdeploy.record.records import Manifest, Metrics
@@ -26,6 +26,7 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
 
 FLYING_CODE = 3  # the FLYING phase's code in log.csv, for a manifest that does not list its phase codes
+TAKEOFF_CODE = 2  # and the TAKEOFF phase's
 
 
 @dataclass
@@ -94,9 +95,14 @@ class RunData:
         return ("real" if self.real else "sim", self.plant, self.controller_id, self.scenario, tuple(self.profile_steps))
 
 
-def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.ndarray | None, period_s: float | None) -> dict[str, Any]:
-    """run_metrics where some columns may be missing: the metrics that need them are left out (None)."""
-    measured = run_metrics(t, r if r is not None else np.zeros_like(t), y, u if u is not None else np.zeros_like(t), period_s=period_s)
+def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.ndarray | None, period_s: float | None,
+                   first_from: float | None = None) -> dict[str, Any]:
+    """run_metrics where some columns may be missing: the metrics that need them are left out (None).
+
+    ``first_from``: where the first step began (a flight's take-off floor), as ``run_metrics`` takes it.
+    """
+    measured = run_metrics(t, r if r is not None else np.zeros_like(t), y, u if u is not None else np.zeros_like(t), period_s=period_s,
+                           first_from=first_from)
     blank = METRIC_GROUPS["tracking"] if r is None else ()
     blank += METRIC_GROUPS["control signal"] if u is None else ()
     for scope in (measured["overall"], *measured["segments"]):
@@ -115,8 +121,10 @@ def load_run(path: Path) -> RunData:
         if needed not in cols:
             raise BadInput(f"{path / 'log.csv'} has no {needed!r} column: nothing in it can be measured")
     mask = np.ones(len(cols["t"]), dtype=bool)
+    floor = None  # where a flight's step 1 began: the floor where its take-off did (as cfdeploy fly measures it)
     if m.kind == "flight" and "phase" in cols:
         mask = cols["phase"] == float(m.phase_codes.get("flying", FLYING_CODE))
+        floor = takeoff_floor(cols["phase"], cols["y"], float(m.phase_codes.get("takeoff", TAKEOFF_CODE)))
         if mask.sum() < 2:
             phase = run.metrics.status if run.metrics is not None else "?"
             notes.append(f"the flight never flew its profile (it ended {phase}): no tracking data")
@@ -140,7 +148,7 @@ def load_run(path: Path) -> RunData:
             raise BadInput(f"{path / 'log.csv'}: fewer than two rows with a time and an output: nothing to measure")
         if not (has_r or has_u):
             raise BadInput(f"{path / 'log.csv'} has neither a reference ('r') nor a command ('u'): nothing to measure")
-        measured = measure_arrays(t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None, m.period_s)
+        measured = measure_arrays(t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None, m.period_s, floor)
         metrics.stable = bool(measured.pop("stable"))
         metrics.with_measurement(measured)
         if run.metrics is not None:

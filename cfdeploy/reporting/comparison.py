@@ -78,22 +78,42 @@ def max_lag_for(runs: list[RunData]) -> float:
     return lag
 
 
-def _first_moves(a: RunData, b: RunData) -> float | None:
-    """B's 10 % time of its first step minus A's (both from their profile's start)."""
-    times = []
-    for run in (a, b):
-        segments = run.metrics.segments
-        if not segments or not run.has_r:
+def _step_start(run: RunData, i: int) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """Step i of a run: its time (from the step's start) and output, r_from and r_to; None where it cannot be told."""
+    segments = run.metrics.segments
+    if i >= len(segments) or not run.has_r:
+        return None
+    seg = segments[i]
+    r_from, r_to, t0, t1 = (number(seg.get(k)) for k in ("r_from", "r_to", "t_start", "t_end"))
+    if r_from is None or r_to is None or t0 is None or abs(r_to - r_from) < 1e-12:
+        return None
+    inside = (run.t >= t0 - 1e-9) & (run.t < (t1 if t1 is not None else np.inf) - 1e-9)
+    if inside.sum() < 2:
+        return None
+    return run.t[inside] - t0, run.y[inside], r_from, r_to
+
+
+def _first_moves(a: RunData, b: RunData) -> tuple[int, float] | None:
+    """B's 10 % time minus A's (each from the step's start) on the first step both runs begin short of 10 % of.
+
+    With that step's index. A flight's step 1 is measured from the floor where
+    its take-off began, and the profile finds it already most of the way up:
+    its 10 % time is not in the profile, and the next step that both begin
+    short of 10 % (steps are paired by their order where the runs have as
+    many) is taken instead.
+    """
+    count = min(len(a.metrics.segments), len(b.metrics.segments))
+    for i in range(count if len(a.metrics.segments) == len(b.metrics.segments) else min(count, 1)):
+        steps = [_step_start(run, i) for run in (a, b)]
+        if any(step is None for step in steps):
+            continue
+        if not all((y[0] - r_from) / (r_to - r_from) < 0.1 for _, y, r_from, r_to in steps):
+            continue  # one run is already past 10 % at the step's start (a flight's take-off took it there)
+        times = [first_move_s(t, y, r_from, r_to) for t, y, r_from, r_to in steps]
+        if times[0] is None or times[1] is None:
             return None
-        first = segments[0]
-        r_from, r_to = number(first.get("r_from")), number(first.get("r_to"))
-        if r_from is None or r_to is None:
-            return None
-        t = first_move_s(run.t, run.y, r_from, r_to)
-        if t is None:
-            return None
-        times.append(t)
-    return times[1] - times[0]
+        return i, times[1] - times[0]
+    return None
 
 
 def comparison_report(a: RunData, b: RunData) -> Document:
@@ -161,7 +181,9 @@ def comparison_report(a: RunData, b: RunData) -> Document:
             text += f". After aligning, the outputs differ by {rms:.4g} {y_unit} RMS."
         moves = _first_moves(a, b)
         if moves is not None:
-            text += (f" For comparison, B first gets 10 % of the way through its first step {moves:+.3f} s after A "
+            i, delay = moves
+            which = "its first step" if i == 0 else f"step {i + 1} (the first that both begin short of 10 % of)"
+            text += (f" For comparison, B first gets 10 % of the way through {which} {delay:+.3f} s after A "
                      f"(a dead time where the two differ in shape).")
         shift = f"t {'-' if alignment.offset_s >= 0 else '+'} {abs(alignment.offset_s):.3f} s"
         traces = [Trace(f"A: {a.label}", a.t, a.y, a.u if a.has_u else None),

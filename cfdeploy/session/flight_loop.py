@@ -12,7 +12,8 @@
   off, disarm. SIGINT and SIGTERM are counted, never raised (``StopRequests``):
   the machine lands on the first, and cuts on the second during a failsafe landing.
 - ``profile_metrics`` and ``link_and_timing_figures`` measure a finished
-  flight the way a simulation is measured, over its FLYING phase.
+  flight the way a simulation is measured, over its FLYING phase, its first
+  step from the floor where the take-off began.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.analysis.metrics import run_metrics, takeoff_floor
 from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
 from cfdeploy.runtime.clock import RealTimeClock
 from cfdeploy.runtime.controller import Controller
@@ -214,8 +215,20 @@ def link_and_timing_figures(result: FlightResult, backend: FlightBackend, rate_h
     }
 
 
+FLOOR_SCOPE = "step 1 from the floor where the take-off began (its z at TAKEOFF's first row)"
+HANDOVER_SCOPE = "step 1 from where the profile began (no take-off with an altitude was logged)"
+
+
 def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | None:
-    """The sim metrics (run_metrics) over the FLYING phase, time from the profile's start."""
+    """The sim metrics (run_metrics) over the FLYING phase, time from the profile's start, step 1 from the floor.
+
+    The take-off hands the profile a vehicle already most of the way to its
+    first level, so step 1 is measured from where the take-off began (the
+    estimate's z at TAKEOFF's first row with one: ``takeoff_floor``), as a
+    simulation measures it from rest; its times still count from the
+    profile's start, when the reference reached the level. A flight with no
+    such row measures it from the profile's first sample.
+    """
     phase = result.array("phase")
     flying = phase == PHASE_CODES[Phase.FLYING.value]
     if flying.sum() < 2 or result.fly_t_s is None:
@@ -225,6 +238,8 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
     keep = np.isfinite(r) & np.isfinite(y) & np.isfinite(u)
     if keep.sum() < 2:
         return None
-    measured = run_metrics(t[keep], r[keep], y[keep], u[keep], period_s=1.0 / rate_hz)
-    measured["scope"] = "the profile phase (FLYING) only; t from the profile's start; u is the policy's thrust deviation (N)"
+    floor = takeoff_floor(phase, result.array("y"), PHASE_CODES[Phase.TAKEOFF.value])
+    measured = run_metrics(t[keep], r[keep], y[keep], u[keep], period_s=1.0 / rate_hz, first_from=floor)
+    measured["scope"] = ("the profile phase (FLYING) only; t from the profile's start; "
+                         f"{FLOOR_SCOPE if floor is not None else HANDOVER_SCOPE}; u is the policy's thrust deviation (N)")
     return measured
