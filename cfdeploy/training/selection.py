@@ -12,7 +12,8 @@ the card records each one's figures (``training.selection``).
 Each criterion gives a checkpoint a *shortfall*: 0 where it meets everything
 the criterion asks, more the further it is from it, so that a checkpoint that
 misses by a little ranks before one that misses by much. Ties among those
-that meet it are broken by the ISE of the nominal test. Every criterion
+that meet it are broken by the ISE of the nominal test (``flight``: the mean
+ISE of its dry runs, on the vehicles it is to fly). Every criterion
 counts a failed acceptance check (``cfdeploy models accept``) as a whole unit:
 a controller that is not accepted is not shipped, whatever else it does.
 
@@ -168,12 +169,17 @@ def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
 def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
     from cfdeploy.study.realistic_table import realistic_metrics
 
-    failed, tiebreak, names, _ = _acceptance_part(onnx, plant)
-    shortfall, texts = float(failed), []
+    failed, _, names, _ = _acceptance_part(onnx, plant)
+    shortfall, texts, ises = float(failed), [], []
     for calibration in selection.calibrations:
-        part, text = flight_shortfall(realistic_metrics(onnx, calibration), lqi_iacer(calibration))
+        metrics = realistic_metrics(onnx, calibration)
+        part, text = flight_shortfall(metrics, lqi_iacer(calibration))
         shortfall += part
         texts.append(f"{Path(calibration).stem if calibration else 'default'}: {text}")
+        ise = (metrics.get("overall") or {}).get("ISE")
+        ises.append(float(ise) if ise is not None and math.isfinite(ise) else math.inf)
+    # Among checkpoints fit to fly, the one that tracks best on the vehicles themselves (the dry runs' mean ISE).
+    tiebreak = sum(ises) / len(ises)
     return shortfall, tiebreak, "; ".join(texts) + ("" if not failed else "; not accepted: " + ", ".join(names))
 
 

@@ -72,6 +72,7 @@ class Demonstrations:
     reward: np.ndarray
     next_obs: np.ndarray
     returns: np.ndarray  # discounted reward-to-go within the episode (PPO's value targets)
+    episode: np.ndarray  # which demonstration episode each transition is of
 
 
 def lqi_gains(plant: str, obs_names: list[str]) -> np.ndarray:
@@ -92,7 +93,7 @@ def demonstrations(env, warm: WarmStart, gamma: float, seed: int) -> Demonstrati
     gains = lqi_gains(env.plant_name, [o.name for o in env.obs_spec])
     low, high = env.plant_spec.u_bounds
     half = 0.5 * (high - low)
-    rows: dict[str, list] = {k: [] for k in ("obs", "label", "sent", "reward", "next_obs", "returns")}
+    rows: dict[str, list] = {k: [] for k in ("obs", "label", "sent", "reward", "next_obs", "returns", "episode")}
     for episode in range(warm.episodes):
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
         sigma = warm.noise * half * (episode % 2) * rng.uniform()  # every other episode clean: the LQI's own states
@@ -103,6 +104,7 @@ def demonstrations(env, warm: WarmStart, gamma: float, seed: int) -> Demonstrati
             next_obs, reward, _, truncated, _ = env.step(np.array([sent], dtype=np.float32))
             for key, value in (("obs", obs), ("label", label), ("sent", sent), ("reward", reward), ("next_obs", next_obs)):
                 rows[key].append(value)
+            rows["episode"].append(episode)
             rewards.append(float(reward))
             obs = next_obs
             if truncated:
@@ -112,7 +114,8 @@ def demonstrations(env, warm: WarmStart, gamma: float, seed: int) -> Demonstrati
             running = rewards[i] + gamma * running
             to_go[i] = running
         rows["returns"].extend(to_go.tolist())
-    return Demonstrations(**{k: np.asarray(v, dtype=np.float32) for k, v in rows.items()})
+    episodes = np.asarray(rows.pop("episode"), dtype=np.int64)
+    return Demonstrations(**{k: np.asarray(v, dtype=np.float32) for k, v in rows.items()}, episode=episodes)
 
 
 def _fit(parameters, predict, target, steps: int, seed: int, lr: float = 1e-3) -> float:
