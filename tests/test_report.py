@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
-from repo_paths import REAL_FLIGHT
+from repo_paths import REAL_FLIGHT, ROOT
 from run_files import profile_csv
 from virtual_vehicles import virtual_crazyflie
 
@@ -105,7 +105,10 @@ def test_a_delayed_copy_is_found_and_aligned(runs, tmp_path):
 
 def test_the_real_flight_beside_a_sim_of_its_profile(tmp_path):
     real = tmp_path / "real"
-    step = sim(tmp_path / "sim", "--policy", "td3", "--profile", "step", "--no-margins")  # 1.0 m from the floor for 15 s
+    # The TD3 trained from scratch on the reduced model (the kind of controller that flew the real log), 1.0 m from the
+    # floor for 15 s: the shipped one begins from the LQI and rises as slowly as the real vehicle.
+    reduced = shutil.copy(ROOT / "tests" / "data" / "models" / "crazyflie_td3_reduced_model.onnx", tmp_path / "td3.onnx")
+    step = sim(tmp_path / "sim", "--policy", reduced, "--profile", "step", "--no-margins")
     assert json.loads((step / "manifest.json").read_text())["profile"]["steps"] == [[0.0, 1.0]]
     proc = cfdeploy("report", "--import", REAL_FLIGHT, "--controller", "td3", "--import-out", real, step, "--out", tmp_path / "r.md")
     assert proc.returncode == 0, proc.stderr

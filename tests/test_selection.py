@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
-from repo_paths import MODELS
+from repo_paths import ROOT
 
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 from cfdeploy.training.selection import flight_shortfall, lqi_iacer
@@ -88,13 +88,14 @@ def test_a_bad_selection_is_one_line_and_exit_2(args, words, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_the_lqi_meets_the_flight_targets_on_the_dry_run_and_the_shipped_td3_does_not():
+def test_the_lqi_meets_the_flight_targets_on_the_dry_run_and_a_td3_of_the_reduced_model_does_not():
     from cfdeploy.study.realistic_table import realistic_metrics
 
     lqi = lqi_iacer(None)
     assert flight_shortfall(realistic_metrics("lqi"), lqi)[0] == 0.0
-    shortfall, text = flight_shortfall(realistic_metrics(MODELS / "crazyflie" / "td3.onnx"), lqi)
-    assert shortfall > 0.5 and "M_p" in text  # it misses the targets (trained_models/NOTES.md)
+    reduced = ROOT / "tests" / "data" / "models" / "crazyflie_td3_reduced_model.onnx"
+    shortfall, text = flight_shortfall(realistic_metrics(reduced), lqi)
+    assert shortfall > 0.5 and "M_p" in text  # it misses the targets (tests/data/models/README.md)
 
 
 def _fitted_like(tmp_path):
