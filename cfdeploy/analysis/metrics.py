@@ -208,6 +208,39 @@ def takeoff_floor(phase: np.ndarray, y: np.ndarray, takeoff_code: float) -> floa
     return float(y[rows[0]]) if rows.size else None
 
 
+FLOOR_SCOPE = "step 1 from the floor where the take-off began (its z at TAKEOFF's first row)"
+HANDOVER_SCOPE = "step 1 from where the profile began (no take-off with an altitude was logged)"
+
+
+def profile_phase_metrics(t: np.ndarray, phase: np.ndarray, r: np.ndarray, y: np.ndarray, u: np.ndarray, flying_code: float,
+                          takeoff_code: float, period_s: float | None = None, margins: dict[str, Any] | None = None,
+                          t0_s: float | None = None) -> dict[str, Any] | None:
+    """``run_metrics`` over the profile part of a run that took off first: how a flight and the realistic dry run are measured.
+
+    The rows in the profile's phase (``phase == flying_code``: FLYING) with a
+    finite r, y and u, t from the profile's start (``t0_s``, default the first
+    such row's t), step 1 from the floor where the take-off began
+    (``takeoff_floor``: y at the first TAKEOFF row with one), as a simulation
+    without one measures it from rest. A run with no such row measures step 1
+    from the profile's first sample. "scope" says which. None where fewer than
+    two rows are left.
+    """
+    t, phase, r, y, u = (np.asarray(a, dtype=float) for a in (t, phase, r, y, u))
+    flying = phase == flying_code
+    if flying.sum() < 2:
+        return None
+    t0 = float(t[flying][0]) if t0_s is None else float(t0_s)
+    tf, rf, yf, uf = t[flying] - t0, r[flying], y[flying], u[flying]
+    keep = np.isfinite(rf) & np.isfinite(yf) & np.isfinite(uf)
+    if keep.sum() < 2:
+        return None
+    floor = takeoff_floor(phase, y, takeoff_code)
+    measured = run_metrics(tf[keep], rf[keep], yf[keep], uf[keep], period_s=period_s, margins=margins, first_from=floor)
+    measured["scope"] = ("the profile phase (FLYING) only; t from the profile's start; "
+                         f"{FLOOR_SCOPE if floor is not None else HANDOVER_SCOPE}; u is the policy's thrust deviation (N)")
+    return measured
+
+
 def run_metrics(
     t: np.ndarray,
     r: np.ndarray,

@@ -78,6 +78,11 @@ def sim(
             f"timing: period p50 {fmt(timing['period_ms_p50'])} ms, late p99 {fmt(timing['late_ms_p99'])} ms, "
             f"overruns {timing['overruns']}"
         )
+        takeoff = run.takeoff()
+        if takeoff is not None:
+            out.print(f"take-off first, as a flight's: {fmt(takeoff.floor_z_m)} -> {fmt(takeoff.level_m)} m at "
+                      f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s ({fmt(takeoff.duration_s)} s), the integral held until lift-off; "
+                      "measured over the profile, t from its start, step 1 from the floor")
     for event in outcome.metrics.get("events", []):
         err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
     if outcome.status == "unstable":

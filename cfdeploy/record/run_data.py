@@ -2,7 +2,8 @@
 
 ``load_run`` reads a run directory (a simulation, a flight, an imported log)
 through the one reader (``read_run``) into a ``RunData``: the typed records,
-the profile part of its log (a flight's FLYING phase, time from the
+the profile part of its log (a flight's FLYING phase, and that of a
+realistic dry run, which flies the flight's take-off first; time from the
 profile's start), its metrics (metrics.json, or measured again from the log
 when that is missing), and its timing integrity. ``load_runs`` reads several,
 each once, and labels them for the columns of a table.
@@ -111,6 +112,12 @@ def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.nda
     return measured
 
 
+def has_phases(manifest: Manifest, columns: dict[str, np.ndarray]) -> bool:
+    """The log's profile part is its FLYING rows: a flight's, and a simulation that flew a flight's take-off first
+    (the realistic dry run: its manifest lists the phase codes)."""
+    return "phase" in columns and (manifest.kind == "flight" or (manifest.kind == "sim" and bool(manifest.phase_codes)))
+
+
 def load_run(path: Path) -> RunData:
     """A run directory read back; ``BadInput`` when nothing in it can be measured."""
     run = read_run(path)
@@ -121,13 +128,15 @@ def load_run(path: Path) -> RunData:
         if needed not in cols:
             raise BadInput(f"{path / 'log.csv'} has no {needed!r} column: nothing in it can be measured")
     mask = np.ones(len(cols["t"]), dtype=bool)
-    floor = None  # where a flight's step 1 began: the floor where its take-off did (as cfdeploy fly measures it)
-    if m.kind == "flight" and "phase" in cols:
+    floor = None  # where step 1 began: the floor where the take-off did (as cfdeploy fly and the dry run measure it)
+    phased = has_phases(m, cols)
+    if phased:
         mask = cols["phase"] == float(m.phase_codes.get("flying", FLYING_CODE))
         floor = takeoff_floor(cols["phase"], cols["y"], float(m.phase_codes.get("takeoff", TAKEOFF_CODE)))
         if mask.sum() < 2:
             phase = run.metrics.status if run.metrics is not None else "?"
-            notes.append(f"the flight never flew its profile (it ended {phase}): no tracking data")
+            what = "flight" if m.kind == "flight" else "run"
+            notes.append(f"the {what} never flew its profile (it ended {phase}): no tracking data")
     t = cols["t"][mask]
     if len(t):
         t = t - t[0]
@@ -136,7 +145,7 @@ def load_run(path: Path) -> RunData:
     u = cols["u"][mask] if "u" in cols else np.full(len(t), math.nan)
     has_r = bool(np.isfinite(r).any())
     has_u = bool(np.isfinite(u).any())
-    never_flew = m.kind == "flight" and len(t) < 2
+    never_flew = phased and len(t) < 2
     if not has_r and not never_flew:
         notes.append("log.csv has no reference ('r'): the tracking metrics are left out")
     if not has_u and not never_flew:

@@ -16,7 +16,9 @@ Two schedules and two supervisors make every run:
   re-phases the deadline onto its arrival, and when none comes the tick runs
   on the deadline grid, so a silent link still gets a decision every period.
 - :class:`ProfileSupervisor` (simulation, :func:`run_loop`): the profile's
-  reference, the monitor's fault policy, the command applied as it is.
+  reference, the monitor's fault policy, the command applied as it is; after
+  a :class:`LeadIn` where the run has one (the realistic dry run's take-off:
+  its ticks' references, then the profile's, and a ``phase`` column).
 - ``cfdeploy.session.flight.SafetySupervisor`` (a vehicle): the safety machine's
   reference and command, every tick.
 
@@ -202,14 +204,47 @@ class Supervisor(Protocol):
         """Apply (or withhold) the command for this tick; events and status go into ``result``."""
 
 
+PHASE_COLUMN = "phase"  # the column a run with a lead-in logs (the codes of log.csv's "phase", as a flight's)
+
+
+@dataclass(frozen=True)
+class LeadIn:
+    """Ticks a simulation flies before its profile, as a flight does (the realistic dry run's take-off).
+
+    ``references``: one per tick, from the run's first; the profile's ticks
+    follow, its time from the first of them. The log gets a ``phase``
+    column: ``phase`` on these ticks, ``profile_phase`` on the profile's.
+    ``hold_integral(y_meas)``, asked after each of these ticks with its
+    measured output, says whether the observation builder holds its integral
+    on the next one (``ObservationBuilder.hold_integral``); it holds on the
+    first, and never on the profile's.
+    """
+
+    references: tuple[float, ...]
+    phase: int
+    profile_phase: int
+    hold_integral: Callable[[float], bool]
+
+
 class ProfileSupervisor:
-    """The simulation's: the profile's references, the monitor's fault policy, the command applied as it is."""
+    """The simulation's: the profile's references, the monitor's fault policy, the command applied as it is.
+
+    With a ``lead_in``: its ticks first (their references, the integral held
+    as it says, through ``builder``), then the profile's.
+    """
 
     def __init__(self, backend: Backend, clock, profile: Profile, rate_hz: float, n_ticks: int, monitor: Monitor | None = None,
-                 progress: Callable[[float], None] | None = None):
+                 progress: Callable[[float], None] | None = None, lead_in: LeadIn | None = None,
+                 builder: ObservationBuilder | None = None):
         dt = 1.0 / rate_hz
-        self.references = [profile.reference(k * dt) for k in range(n_ticks)]
-        self.n_ticks, self.progress = n_ticks, progress
+        lead = lead_in.references if lead_in is not None else ()
+        self.references = [*lead, *(profile.reference(k * dt) for k in range(n_ticks))]
+        self.n_ticks, self.progress = len(self.references), progress
+        self.lead_in, self.n_lead, self.builder = lead_in, len(lead), builder
+        if lead_in is not None and builder is None:
+            raise ValueError("a lead-in holds the integral through the observation builder: give it")
+        if lead:
+            builder.hold_integral = True  # from the first tick, as a flight's take-off (SafetySupervisor)
         self.check = monitor.check if monitor is not None else None
         self._truth, self._apply, self._now = backend.truth, backend.apply, clock.now  # bound once: they run every tick
 
@@ -228,7 +263,14 @@ class ProfileSupervisor:
             result.status = STATUS_BY_EVENT.get(event.kind, "fault")
         if self.progress is not None and ((tick[0] + 1) & 255) == 0:
             self.progress((tick[0] + 1) / self.n_ticks)
-        return r, y, y_meas, (), event is not None
+        lead_in = self.lead_in
+        if lead_in is None:
+            return r, y, y_meas, (), event is not None
+        k = tick[0]
+        if k < self.n_lead:
+            self.builder.hold_integral = lead_in.hold_integral(y_meas) and k + 1 < self.n_lead
+            return r, y, y_meas, (lead_in.phase,), event is not None
+        return r, y, y_meas, (lead_in.profile_phase,), event is not None
 
 
 def run_ticks(backend, controller: Controller, builder: ObservationBuilder, schedule: Schedule, supervisor: Supervisor,
@@ -284,16 +326,20 @@ def run_loop(
     sink: RowSink | None = None,
     progress: Callable[[float], None] | None = None,
     max_overruns: int | None = None,
+    lead_in: LeadIn | None = None,
 ) -> LoopResult:
     """Run ``profile`` at ``rate_hz`` against an opened ``backend``; return every tick's row.
 
-    The caller owns the backend's context (and so its safe stop). Ctrl-C ends
-    the run with an "interrupt" event; every row up to it is kept.
+    ``lead_in``: ticks flown before the profile (``LeadIn``); the rows then
+    have a ``phase`` column. The caller owns the backend's context (and so
+    its safe stop). Ctrl-C ends the run with an "interrupt" event; every row
+    up to it is kept.
     """
     n_ticks = int(round(profile.duration_s * rate_hz))
-    result = LoopResult(loop_columns([o.name for o in builder.spec]), [])
-    schedule = DeadlineSchedule(clock, rate_hz, n_ticks, max_overruns)
-    supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress)
+    columns = loop_columns([o.name for o in builder.spec])
+    result = LoopResult(columns + [PHASE_COLUMN] if lead_in is not None else columns, [])
+    supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress, lead_in, builder)
+    schedule = DeadlineSchedule(clock, rate_hz, supervisor.n_ticks, max_overruns)
     try:
         run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
     except KeyboardInterrupt:

@@ -24,6 +24,7 @@ from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import BLIND, LANDING_PHASES, POLICY_PHASES, Phase
+from cfdeploy.safety.takeoff import takeoff_over
 
 PreflightCheck = Callable[[PreflightInputs], "str | None"]
 TickCondition = Callable[["FlightState", Tick], "str | None"]
@@ -337,7 +338,7 @@ def takeoff(s: FlightState, k: Tick) -> str | None:
 
 def takeoff_done(s: FlightState, k: Tick) -> str | None:
     t0, _, r1, duration = s.takeoff
-    return f"reached the first reference {r1:g} m" if k.t_s - t0 >= duration - 1e-9 else None
+    return f"reached the first reference {r1:g} m" if takeoff_over(k.t_s - t0, duration) else None
 
 
 def profile_done(s: FlightState, k: Tick) -> str | None:

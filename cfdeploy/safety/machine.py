@@ -33,6 +33,7 @@ from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
 from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
+from cfdeploy.safety.takeoff import ramp_reference, takeoff_duration_s
 
 # The rows each phase evaluates, in table order (the order is the precedence).
 _PREFLIGHT_ROWS = tuple(r for r in TRANSITIONS if r.when == PREFLIGHT and r.action is Action.REFUSE)
@@ -190,9 +191,7 @@ class SafetyMachine:
         s = self._state
         if self.phase is Phase.TAKEOFF and s.takeoff is not None:
             t0, z0, r1, duration = s.takeoff
-            if duration <= 0:
-                return r1
-            return z0 + (r1 - z0) * min(max((t_s - t0) / duration, 0.0), 1.0)
+            return ramp_reference(z0, r1, duration, t_s - t0)
         if self.phase is Phase.FLYING and s.fly_t_s is not None:
             return float(self.profile.reference(t_s - s.fly_t_s))
         return None
@@ -305,7 +304,7 @@ class SafetyMachine:
             self._enter_gap(previous, t_s)
         elif self.phase is Phase.TAKEOFF:
             r1 = float(self.profile.reference(0.0))
-            s.takeoff = (t_s, z, r1, abs(r1 - z) / self.limits.takeoff_rate_m_s)
+            s.takeoff = (t_s, z, r1, takeoff_duration_s(z, r1, self.limits))
         elif self.phase is Phase.FLYING:
             s.fly_t_s = t_s
         elif self.phase in LANDING_PHASES and previous not in LANDING_PHASES:

@@ -48,3 +48,6 @@ AIRBORNE = (*SEEN, *BLIND)
 POLICY_PHASES = (Phase.TAKEOFF, Phase.FLYING)
 LANDING_PHASES = (Phase.LANDING, Phase.FAILSAFE_LANDING)
 TERMINAL = (Phase.DISARMED, Phase.EMERGENCY_STOP)
+
+# log.csv's "phase" column: a flight's every row, and the realistic dry run's (its take-off, then its profile)
+PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}

@@ -18,9 +18,11 @@ import numpy as np
 from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
 from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
-from cfdeploy.runtime.loop import DivergenceMonitor, LoopResult, run_loop
+from cfdeploy.runtime.loop import PHASE_COLUMN, DivergenceMonitor, LeadIn, LoopResult, loop_columns, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
+from cfdeploy.safety.phases import PHASE_CODES, Phase
+from cfdeploy.safety.takeoff import Takeoff
 from cfdeploy.session.sim_run import SimRun
 from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import ActuatorLimits, InputDelay, InputDynamics, InputGain, compose
@@ -33,16 +35,41 @@ from sim.scenarios import Perturbation
 STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; disturbances and noise do not
 
 
-def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False) -> LoopResult:
-    """One pass of the loop: the plant backend, the run's controller, the given profile."""
+def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False,
+                takeoff: bool = True) -> LoopResult:
+    """One pass of the loop: the plant backend, the run's controller, the given profile.
+
+    On the realistic vehicle the flight's take-off comes first (``SimRun.takeoff``,
+    ``takeoff_lead_in``: its rows have a ``phase`` column, as a flight's log);
+    ``takeoff`` False leaves it out (the margin tests' step from the floor).
+    """
     controller = run.controller
     builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
     clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
+    lead_in = takeoff_lead_in(run.takeoff(profile), run.rate_hz) if takeoff else None
     with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
         return run_loop(
             backend, controller, builder, profile, clock, run.rate_hz, "y",
-            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress,
+            monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress, lead_in=lead_in,
         )
+
+
+def takeoff_lead_in(takeoff: Takeoff | None, rate_hz: float) -> LeadIn | None:
+    """The loop's ticks of a flight's take-off: its ramp tick by tick, logged as TAKEOFF, the profile's as FLYING,
+    the integral held until lift-off by the flight's own rule (``LiftoffWatch``) on the measured altitude."""
+    if takeoff is None:
+        return None
+    references = takeoff.references(rate_hz)
+    if not references:
+        return None
+    return LeadIn(references, PHASE_CODES[Phase.TAKEOFF.value], PHASE_CODES[Phase.FLYING.value],
+                  takeoff.liftoff_watch().on_the_floor)
+
+
+def loop_columns_of(run: SimRun, profile: Profile | None = None) -> list[str]:
+    """The columns of ``closed_loop``'s rows for ``profile`` (default: the run's): the loop's, and "phase" after a take-off."""
+    columns = loop_columns([o.name for o in run.controller.card.observations])
+    return columns + [PHASE_COLUMN] if takeoff_lead_in(run.takeoff(profile), run.rate_hz) is not None else columns
 
 
 LIMIT_CYCLE_GROWTH = 2.0  # a loop that already oscillates loses stability where its swing passes twice its own
@@ -133,8 +160,8 @@ def realistic_margins(run: SimRun) -> dict[str, Any]:
 
     The same test as ``margin_tests``: a gain, then an input
     delay, bisected at the plant input on the 1 m step from the floor, twice
-    its usual length; stable while neither the error's nor the command's
-    swing stops shrinking.
+    its usual length (a step: not the take-off ramp a dry run flies first);
+    stable while neither the error's nor the command's swing stops shrinking.
     """
     spec = run.spec
     step = builtin_profile("step", spec)
@@ -146,7 +173,7 @@ def realistic_margins(run: SimRun) -> dict[str, Any]:
         extra: list[Any] = [(InputGain, {"gain": gain})]
         if delay_s > 0:
             extra.append((InputDelay, {"delay_s": delay_s}))
-        return closed_loop(run, compose(RealisticVehicle(calibration), extra), test)
+        return closed_loop(run, compose(RealisticVehicle(calibration), extra), test, takeoff=False)
 
     # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
     # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).

@@ -27,17 +27,18 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.analysis.metrics import run_metrics, takeoff_floor
+from cfdeploy.analysis.metrics import profile_phase_metrics
 from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
 from cfdeploy.runtime.clock import RealTimeClock
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine, Telemetry
+from cfdeploy.safety.phases import PHASE_CODES  # log.csv's "phase" column
+from cfdeploy.safety.takeoff import LiftoffWatch
 from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, uplink_age_s
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
-PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}  # log.csv's "phase" column
 # What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
 # the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, the link, and how long
 # since the vehicle last answered anything (an acknowledgement, any packet: NaN where the backend cannot tell).
@@ -115,8 +116,7 @@ class SafetySupervisor:
         self.hover_n = machine.calibration.hover_thrust_n
         self.thrust_scale, self.progress = thrust_scale, progress
         self.builder = builder
-        self.floor_z_m: float | None = None  # z when TAKEOFF began
-        self.left_floor = False
+        self.liftoff = LiftoffWatch(machine.limits.liftoff_z_m)  # the floor: z when TAKEOFF began
 
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
@@ -158,15 +158,9 @@ class SafetySupervisor:
         return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done
 
     def _on_the_floor(self, phase: Phase, z: float) -> bool:
-        """True while the vehicle has not yet left the floor in TAKEOFF (the integral is held)."""
-        if phase is not Phase.TAKEOFF or self.left_floor:
-            return False
-        if not math.isfinite(z):
-            return False  # no estimate: nothing to tell the floor by
-        if self.floor_z_m is None:
-            self.floor_z_m = z
-        self.left_floor = z > self.floor_z_m + self.machine.limits.liftoff_z_m
-        return not self.left_floor
+        """True while the vehicle has not yet left the floor in TAKEOFF (the integral is held): ``LiftoffWatch``'s
+        rule, which the realistic dry run's take-off shares."""
+        return phase is Phase.TAKEOFF and self.liftoff.on_the_floor(z)
 
 
 def run_flight_loop(
@@ -215,10 +209,6 @@ def link_and_timing_figures(result: FlightResult, backend: FlightBackend, rate_h
     }
 
 
-FLOOR_SCOPE = "step 1 from the floor where the take-off began (its z at TAKEOFF's first row)"
-HANDOVER_SCOPE = "step 1 from where the profile began (no take-off with an altitude was logged)"
-
-
 def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | None:
     """The sim metrics (run_metrics) over the FLYING phase, time from the profile's start, step 1 from the floor.
 
@@ -227,19 +217,11 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
     estimate's z at TAKEOFF's first row with one: ``takeoff_floor``), as a
     simulation measures it from rest; its times still count from the
     profile's start, when the reference reached the level. A flight with no
-    such row measures it from the profile's first sample.
+    such row measures it from the profile's first sample
+    (``profile_phase_metrics``, which measures the realistic dry run too).
     """
-    phase = result.array("phase")
-    flying = phase == PHASE_CODES[Phase.FLYING.value]
-    if flying.sum() < 2 or result.fly_t_s is None:
+    if result.fly_t_s is None:
         return None
-    t = result.array("t")[flying] - result.fly_t_s
-    r, y, u = (result.array(c)[flying] for c in ("r", "y", "u"))
-    keep = np.isfinite(r) & np.isfinite(y) & np.isfinite(u)
-    if keep.sum() < 2:
-        return None
-    floor = takeoff_floor(phase, result.array("y"), PHASE_CODES[Phase.TAKEOFF.value])
-    measured = run_metrics(t[keep], r[keep], y[keep], u[keep], period_s=1.0 / rate_hz, first_from=floor)
-    measured["scope"] = ("the profile phase (FLYING) only; t from the profile's start; "
-                         f"{FLOOR_SCOPE if floor is not None else HANDOVER_SCOPE}; u is the policy's thrust deviation (N)")
-    return measured
+    return profile_phase_metrics(result.array("t"), result.array("phase"), result.array("r"), result.array("y"), result.array("u"),
+                                 PHASE_CODES[Phase.FLYING.value], PHASE_CODES[Phase.TAKEOFF.value], period_s=1.0 / rate_hz,
+                                 t0_s=result.fly_t_s)

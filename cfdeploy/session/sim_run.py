@@ -11,6 +11,7 @@ from pathlib import Path
 
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.profiles import Profile
+from cfdeploy.safety.takeoff import Takeoff
 from sim.plants.base import Plant, PlantSpec
 from sim.plants.crazyflie_realistic import CrazyflieCalibration
 from sim.scenarios import Perturbation, Scenario
@@ -67,6 +68,22 @@ class SimRun:
     rate_hz: float
     controller_label: str = "lqi"
     vehicle_calibration: CrazyflieCalibration | None = None  # set where the plant is the realistic vehicle
+    floor_z_m: float | None = None  # the realistic vehicle's floor, where it rests at the run's start (its take-off's start)
+
+    def takeoff(self, profile: Profile | None = None) -> Takeoff | None:
+        """The flight's take-off this run flies before ``profile`` (default: its own), or None.
+
+        The realistic vehicle (the dry run of a flight) flies it where the
+        profile's first level is above the floor: the reference ramps from the
+        floor to that level at the flight's take-off rate, the integral held
+        until lift-off (``cfdeploy.safety.takeoff``, with the flight's default
+        ``SafetyLimits``). The reduced model and the other plants fly none:
+        their step 1 is a step from rest at t = 0, the study's.
+        """
+        if self.vehicle_calibration is None or self.floor_z_m is None:
+            return None
+        level = float((profile or self.profile).reference(0.0))
+        return Takeoff(self.floor_z_m, level) if level > self.floor_z_m else None
 
     @property
     def title(self) -> str:

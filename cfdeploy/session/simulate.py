@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.analysis.metrics import run_metrics
+from cfdeploy.analysis.metrics import profile_phase_metrics, run_metrics
 from cfdeploy.analysis.timing import loop_timing
 from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
 from cfdeploy.controllers.lqi import design_lqi
@@ -25,9 +25,10 @@ from cfdeploy.record import Manifest, Metrics
 from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult, loop_columns
+from cfdeploy.runtime.loop import OVERRUN_POLICY, PHASE_COLUMN, LoopResult
 from cfdeploy.runtime.profiles import load_profile
-from cfdeploy.session.closed_loop import closed_loop, margin_tests
+from cfdeploy.safety.phases import PHASE_CODES, Phase
+from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, margin_tests
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.session.sim_run import PerturbationOptions, SimConfig, SimRun
 from cfdeploy.vehicles.plant import PlantBackend
@@ -196,9 +197,13 @@ def prepare(config: SimConfig) -> SimRun:
         )
     perturbations = _perturbations(spec, scenario, config.perturb, config.seed)
     calibration = _vehicle_calibration(config)
+    floor_z_m = None
     if calibration is not None:
+        vehicle = RealisticVehicle(calibration, seed=config.seed)
+        vehicle.reset()
+        floor_z_m = float(vehicle.output)  # where it rests at the start: its take-off's floor
         try:
-            plant = compose(RealisticVehicle(calibration, seed=config.seed), perturbations)
+            plant = compose(vehicle, perturbations)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
     else:
@@ -213,7 +218,7 @@ def prepare(config: SimConfig) -> SimRun:
     elif config.Q is not None or config.R is not None:
         raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
     return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path),
-                  vehicle_calibration=calibration)
+                  vehicle_calibration=calibration, floor_z_m=floor_z_m)
 
 
 def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
@@ -237,7 +242,7 @@ def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
 
 def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
     units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit, "u": spec.input_unit,
-             "late": "ms", "compute": "ms", "meas_age": "ms"}
+             "late": "ms", "compute": "ms", "meas_age": "ms", PHASE_COLUMN: "code"}
     for obs in controller.card.observations:
         units[f"obs.{obs.name}"] = obs.unit
     return units
@@ -254,6 +259,8 @@ def _plant_record(run: SimRun) -> dict[str, Any]:
 
 def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
     cfg = run.config
+    takeoff = run.takeoff()
+    flown_first = {} if takeoff is None else {"takeoff": takeoff.describe(run.rate_hz), "phase_codes": PHASE_CODES}
     return Manifest(
         kind="sim", status="running", plant=_plant_record(run),
         controller={**run.controller.describe(), "card": run.controller.card.to_dict()},
@@ -262,7 +269,7 @@ def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
               "overrun_policy": OVERRUN_POLICY},
         sections={
             "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
-            "backend": backend_info, "seed": cfg.seed,
+            "backend": backend_info, "seed": cfg.seed, **flown_first,
         },
     )
 
@@ -279,7 +286,16 @@ def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metric
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
         metrics.margins = margin_tests(run) if margins and status != "interrupted" else None
         with stopped:
-            metrics.with_measurement(run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=metrics.margins))
+            if PHASE_COLUMN in result.columns:
+                # The flight's take-off first (the realistic dry run): measured as a flight is, over the profile's rows.
+                measured = profile_phase_metrics(t, result.array(PHASE_COLUMN), r, y, u, PHASE_CODES[Phase.FLYING.value],
+                                                 PHASE_CODES[Phase.TAKEOFF.value], period_s=1.0 / run.rate_hz,
+                                                 margins=metrics.margins)
+                if measured is not None:
+                    measured["scope"] += "; the take-off before it (the flight's) is in the log, not in the metrics"
+                    metrics.with_measurement(measured)
+            else:
+                metrics.with_measurement(run_metrics(t, r, y, u, period_s=1.0 / run.rate_hz, margins=metrics.margins))
     metrics.timing = loop_timing(result.array("t"), result.array("late"), result.array("compute"), result.overruns,
                                  OVERRUN_POLICY, run.rate_hz)
     metrics.events = list(result.events)
@@ -310,8 +326,7 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
     label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
     session = RunSession.claim(_manifest(run, PlantBackend(run.plant).describe()), cfg.out, cfg.runs_root, label)
     with session.guard():  # from here an exception marks the manifest "failed" (RunFailed: one line, exit 1)
-        columns = loop_columns([o.name for o in run.controller.card.observations])
-        with session.log(columns, _units(run.spec, run.controller)) as log:
+        with session.log(loop_columns_of(run), _units(run.spec, run.controller)) as log:
             result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
         metrics = measure_run(run, result, margins=cfg.margins)
 

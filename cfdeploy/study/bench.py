@@ -5,7 +5,8 @@ What runs (``bench_tests``), per plant:
 - crazyflie: the multi-step profile (0 -> 0.5 -> 1.0 -> 0.5 m) nominal and
   perturbed on the reduced model, and nominal on the realistic vehicle
   (``sim.plants.realistic_vehicle.RealisticVehicle``: thrust lag, drag, ground effect, floor, a noisy and
-  delayed estimate, the battery, behind the same thrust law a flight uses);
+  delayed estimate, the battery, behind the same thrust law a flight uses; the flight's take-off first,
+  measured as a flight is, over the profile);
 - nmp, tms: the unit step, nominal and perturbed;
 - auv: the step, nominal, perturbed and the operational test.
 
@@ -99,7 +100,8 @@ class BenchTest:
             cal = default_calibration()
             return (f"the realistic vehicle {cal.name} ({cal.mass_kg * 1e3:g} g, thrust lag {cal.thrust_tau_s:g} s, drag, "
                     f"ground effect, the floor, estimate noise {cal.estimate_noise_z_m:g} m and delay "
-                    f"{cal.estimate_delay_s * 1e3:g} ms) behind the flight's thrust law; take-off from the floor")
+                    f"{cal.estimate_delay_s * 1e3:g} ms) behind the flight's thrust law; the flight's take-off from the floor "
+                    "(a ramp to the first level), then the profile, measured as a flight is")
         return SCENARIOS[self.plant][self.scenario].description
 
     @property

@@ -2,7 +2,8 @@
 
 Every shipped Crazyflie controller (the LQI included) is run as
 ``cfdeploy sim --policy X --vehicle realistic --profile multistep`` runs it
-(the dry run of a flight, on the default calibration), and judged by the
+(the dry run of a flight, on the default calibration: the flight's take-off
+first, then the profile, measured over the profile as a flight is), and judged by the
 targets of a controller fit to fly: every step's overshoot at most
 ``MAX_OVERSHOOT_PCT``, its settling time at most ``MAX_SETTLING_S``, and
 IACER at most ``MAX_IACER_RATIO`` times the LQI's on the same vehicle. The
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from cfdeploy.reporting.format import fmt
+from cfdeploy.safety.limits import SafetyLimits
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.simulate import SimConfig, measure, prepare
 
@@ -61,8 +63,10 @@ def realistic_section(paths: list[Path]) -> list[str]:
     lines = [
         "", "### realistic vehicle (the dry run of a flight; default calibration)", "",
         f"Measured with `{COMMAND.format(name='X')}`: thrust map and lag, drag, ground",
-        "effect, the floor, a delayed noisy estimate, battery sag. Targets of a controller fit to fly: every step's",
-        f"M_p at most {MAX_OVERSHOOT_PCT:g} %, t_s at most {MAX_SETTLING_S:g} s, IACER at most {MAX_IACER_RATIO:g} x the LQI's.",
+        "effect, the floor, a delayed noisy estimate, battery sag; the flight's take-off first (a ramp from the floor at",
+        f"{SafetyLimits().takeoff_rate_m_s:g} m/s), then the profile, measured over the profile as a flight is. Targets of a "
+        "controller fit to fly: every",
+        f"step's M_p at most {MAX_OVERSHOOT_PCT:g} %, t_s at most {MAX_SETTLING_S:g} s, IACER at most {MAX_IACER_RATIO:g} x the LQI's.",
         "",
         "| controller | M_p per step | t_s per step | IACER | IACER / LQI's | targets | trained on |",
         "|---|---|---|---|---|---|---|",
