@@ -91,7 +91,8 @@ def catalog_markdown(root: Path | None = None) -> str:
                 wall = f"{before.get('wall_time_s', '-')} + {wall}"
             lines.append(
                 f"| {path.stem} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
-                f"{training.get('library', training.get('method', '-'))} |"
+                f"{training.get('library', training.get('method', '-'))}"
+                f"{', warm-started from the ' + training['warm_start']['controller'].upper() if training.get('warm_start') else ''} |"
             )
         if plant == "crazyflie":
             lines += realistic_section(paths)

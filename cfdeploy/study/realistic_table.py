@@ -42,6 +42,9 @@ def _trained_on(training: dict[str, Any]) -> str:
         return "-"
     if not vehicle:
         return "reduced model"
+    if "calibrations" in vehicle:  # a mixture: each episode one of them (cfdeploy.training.vehicle_randomisation)
+        parts = [_trained_on({"vehicle": one}).removeprefix("realistic ") for one in vehicle["calibrations"]]
+        return "realistic, each episode one of: " + "; ".join(parts)
     spreads = []
     for name, spread in vehicle.get("randomisation", {}).items():
         if spread["kind"] == "relative":
