@@ -54,8 +54,8 @@ def train(
     envs: int = typer.Option(1, "--envs", help="environments stepped side by side (DDPG, TD3, PPO): n transitions per collection step"),
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
-    warm_start: Optional[str] = typer.Option(None, help="DDPG, TD3, PPO: begin where the LQI is (lqi): the actor imitates it on the training environment, the critic learns with the actor held, then the training goes on (docs/training.md)"),
-    warm_start_hold: int = typer.Option(3000, help="--warm-start: agent steps with the actor held while the critic learns"),
+    warm_start: Optional[str] = typer.Option(None, help="begin where the LQI is (lqi): the actor (TD-MPC2: the policy prior) imitates it on the training environment, the critic learns with the actor held, then the training goes on (docs/training.md)"),
+    warm_start_hold: int = typer.Option(3000, help="--warm-start: agent steps with the actor held (TD-MPC2: the prior still cloned) while the critic learns"),
     actor_lr: Optional[float] = typer.Option(None, help="the actor's learning rate (default: 1e-4, the study's)"),
     critic_lr: Optional[float] = typer.Option(None, help="the critic's learning rate (default: 1e-3, the study's)"),
 ) -> None:

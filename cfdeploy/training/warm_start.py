@@ -23,6 +23,13 @@ same cost:
    a critic that has not learnt yet (Adam at rate 0 leaves the weights as they
    are).
 
+TD-MPC2 (:mod:`cfdeploy.training.tdmpc2.train`): the demonstrations are its
+seed data instead of random actions; its first ``fit_steps`` model updates
+are on them, with the policy prior cloned to the labels instead of
+maximising Q, so that the world model, the reward and the Q-ensemble learn
+the LQI's data while the prior becomes the LQI; the planner acts from the
+first step, and for its first ``hold_steps`` steps the prior is still cloned.
+
 Then the training goes on as it would (its own exploration, cost and
 checkpoints). The exported policy is the network, not the LQI: where the
 algorithm moves away from the baseline, the checkpoints show whether that is
@@ -50,13 +57,13 @@ class WarmStart:
     episodes: int = 40  # demonstration episodes of the training environment
     noise: float = 0.3  # the largest exploration std of a demonstration, fraction of half the action range
     fit_steps: int = 4000  # gradient steps of the behaviour cloning (batches of 256)
-    hold_steps: int = 3000  # agent steps of the training with the actor held while the critic learns
+    hold_steps: int = 3000  # agent steps of the training with the actor held (TD-MPC2: the prior cloned) while the critic learns
 
     def check(self, algo: str) -> None:
         if self.controller not in CONTROLLERS:
             raise BadInput(f"--warm-start: unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
-        if algo not in ("td3", "ddpg", "ppo"):
-            raise BadInput("--warm-start is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2 plans with its own world model")
+        if algo not in ("td3", "ddpg", "ppo", "tdmpc2"):
+            raise BadInput(f"--warm-start: no warm start for {algo!r}; DDPG, TD3, PPO and TD-MPC2 have one")
         for name, value in (("episodes", self.episodes), ("fit_steps", self.fit_steps)):
             if value < 1:
                 raise BadInput(f"--warm-start: {name} must be at least 1, not {value}")

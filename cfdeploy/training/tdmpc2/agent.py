@@ -6,6 +6,12 @@ latent rollout with consistency to the encoded next observations; the reward
 and the Q-ensemble regressed on two-hot targets; the policy prior trained to
 maximise Q scaled by its running 5-95 % range, with a small entropy bonus;
 then the target ensemble moves towards the ensemble by ``tau``.
+
+A warm start (``cfdeploy train --warm-start lqi``) replaces the prior's step
+by behaviour cloning (``update(..., clone=labels)``): the prior's mean action
+on the detached encoded observations fitted to a controller's commands by
+least squares, while the model, the reward and the Q-ensemble learn as
+published.
 """
 
 from __future__ import annotations
@@ -110,7 +116,8 @@ class Agent:
         return action.reshape(-1).numpy()
 
     # -- learning ----------------------------------------------------------------------------------
-    def update(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor) -> dict[str, float]:
+    def update(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
+               clone: torch.Tensor | None = None) -> dict[str, float]:
         """One update of the model, the policy prior and the target Q-ensemble.
 
         Parameters
@@ -121,6 +128,11 @@ class Agent:
             (H, B, action_dim) actions in [-1, 1].
         reward : torch.Tensor
             (H, B, 1) rewards.
+        clone : torch.Tensor, optional
+            (H+1, B, action_dim) commands in [-1, 1] for the observations
+            ``obs``: the prior is then cloned to them (:meth:`_clone_step`)
+            instead of maximising Q, and the loss is ``clone`` (the mean
+            squared error, normalised actions) instead of ``pi``.
 
         Returns
         -------
@@ -134,11 +146,14 @@ class Agent:
         zs, consistency = self._latent_rollout(obs[0], action, next_z)
         reward_loss, value_loss = self._prediction_losses(zs[:-1], action, reward, td_target)
         grad_norm = self._model_step(consistency, reward_loss, value_loss, H)
-        pi_loss = self._policy_step(torch.stack(zs, 0).detach())
+        if clone is None:
+            prior_name, pi_loss = "pi", self._policy_step(torch.stack(zs, 0).detach())
+        else:  # the encoded observations themselves (z_0 and the encoded next observations), not the rollout
+            prior_name, pi_loss = "clone", self._clone_step(torch.cat([zs[0].unsqueeze(0), next_z], 0).detach(), clone)
         self.model.soft_update(self.opt.tau)
         return {"consistency": float(consistency.detach()) / H, "reward": float(reward_loss.detach()) / H,
-                "value": float(value_loss.detach()) / (H * num_q), "pi": float(pi_loss.detach()), "grad_norm": float(grad_norm),
-                "q_scale": float(self.scale.value)}
+                "value": float(value_loss.detach()) / (H * num_q), prior_name: float(pi_loss.detach()),
+                "grad_norm": float(grad_norm), "q_scale": float(self.scale.value)}
 
     @torch.no_grad()
     def _td_target(self, next_obs: torch.Tensor, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -207,3 +222,15 @@ class Agent:
         for p in m.qs.parameters():  # the policy step must not move the critics
             p.grad = None
         return pi_loss
+
+    def _clone_step(self, zd: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The policy prior cloned: its mean action on the (detached) latents (H+1, B, L) fitted to ``target`` by least squares."""
+        m = self.model
+        flat = zd.reshape(-1, zd.shape[-1])
+        mean, _, _ = m.policy(flat, torch.zeros(flat.shape[0], self.action_dim))
+        loss = F.mse_loss(mean, target.reshape(mean.shape))
+        self.pi_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(m.pi.parameters(), self.opt.grad_clip_norm)
+        self.pi_optim.step()
+        return loss
