@@ -342,7 +342,9 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     if warm is not None:
         from cfdeploy.training.warm_start import warm_start
 
+        t_warm = time.perf_counter()
         warm_record = warm_start(model, PlantEnv(settings.plant, env_options), warm, algo, settings.gamma, settings.seed)
+        warm_record["pretraining_s"] = round(time.perf_counter() - t_warm, 1)  # not in wall_time_s (the training proper)
         if selection is not None:
             measure_checkpoint(0, candidate=False)  # what the training begins from: recorded, never exported
 
