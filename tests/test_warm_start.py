@@ -129,13 +129,13 @@ def test_a_warm_started_tdmpc2_prior_flies_as_the_lqi(tmp_path):
 @pytest.mark.train
 def test_select_by_measures_the_warm_start_and_never_exports_it(tmp_path):
     out = tmp_path / "sel"
-    proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", "--fast", "--steps", 1000, "--warm-start", "lqi",
-                    "--warm-start-hold", 200, "--select-by", "acceptance", "--select-every", 500, "--out", out)
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", "--fast", "--steps", 1500, "--warm-start", "lqi",
+                    "--warm-start-hold", 500, "--select-by", "acceptance", "--select-every", 500, "--out", out)
     assert proc.returncode == 0, proc.stderr
     selection = json.loads((out / "td3.train.json").read_text())["selection"]
     steps = [(c["step"], c["candidate"]) for c in selection["checkpoints"]]
-    assert steps == [(0, False), (500, True), (1000, True)]
-    assert selection["best_step"] != 0 and "the warm start, not a candidate" in proc.stderr
+    assert steps == [(0, False), (500, False), (1000, True), (1500, True)]  # within the hold: the clone, not a candidate
+    assert selection["best_step"] in (1000, 1500) and "the warm start, not a candidate" in proc.stderr
     accepted = cfdeploy("models", "accept", out / "td3.onnx")
     assert accepted.returncode == 0, accepted.stdout
 
@@ -144,6 +144,7 @@ def test_select_by_measures_the_warm_start_and_never_exports_it(tmp_path):
     ("td3", ["--warm-start", "pid"], ["--warm-start", "pid", "lqi"]),
     ("tdmpc2", ["--warm-start", "lqi", "--warm-start-hold", "-1"], ["--warm-start", "negative"]),
     ("td3", ["--warm-start", "lqi", "--warm-start-hold", "-1"], ["--warm-start", "negative"]),
+    ("td3", ["--warm-start", "lqi", "--warm-start-hold", "100", "--select-by", "acceptance"], ["--warm-start-hold", "--select-by"]),
 ])
 def test_bad_warm_start_options_are_one_line(tmp_path, algo, args, words):
     proc = cfdeploy("train", "--plant", "crazyflie", "--algo", algo, "--steps", 100, *args, "--out", tmp_path / "x")

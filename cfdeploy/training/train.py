@@ -296,6 +296,9 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         warm.check(settings.algo)
         if init is not None:
             raise BadInput("--warm-start begins a training; --init goes on from one: give one of the two")
+        if selection is not None and warm.hold_steps >= settings.steps:
+            raise BadInput(f"--warm-start-hold {warm.hold_steps} holds the actor for the whole training ({settings.steps} steps): "
+                           "--select-by would have no checkpoint of a trained actor to export")
     if settings.algo == "tdmpc2":
         from cfdeploy.training.tdmpc2.train import train_tdmpc2
 
@@ -320,9 +323,14 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
     stopped_at: list[int] = []  # --until-met: the step the training stopped at
     export_env = PlantEnv(settings.plant, env_options)  # every export's parity rollouts (each reseeds it)
 
-    def measure_checkpoint(step: int, candidate: bool = True) -> bool:
-        """Export the policy as it is now, measure it, and keep its model where it is the best so far."""
+    def measure_checkpoint(step: int) -> bool:
+        """Export the policy as it is now, measure it, and keep its model where it is the best so far.
+
+        A warm start's policy, before the training has moved its actor (step 0 and the hold), is measured and
+        recorded but is not a candidate: what is exported is what the algorithm made of it.
+        """
         assert selection is not None
+        candidate = warm is None or step > warm.hold_steps
         folder = out_dir / "checkpoints"
         folder.mkdir(exist_ok=True)
         path = folder / f"{algo}-{step:07d}.onnx"
@@ -346,7 +354,7 @@ def train(settings: TrainSettings, out_dir: Path, progress: Callable[[int, int],
         warm_record = warm_start(model, PlantEnv(settings.plant, env_options), warm, algo, settings.gamma, settings.seed)
         warm_record["pretraining_s"] = round(time.perf_counter() - t_warm, 1)  # not in wall_time_s (the training proper)
         if selection is not None:
-            measure_checkpoint(0, candidate=False)  # what the training begins from: recorded, never exported
+            measure_checkpoint(0)  # what the training begins from: recorded, never exported
 
     class Record(BaseCallback):
         reported = 0

@@ -34,7 +34,8 @@ Then the training goes on as it would (its own exploration, cost and
 checkpoints). The exported policy is the network, not the LQI: where the
 algorithm moves away from the baseline, the checkpoints show whether that is
 better (``--select-by``; the warm start itself is measured as step 0 and
-recorded, but it is not a candidate for export).
+recorded, and so is every checkpoint within the hold, but none of them is a
+candidate for export: their actor is the clone, untrained).
 """
 
 from __future__ import annotations
