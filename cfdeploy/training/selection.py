@@ -47,10 +47,10 @@ class Evaluation:
     step: int
     shortfall: float  # 0: meets the criterion; the larger, the further from it
     meets: bool
-    tiebreak: float  # the nominal ISE: among equal shortfalls, the lower wins
+    tiebreak: float  # the nominal ISE (flight: the dry runs' mean ISE): among equal shortfalls, the lower wins
     summary: str
     onnx: str
-    candidate: bool = True  # False: measured and recorded only (a warm start's policy before any training)
+    candidate: bool = True  # False: measured and recorded only (a warm start's policy, before or within its hold)
 
     def key(self) -> tuple[float, float]:
         return (round(self.shortfall, 9), self.tiebreak)
