@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -24,6 +26,16 @@ def read_log(run_dir: Path) -> pd.DataFrame:
     log = pd.read_csv(run_dir / "log.csv")
     log.columns = [c.split(" [")[0] for c in log.columns]
     return log
+
+
+def copy_without_metrics(run_dir: Path, to: Path) -> Path:
+    """A copy of ``run_dir`` at ``to`` whose metrics.json has lost its measurement: ``load_run`` measures it from the log."""
+    shutil.copytree(run_dir, to)
+    raw = json.loads((to / "metrics.json").read_text())
+    for key in ("overall", "segments", "settled", "stable"):
+        raw.pop(key, None)
+    (to / "metrics.json").write_text(json.dumps(raw))
+    return to
 
 
 def phases(log: pd.DataFrame) -> list[str]:

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from cli_helpers import cfdeploy
-from run_files import profile_csv, read_log
+from run_files import copy_without_metrics, profile_csv, read_log
 from virtual_vehicles import virtual_crazyflie
 
 from cfdeploy.analysis.metrics import run_metrics, takeoff_floor
@@ -149,12 +148,7 @@ def test_a_flight_measures_step_one_from_the_floor_and_the_lqi_settles_it(lqi_fl
 
 @pytest.mark.realtime
 def test_a_flight_measured_again_from_its_log_is_measured_the_same_way(lqi_flight, tmp_path):
-    again = tmp_path / "again"
-    shutil.copytree(lqi_flight, again)
-    raw = json.loads((again / "metrics.json").read_text())
-    for key in ("overall", "segments", "settled", "stable"):
-        raw.pop(key, None)
-    (again / "metrics.json").write_text(json.dumps(raw))
+    again = copy_without_metrics(lqi_flight, tmp_path / "again")
     remeasured = load_run(again).metrics
     stored = json.loads((lqi_flight / "metrics.json").read_text())
     assert remeasured.segments[0]["r_from"] == pytest.approx(stored["segments"][0]["r_from"])

@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from cli_helpers import cfdeploy
-from run_files import profile_csv, read_log
+from run_files import copy_without_metrics, profile_csv, read_log
 from virtual_vehicles import virtual_crazyflie
 
 from cfdeploy.record.run_data import load_run, load_runs
@@ -91,12 +90,7 @@ def test_the_dry_run_measures_its_profile_step_one_from_the_floor(dry_run):
 
 
 def test_the_dry_run_read_back_and_measured_again_is_measured_the_same_way(dry_run, tmp_path):
-    again = tmp_path / "again"
-    shutil.copytree(dry_run, again)
-    raw = json.loads((again / "metrics.json").read_text())
-    for key in ("overall", "segments", "settled", "stable"):
-        raw.pop(key, None)
-    (again / "metrics.json").write_text(json.dumps(raw))
+    again = copy_without_metrics(dry_run, tmp_path / "again")
     stored, remeasured = load_run(dry_run), load_run(again)
     assert stored.t[0] == 0.0 and len(stored.t) == round(SHORT_S / DT)  # the profile's rows, t from its start
     for a, b in zip(stored.metrics.segments, remeasured.metrics.segments):
