@@ -145,6 +145,7 @@ def test_select_by_measures_the_warm_start_and_never_exports_it(tmp_path):
     ("tdmpc2", ["--warm-start", "lqi", "--warm-start-hold", "-1"], ["--warm-start", "negative"]),
     ("td3", ["--warm-start", "lqi", "--warm-start-hold", "-1"], ["--warm-start", "negative"]),
     ("td3", ["--warm-start", "lqi", "--warm-start-hold", "100", "--select-by", "acceptance"], ["--warm-start-hold", "--select-by"]),
+    ("td3", ["--warm-start-hold", "100"], ["--warm-start-hold", "--warm-start lqi"]),
 ])
 def test_bad_warm_start_options_are_one_line(tmp_path, algo, args, words):
     proc = cfdeploy("train", "--plant", "crazyflie", "--algo", algo, "--steps", 100, *args, "--out", tmp_path / "x")

@@ -55,7 +55,7 @@ def train(
     train_freq: int = typer.Option(1, help="TD3, DDPG: learn every this many collection steps"),
     gradient_steps: int = typer.Option(1, help="TD3, DDPG: gradient steps each time it learns (the study: 1 per environment step)"),
     warm_start: Optional[str] = typer.Option(None, help="begin where the LQI is (lqi): the actor (TD-MPC2: the policy prior) imitates it on the training environment, the critic learns with the actor held, then the training goes on (docs/training.md)"),
-    warm_start_hold: int = typer.Option(3000, help="--warm-start: agent steps with the actor held (TD-MPC2: the prior still cloned) while the critic learns"),
+    warm_start_hold: Optional[int] = typer.Option(None, help="--warm-start: agent steps with the actor held (TD-MPC2: the prior still cloned) while the critic learns (default: 3,000)"),
     actor_lr: Optional[float] = typer.Option(None, help="the actor's learning rate (default: 1e-4, the study's)"),
     critic_lr: Optional[float] = typer.Option(None, help="the critic's learning rate (default: 1e-3, the study's)"),
 ) -> None:
@@ -88,7 +88,7 @@ def train(
     rates = {k: v for k, v in (("actor_lr", actor_lr), ("critic_lr", critic_lr)) if v is not None}
     settings = TrainSettings(plant=plant, algo=algo, steps=steps or 200_000, seed=seed, env=env, ppo_initial_std=ppo_initial_std,
                              exploration_std=exploration_std, n_envs=envs, train_freq=train_freq, gradient_steps=gradient_steps,
-                             warm_start=None if warm_start is None else {"controller": warm_start, "hold_steps": warm_start_hold},
+                             warm_start=_warm_start(warm_start, warm_start_hold),
                              **rates)
     if fast:
         from cfdeploy.training.train import FAST
@@ -142,6 +142,15 @@ def train(
         err.print(f"exported the checkpoint of step {best.step:,}{stopped} ({'meets' if best.meets else 'best of'} --select-by {select_by}): "
                   f"{best.summary}", highlight=False)
     err.print(f"model: {result.onnx_path}  curve: {result.curve_path}  config: {result.config_path}")
+
+
+def _warm_start(controller: str | None, hold_steps: int | None) -> dict | None:
+    """``--warm-start`` and ``--warm-start-hold`` as TrainSettings takes them (WarmStart's fields; its default hold)."""
+    if controller is None:
+        if hold_steps is not None:
+            raise BadInput("--warm-start-hold is the warm start's: give it with --warm-start lqi")
+        return None
+    return {"controller": controller, **({} if hold_steps is None else {"hold_steps": hold_steps})}
 
 
 def _calibrations(given: list[Path] | None) -> list[str | None]:
