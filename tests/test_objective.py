@@ -9,8 +9,8 @@ import onnxruntime as ort
 import pytest
 from repo_paths import MODELS
 
-from cfdeploy.study.acceptance import ModelRuns
-from cfdeploy.study.objective import training_cost
+from cfdeploy.criteria.model_runs import ModelRuns
+from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 
 NMP = MODELS / "nmp"

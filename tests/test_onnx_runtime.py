@@ -25,7 +25,7 @@ from cfdeploy.controllers.load import read_card
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, linear_policy_graph, load_model
 from cfdeploy.controllers.onnx_policy import OnnxController
-from cfdeploy.study.acceptance import acceptance
+from cfdeploy.criteria.acceptance import acceptance
 from sim.plants import PLANTS, make_plant
 
 # At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.

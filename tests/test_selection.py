@@ -89,7 +89,7 @@ def test_a_bad_selection_is_one_line_and_exit_2(args, words, tmp_path):
 
 
 def test_the_lqi_meets_the_flight_targets_on_the_dry_run_and_a_td3_of_the_reduced_model_does_not():
-    from cfdeploy.study.realistic_table import realistic_metrics
+    from cfdeploy.criteria.flight_targets import realistic_metrics
 
     lqi = lqi_iacer(None)
     assert flight_shortfall(realistic_metrics("lqi"), lqi)[0] == 0.0

@@ -8,13 +8,13 @@ from importlib import resources
 
 import pytest
 
+from cfdeploy.criteria.study_figures import LEARNED, StudyFigure, compare, study_nominal, verdict
 from cfdeploy.study.bench import BenchConfig, run_bench, write_bench
-from cfdeploy.study.study_tables import LEARNED, StudyFigure, compare, study_nominal, verdict
 from sim.plants import PLANTS
 
 
 def test_the_data_file_ships_with_the_package_and_covers_every_plant_and_learned_algorithm():
-    assert (resources.files("cfdeploy.study") / "data" / "study_nominal.json").is_file()
+    assert (resources.files("cfdeploy.criteria") / "data" / "study_nominal.json").is_file()
     table = study_nominal()
     assert "Agyei, Sarhadi, Polani" in table.source and "nominal" in table.test
     assert table.units == {"M_p": "% of the step", "t_s": "s"}

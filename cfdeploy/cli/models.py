@@ -79,7 +79,7 @@ def models_export(
 def models_accept(models: list[Path] = typer.Argument(..., help="ONNX controllers to check")) -> None:
     """Run the acceptance tests of each model's plant; exit 1 if any fails."""
     from cfdeploy.controllers.load import read_card
-    from cfdeploy.study.acceptance import acceptance
+    from cfdeploy.criteria.acceptance import acceptance
 
     failed = False
     for model in models:
@@ -155,8 +155,8 @@ _FIGURES = ("t_r", "M_p", "t_s", "e_ss", "u_max")  # what a wrong declaration sh
 
 def accept_printed(model: Path, plant: str) -> bool:
     """The plant's acceptance tests, each on one line with its metrics; True when every one passes."""
+    from cfdeploy.criteria.acceptance import acceptance
     from cfdeploy.reporting.format import fmt
-    from cfdeploy.study.acceptance import acceptance
 
     passed = True
     for check in acceptance(model, plant):

@@ -53,6 +53,7 @@ import numpy as np
 
 from cfdeploy.analysis.compare import spread
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
+from cfdeploy.criteria.study_figures import study_nominal
 from cfdeploy.record import write_json
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
@@ -60,7 +61,7 @@ from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepa
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text, response_cell, study_table
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.study.ray_engine import cpu_count
-from cfdeploy.study.study_tables import bound_note, study_nominal
+from cfdeploy.study.study_tables import bound_note
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
 from sim.plants.crazyflie_realistic import default_calibration

@@ -8,7 +8,7 @@
   and "(lc)" after a number measured from a limit cycle the loop already
   holds (``cfdeploy.session.closed_loop``).
 - ``study_table``: each controller's nominal M_p and t_s beside the study's
-  (``cfdeploy.study.study_tables``), with the verdict.
+  (``cfdeploy.criteria.study_figures``), with the verdict.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
+from cfdeploy.criteria.study_figures import WORSE_MARK, compare
 from cfdeploy.reporting.document import Cell, Table
 from cfdeploy.reporting.format import fmt
-from cfdeploy.study.study_tables import COMPARISON_COLUMNS, WORSE_MARK, compare, comparison_cells
+from cfdeploy.study.study_tables import COMPARISON_COLUMNS, comparison_cells
 
 RESPONSE_LEGEND = ("response: 'settled', every step entered and stayed in its band of 2 % around the reference; "
                    "'not settled', the loop is stable (its response stays bounded and its error's swing dies down "

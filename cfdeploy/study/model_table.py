@@ -7,15 +7,16 @@ from pathlib import Path
 
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.controllers.load import trained_models_dir
+from cfdeploy.criteria.acceptance import acceptance
+from cfdeploy.criteria.model_runs import ModelRuns
+from cfdeploy.criteria.study_figures import other_tests, study_comparison
+from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.reporting.format import fmt
 from cfdeploy.session.simulate import default_profile
-from cfdeploy.study.acceptance import ModelRuns, acceptance
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text
-from cfdeploy.study.objective import training_cost
 from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
-from cfdeploy.study.study_tables import COMPARISON_COLUMNS, Comparison, bound_note, compare, comparison_cells
+from cfdeploy.study.study_tables import COMPARISON_COLUMNS, bound_note, comparison_cells
 from sim.plants import PLANTS
-from sim.scenarios import SCENARIOS
 
 ALGORITHM_ORDER = ("lqi", "ddpg", "td3", "ppo", "tdmpc2")
 PLANNER_SUFFIX = ".planner.onnx"  # a TD-MPC2 planner graph: the companion of a controller, not one itself
@@ -100,21 +101,6 @@ def catalog_markdown(root: Path | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def beside_the_study(plant: str, controller: str, runs: ModelRuns, others: list[str], margins: bool = False) -> Comparison:
-    """The controller's nominal M_p and t_s and whether it held each of ``others`` (stable), against the study's figure.
-
-    ``margins``: take the nominal figures from the run measured with margins (the table's), the same loop either way.
-    """
-    overall = runs.metrics(scenario="nominal", margins=margins)["overall"]
-    holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
-    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds)
-
-
-def other_tests(plant: str) -> list[str]:
-    """The plant's tests besides the nominal one, which a controller as good as the study's must hold."""
-    return [s for s in SCENARIOS[plant] if s != "nominal"]
-
-
 def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], others: list[str]) -> list[str]:
     """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, and the verdict."""
     held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
@@ -122,14 +108,14 @@ def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], othe
     lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
              "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for path in paths:
-        item = beside_the_study(plant, path.stem, runs[path], others, margins=True)
+        item = study_comparison(plant, path.stem, runs[path], others, margins=True)
         cost = training_cost(plant, runs[path].result(scenario="nominal"))
         cost_cells = ["-", "-"] if cost is None else [fmt(cost.J), fmt(cost.integral_e_end)]
         lines.append("| " + " | ".join([*comparison_cells(item, fmt), *cost_cells]) + " |")
     return [*lines, "", COST_NOTE, ""]
 
 
-COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/study/objective.py): the "
+COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/criteria/training_cost.py): the "
              "plant's quadratic cost in deviations from the reference's equilibrium, the integral of the error as it is. "
              "It grows for as long as that integral stays away from zero, so under it an overshoot that returns the "
              "integral to zero is part of the optimum, and a response that never overshoots pays its lag's area squared "

@@ -2,12 +2,9 @@
 
 Every shipped Crazyflie controller (the LQI included) is run as
 ``cfdeploy sim --policy X --vehicle realistic --profile multistep`` runs it
-(the dry run of a flight, on the default calibration: the flight's take-off
-first, then the profile, measured over the profile as a flight is), and judged by the
-targets of a controller fit to fly: every step's overshoot at most
-``MAX_OVERSHOOT_PCT``, its settling time at most ``MAX_SETTLING_S``, and
-IACER at most ``MAX_IACER_RATIO`` times the LQI's on the same vehicle. The
-table also says what each controller was trained on (its card's vehicle
+(the dry run of a flight, on the default calibration) and judged by the
+targets of a controller fit to fly (``cfdeploy.criteria.flight_targets``).
+The table also says what each controller was trained on (its card's vehicle
 and randomisation).
 """
 
@@ -16,24 +13,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from cfdeploy.criteria.flight_targets import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S, meets_flight_targets, realistic_metrics
 from cfdeploy.reporting.format import fmt
 from cfdeploy.safety.limits import SafetyLimits
-from cfdeploy.session.closed_loop import closed_loop
-from cfdeploy.session.simulate import SimConfig, measure, prepare
 
-MAX_OVERSHOOT_PCT = 25.0
-MAX_SETTLING_S = 4.0
-MAX_IACER_RATIO = 1.5
 COMMAND = "cfdeploy sim --policy {name} --vehicle realistic --profile multistep"
 NOTES = "NOTES.md"  # trained_models/NOTES.md: kept by hand, appended below the generated part
-
-
-def realistic_metrics(path: Path | str, calibration: str | None = None) -> dict[str, Any]:
-    """metrics.json's content of the dry run of ``path`` (or a shipped model's name) on the realistic vehicle of
-    ``calibration`` (None: the default; multistep, no margins)."""
-    run = prepare(SimConfig(plant="crazyflie", policy=str(path), profile="multistep", vehicle="realistic", margins=False,
-                            calibration=calibration))
-    return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
 
 
 def _trained_on(training: dict[str, Any]) -> str:
@@ -80,10 +65,7 @@ def realistic_section(paths: list[Path]) -> list[str]:
         settling = [s["t_s"] for s in segments]
         iacer = metrics["overall"]["IACER"]
         ratio = iacer / lqi_iacer if lqi_iacer else None
-        met = (metrics["status"] == "complete"
-               and all(m is not None and m <= MAX_OVERSHOOT_PCT for m in overshoot)
-               and all(t is not None and t <= MAX_SETTLING_S for t in settling)
-               and ratio is not None and ratio <= MAX_IACER_RATIO)
+        met = meets_flight_targets(metrics, lqi_iacer)
         card = read_card(path)
         lines.append(f"| {path.stem} | {' / '.join(fmt(m) for m in overshoot)} | {' / '.join(fmt(t) for t in settling)} | "
                      f"{fmt(iacer)} | {fmt(ratio)} | {'met' if met else 'NOT met'} | {_trained_on(card.training)} |")

@@ -1,149 +1,16 @@
-"""The study's own figures, and the verdict of ours beside them.
+"""The comparison table of ours beside the study's: its columns, a row's cells and its note.
 
-The study ("Deep Reinforcement Learning in Applied Control: Challenges,
-Analysis, and Insights", Agyei, Sarhadi, Polani) gives, in its results table
-of the nominal test, the overshoot M_p (% of the step) and the settling time
-t_s (s) of each learned controller on each plant. They are kept in
-``cfdeploy/study/data/study_nominal.json`` with their source, their test,
-their units and the bound of "as good as the study's"; this module is the one
-reader of that file.
-
-The bound (``verdict``): ours is within it when its nominal M_p is at most
-the study's plus ``M_p_points`` and its nominal t_s at most ``t_s_ratio``
-times the study's, and it holds each of its plant's other tests (perturbed;
-the AUV's operational too): stable, in every seed. A controller that never
-settles has no t_s and is worse. The study has no LQI figures in this table.
-
-    >>> table = study_nominal()
-    >>> table.figure("nmp", "td3")
-    StudyFigure(M_p=0.1, t_s=3.3)
-    >>> verdict(table, table.figure("nmp", "td3"), M_p=4.0, t_s=3.5, holds={"perturbed": True}).within
-    True
+The figures, the bound and the verdict are the criteria's (``cfdeploy.criteria.study_figures``); this
+module writes them as a table.
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
-from functools import lru_cache
-from pathlib import Path
 from typing import Any
 
-DATA = Path(__file__).parent / "data" / "study_nominal.json"
-LEARNED = ("ddpg", "td3", "ppo", "tdmpc2")
-
-
-@dataclass(frozen=True)
-class StudyFigure:
-    M_p: float  # % of the step
-    t_s: float  # s
-
-
-@dataclass(frozen=True)
-class StudyTable:
-    source: str
-    test: str
-    units: dict[str, str]
-    M_p_points: float  # ours may overshoot this many points more than the study's
-    t_s_ratio: float  # and settle this many times slower
-    bound_text: str
-    figures: dict[str, dict[str, StudyFigure]]  # plant -> algorithm -> figure
-
-    def to_dict(self) -> dict[str, Any]:
-        """The table as bench.json carries it: source, test, units, bound and every figure."""
-        return {"source": self.source, "test": self.test, "units": self.units,
-                "bound": {"M_p_points": self.M_p_points, "t_s_ratio": self.t_s_ratio, "text": self.bound_text},
-                "figures": {plant: {algo: {"M_p": f.M_p, "t_s": f.t_s} for algo, f in algos.items()} for plant, algos in self.figures.items()}}
-
-    def figure(self, plant: str, algorithm: str) -> StudyFigure | None:
-        """The study's figure of ``algorithm`` on ``plant``; None where it has none (the LQI, a controller of ours)."""
-        return self.figures.get(plant, {}).get(algorithm)
-
-
-@lru_cache(maxsize=None)
-def study_nominal(path: Path = DATA) -> StudyTable:
-    """The study's nominal-test figures, read from the package's data file."""
-    raw = json.loads(Path(path).read_text())
-    figures = {plant: {algo: StudyFigure(float(v["M_p"]), float(v["t_s"])) for algo, v in algos.items()}
-               for plant, algos in raw["figures"].items()}
-    bound = raw["bound"]
-    return StudyTable(raw["source"], raw["test"], dict(raw["units"]), float(bound["M_p_points"]), float(bound["t_s_ratio"]),
-                      bound["text"], figures)
-
-
-@dataclass(frozen=True)
-class Verdict:
-    within: bool
-    reasons: list[str] = field(default_factory=list)  # why it is worse: each failed part of the bound, by how much
-    M_p_excess: float | None = None  # points over the bound (negative: under it)
-    t_s_ratio: float | None = None  # ours / the study's (None: ours did not settle)
-
-    short: list[str] = field(default_factory=list)  # the same, in a few characters each (a table's cell)
-
-    @property
-    def text(self) -> str:
-        return "within" if self.within else "worse: " + "; ".join(self.reasons)
-
-    @property
-    def cell(self) -> str:
-        return "within" if self.within else f"{WORSE_MARK} worse: " + ", ".join(self.short)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"verdict": "within" if self.within else "worse", "reasons": self.reasons,
-                "M_p_over_bound_points": self.M_p_excess, "t_s_over_study": self.t_s_ratio}
-
-
-def verdict(table: StudyTable, study: StudyFigure, M_p: float | None, t_s: float | None, holds: dict[str, bool]) -> Verdict:
-    """Ours (nominal M_p in %, t_s in s, and whether it held each other test) against the study's figure."""
-    reasons, short = [], []
-    excess = None if M_p is None else M_p - (study.M_p + table.M_p_points)
-    if M_p is None:
-        reasons.append("no M_p")
-        short.append("no M_p")
-    elif excess > 0:
-        reasons.append(f"M_p {M_p:.3g} % is {excess:.3g} points over the study's {study.M_p:g} + {table.M_p_points:g}")
-        short.append(f"M_p +{excess:.3g} pts")
-    ratio = None if t_s is None or study.t_s <= 0 else t_s / study.t_s
-    if t_s is None:
-        reasons.append("never settles (no t_s)")
-        short.append("no t_s")
-    elif ratio is not None and ratio > table.t_s_ratio:
-        reasons.append(f"t_s {t_s:.3g} s is {ratio:.2f} x the study's {study.t_s:g} s (bound {table.t_s_ratio:g} x)")
-        short.append(f"t_s {ratio:.2f} x")
-    for test, held in holds.items():
-        if not held:
-            reasons.append(f"does not hold its {test} test (not stable in every seed)")
-            short.append(f"{test} not held")
-    return Verdict(not reasons, reasons, excess, ratio, short)
-
-
-@dataclass(frozen=True)
-class Comparison:
-    """One controller's nominal figures beside the study's, and the verdict (None where the study has no figure)."""
-
-    controller: str
-    M_p: float | None
-    t_s: float | None
-    holds: dict[str, bool]  # test -> held it (stable in every seed)
-    study: StudyFigure | None
-    verdict: Verdict | None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"ours": {"M_p": self.M_p, "t_s": self.t_s}, "holds": self.holds,
-                "study": None if self.study is None else {"M_p": self.study.M_p, "t_s": self.study.t_s},
-                **(self.verdict.to_dict() if self.verdict is not None else {"verdict": None, "reasons": ["the study has no figure"]})}
-
-
-def compare(plant: str, controller: str, M_p: float | None, t_s: float | None, holds: dict[str, bool],
-            table: StudyTable | None = None) -> Comparison:
-    """``controller``'s nominal M_p and t_s on ``plant`` beside the study's figure, with its verdict."""
-    table = table or study_nominal()
-    study = table.figure(plant, controller)
-    return Comparison(controller, M_p, t_s, holds, study, None if study is None else verdict(table, study, M_p, t_s, holds))
-
+from cfdeploy.criteria.study_figures import WORSE_MARK, Comparison, StudyTable, study_nominal
 
 COMPARISON_COLUMNS = ["controller", "M_p ours", "M_p study", "t_s ours", "t_s study", "other tests", "vs the study"]
-WORSE_MARK = "✗"
 
 
 def comparison_cells(item: Comparison, fmt: Any) -> list[str]:

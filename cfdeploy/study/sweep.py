@@ -41,8 +41,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from cfdeploy.record import write_json
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.study.bench import Job, bench_tests, run_job
 from cfdeploy.study.ray_engine import cluster_cpus, cpu_count, missing_extra, ray_session
+from cfdeploy.training.config import TRAINING
+from cfdeploy.training.selection import Selection
+from cfdeploy.training.train import ALGORITHMS, FAST, TrainSettings, train
 
 LOWER_IS_BETTER = ("ISE", "ITAE", "IACE", "IACER", "t_s", "t_r", "e_ss", "M_p", "M_u")
 EARLY_STOPS = ("asha", "median", "none")
@@ -53,8 +58,6 @@ NOT_HYPERPARAMETERS = ("plant", "algo", "steps", "seed", "env")
 
 def hyperparameters() -> dict[str, str]:
     """The settings of ``TrainSettings`` a sweep may vary: name -> "int", "float" or "hidden"."""
-    from cfdeploy.training.train import TrainSettings
-
     kinds = {}
     for f in dataclasses.fields(TrainSettings):
         if f.name in NOT_HYPERPARAMETERS:
@@ -142,9 +145,6 @@ class SweepConfig:
 
     def check(self) -> None:
         """BadInput for anything a sweep cannot run, before Ray starts."""
-        from cfdeploy.training.config import TRAINING
-        from cfdeploy.training.train import ALGORITHMS
-
         if not self.plants or not self.algos:
             raise BadInput("give at least one --plant and one --algo")
         for plant in self.plants:
@@ -170,8 +170,6 @@ class SweepConfig:
         if self.search is not None and self.grid:
             raise BadInput("--grid and --search: choose one (a search samples its --space)")
         if self.select_by is not None:
-            from cfdeploy.training.selection import Selection
-
             for plant in self.plants:
                 for algo in self.algos:
                     Selection(self.select_by, self.select_every).check(plant, algo)
@@ -192,8 +190,6 @@ def score_policy(onnx: Path, plant: str, algo: str, metric: str, eval_seeds: int
     A run that completed but that the bench calls not stable (its error's oscillation grows in the last
     segment) is counted in ``stable_fraction``, which ranks before the score.
     """
-    from cfdeploy.study.bench import Job, bench_tests, run_job
-
     figures: dict[str, dict[str, Any]] = {}
     rejected = None
     stable_runs = runs = 0
@@ -225,21 +221,15 @@ def run_trial(config: dict[str, Any]) -> None:
     import ray
     from ray import tune
 
-    from cfdeploy.training.train import TrainSettings, train
-
     trial_dir = Path(config["out"]) / "trials" / trial_name(config, tune.get_context().get_trial_id())
     steps = config["steps"]
     hyper = {k: (tuple(v) if k == "hidden" else v) for k, v in config["hyper"].items()}
     settings = TrainSettings(plant=config["plant"], algo=config["algo"], steps=steps, seed=config["seed"],
                              env={"random_references": True}, **hyper)
     if config.get("fast"):
-        from cfdeploy.training.train import FAST
-
         settings = FAST.apply(settings, steps)
     selection = None
     if config.get("select_by"):
-        from cfdeploy.training.selection import Selection
-
         selection = Selection(config["select_by"], config["select_every"])
 
     def episodes(done: int, mean_return: float) -> None:
@@ -399,8 +389,6 @@ def run_sweep(config: SweepConfig, watch: Callable[[str, dict[str, Any]], None] 
         trials = [_trial_record(result) for grid in grids for result in grid]
     record = {"config": _config_record(config), "wall_s": time.perf_counter() - started, "trials": trials,
               "best": _export_best(trials, config.out / "best")}
-    from cfdeploy.record import write_json
-
     write_json(config.out / "sweep.json", record)
     return record
 

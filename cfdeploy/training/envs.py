@@ -51,6 +51,7 @@ from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
 from sim.perturbations import InputDelay, MeasurementNoise, compose
 from sim.plants import PLANTS, make_plant
+from sim.plants.equilibrium import equilibrium
 
 ENV_IDS = {"crazyflie": "cfdeploy/Crazyflie-v0", "nmp": "cfdeploy/NMP-v0", "tms": "cfdeploy/TMS-v0", "auv": "cfdeploy/AUV-v0"}
 
@@ -73,20 +74,6 @@ class EnvOptions:
     # exported policy is the same map from observation to command, and the loop runs it every period).
     action_repeat: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def equilibrium(plant_name: str, reference: float) -> tuple[np.ndarray, float]:
-    """x_ss and u_ss holding the output at ``reference`` (from the nominal linear model)."""
-    model = make_plant(plant_name).linearize()
-    n = model.A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = model.A
-    M[:n, n] = model.B
-    M[n, :n] = model.C.ravel()
-    rhs = np.zeros(n + 1)
-    rhs[n] = reference
-    solution = np.linalg.lstsq(M, rhs, rcond=None)[0]
-    return solution[:n], float(solution[n])
 
 
 class PlantEnv(gym.Env):

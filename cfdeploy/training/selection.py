@@ -34,10 +34,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from cfdeploy.criteria.acceptance import acceptance
+from cfdeploy.criteria.flight_targets import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S, realistic_metrics
+from cfdeploy.criteria.model_runs import ModelRuns
+from cfdeploy.criteria.study_figures import other_tests, study_comparison, study_nominal
 from cfdeploy.runtime.errors import BadInput
 
 CRITERIA = ("acceptance", "study", "flight")
-
 
 
 @dataclass
@@ -74,11 +77,8 @@ class Selection:
             raise BadInput(f"--select-every must be at least 1, not {self.every}")
         if self.criterion == "flight" and plant != "crazyflie":
             raise BadInput(f"--select-by flight is the Crazyflie's (its dry run on the realistic vehicle); the {plant} plant has none")
-        if self.criterion == "study":
-            from cfdeploy.study.study_tables import study_nominal
-
-            if plant not in study_nominal().figures:
-                raise BadInput(f"--select-by study: the study has no figures for the {plant} plant")
+        if self.criterion == "study" and plant not in study_nominal().figures:
+            raise BadInput(f"--select-by study: the study has no figures for the {plant} plant")
         if algo == "tdmpc2":
             raise BadInput("--select-by is stable-baselines3's (DDPG, TD3, PPO); TD-MPC2's planner is exported at the end only")
 
@@ -103,8 +103,6 @@ class Selection:
 
 def _acceptance_part(onnx: Path, plant: str) -> tuple[int, float, list[str], Any]:
     """Failed acceptance checks, the nominal ISE, the names of the failed checks, and the runs (to reuse)."""
-    from cfdeploy.study.acceptance import ModelRuns, acceptance
-
     runs = ModelRuns(onnx, plant)
     checks = acceptance(onnx, plant, runs)
     failed = [c.name for c in checks if not c.passed]
@@ -119,10 +117,8 @@ def _acceptance(selection: Selection, onnx: Path, plant: str, algo: str) -> tupl
 
 
 def _study(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
-    from cfdeploy.study.model_table import beside_the_study, other_tests
-
     failed, tiebreak, names, runs = _acceptance_part(onnx, plant)
-    item = beside_the_study(plant, algo, runs, other_tests(plant))
+    item = study_comparison(plant, algo, runs, other_tests(plant))
     shortfall = float(failed)
     if item.verdict is not None:
         v = item.verdict
@@ -141,17 +137,13 @@ _LQI_IACER: dict[str | None, float] = {}
 
 def lqi_iacer(calibration: str | None) -> float:
     """The shipped LQI's IACER on the dry run of the multi-step profile on the realistic vehicle of ``calibration``."""
-    from cfdeploy.study.realistic_table import realistic_metrics
-
     if calibration not in _LQI_IACER:
         _LQI_IACER[calibration] = float(realistic_metrics("lqi", calibration)["overall"]["IACER"])
     return _LQI_IACER[calibration]
 
 
 def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
-    """How far one dry run is from the flight targets (``cfdeploy.study.realistic_table``), and the figures as text."""
-    from cfdeploy.study.realistic_table import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S
-
+    """How far one dry run is from the flight targets (``cfdeploy.criteria.flight_targets``), and the figures as text."""
     if metrics.get("status") != "complete":
         return 4.0 * 3 + 2.0, f"the run stopped ({metrics.get('status')})"
     steps = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
@@ -167,8 +159,6 @@ def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
 
 
 def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
-    from cfdeploy.study.realistic_table import realistic_metrics
-
     failed, _, names, _ = _acceptance_part(onnx, plant)
     shortfall, texts, ises = float(failed), [], []
     for calibration in selection.calibrations:

@@ -1,4 +1,4 @@
-"""The cost a learned controller was trained to minimise, measured on a run: what tells a training that is
+"""J, the cost a learned controller was trained to minimise, measured on a run: what tells a training that is
 behind from a target that the cost does not reward.
 
 The environments' reward (``cfdeploy.training.envs``) is the plant's quadratic cost taken in deviations
@@ -22,6 +22,7 @@ import numpy as np
 
 from cfdeploy.runtime.loop import LoopResult
 from sim.plants import PLANTS
+from sim.plants.equilibrium import equilibrium
 
 
 @dataclass(frozen=True)
@@ -32,8 +33,6 @@ class TrainingCost:
 
 def training_cost(plant: str, result: LoopResult) -> TrainingCost | None:
     """J of a simulated run of ``plant`` (its log's r, y, u and states); None where the log lacks a state."""
-    from cfdeploy.training.envs import equilibrium
-
     spec = PLANTS[plant].spec
     if not all(f"obs.{name}" in result.columns for name in spec.states) or not result.rows:
         return None
