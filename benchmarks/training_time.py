@@ -4,7 +4,7 @@ wall time to a Crazyflie TD3 that passes its acceptance, measured from the comma
 1. Throughput: a short training (``--steps`` environment steps after a warm-up) of each algorithm
    on ``--plant``, once with the study's settings (one gradient step per environment step, every
    control period a decision) and once with the fast settings cfdeploy's ``--fast`` preset uses
-   (``cfdeploy.training.train.FAST``), in control periods (the plant's ticks) per second, and the
+   (``cfdeploy.training.settings.FAST``), in control periods (the plant's ticks) per second, and the
    projected wall time of the study's 200k control periods.
 2. Time to an accepted Crazyflie TD3: ``cfdeploy train --plant crazyflie --algo td3 --fast
    --select-by acceptance --select-every 5000 --until-met`` (the training stops at its first accepted
@@ -35,7 +35,8 @@ from rich.table import Table
 def _throughput(plant: str, algo: str, fast: bool, steps: int) -> tuple[float, str]:
     """Control periods per second of a short training of ``steps`` agent steps, and a note (an export that failed)."""
     from cfdeploy.training.records import TrainingFailed
-    from cfdeploy.training.train import FAST, TrainSettings, train
+    from cfdeploy.training.settings import FAST, TrainSettings
+    from cfdeploy.training.train import train
 
     settings = TrainSettings(plant=plant, algo=algo, steps=steps, learning_starts=min(1000, steps // 4))
     if fast:

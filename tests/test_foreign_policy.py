@@ -167,7 +167,7 @@ def test_a_state_dict_is_refused_in_one_line(tmp_path):
 
 
 def test_the_worked_example_in_the_docs_declares_what_the_card_command_reads():
-    from cfdeploy.controllers.foreign import declaration_from_dict
+    from cfdeploy.controllers.foreign_declaration import declaration_from_dict
 
     tomllib = pytest.importorskip("tomllib")  # Python 3.11 on
 

@@ -166,11 +166,12 @@ def test_a_training_goes_on_from_a_saved_one_and_says_so(tmp_path):
 
 
 def test_exploration_std_is_the_fraction_of_half_the_range_it_says():
-    from cfdeploy.training.train import TrainSettings, _make_model
+    from cfdeploy.training.sb3_models import new_model
+    from cfdeploy.training.settings import TrainSettings
 
     env = PlantEnv("crazyflie", EnvOptions(vehicle="realistic"))
-    default = _make_model(TrainSettings(plant="crazyflie", algo="td3"), env)
-    given = _make_model(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.1), env)
+    default = new_model(TrainSettings(plant="crazyflie", algo="td3"), env)
+    given = new_model(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.1), env)
     # stable-baselines3 adds the noise in its scaled space [-1, 1]: the default is 1 % of half the +-0.2 N range.
     assert default.action_noise._sigma == pytest.approx([0.02]) and given.action_noise._sigma == pytest.approx([0.1])
 

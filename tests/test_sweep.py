@@ -206,7 +206,8 @@ def test_a_sweep_trains_td_mpc2_and_exports_its_planner(tmp_path):
 def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials():
     from ray.tune.experiment import Trial
 
-    from cfdeploy.study.sweep import SweepConfig, _per_group_scheduler
+    from cfdeploy.study.sweep.config import SweepConfig
+    from cfdeploy.study.sweep.driver import _per_group_scheduler
 
     config = SweepConfig(plants=["nmp", "tms"], algos=["td3"], out=Path("unused"), steps=3000, seeds=3)
     scheduler = _per_group_scheduler(config)

@@ -18,6 +18,7 @@ from cli_helpers import cfdeploy
 
 from cfdeploy.controllers.load import load_policy
 from cfdeploy.controllers.planner import PlannerController
+from cfdeploy.training.settings import TrainSettings
 from cfdeploy.training.tdmpc2 import (
     Planner,
     SimNorm,
@@ -34,7 +35,6 @@ from cfdeploy.training.tdmpc2 import (
 )
 from cfdeploy.training.tdmpc2.export import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file
 from cfdeploy.training.tdmpc2.train import train_tdmpc2
-from cfdeploy.training.train import TrainSettings
 from sim.plants import PLANTS
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")

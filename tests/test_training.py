@@ -21,7 +21,8 @@ from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
 from cfdeploy.training.envs import ENV_IDS, EnvOptions, PlantEnv
 from cfdeploy.training.export import PARITY_SAMPLES, PARITY_TOLERANCE
-from cfdeploy.training.train import TrainSettings, train
+from cfdeploy.training.settings import TrainSettings
+from cfdeploy.training.train import train
 from sim.plants import PLANTS, make_plant
 
 # Only advice that does not apply here may pass check_env: the observations are physical errors and
@@ -171,7 +172,7 @@ def test_env_is_reproducible_from_its_seed():
 
 def sb3_model(result, algo: str, plant: str):
     """The trained stable-baselines3 model from <algo>.zip, loaded as a user would, for predict()."""
-    from cfdeploy.training.train import algorithm_class
+    from cfdeploy.training.sb3_models import algorithm_class
 
     return algorithm_class(algo).load(result.onnx_path.with_suffix(".zip"), device="cpu")
 
@@ -375,7 +376,7 @@ def test_a_bad_speed_setting_is_one_line_and_exit_2(tmp_path):
 
 
 def test_fast_decides_every_40_ms_on_every_plant_and_keeps_what_the_user_gave():
-    from cfdeploy.training.train import FAST
+    from cfdeploy.training.settings import FAST
 
     assert {plant: FAST.action_repeat(plant) for plant in TRAINING} == {"crazyflie": 4, "nmp": 1, "tms": 1, "auv": 1}
     fast = FAST.apply(TrainSettings(plant="crazyflie", algo="td3", exploration_std=0.05))

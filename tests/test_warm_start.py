@@ -20,9 +20,10 @@ import torch
 from cli_helpers import assert_one_line_error, cfdeploy
 
 from cfdeploy.training.envs import EnvOptions, PlantEnv
+from cfdeploy.training.settings import FAST, TrainSettings
 from cfdeploy.training.tdmpc2 import Agent, TdMpc2Sizes, TdMpc2Training
 from cfdeploy.training.tdmpc2.train import LqiLabels
-from cfdeploy.training.train import FAST, TrainSettings, train
+from cfdeploy.training.train import train
 from cfdeploy.training.warm_start import WarmStart, demonstrations, lqi_gains
 
 

@@ -63,7 +63,8 @@ def models_export(
 ) -> None:
     """Export saved stable-baselines3 trainings to ONNX again, through the parity gate (needs the train extra)."""
     try:
-        from cfdeploy.training.train import TrainingFailed, export_saved
+        from cfdeploy.training.records import TrainingFailed
+        from cfdeploy.training.train import export_saved
     except ImportError as exc:
         raise BadInput(f"exporting needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None
     for path in saved:
@@ -109,7 +110,8 @@ def models_card(
     algorithm: str = typer.Option("foreign", help="what the card calls the algorithm"),
 ) -> None:
     """Card a policy trained elsewhere: a new graph around it, in physical units; then the plant's acceptance tests."""
-    from cfdeploy.controllers.foreign import card_foreign, declaration_from_dict, read_declaration
+    from cfdeploy.controllers.foreign import write_carded_graph
+    from cfdeploy.controllers.foreign_declaration import declaration_from_dict, read_declaration
     from sim.plants import PLANTS
 
     if declaration is not None:
@@ -121,7 +123,7 @@ def models_card(
     decl = declaration_from_dict(data)
     if decl.plant not in PLANTS:
         raise BadInput(f"unknown plant {decl.plant!r}; choose one of {', '.join(PLANTS)}")
-    card = card_foreign(foreign, decl, out_path, PLANTS[decl.plant].spec)
+    card = write_carded_graph(foreign, decl, out_path, PLANTS[decl.plant].spec)
     err.print(f"{out_path}: {foreign.name} carded for the {card.plant} plant ({card.export['inside_graph']})",
               highlight=False, soft_wrap=True)
     if not accept_printed(out_path, card.plant):
@@ -134,7 +136,7 @@ def _declaration_options(plant: str | None, obs: list[str], action: str, clip: s
                          algorithm: str) -> dict:
     """The declaration given as ``--plant``, ``--obs``..., as the dict a declaration file parses to."""
     from cfdeploy.cli.format import parse_floats
-    from cfdeploy.controllers.foreign import parse_action_option, parse_entry_option
+    from cfdeploy.controllers.foreign_declaration import parse_action_option, parse_entry_option
 
     if not obs:
         raise BadInput("declare the observation entries (--obs, in order) or give --declaration FILE")
@@ -184,7 +186,8 @@ def models_import(
 
     import onnx
 
-    from cfdeploy.controllers.foreign import action_range, card_foreign, declaration_from_dict, read_declaration
+    from cfdeploy.controllers.foreign import action_range, write_carded_graph
+    from cfdeploy.controllers.foreign_declaration import declaration_from_dict, read_declaration
     from sim.plants import PLANTS
 
     decl = declaration_from_dict(read_declaration(card_path))
@@ -204,7 +207,7 @@ def models_import(
     with tempfile.TemporaryDirectory() as tmp:
         exported = Path(tmp) / f"{actor.stem}.onnx"
         onnx.save(graph, str(exported))
-        card = card_foreign(exported, decl, out_path, spec, export_extra={"torch_source": actor.name, **parity})
+        card = write_carded_graph(exported, decl, out_path, spec, export_extra={"torch_source": actor.name, **parity})
     err.print(f"{out_path}: {actor.name} exported (ONNX parity error {parity['parity_max_abs_error']:.2g}, "
               f"{parity['precision']}) and carded for the {card.plant} plant", highlight=False, soft_wrap=True)
     if not accept_printed(out_path, card.plant):

@@ -43,7 +43,9 @@ def sweep(
     from cfdeploy.cli.train import require_train_extra
     from cfdeploy.record import claim_run_dir, new_run_dir
     from cfdeploy.study.ray_engine import check_address, require_ray
-    from cfdeploy.study.sweep import SweepConfig, parse_grid, parse_space, run_sweep, total_trials
+    from cfdeploy.study.sweep.config import SweepConfig, total_trials
+    from cfdeploy.study.sweep.driver import run_sweep
+    from cfdeploy.study.sweep.space import parse_grid, parse_space
 
     require_train_extra()
     require_ray(search=search is not None)

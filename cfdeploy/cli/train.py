@@ -62,7 +62,8 @@ def train(
     """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
     require_train_extra()
     try:
-        from cfdeploy.training.train import TrainingFailed, TrainSettings
+        from cfdeploy.training.records import TrainingFailed
+        from cfdeploy.training.settings import TrainSettings
         from cfdeploy.training.train import train as run_training
     except ImportError as exc:
         raise _missing_extra(exc.name or "a module") from None
@@ -91,7 +92,7 @@ def train(
                              warm_start=_warm_start(warm_start, warm_start_hold),
                              **rates)
     if fast:
-        from cfdeploy.training.train import FAST
+        from cfdeploy.training.settings import FAST
 
         settings = FAST.apply(settings, steps)
 

@@ -1,7 +1,7 @@
 """Ray, the engine of the sweeps and of ``cfdeploy bench --address``: a local instance, or a cluster's head.
 
 Ray is the ``sweep`` extra's (``pip install -e '.[sweep]'``) and is imported
-only here and in ``cfdeploy.study.sweep``, inside their functions: nothing
+only here and in ``cfdeploy.study.sweep.driver``, inside their functions: nothing
 that flies or simulates imports it. Ray is kept offline and quiet: no usage
 statistics, no dashboard, the workers' logs left in Ray's session directory.
 A local instance listens on the loopback only.
