@@ -10,7 +10,7 @@ import typer
 from rich.progress import Progress, TextColumn
 
 from cfdeploy.cli.app import app, err, out
-from cfdeploy.cli.format import metrics_table
+from cfdeploy.cli.metrics_table import metrics_table
 from cfdeploy.reporting.format import fmt
 
 

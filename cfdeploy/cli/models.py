@@ -135,7 +135,7 @@ def models_card(
 def _declaration_options(plant: str | None, obs: list[str], action: str, clip: str | None, period: float | None,
                          algorithm: str) -> dict:
     """The declaration given as ``--plant``, ``--obs``..., as the dict a declaration file parses to."""
-    from cfdeploy.cli.format import parse_floats
+    from cfdeploy.cli.parsing import parse_floats
     from cfdeploy.controllers.foreign_declaration import parse_action_option, parse_entry_option
 
     if not obs:

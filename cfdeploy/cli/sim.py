@@ -11,7 +11,8 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from cfdeploy.cli.app import app, err, out
-from cfdeploy.cli.format import metrics_table, parse_floats, parse_scales
+from cfdeploy.cli.metrics_table import metrics_table
+from cfdeploy.cli.parsing import parse_floats, parse_scales
 from cfdeploy.reporting.format import fmt
 
 

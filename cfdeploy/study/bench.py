@@ -336,7 +336,8 @@ def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
     return table
 
 
-def _figure(test: BenchTest, result: BenchResult) -> bytes | None:
+def _overlay_png(test: BenchTest, result: BenchResult) -> bytes | None:
+    """The PNG of every controller's output and command on ``test`` (seed 0 of a noisy one); None where none has a trace."""
     from cfdeploy.reporting.report import Trace, overlay_png
 
     traces, reference = [], None
@@ -355,7 +356,8 @@ def _figure(test: BenchTest, result: BenchResult) -> bytes | None:
     return overlay_png(traces, reference, f"{test.plant}: {test.title}{seed}", spec.output_unit, spec.input_name, spec.input_unit)
 
 
-def _where(config: BenchConfig) -> str:
+def _where_jobs_ran(config: BenchConfig) -> str:
+    """Where the bench's jobs ran, as the report's subtitle says it: on worker processes, or as Ray tasks."""
     if config.address is not None:
         return f"as Ray tasks on the cluster at {config.address}"
     return f"on {config.jobs} worker process{'es' if config.jobs > 1 else ''}"
@@ -370,7 +372,7 @@ def bench_document(result: BenchResult) -> Any:
     summary = summarise(result)
     doc = Document("Benchmark study", subtitle=(
         f"cfdeploy {__version__}, {result.started_utc}, {platform.node()} ({os.cpu_count()} CPUs); {len(result.plan.jobs)} runs "
-        f"and margin tests in {result.wall_s:.1f} s {_where(config)}; "
+        f"and margin tests in {result.wall_s:.1f} s {_where_jobs_ran(config)}; "
         f"noisy tests over {config.seeds} seed{'s' if config.seeds > 1 else ''}."
     ))
     margins_text = ("GM_dB and DM_s: the empirical margins of each test's own loop (its structural perturbations included)."
@@ -402,7 +404,7 @@ def bench_document(result: BenchResult) -> Any:
                 table, data = study_table(plant, test, summary, tests)
                 section.blocks.append(table)
                 doc.data.setdefault("study", {})[plant] = data
-            png = _figure(test, result)
+            png = _overlay_png(test, result)
             if png is not None:
                 section.blocks.append(Figure(png, f"{plant}, {test.title}: every controller's output and command",
                                              test.key.replace("/", "-")))

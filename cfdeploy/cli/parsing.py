@@ -1,11 +1,7 @@
-"""What the commands share on the way in and out: option parsers and the terminal metrics table."""
+"""The option parsers the commands share: lists of numbers, parameter scales."""
 
 from __future__ import annotations
 
-from rich.table import Table
-
-from cfdeploy.analysis.metrics import METRIC_KEYS
-from cfdeploy.reporting.format import fmt
 from cfdeploy.runtime.errors import BadInput
 
 
@@ -31,16 +27,3 @@ def parse_scales(items: list[str]) -> dict[str, float]:
         except ValueError:
             raise BadInput(f"--scale takes PARAMETER=FACTOR (e.g. m=1.2), not {item!r}") from None
     return scales
-
-
-def metrics_table(metrics: dict, title: str) -> Table:
-    """A run's metrics for the terminal: one row per metric, overall and per step."""
-    table = Table(title=title, title_justify="left")
-    table.add_column("metric")
-    table.add_column("overall", justify="right")
-    segments = metrics.get("segments", [])
-    for i, seg in enumerate(segments):
-        table.add_column(f"step {i + 1}: {seg['r_from']:.3g}->{seg['r_to']:.3g}", justify="right")
-    for key in METRIC_KEYS:
-        table.add_row(key, fmt(metrics["overall"].get(key)), *(fmt(seg.get(key)) for seg in segments))
-    return table
