@@ -51,16 +51,19 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cfdeploy import __version__
 from cfdeploy.analysis.compare import spread
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
+from cfdeploy.controllers.load import read_card
 from cfdeploy.criteria.study_figures import study_nominal
 from cfdeploy.record import write_json
+from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table, Trace, overlay_png, write_document
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text, response_cell, study_table
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
-from cfdeploy.study.ray_engine import cpu_count
+from cfdeploy.study.ray_engine import cpu_count, ray_session, run_tasks
 from cfdeploy.study.study_tables import bound_note
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
@@ -223,8 +226,6 @@ def _sim_run(job: Job, seed: int = 0, margins: bool = False, plan: bool = True):
 def _has_planner(model: str | None) -> bool:
     if model is None:
         return False
-    from cfdeploy.controllers.load import read_card
-
     return "planner" in read_card(Path(model)).export
 
 
@@ -287,8 +288,6 @@ def run_bench(config: BenchConfig, progress: Callable[[int, int, str], None] | N
             progress(finished, len(jobs), f"{jobs[index].test.key} {jobs[index].controller}")
 
     if config.address is not None:
-        from cfdeploy.study.ray_engine import ray_session, run_tasks
-
         with ray_session(config.address) as ray:
             run_tasks(ray, run_job, jobs, done)
     elif config.jobs == 1:
@@ -338,8 +337,6 @@ def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
 
 def _overlay_png(test: BenchTest, result: BenchResult) -> bytes | None:
     """The PNG of every controller's output and command on ``test`` (seed 0 of a noisy one); None where none has a trace."""
-    from cfdeploy.reporting.report import Trace, overlay_png
-
     traces, reference = [], None
     for controller, _ in result.plan.controllers.get(test.plant, []):
         item = next((i for i in result.results if i["kind"] == "run" and i["test"] == test.key and i["controller"] == controller
@@ -365,9 +362,6 @@ def _where_jobs_ran(config: BenchConfig) -> str:
 
 def bench_document(result: BenchResult) -> Any:
     """The report: one table per plant and test (a row per controller), the study's figures beside the nominal one's, figures."""
-    from cfdeploy import __version__
-    from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table
-
     config = result.config
     summary = summarise(result)
     doc = Document("Benchmark study", subtitle=(
@@ -415,8 +409,6 @@ def bench_document(result: BenchResult) -> Any:
 
 def write_bench(result: BenchResult, out_dir: Path, doc: Any = None) -> list[Path]:
     """bench.html (self-contained), bench.md with its PNGs, and bench.json (every run's numbers) in ``out_dir``."""
-    from cfdeploy.reporting.report import write_document
-
     doc = doc if doc is not None else bench_document(result)
     out_dir = Path(out_dir)
     try:

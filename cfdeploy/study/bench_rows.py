@@ -19,6 +19,7 @@ from typing import Any
 from cfdeploy.criteria.study_figures import WORSE_MARK, compare
 from cfdeploy.reporting.document import Cell, Table
 from cfdeploy.reporting.format import fmt
+from cfdeploy.session.closed_loop import PLANNER_NOT_DEFINED
 from cfdeploy.study.study_tables import COMPARISON_COLUMNS, comparison_cells
 
 RESPONSE_LEGEND = ("response: 'settled', every step entered and stayed in its band of 2 % around the reference; "
@@ -50,8 +51,6 @@ def margin_summary(margins: dict[str, Any], planner: bool) -> dict[str, Any]:
     ``planner``: the margins were measured on a sampling planner's policy
     prior: the planner's own are not defined, the prior's go under "prior".
     """
-    from cfdeploy.session.closed_loop import PLANNER_NOT_DEFINED
-
     empirical = margins.get("empirical") or {}
     measured = {key: margins.get(key) for key in ("GM_dB", "DM_s", "headline", "plant")}
     measured["GM_low_dB"] = empirical.get("GM_low_dB")

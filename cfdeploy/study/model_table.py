@@ -6,7 +6,7 @@ import datetime as _dt
 from pathlib import Path
 
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
-from cfdeploy.controllers.load import trained_models_dir
+from cfdeploy.controllers.load import read_card, trained_models_dir
 from cfdeploy.criteria.acceptance import acceptance
 from cfdeploy.criteria.model_runs import ModelRuns
 from cfdeploy.criteria.study_figures import other_tests, study_comparison
@@ -36,8 +36,6 @@ def shipped_models(root: Path | None = None) -> dict[str, list[Path]]:
 
 def catalog_markdown(root: Path | None = None) -> str:
     """trained_models/README.md: every shipped controller's metrics per plant and test, and how it was trained."""
-    from cfdeploy.controllers.load import read_card
-
     root = root or trained_models_dir()
     lines = [
         "# Shipped controllers",

@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from cfdeploy.controllers.load import read_card
 from cfdeploy.criteria.flight_targets import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S, meets_flight_targets, realistic_metrics
 from cfdeploy.reporting.format import fmt
 from cfdeploy.safety.limits import SafetyLimits
@@ -43,8 +44,6 @@ def _trained_on(training: dict[str, Any]) -> str:
 
 def realistic_section(paths: list[Path]) -> list[str]:
     """The markdown lines of the realistic-vehicle section for the Crazyflie's controllers ``paths``."""
-    from cfdeploy.controllers.load import read_card
-
     results = {path: realistic_metrics(path) for path in paths}
     lqi = next((m for p, m in results.items() if p.stem == "lqi"), None)
     lqi_iacer = lqi["overall"]["IACER"] if lqi is not None else None

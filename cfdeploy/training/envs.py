@@ -49,6 +49,7 @@ import numpy as np
 
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.training.config import TRAINING, observation_scale, observation_spec
+from cfdeploy.training.vehicle_randomisation import VEHICLES, VehicleMixture, VehicleRandomisation
 from sim.perturbations import InputDelay, MeasurementNoise, compose
 from sim.plants import PLANTS, make_plant
 from sim.plants.equilibrium import equilibrium
@@ -236,8 +237,6 @@ def shaping_matrix(plant: str, discount: float, period_s: float) -> np.ndarray:
 
 
 def _vehicle_randomisation(plant: str, options: EnvOptions):
-    from cfdeploy.training.vehicle_randomisation import VEHICLES, VehicleMixture, VehicleRandomisation
-
     if options.vehicle not in VEHICLES:
         raise ValueError(f"unknown vehicle {options.vehicle!r}; choose one of {', '.join(VEHICLES)}")
     if plant != "crazyflie":

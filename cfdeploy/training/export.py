@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cfdeploy.controllers.onnx_io import OPSET, attach_card, strip_provenance
+from cfdeploy.controllers.onnx_policy import latency_session_options
 from cfdeploy.runtime.card import ActionSpec, ModelCard
 from cfdeploy.runtime.errors import BadInput
 
@@ -111,8 +112,6 @@ def onnx_graph(module, args: tuple, input_names=("obs",), output_names=("action"
 def parity_session(graph):
     """A session on ``graph`` set as the runtime sets one (cfdeploy.controllers.onnx_policy)."""
     import onnxruntime as ort
-
-    from cfdeploy.controllers.onnx_policy import latency_session_options
 
     return ort.InferenceSession(graph.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from cfdeploy.controllers.onnx_io import OPSET, strip_provenance
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.export import PARITY_SAMPLES, ExportFailed, onnx_graph, parity_gate
 
@@ -51,8 +52,6 @@ def _graph(module, dummy, script: bool):
     """The module as ONNX: torch's dynamo exporter, or for TorchScript (``script``: dynamo cannot trace it) the TorchScript exporter."""
     import onnx
     import torch
-
-    from cfdeploy.controllers.onnx_io import OPSET, strip_provenance
 
     if not script:
         return onnx_graph(module, (dummy,))

@@ -45,7 +45,9 @@ from typing import Any
 
 import numpy as np
 
+from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.errors import BadInput
+from sim.plants import make_plant
 
 CONTROLLERS = ("lqi",)
 
@@ -85,9 +87,6 @@ class Demonstrations:
 
 def lqi_gains(plant: str, obs_names: list[str]) -> np.ndarray:
     """The plant's LQI as a row of gains over the learned controllers' observation (0 where the LQI does not look)."""
-    from cfdeploy.controllers.lqi import design_lqi
-    from sim.plants import make_plant
-
     lqi = design_lqi(make_plant(plant))
     gains = np.zeros(len(obs_names))
     for spec, gain in zip(lqi.card.observations, lqi.linear_gain()):
