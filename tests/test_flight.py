@@ -103,7 +103,7 @@ def test_a_multistep_flight_with_td3_takes_off_flies_lands_and_disarms(tmp_path)
         assert landed(vcf)
         state = vcf.state()
         assert state.setpoint_count >= len(log) - 5  # every tick sent its setpoint (loopback loses none)
-    assert phases(log) == ["armed", "takeoff", "flying", "landing", "landed", "disarmed"]
+    assert phases(log) == ["armed", "liftoff", "takeoff", "flying", "landing", "landed", "disarmed"]
     assert_every_tick(log)
     metrics, manifest = (json.loads((outcome.path / f).read_text()) for f in ("metrics.json", "manifest.json"))
     assert len(log) == metrics["timing"]["ticks"]
@@ -185,7 +185,7 @@ def test_a_policy_that_returns_nan_is_replaced_by_a_failsafe_landing(tmp_path):
         assert landed(vcf)
     assert outcome.exit_code == 1
     assert any(e["kind"] == "touchdown" for e in outcome.metrics["events"])  # landed under control, not cut
-    assert phases(log)[:2] == ["armed", "takeoff"]
+    assert phases(log)[:3] == ["armed", "liftoff", "takeoff"]
     assert phases(log)[-3:] == ["failsafe_landing", "landed", "disarmed"]
     [event] = [e for e in outcome.metrics["events"] if e["kind"] == "non_finite_action"]
     assert "nan" in event["reason"].lower()

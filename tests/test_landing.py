@@ -16,6 +16,7 @@ from collections import deque
 
 import numpy as np
 import pytest
+from ideal_vehicle import through_liftoff
 
 from cfdeploy.runtime.profiles import Profile
 from cfdeploy.safety import (
@@ -86,11 +87,12 @@ def test_the_landing_touches_down_gently_whatever_the_link_delays(one_way_ms, z0
 def test_a_bounce_seen_late_at_its_lowest_is_not_a_touchdown():
     machine = SafetyMachine(Profile("hold", (0.0,), (0.5,), 0.1), THRUST, LIMITS)
     assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5), link_alive=True, card=CARD).ok
-    t, z = 0.0, 0.0
+    t, z, command = 0.0, 0.0, None
     while machine.phase is not Phase.LANDING:
         t += DT
+        z, vz = through_liftoff(z, command, THRUST.hover_thrust_n, DT)
         z = machine.reference_m(t) or z
-        machine.step(t, Telemetry(t, z, 0.0, 4.0), link_alive=True, thrust_n=THRUST.hover_thrust_n)
+        command = machine.step(t, Telemetry(t, z, vz, 4.0), link_alive=True, thrust_n=THRUST.hover_thrust_n)
     # Down into the cushion and back up: under the touchdown height, slow, for less than the hold.
     bounce = [(0.012, -0.04), (0.01, 0.0), (0.012, 0.04), (0.03, 0.3), (0.06, 0.3)]
     for z, vz in bounce:

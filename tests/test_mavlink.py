@@ -94,7 +94,7 @@ def serial_port_to(v: VirtualMavlinkVehicle):
 def first_step_overshoot_pct(log) -> float:
     """How far past the first reference the vehicle went, from the floor: percent of the step (z at takeoff to r1)."""
     phase = log["phase"].to_numpy()
-    takeoff = int(np.argmax(phase == PHASE_CODES["takeoff"]))
+    takeoff = int(np.argmax(phase == PHASE_CODES["liftoff"]))  # from the floor, where the take-off's thrust ramp began
     flying = np.nonzero(phase == PHASE_CODES["flying"])[0]
     r1, z0 = log["r"].iloc[flying[0]], log["y"].iloc[takeoff]
     return 100.0 * (log["y"].iloc[takeoff:flying[-1]].max() - r1) / (r1 - z0)
@@ -120,7 +120,7 @@ def test_a_profile_flight_over_udpin_takes_off_tracks_lands_disarms_and_restores
         periods = setpoint_periods_ms(v, 2.0, state.t_s - 3.0)  # the vehicle's view, while the policy flies
     assert outcome.exit_code == 0, outcome.metrics["events"]
     log = read_log(out)
-    assert phases(log) == ["armed", "takeoff", "flying", "landing", "landed", "disarmed"]
+    assert phases(log) == ["armed", "liftoff", "takeoff", "flying", "landing", "landed", "disarmed"]
     assert (log["tick"].to_numpy() == np.arange(len(log))).all()
     # It flew, followed the profile and came back down: the vehicle agrees.
     flying = log[log["phase"] == PHASE_CODES["flying"]]
@@ -215,17 +215,20 @@ def test_the_virtual_ardupilot_spools_up_and_holds_the_vehicle_landed_for_a_seco
 
 @pytest.mark.realtime
 @pytest.mark.parametrize("policy", ["td3", "lqi"])
-def test_the_take_off_holds_the_integral_on_the_floor_and_the_first_step_overshoots_under_25_percent(tmp_path, policy):
+def test_the_take_off_waits_out_the_autopilots_spool_up_and_the_first_step_overshoots_under_25_percent(tmp_path, policy):
     # TKOFF_SLEW_TIME 4 s: the vehicle sits on the floor for about 1.4 s after the throttle rises (2 s: about 1 s).
     with vehicle(params={"TKOFF_SLEW_TIME": 4.0}) as v:
         config = FlightConfig(policy=policy, profile=profile_csv(tmp_path, (0, 0.5)), duration_s=4.0, uri=v.uri, out=tmp_path / "run")
         outcome = fly(prepare_flight(config))
     assert outcome.exit_code == 0, outcome.metrics["events"]
     log = read_log(tmp_path / "run")
+    liftoff = log[log["phase"] == PHASE_CODES["liftoff"]]
+    on_floor = liftoff[liftoff["y"] < liftoff["y"].iloc[0] + 0.02]
+    assert on_floor["t"].iloc[-1] - on_floor["t"].iloc[0] > 1.0  # it did sit there, on the take-off's own thrust ramp
+    assert liftoff["u"].isna().all()  # the policy was not asked meanwhile: nothing of it wound up
     takeoff = log[log["phase"] == PHASE_CODES["takeoff"]]
-    on_floor = takeoff[takeoff["y"] < takeoff["y"].iloc[0] + 0.02]
-    assert on_floor["t"].iloc[-1] - on_floor["t"].iloc[0] > 1.0  # it did sit there
-    assert on_floor["obs.integral_e"].abs().max() < 1e-3  # and the integral did not grow meanwhile
+    assert abs(takeoff["obs.integral_e"].dropna().iloc[0]) < 1e-3  # its integral starts at the lift-off
+    assert abs(outcome.metrics["safety"]["hover"]["difference_pct"]) < 10.0  # the vehicle is its calibration
     assert first_step_overshoot_pct(log) < 25.0
     assert outcome.metrics["segments"][0]["M_p"] < 25.0
 
@@ -267,7 +270,7 @@ def test_fly_waits_for_an_ardupilot_ekf_origin_saying_so(tmp_path, caplog):
 def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_land_it(tmp_path):
     # ArduPilot's GCS failsafe off (FS_GCS_ENABLE 0, its default): the tool turns it on for the flight (5: LAND);
     # FS_GCS_TIMEOUT 2 s is under the tool's 5 s, so it is kept. GUID_TIMEOUT is the tool's 0.5 s.
-    with vehicle(faults=LinkFaults(mute_at_s=4.0), params={"FS_GCS_TIMEOUT": 2.0}) as v:
+    with vehicle(faults=LinkFaults(mute_at_s=7.0), params={"FS_GCS_TIMEOUT": 2.0}) as v:  # in flight by then
         proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
                         "--uri", v.uri, "--out", tmp_path / "run")
         # The tool is gone; the vehicle is alone. It holds its altitude, then lands and disarms by itself.
@@ -300,7 +303,7 @@ def test_link_loss_in_flight_is_logged_exits_1_and_the_autopilots_own_failsafes_
 @pytest.mark.realtime
 def test_a_px4_that_loses_the_link_lands_by_its_data_link_loss_failsafe(tmp_path):
     # NAV_DLL_ACT 0 (off) and COM_DL_LOSS_T 10 s: the tool sets 3 (Land) and 5 s for the flight.
-    with vehicle(autopilot="px4", faults=LinkFaults(mute_at_s=4.0)) as v:
+    with vehicle(autopilot="px4", faults=LinkFaults(mute_at_s=7.0)) as v:  # in flight by then
         proc = cfdeploy("fly", "--policy", "td3", "--profile", profile_csv(tmp_path, (0, 0.4)), "--duration", 10,
                         "--uri", v.uri, "--out", tmp_path / "run")
         assert v.wait_for(lambda s: not s.armed, 10.0)

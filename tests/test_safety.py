@@ -72,6 +72,8 @@ class Flight:
         self.stops = 0
         self.last = None
         self.frozen: Telemetry | None = None  # a telemetry gap: the newest sample stays this one
+        self.heavy = False  # True: the vehicle's thrust never lifts it (it stays where it is)
+        self.stuck = False  # True: the vehicle stays where it is whatever the reference
         self.uplink_age_s: float | None = None  # how long since the vehicle answered (None: the backend cannot tell)
 
     def telemetry(self, age_s: float = 0.004, **over) -> Telemetry:
@@ -98,10 +100,15 @@ class Flight:
         return self.last
 
     def _follow(self, command) -> None:
-        if self.frozen is not None:
+        if self.frozen is not None or self.stuck:
             return  # a gap: the vehicle flies on, but nothing of it is seen (the dead reckoning is the machine's)
-        if command.phase in (Phase.TAKEOFF, Phase.FLYING):
-            self.z = self.m.reference_m(self.t + DT)
+        if command.phase is Phase.LIFTOFF:  # a point mass on the floor under the ramp's thrust
+            accel = 0.0 if self.heavy else command.thrust_n / MASS_KG - G
+            self.z, self.vz = self.z + self.vz * DT + 0.5 * accel * DT * DT, self.vz + accel * DT
+            if self.z <= 0.0:
+                self.z, self.vz = 0.0, max(self.vz, 0.0)
+        elif command.phase in (Phase.TAKEOFF, Phase.FLYING):
+            self.z, self.vz = self.m.reference_m(self.t + DT), 0.0
         elif command.phase in (Phase.LANDING, Phase.FAILSAFE_LANDING):
             self.z = max(command.reference_m, 0.0)
 
@@ -118,13 +125,14 @@ class Flight:
         path = {
             Phase.PREFLIGHT: [],
             Phase.ARMED: ["preflight"],
-            Phase.TAKEOFF: ["preflight", "takeoff"],
-            Phase.FLYING: ["preflight", "takeoff", "takeoff_done"],
-            Phase.LANDING: ["preflight", "takeoff", "takeoff_done", "profile_done"],
-            Phase.FAILSAFE_LANDING: ["preflight", "takeoff", "takeoff_done", "stop"],
-            Phase.LANDED: ["preflight", "takeoff", "takeoff_done", "profile_done", "touchdown"],
-            Phase.HOLD: ["preflight", "takeoff", "takeoff_done", "gap"],
-            Phase.BLIND_DESCENT: ["preflight", "takeoff", "takeoff_done", "gap", "gap_too_long"],
+            Phase.LIFTOFF: ["preflight", "spool_up"],
+            Phase.TAKEOFF: ["preflight", "spool_up", "liftoff"],
+            Phase.FLYING: ["preflight", "spool_up", "liftoff", "takeoff_done"],
+            Phase.LANDING: ["preflight", "spool_up", "liftoff", "takeoff_done", "profile_done"],
+            Phase.FAILSAFE_LANDING: ["preflight", "spool_up", "liftoff", "takeoff_done", "stop"],
+            Phase.LANDED: ["preflight", "spool_up", "liftoff", "takeoff_done", "profile_done", "touchdown"],
+            Phase.HOLD: ["preflight", "spool_up", "liftoff", "takeoff_done", "gap"],
+            Phase.BLIND_DESCENT: ["preflight", "spool_up", "liftoff", "takeoff_done", "gap", "gap_too_long"],
         }[phase]
         for step in path:
             if step == "preflight":
@@ -211,28 +219,56 @@ TRIGGERS = {
     "geofence_vz": lambda f: f.tick(vz_m_s=-2.1),
     "low_battery": lambda f: f.until("low_battery", vbat_v=3.2),
     "overruns": lambda f: f.tick(overruns=LIMITS.max_overruns + 1),
-    "takeoff": lambda f: f.until("takeoff"),
+    "spool_up": lambda f: f.until("spool_up"),
+    "liftoff": lambda f: f.until("liftoff"),
+    "no_liftoff": lambda f: (setattr(f, "heavy", True), f.until("no_liftoff"))[1],
     "takeoff_done": lambda f: f.until("takeoff_done"),
+    "takeoff_not_reached": lambda f: (setattr(f, "stuck", True), f.until("takeoff_not_reached"))[1],
+    "not_following": lambda f: _off_the_profile(f),
     "profile_done": lambda f: f.until("profile_done"),
     "touchdown": lambda f: f.until("touchdown", max_ticks=20, z_m=0.01, vz_m_s=0.0),  # held for touchdown_hold_s
     "disarm": lambda f: f.tick(),
     "thrust_clamp": lambda f: (
         f.tick(thrust_n=10.0) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING)
+        else _ramp_over_a_weak_vehicle(f) if f.m.phase is Phase.LIFTOFF
         else _blind_limit(f, "thrust_clamp") if f.m.phase in BLIND else _landing_overload(f)
     ),
     "thrust_rate_limit": lambda f: (
         f.tick(thrust_n=f.last.thrust_n + 0.1) if f.m.phase in (Phase.TAKEOFF, Phase.FLYING)
+        else (setattr(f.m._state, "last_thrust_n", 0.0), f.tick())[1] if f.m.phase is Phase.LIFTOFF
         else _blind_limit(f, "thrust_rate_limit") if f.m.phase in BLIND else _landing_overload(f)
     ),
     "dead_man_envelope": lambda f: _held_back(f),
 }
 
 
+def _off_the_profile(f: Flight):
+    """FLYING with the vehicle stuck where it is while the profile's reference moves on (the tracking limit shortened:
+    the test profile is over before the default's 5 s)."""
+    f.stuck, f.z = True, f.z - 0.5
+    f.m._state.limits = replace(LIMITS, max_tracking_error_s=0.5)
+    return f.until("not_following")
+
+
+def _ramp_over_a_weak_vehicle(f: Flight):
+    """LIFTOFF with a calibration whose maximum is under the ramp's start: the clamp holds the ramp there."""
+    f.m._state.calibration = replace(CAL, max_thrust_n=0.5 * LIMITS.liftoff_thrust_start * HOVER_N)
+    return f.tick()
+
+
 def _held_back(f: Flight):
     """Ask for a climb (the policy, or a landing under its reference) until the envelope holds it back: the rate
-    limit lets the thrust rise 0.05 N a tick, and the envelope's 3 s hold allows only a few mN over hover."""
+    limit lets the thrust rise 0.05 N a tick, and the envelope's 3 s hold allows only a few mN over hover. In LIFTOFF:
+    a vehicle that does not lift, under the ramp, which passes the hover and rises ahead of the rotors' lag."""
     if f.m.phase in BLIND:
         return _blind_limit(f, "dead_man_envelope", ticks=30)
+    if f.m.phase is Phase.LIFTOFF:
+        f.heavy = True
+        for _ in range(400):
+            command = f.tick()
+            if "dead_man_envelope" in command.limited:
+                return command
+        return command
     for _ in range(10):
         if f.m.phase in (Phase.TAKEOFF, Phase.FLYING):
             command = f.tick(thrust_n=HOVER_N + 0.05)
@@ -486,8 +522,8 @@ def test_stop_before_takeoff_disarms_and_exits_nonzero():
 class DoubleIntegrator:
     """m z'' = T - m g on a floor at z = 0 (an inelastic contact), thrust held over each tick; exact telemetry."""
 
-    def __init__(self, z: float = 0.0):
-        self.z, self.vz = z, 0.0
+    def __init__(self, z: float = 0.0, mass_kg: float = MASS_KG):
+        self.z, self.vz, self.mass_kg = z, 0.0, mass_kg
 
     def telemetry(self, t: float) -> Telemetry:
         return Telemetry(t, self.z, self.vz, 3.9)
@@ -498,7 +534,7 @@ class DoubleIntegrator:
 
     def advance(self, thrust_n: float, duration_s: float, substeps: int = 10) -> None:
         h = duration_s / substeps
-        a = thrust_n / MASS_KG - G
+        a = thrust_n / self.mass_kg - G
         for _ in range(substeps):
             self.z += self.vz * h + 0.5 * a * h * h
             self.vz += a * h
@@ -530,8 +566,8 @@ class RealisticVehicle:
 
 
 def pd_policy(r: float, tel: Telemetry) -> float:
-    """A stand-in for the learned policy: total thrust (hover + a well-damped PD), in N."""
-    return HOVER_N + MASS_KG * (4.0 * (r - tel.z_m) - 4.0 * tel.vz_m_s)
+    """A stand-in for the learned policy: the thrust deviation from hover of a well-damped PD, in N."""
+    return MASS_KG * (4.0 * (r - tel.z_m) - 4.0 * tel.vz_m_s)
 
 
 def fly(profile: Profile, vehicle=None, calibration: ThrustCalibration = CAL, stop_at_s: float | None = None, max_s: float = 60.0):
@@ -547,7 +583,8 @@ def fly(profile: Profile, vehicle=None, calibration: ThrustCalibration = CAL, st
             stops = 1
         tel = vehicle.telemetry(t)
         r = machine.reference_m(t)
-        thrust = pd_policy(r, tel) if r is not None else math.nan
+        # As the flight loop asks: about the hover the take-off found, the deviation scaled with it.
+        thrust = machine.hover_thrust_n + machine.hover_ratio * pd_policy(r, tel) if r is not None else math.nan
         command = machine.step(t, tel, link_alive=True, thrust_n=thrust, stop_requests=stops)
         rows.append((t, command, vehicle.true_z, tel))
         if command.done:
@@ -556,31 +593,100 @@ def fly(profile: Profile, vehicle=None, calibration: ThrustCalibration = CAL, st
     return machine, rows
 
 
-def test_a_normal_flight_takes_off_on_a_ramp_flies_lands_and_exits_zero():
+def test_a_normal_flight_lifts_off_on_a_thrust_ramp_takes_off_on_a_reference_ramp_flies_lands_and_exits_zero():
     profile = Profile("hold", (0.0, 3.0), (1.0, 0.8), 6.0)
     machine, rows = fly(profile)
     order = list(dict.fromkeys(c.phase for _, c, *_ in rows))
-    assert order == [Phase.ARMED, Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.LANDED, Phase.DISARMED]
+    assert order == [Phase.ARMED, Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.LANDED, Phase.DISARMED]
+    # LIFTOFF: the machine's own thrust ramp, from liftoff_thrust_start hovers, no faster than its rate, no policy asked.
+    ramp = [c for _, c, *_ in rows if c.phase is Phase.LIFTOFF]
+    assert all(c.source == "takeoff" and c.reference_m is None for c in ramp)
+    thrusts = np.array([c.thrust_n for c in ramp])
+    assert np.all(np.diff(thrusts) >= -1e-12) and np.diff(thrusts[3:]).max() <= LIMITS.liftoff_thrust_rate * HOVER_N * DT + 1e-9
+    # The point mass rises as the thrust passes its weight; seen rising liftoff_z_m up a third of a second later.
+    assert HOVER_N < thrusts[-1] < 1.25 * HOVER_N
     refs = [c.reference_m for _, c, *_ in rows if c.phase is Phase.TAKEOFF]
-    assert refs[0] == pytest.approx(0.0, abs=1e-9)  # from where the vehicle sat, not a step
+    z_liftoff = next(tel.z_m for _, c, _, tel in rows if c.phase is Phase.TAKEOFF)
+    assert refs[0] == pytest.approx(z_liftoff, abs=1e-9) and LIMITS.liftoff_z_m < refs[0] < 0.1  # from where it lifted off
     steps = np.diff(refs)
     assert steps.min() >= 0 and steps.max() <= LIMITS.takeoff_rate_m_s * DT + 1e-9
     assert refs[-1] == pytest.approx(1.0, abs=LIMITS.takeoff_rate_m_s * DT + 1e-9)
     flying = [t for t, c, *_ in rows if c.phase is Phase.FLYING]
     assert flying[-1] - flying[0] == pytest.approx(profile.duration_s, abs=DT + 1e-9)
-    assert [e.kind for e in machine.events] == ["armed", "takeoff", "takeoff_done", "profile_done", "touchdown", "disarm"]
+    assert [e.kind for e in machine.events] == ["armed", "spool_up", "liftoff", "takeoff_done", "profile_done", "touchdown", "disarm"]
     assert not machine.failsafe and machine.exit_code == 0 and not machine.must_exit_nonzero
     assert machine.summary()["exit_code"] == 0 and not machine.failsafe_events()
     assert rows[-1][1].motors_off and not rows[-1][1].emergency_stop
     assert all(math.isfinite(c.thrust_n) for _, c, *_ in rows)
+    hover = machine.summary()["hover"]
+    assert hover["liftoff"] and hover["found_hover_n"] == pytest.approx(HOVER_N, rel=0.01)  # the point mass's weight
+    assert abs(hover["difference_pct"]) < 1.0 and machine.hover_ratio == pytest.approx(1.0, abs=0.01)
 
 
-def test_the_takeoff_ramp_starts_at_the_measured_altitude():
+@pytest.mark.parametrize("weight", [0.7, 1.35])
+def test_the_take_off_finds_a_hover_that_is_not_the_calibrations_and_flies_on_it(weight):
+    """A vehicle 30 % lighter or 35 % heavier than its calibration lifts off on the ramp, and the flight flies on the
+    hover it measured: the landing and the policy's thrust about it, the dead-man envelope counting with it."""
+    machine, rows = fly(Profile("hold", (0.0,), (0.5,), 3.0), vehicle=DoubleIntegrator(mass_kg=MASS_KG * weight))
+    assert [e.kind for e in machine.events] == ["armed", "spool_up", "liftoff", "takeoff_done", "profile_done", "touchdown", "disarm"]
+    hover = machine.summary()["hover"]
+    assert hover["found_hover_n"] == pytest.approx(HOVER_N * weight, rel=0.02)
+    assert hover["difference_pct"] == pytest.approx(100 * (weight - 1), abs=2.0)
+    assert machine.hover_thrust_n == pytest.approx(HOVER_N * weight, rel=0.02) and machine.hover_ratio == pytest.approx(weight, rel=0.02)
+    assert machine.envelope is None  # (this flight has none; the envelope's bound is tested below)
+    landing = [c for _, c, *_ in rows if c.phase is Phase.LANDING]
+    assert abs(np.median([c.thrust_n for c in landing]) - HOVER_N * weight) < 0.1 * HOVER_N * weight  # the landing holds it up
+
+
+def test_a_hover_found_wrong_high_cannot_make_the_envelope_think_the_vehicle_weaker_than_the_floor_says():
+    from cfdeploy.safety.hover import envelope_hover_n
+
+    assert envelope_hover_n(0.30, calibration_hover_n=0.28, floor_bound_n=0.20, max_error=0.1) == pytest.approx(0.28)
+    assert envelope_hover_n(0.90, calibration_hover_n=0.28, floor_bound_n=0.37, max_error=0.1) == pytest.approx(0.407)
+    assert envelope_hover_n(0.20, calibration_hover_n=0.28, floor_bound_n=0.15, max_error=0.1) == pytest.approx(0.20)
+
+
+def test_a_vehicle_that_never_lifts_off_is_no_flight_motors_off_and_exit_1():
+    f = Flight().to(Phase.LIFTOFF)
+    f.heavy = True
+    command = f.until("no_liftoff", max_ticks=1000)
+    event = command.events[0]
+    ramp_s = (1.0 - LIMITS.liftoff_thrust_start) * HOVER_N / (LIMITS.liftoff_thrust_rate * HOVER_N)
+    assert event.t_s - 100.0 == pytest.approx(0.1 + (CAL.max_thrust_n / HOVER_N - LIMITS.liftoff_thrust_start)
+                                               / LIMITS.liftoff_thrust_rate + LIMITS.liftoff_timeout_s, abs=0.05)
+    assert ramp_s > 0 and "did not lift off at thrust 0.440 N" in event.reason and "the calibration's hover is 0.284 N" in event.reason
+    assert "calibrate" in event.reason and command.motors_off and f.m.phase is Phase.LANDED
+    assert f.tick().phase is Phase.DISARMED and f.m.exit_code == 1
+    assert not any(e.kind in ("takeoff_done", "profile_done") for e in f.m.events)
+    assert f.m.summary()["hover"]["liftoff"] is False and f.m.summary()["hover"]["found_hover_n"] is None
+
+
+def test_a_take_off_that_never_reaches_the_first_level_is_landed_not_called_done():
+    f = Flight().to(Phase.TAKEOFF)
+    f.stuck = True  # lifted, then held at a few cm whatever it is asked
+    command = f.until("takeoff_not_reached", max_ticks=2000)
+    t0, _, r1, duration = f.m._state.takeoff
+    assert command.events[0].t_s == pytest.approx(t0 + duration + LIMITS.takeoff_reach_timeout_s, abs=DT + 1e-9)
+    assert f.m.phase is Phase.FAILSAFE_LANDING and f.m.failsafe and not any(e.kind == "takeoff_done" for e in f.m.events)
+
+
+def test_flying_off_the_profile_for_long_is_landed_as_not_following():
+    long_profile = Profile("long", (0.0, 3.0), (0.7, 0.2), 20.0)
+    f = Flight(profile=long_profile).to(Phase.FLYING)
+    f.stuck = True
+    command = f.until("not_following", max_ticks=2000)
+    assert "has not followed the profile for 5.0 s" in command.events[0].reason
+    assert f.m.phase is Phase.FAILSAFE_LANDING and f.m.exit_code == 1 and not any(e.kind == "profile_done" for e in f.m.events)
+
+
+def test_the_takeoff_ramp_starts_at_the_altitude_of_the_lift_off():
     f = Flight()
-    f.z = 0.02
+    f.z = 0.02  # a low stand: the floor is where LIFTOFF began
     assert f.preflight().ok
-    command = f.until("takeoff")
-    assert command.reference_m == pytest.approx(0.02) and command.thrust_n == 0.0  # the policy flies from the next tick
+    f.until("spool_up")
+    command = f.until("liftoff")
+    assert command.reference_m == pytest.approx(f.m._state.takeoff[1]) and command.reference_m > 0.02 + LIMITS.liftoff_z_m
+    assert command.source == "takeoff" and command.thrust_n == pytest.approx(f.m.hover_thrust_n, rel=0.2)  # the policy from the next tick
     refs = [f.tick().reference_m for _ in range(int(0.48 / LIMITS.takeoff_rate_m_s / DT) + 5)]
     assert np.all(np.diff(refs) >= -1e-12) and np.diff(refs).max() <= LIMITS.takeoff_rate_m_s * DT + 1e-9
     assert f.m.phase is Phase.FLYING and refs[-1] == pytest.approx(PROFILE.reference(0.0))
@@ -612,10 +718,10 @@ def test_the_landing_descends_monotonically_at_its_rate_and_cuts_only_on_the_flo
 
 
 def test_ctrl_c_mid_flight_lands_under_control_and_exits_nonzero():
-    machine, rows = fly(Profile("hold", (0.0,), (1.0,), 30.0), stop_at_s=8.0)
-    assert [e.kind for e in machine.events] == ["armed", "takeoff", "takeoff_done", "stop_requested", "touchdown", "disarm"]
-    stop = machine.events[3]
-    assert stop.action == "failsafe_landing" and "Ctrl-C" in stop.reason and stop.t_s == pytest.approx(8.0)
+    machine, rows = fly(Profile("hold", (0.0,), (1.0,), 30.0), stop_at_s=12.0)
+    assert [e.kind for e in machine.events] == ["armed", "spool_up", "liftoff", "takeoff_done", "stop_requested", "touchdown", "disarm"]
+    stop = machine.events[4]
+    assert stop.action == "failsafe_landing" and "Ctrl-C" in stop.reason and stop.t_s == pytest.approx(12.0)
     landing = _landing(rows)
     assert landing[0][1].phase is Phase.FAILSAFE_LANDING
     assert np.all(np.diff([row[2] for row in landing]) <= 1e-9)

@@ -23,6 +23,7 @@ def fly(
     calibration: Optional[Path] = typer.Option(None, help="vehicle calibration JSON (default: sim/plants/calibrations/cf21plus_default.json; for mavlink: quad250_mavlink.json)"),
     connect_timeout: Optional[float] = typer.Option(None, help="give up connecting after this many seconds (default 5; for mavlink: 60, which covers an ArduPilot's EKF origin, set about 40 s after boot in SITL; the progress line says what it waits for)"),
     keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
+    reboot: bool = typer.Option(True, "--reboot/--no-reboot", help="a Crazyflie: reboot it over the radio (cflib's power switch) when it is found locked at connect, and after a flight that leaves it locked (the keepalive's watchdog), so the next flight needs no hands (--no-reboot: leave it; a locked vehicle is refused)"),
     plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: fly its MPPI planner (--no-plan: the policy prior alone)"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
@@ -30,6 +31,7 @@ def fly(
     from cfdeploy.vehicles.vehicle import check_vehicle_uri, vehicle_for_uri
 
     check_vehicle_uri(uri)  # before the heavy imports: a typo costs no wait
+    from cfdeploy.reporting.hover import hover_difference_line
     from cfdeploy.session.flight import FlightConfig, prepare_flight
     from cfdeploy.session.flight import fly as run_flight
     from cfdeploy.vehicles.mavlink.events import HANDOVER_KINDS  # what a MAVLink vehicle was left to do
@@ -38,7 +40,7 @@ def fly(
         connect_timeout = vehicle_for_uri(uri).default_connect_timeout_s
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
-        connect_timeout_s=connect_timeout, keepalive=keepalive, plan=plan,
+        connect_timeout_s=connect_timeout, keepalive=keepalive, reboot=reboot, plan=plan,
     ))
     # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
     # Only on a terminal: off one, rich ends a progress display with a blank line (before an error's one line, too).
@@ -55,8 +57,12 @@ def fly(
         f"loss {fmt(link['telemetry_loss'])}, round trip {fmt(link['round_trip_ms'])} ms"
     )
     for event in metrics["safety"]["events"]:
-        if event["action"] in ("failsafe_landing", "emergency_stop"):
+        if event["action"] in ("failsafe_landing", "emergency_stop", "no_flight"):
             err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
+        elif event["kind"] in ("reboot", "vehicle_locked", "cflib_warning"):
+            err.print(f"[yellow]{event['kind']}[/]: {event['reason']}", highlight=False)
+    if (hover_line := hover_difference_line(metrics["safety"].get("hover"))) is not None:
+        err.print(hover_line, highlight=False)
     for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
         if event["kind"] in HANDOVER_KINDS:
             err.print(f"[yellow]autopilot[/] at t = {event['t_s']:.3f} s: {event['reason']}", highlight=False)

@@ -126,8 +126,64 @@ class SafetyLimits:
         "The legacy setpoint stays locked until a zero-thrust setpoint arrives: ten of them at 100 Hz, so one lost "
         "packet does not leave it locked.",
     )
+    liftoff_thrust_start: float = _limit(
+        0.3,
+        "LIFTOFF's thrust ramp starts at this fraction of the calibration's hover: under what lifts any vehicle the tool "
+        "flies, a light one in its ground cushion included (a vehicle 30 % under the calibration, +100 % thrust on the "
+        "floor, lifts at 0.35).",
+    )
+    liftoff_thrust_rate: float = _limit(
+        0.5,
+        "LIFTOFF's thrust rises by this fraction of the calibration's hover per second: to the hover in 1.4 s, to a Crazyflie's "
+        "full thrust (1.55 hovers) in 2.5 s; slow enough that the thrust gained while the lift-off is being seen (the lag, "
+        "the estimate's delay, liftoff_hold_s) is a few percent of hover, and the hover estimate corrects for it anyway.",
+    )
+    liftoff_spool_s: float = _limit(
+        0.0,
+        "How long LIFTOFF's ramp holds at its start before it rises: a vehicle whose autopilot spools its motors up and "
+        "holds it down with its land detector for a while after the throttle rises (a MAVLink vehicle: 2 s, set by its "
+        "kind) would otherwise see the ramp far above its hover before it moves. A Crazyflie's motors answer at once: 0.",
+    )
+    liftoff_vz_m_s: float = _limit(
+        0.05, "Lift-off needs the estimate rising faster than this (five sigma of its 10 mm/s noise) besides liftoff_z_m up."
+    )
+    liftoff_hold_s: float = _limit(
+        0.04, "Both lift-off conditions must hold this long (four samples at 100 Hz), so one noisy sample is not a lift-off."
+    )
+    liftoff_timeout_s: float = _limit(
+        1.0,
+        "How long LIFTOFF holds the take-off's thrust limit (the calibration's max_thrust_n) without a lift-off before it "
+        "gives up: motors off, no flight. The motors are at full command by then: a battery too flat or a vehicle too "
+        "heavy does not lift in another second.",
+    )
+    max_hover_error: float = _limit(
+        0.1,
+        "The dead-man envelope trusts a hover found over the calibration's only as far as this fraction over the highest "
+        "thrust the vehicle sat on the floor with (a bound that holds whatever the ground effect): an estimate gone wrong "
+        "high cannot make the envelope think the vehicle weaker than that.",
+    )
     takeoff_rate_m_s: float = _limit(
         0.25, "The reference ramps to the first level (0.5 m in 2 s) instead of stepping a policy trained near hover from the floor."
+    )
+    takeoff_reach_m: float = _limit(
+        0.05,
+        "TAKEOFF ends only with the vehicle this close to the first level (10 % of the study's 0.5 m step), measured, "
+        "not when the reference ramp ends.",
+    )
+    takeoff_reach_timeout_s: float = _limit(
+        5.0,
+        "A take-off whose vehicle has not reached the first level this long after its ramp ended (a normal one is there "
+        "within about 1 s) is landed: the policy cannot fly this vehicle.",
+    )
+    max_tracking_error_m: float = _limit(
+        0.3,
+        "Tracking worse than this for max_tracking_error_s is a flight that does not follow its profile (the study's steps "
+        "are 0.5 m; a flying policy is within this of its reference about a second after each step).",
+    )
+    max_tracking_error_s: float = _limit(
+        5.0,
+        "How long the tracking error may stay over max_tracking_error_m in FLYING before the flight is landed as not "
+        "following (a normal step settles within 4 s, the flight targets'): longer is a vehicle stuck or a policy lost.",
     )
     landing_rate_m_s: float = _limit(0.3, "1 m in about 3.3 s; touching down at 0.3 m/s is gentle for the frame.")
     landing_omega_rad_s: float = _limit(
@@ -154,9 +210,9 @@ class SafetyLimits:
     )
     liftoff_z_m: float = _limit(
         0.03,
-        "The vehicle has left the floor once this far over where TAKEOFF began: until then the policy's integral is held "
-        "(a real autopilot's spool-up and land detector keep it down for a second); over the estimate's noise and the "
-        "ground cushion's few cm of float.",
+        "The vehicle has lifted off once its estimate is this far over where LIFTOFF began (and rising): over the "
+        "estimate's noise and the ground cushion's few cm of float; until then the take-off's thrust ramp, not the "
+        "policy, flies it, so nothing winds up while a real autopilot's spool-up and land detector hold it down.",
     )
     touchdown_z_m: float = _limit(
         0.015,
@@ -189,7 +245,8 @@ class SafetyLimits:
                 raise BadInput(f"safety limits: {f.name} must be a finite number, not {value!r}")
             if f.name not in ("min_rest_z_m", "min_z_m") and value < 0:
                 raise BadInput(f"safety limits: {f.name} must be >= 0, not {value!r}")
-        for name in ("takeoff_rate_m_s", "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
+        for name in ("takeoff_rate_m_s", "liftoff_thrust_rate", "liftoff_thrust_start", "takeoff_reach_m", "max_tracking_error_m",
+                     "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
                      "max_round_trip_periods", "max_touchdown_m_s", "landing_brake_m_s2", "max_uplink_silence_s"):
             if getattr(self, name) <= 0:
                 raise BadInput(f"safety limits: {name} must be > 0")
@@ -215,6 +272,7 @@ class ThrustCalibration:
     min_thrust_n: float = 0.0
     name: str = ""
     state_delay_s: float = 0.0  # how old the vehicle's state estimate already is when it is sent (its estimator's delay)
+    command_delay_s: float = 0.0  # how long a command takes to act on the rotors besides their lag (where calibrated)
 
     def problems(self) -> list[str]:
         """What is missing or wrong, in words (empty when usable)."""
@@ -246,4 +304,5 @@ def crazyflie_thrust_calibration(vehicle: Any, max_cmd: float = 60000.0) -> Thru
     return ThrustCalibration(
         hover_thrust_n=float(vehicle.weight_n), max_thrust_n=max_cmd * per_cmd, newtons_per_unit=per_cmd, name=str(vehicle.name),
         state_delay_s=float(getattr(vehicle, "estimate_delay_s", 0.0)),
+        command_delay_s=float(getattr(vehicle, "command_delay_s", 0.0) or 0.0),
     )

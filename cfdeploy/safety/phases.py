@@ -21,6 +21,8 @@ class Phase(str, Enum):
     EMERGENCY_STOP = "emergency_stop"
     HOLD = "hold"  # no telemetry, the uplink works: hold where the vehicle was (dead-reckoned), wait for it to return
     BLIND_DESCENT = "blind_descent"  # no telemetry for longer: sink at the landing's rate on the dead-reckoned altitude
+    # (last, so that the codes of the phases before it in log.csv stay what they were)
+    LIFTOFF = "liftoff"  # on the floor: the thrust ramps up until the vehicle lifts off; what it took is this flight's hover
 
 
 class Action(str, Enum):
@@ -28,7 +30,9 @@ class Action(str, Enum):
 
     REFUSE = "refuse"  # preflight: do not start; the caller exits with code 2
     ARM = "arm"
-    TAKE_OFF = "take_off"  # ramp the reference from the measured z to the first reference
+    LIFT_OFF = "lift_off"  # from the floor: ramp the thrust until the vehicle lifts off (the hover is found)
+    TAKE_OFF = "take_off"  # lifted off: ramp the reference from the measured z to the first reference, the policy in control
+    NO_FLIGHT = "no_flight"  # never lifted off: motors off on the floor, and the flight did not happen
     FLY_PROFILE = "fly_profile"
     LAND = "land"  # the normal, controlled landing
     MOTORS_OFF = "motors_off"  # on the floor: thrust 0
@@ -42,10 +46,11 @@ class Action(str, Enum):
     DESCEND_BLIND = "descend_blind"  # the gap outlasts the hold (or comes in a landing): sink blind, cut on the estimate
 
 
-SEEN = (Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)  # airborne, with telemetry
+SEEN = (Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE_LANDING)  # airborne (or lifting), with telemetry
 BLIND = (Phase.HOLD, Phase.BLIND_DESCENT)  # airborne, without telemetry: flown on the dead-reckoned state
 AIRBORNE = (*SEEN, *BLIND)
 POLICY_PHASES = (Phase.TAKEOFF, Phase.FLYING)
+FLOWN = (Phase.LIFTOFF, *POLICY_PHASES)  # flown with telemetry, not landing: the geofence, battery and overrun rows watch
 LANDING_PHASES = (Phase.LANDING, Phase.FAILSAFE_LANDING)
 TERMINAL = (Phase.DISARMED, Phase.EMERGENCY_STOP)
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from cfdeploy.safety import conditions as detect
 from cfdeploy.safety.conditions import CommandLimit, PreflightCheck, TickCondition
-from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, SEEN, Action, Phase
+from cfdeploy.safety.phases import AIRBORNE, BLIND, FLOWN, LANDING_PHASES, POLICY_PHASES, SEEN, Action, Phase
 
 # When a row is decided: by preflight(), by step() before the command is formed
 # (phase changes, one per tick, first row in table order wins), or on the command.
@@ -86,14 +86,15 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.link_lost, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     # a telemetry gap while the uplink works (before stale_telemetry, which then takes only a link silent both ways)
     Transition("telemetry_gap", TICK, POLICY_PHASES, _GAP, detect.telemetry_gap, Action.HOLD, P.HOLD),
-    Transition("telemetry_gap", TICK, LANDING_PHASES, _GAP, detect.telemetry_gap, Action.DESCEND_BLIND, P.BLIND_DESCENT, True),
+    Transition("telemetry_gap", TICK, (P.LIFTOFF, *LANDING_PHASES), _GAP, detect.telemetry_gap, Action.DESCEND_BLIND, P.BLIND_DESCENT,
+               True),
     Transition("link_silent", TICK, BLIND, "nothing heard from the vehicle for {max_uplink_silence_s:g} s either (the link is gone)",
                detect.link_silent, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("stale_telemetry", TICK, _SEEN_FROM, "no telemetry, or the newest sample older than {stale_telemetry_s:g} s",
                detect.stale_telemetry, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("estimate_not_finite", TICK, _SEEN_FROM, "z or vz not finite",
                detect.estimate_not_finite, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
-    Transition("geofence_floor", TICK, POLICY_PHASES, "z under {min_z_m:g} m (an estimate below the floor)",
+    Transition("geofence_floor", TICK, FLOWN, "z under {min_z_m:g} m (an estimate below the floor)",
                detect.geofence_floor, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
     Transition("ceiling", TICK, SEEN, "z over {ceiling_z_m:g} m (the landing did not stop the climb)",
                detect.ceiling, Action.EMERGENCY_STOP, P.EMERGENCY_STOP, True),
@@ -103,15 +104,15 @@ TRANSITIONS: tuple[Transition, ...] = (
     # failsafe landing: the link lives, so land under control
     Transition("non_finite_action", TICK, POLICY_PHASES, "the controller's thrust is not finite (replaced by the landing's)",
                detect.non_finite_action, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("geofence_z", TICK, POLICY_PHASES, "z over {max_z_m:g} m",
+    Transition("geofence_z", TICK, FLOWN, "z over {max_z_m:g} m",
                detect.geofence_z, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("geofence_vz", TICK, POLICY_PHASES, "|vz| over {max_abs_vz_m_s:g} m/s",
+    Transition("geofence_vz", TICK, FLOWN, "|vz| over {max_abs_vz_m_s:g} m/s",
                detect.geofence_vz, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("low_battery", TICK, POLICY_PHASES, "vbat under {min_battery_v:g} V in every sample for {low_battery_hold_s:g} s",
+    Transition("low_battery", TICK, FLOWN, "vbat under {min_battery_v:g} V in every sample for {low_battery_hold_s:g} s",
                detect.low_battery, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("overruns", TICK, POLICY_PHASES, "more than {max_overruns} loop overruns within {overrun_window_s} s",
+    Transition("overruns", TICK, FLOWN, "more than {max_overruns} loop overruns within {overrun_window_s} s",
                detect.overruns, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
-    Transition("stop_requested", TICK, (P.TAKEOFF, P.FLYING, P.LANDING), "Ctrl-C or SIGTERM",
+    Transition("stop_requested", TICK, (P.LIFTOFF, P.TAKEOFF, P.FLYING, P.LANDING), "Ctrl-C or SIGTERM",
                detect.stop_requested, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("stop_requested", TICK, (P.PREFLIGHT, P.ARMED), "Ctrl-C or SIGTERM before takeoff",
                detect.stop_requested, Action.DISARM, P.DISARMED, True),
@@ -128,11 +129,25 @@ TRANSITIONS: tuple[Transition, ...] = (
                "the dead-reckoned altitude {blind_overshoot_m:g} m under the floor (sinking at {landing_rate_m_s:g} m/s)",
                detect.blind_touchdown, Action.MOTORS_OFF, P.LANDED),
     # the normal path
-    Transition("takeoff", TICK, (P.ARMED,), "zero thrust (the unlock setpoint) sent for {arm_s:g} s",
-               detect.takeoff, Action.TAKE_OFF, P.TAKEOFF),
+    Transition("spool_up", TICK, (P.ARMED,), "zero thrust (the unlock setpoint) sent for {arm_s:g} s",
+               detect.spool_up, Action.LIFT_OFF, P.LIFTOFF),
+    Transition("liftoff", TICK, (P.LIFTOFF,),
+               "z over the floor by {liftoff_z_m:g} m and vz over {liftoff_vz_m_s:g} m/s for {liftoff_hold_s:g} s (the thrust "
+               "ramping from {liftoff_thrust_start:g} hovers at {liftoff_thrust_rate:g} hovers/s): this flight's hover is found",
+               detect.liftoff, Action.TAKE_OFF, P.TAKEOFF),
+    Transition("no_liftoff", TICK, (P.LIFTOFF,),
+               "no lift-off with the ramp at the calibration's max_thrust_n for {liftoff_timeout_s:g} s",
+               detect.no_liftoff, Action.NO_FLIGHT, P.LANDED, True),
     Transition("takeoff_done", TICK, (P.TAKEOFF,),
-               "the reference ramp (from the measured z at {takeoff_rate_m_s:g} m/s) reached the profile's first reference",
+               "the reference ramp (from the lift-off's z at {takeoff_rate_m_s:g} m/s) reached the profile's first reference, "
+               "and z is within {takeoff_reach_m:g} m of it",
                detect.takeoff_done, Action.FLY_PROFILE, P.FLYING),
+    Transition("takeoff_not_reached", TICK, (P.TAKEOFF,),
+               "z not within {takeoff_reach_m:g} m of the first reference {takeoff_reach_timeout_s:g} s after the ramp reached it",
+               detect.takeoff_not_reached, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
+    Transition("not_following", TICK, (P.FLYING,),
+               "|r - z| over {max_tracking_error_m:g} m for {max_tracking_error_s:g} s (the vehicle does not follow the profile)",
+               detect.not_following, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("profile_done", TICK, (P.FLYING,), "the profile's duration has elapsed",
                detect.profile_done, Action.LAND, P.LANDING),
     Transition("touchdown", TICK, LANDING_PHASES,

@@ -70,6 +70,7 @@ class FlightConfig:
     connect_timeout_s: float = VehicleKind.default_connect_timeout_s  # a MAVLink vehicle: cfdeploy fly gives its kind's (60 s)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     keepalive: bool = True  # a Crazyflie: feed the firmware's emergency-stop watchdog once armed
+    reboot: bool = True  # reboot a vehicle found locked at connect, and one the flight leaves locked (a Crazyflie's keepalive)
     plan: bool = True  # a TD-MPC2 model: fly its MPPI planner (False: the policy prior alone)
     max_ticks: int | None = None  # a cap on the loop (tests); None: until the machine is done
 
@@ -128,7 +129,9 @@ def prepare_flight(config: FlightConfig) -> Flight:
         raise BadInput(f"--calibration {calibration_path.name}: {'; '.join(problems)}")
     scale = kind.thrust_scale(vehicle, trained_mass_kg())
     # Every newton of the policy's becomes `scale` newtons of this vehicle's, and the thrust-rate limit (N/s) with it.
-    limits = replace(config.limits, max_thrust_rate_n_s=config.limits.max_thrust_rate_n_s * scale)
+    # The take-off's ramp waits for what the vehicle's own firmware holds it down for (a MAVLink autopilot's spool-up).
+    limits = replace(config.limits, max_thrust_rate_n_s=config.limits.max_thrust_rate_n_s * scale,
+                     liftoff_spool_s=max(config.limits.liftoff_spool_s, kind.liftoff_spool_s))
     return Flight(replace(config, uri=uri), controller, profile, kind, vehicle, calibration_path, thrust, 1.0 / card.period_s,
                   thrust_scale=scale, limits=limits, envelope=kind.dead_man_envelope(vehicle, config, limits, 1.0 / card.period_s))
 
@@ -172,11 +175,58 @@ class FlightOutcome:
     not_restored: list[str] = field(default_factory=list)  # what was changed on the vehicle and not put back
 
 
-def connect(flight: Flight, clock: RealTimeClock) -> FlightBackend:
-    """The backend the URI picked, opened (BadInput when nothing usable answers)."""
-    backend = flight.kind.backend(flight.config.uri, flight.vehicle, clock, flight.config, flight.limits, flight.rate_hz)
-    backend.open()
+def connect(flight: Flight, clock: RealTimeClock, reboots: list[dict[str, Any]]) -> FlightBackend:
+    """The backend the URI picked, opened (BadInput when nothing usable answers). A vehicle whose firmware says it is
+    locked is rebooted and connected to again (``reboots`` gets the record), or, with ``reboot`` off, refused."""
+    def opened() -> FlightBackend:
+        backend = flight.kind.backend(flight.config.uri, flight.vehicle, clock, flight.config, flight.limits, flight.rate_hz)
+        backend.open()
+        return backend
+
+    backend = opened()
+    locked = flight.kind.locked_at_connect(backend)
+    if locked is None:
+        return backend
+    backend.close()
+    uri = flight.config.uri
+    if not flight.config.reboot:
+        raise BadInput(f"{uri}: the vehicle is locked ({locked}); power-cycle it, or fly without --no-reboot to reboot it over the link")
+    record = flight.kind.reboot(uri, f"locked at connect: {locked}", clock.now())
+    reboots.append(record)
+    if not record["done"]:
+        raise BadInput(f"{uri}: the vehicle is locked ({locked}) and its reboot failed: {record.get('error')}; power-cycle it")
+    deadline = time.monotonic() + flight.config.connect_timeout_s
+    while True:  # the firmware boots: connect again until it answers, within the connect timeout
+        try:
+            backend = opened()
+            break
+        except BadInput:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.2)
+    if (still := flight.kind.locked_at_connect(backend)) is not None:
+        backend.close()
+        raise BadInput(f"{uri}: the vehicle is still locked after its reboot ({still}); power-cycle it")
     return backend
+
+
+def reboot_after(flight: Flight, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock,
+                 reboots: list[dict[str, Any]]) -> None:
+    """Reboot a vehicle the flight left locked (a Crazyflie 1 s after its last keepalive), so that the next flight
+    finds it ready; the record goes to the manifest and an event to metrics.json. ``reboot`` off: say it stays locked."""
+    if not flight.kind.locks_after_flight(backend, flight.config):
+        return
+    now = clock.now()
+    if not flight.config.reboot:
+        machine.note(now, "vehicle_locked", "the vehicle is left locked (--no-reboot): power-cycle it before the next flight", "none")
+        return
+    record = flight.kind.reboot(flight.config.uri, "after the flight: its keepalive watchdog (or an emergency stop) locks it", now)
+    reboots.append(record)
+    if record["done"]:
+        machine.note(now, "reboot", f"rebooted over the link ({record['how']}) in {record['took_s']:.1f} s: ready for the next flight",
+                     "reboot")
+    else:
+        machine.note(now, "reboot", f"the reboot failed ({record.get('error')}): the vehicle stays locked; power-cycle it", "none")
 
 
 def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on_connected: Callable[[Path], None] | None = None) -> FlightOutcome:
@@ -187,8 +237,9 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     # realtime_thread before connecting: cflib's threads (receive, incoming, ping) inherit its policy,
     # so none of them holds the interpreter's lock at a lower priority than the loop.
     # The vehicle's lock first: a second flight on the URI refuses before it sends anything.
+    reboots: list[dict[str, Any]] = []
     with VehicleLock(cfg.uri) as lock, StopRequests() as stops, realtime_thread():
-        backend = connect(flight, clock)
+        backend = connect(flight, clock, reboots)
         try:
             now = clock.now()
             measurement = backend.read(now)
@@ -198,7 +249,9 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             if not verdict.ok:
                 raise BadInput(verdict.message())
             label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"
-            session = RunSession.claim(_manifest(flight, backend, time.time() - clock.now()), cfg.out, cfg.runs_root, label)
+            manifest = _manifest(flight, backend, time.time() - clock.now())
+            manifest.sections["reboots"] = list(reboots)
+            session = RunSession.claim(manifest, cfg.out, cfg.runs_root, label)
             lock.note_run(session.path)
             if on_connected is not None:
                 on_connected(session.path)
@@ -215,6 +268,9 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
         finally:
             backend.safe_stop()  # leave it safe: a Crazyflie thrust 0 and notify-stop; a MAVLink vehicle disarmed or landing
             backend.close()
+        for t_s, text in getattr(getattr(backend, "library_warnings", None), "seen", ()):
+            machine.note(t_s, "cflib_warning", text, "none")  # in the record, not in the middle of the terminal's tables
+        reboot_after(flight, backend, machine, clock, reboots)
     # A setting left changed on the vehicle (its mode, a parameter) fails the flight, however it flew.
     left = backend.not_restored()
     exit_code = machine.exit_code or (1 if left else 0)
@@ -236,5 +292,5 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
 
     # The backend again: what it changed on the vehicle and put back.
     session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=exit_code,
-                   backend=backend.describe())
+                   backend=backend.describe(), reboots=reboots, takeoff=machine.hover_record())
     return FlightOutcome(session.path, exit_code, metrics.to_dict(), not_restored=left)

@@ -35,7 +35,6 @@ from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, Telemetr
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine, Telemetry
 from cfdeploy.safety.phases import PHASE_CODES  # log.csv's "phase" column
-from cfdeploy.safety.takeoff import LiftoffWatch
 from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, uplink_age_s
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
@@ -89,34 +88,33 @@ def flight_columns(obs_names: list[str]) -> list[str]:
 class SafetySupervisor:
     """A vehicle's supervisor for the loop: the safety machine decides every tick's reference and command.
 
-    The policy is in control while the machine has a reference (takeoff ramp,
-    profile, landing); its action u (N, for the plant it was trained on) asks
-    for total thrust ``hover + thrust_scale * u`` of this vehicle
-    (``Flight.thrust_scale``), which the machine clamps, rate-limits or
-    replaces. The command goes to the backend as the machine says: thrust,
-    motors off, emergency stop, disarm.
+    The policy is in control while the machine has a reference (the take-off's
+    ramp, the profile); its action u (N, for the plant it was trained on) asks
+    for total thrust ``hover + thrust_scale * hover_ratio * u`` of this vehicle,
+    about the hover the take-off found (``SafetyMachine.hover_thrust_n``; the
+    ratio to the calibration's scales the deviation: ``Flight.thrust_scale``
+    is the calibration's mass over the trained one), which the machine clamps,
+    rate-limits or replaces. The command goes to the backend as the machine
+    says: thrust, motors off, emergency stop, disarm.
 
-    Until the vehicle has left the floor in TAKEOFF (z more than ``liftoff_z_m``
-    over where the takeoff began), the observation builder holds its integral
-    (``ObservationBuilder.hold_integral``, for the next tick): a real autopilot's
-    motors spool up and its land detector holds the vehicle down for a second or
-    two after the throttle rises, and an integral grown meanwhile throws the
-    vehicle past the first reference once it lifts. It holds it too where a limit
-    held the policy's thrust against its error (``Command.windup``: the dead-man
-    envelope holding a climb back, the clamp): the same wind-up. Through a
-    telemetry gap (HOLD, BLIND_DESCENT) the policy is not asked, and its
-    integral is neither grown over the gap nor reset: a hold that resumes hands
-    the policy back the integral it had (``ObservationBuilder.skip_gap``).
+    The vehicle leaves the floor on the machine's own thrust ramp (LIFTOFF),
+    before the policy is asked: nothing the policy integrates can wind up while
+    a real autopilot's motors spool up and its land detector holds the vehicle
+    down, and nothing it holds can keep the vehicle on the floor. The
+    observation builder holds the integral where a limit held the policy's
+    thrust against its error (``Command.windup``: the dead-man envelope holding
+    a climb back, the clamp). Through a telemetry gap (HOLD, BLIND_DESCENT) the
+    policy is not asked, and its integral is neither grown over the gap nor
+    reset: a hold that resumes hands the policy back the integral it had
+    (``ObservationBuilder.skip_gap``).
     """
 
     def __init__(self, backend: FlightBackend, machine: SafetyMachine, clock: RealTimeClock, stops: StopRequests,
                  thrust_scale: float = 1.0, progress: Callable[[str, float], None] | None = None,
                  builder: ObservationBuilder | None = None):
         self.backend, self.machine, self.clock, self.stops = backend, machine, clock, stops
-        self.hover_n = machine.calibration.hover_thrust_n
         self.thrust_scale, self.progress = thrust_scale, progress
         self.builder = builder
-        self.liftoff = LiftoffWatch(machine.limits.liftoff_z_m)  # the floor: z when TAKEOFF began
 
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
@@ -126,8 +124,9 @@ class SafetySupervisor:
         telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
         link_alive = backend.link_alive(start)
         heard_age_s = uplink_age_s(backend, start)
+        thrust_n = machine.hover_thrust_n + self.thrust_scale * machine.hover_ratio * u  # about the hover the take-off found
         command = machine.step(
-            start, telemetry, link_alive=link_alive, thrust_n=self.hover_n + self.thrust_scale * u, overruns=result.overruns,
+            start, telemetry, link_alive=link_alive, thrust_n=thrust_n, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
             link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=measured_round_trip_s(backend),
             uplink_age_s=heard_age_s,
@@ -142,8 +141,7 @@ class SafetySupervisor:
             result.fly_t_s = start
         z = telemetry.z_m if telemetry is not None else math.nan
         if self.builder is not None:
-            # _on_the_floor first: it keeps track of the take-off every tick.
-            self.builder.hold_integral = self._on_the_floor(command.phase, z) or command.windup
+            self.builder.hold_integral = command.windup
             if command.phase in BLIND:
                 self.builder.skip_gap()  # the policy resumes where it left off: no integral over the gap
         extras = (
@@ -156,11 +154,6 @@ class SafetySupervisor:
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)
         return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done
-
-    def _on_the_floor(self, phase: Phase, z: float) -> bool:
-        """True while the vehicle has not yet left the floor in TAKEOFF (the integral is held): ``LiftoffWatch``'s
-        rule, which the realistic dry run's take-off shares."""
-        return phase is Phase.TAKEOFF and self.liftoff.on_the_floor(z)
 
 
 def run_flight_loop(

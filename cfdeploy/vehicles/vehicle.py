@@ -121,6 +121,9 @@ class VehicleKind(ABC):
     vbat_unit: str  # log.csv's "vbat"
     default_calibration: Path
     default_connect_timeout_s: float = 5.0  # how long `cfdeploy fly` waits for the vehicle unless told (--connect-timeout)
+    # How long after the first throttle the vehicle's own firmware may hold it on the floor whatever is sent (motor
+    # spool-up, a land detector): the take-off's thrust ramp waits this long (SafetyLimits.liftoff_spool_s).
+    liftoff_spool_s: float = 0.0
 
     def check_uri(self, uri: str) -> str:
         """``uri`` if this kind can fly it, else BadInput naming the problem. Opens nothing."""
@@ -141,6 +144,18 @@ class VehicleKind(ABC):
         """What this kind's firmware does with the last setpoint once the host is gone, for the safety machine's
         dead-man envelope (``cfdeploy.safety.envelope``); None where it is not modelled (the limit never acts)."""
         return None
+
+    def locked_at_connect(self, backend: Any) -> str | None:
+        """Why the vehicle, just connected, cannot fly until it is rebooted (its firmware says it is locked), or None."""
+        return None
+
+    def locks_after_flight(self, backend: Any, config: Any) -> bool:
+        """Whether the flight just flown leaves the vehicle locked until a reboot (a Crazyflie's keepalive watchdog)."""
+        return False
+
+    def reboot(self, uri: str, why: str, now_s: float | None = None) -> dict[str, Any]:
+        """Reboot the vehicle without touching it; a record of what was done (``done``: whether it answered)."""
+        return {"why": why, "done": False, "error": f"a {self.name} vehicle cannot be rebooted by the tool"}
 
     def thrust_scale(self, vehicle: Any, trained_mass_kg: float) -> float:
         """Newtons of this vehicle per newton of the policy's action (1: the vehicle it was trained for)."""

@@ -49,7 +49,7 @@ from typing import Any
 
 from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.vehicles.crazyflie.cflib_quirks import deferred_link_errors, init_drivers_once, quiet_cflib
+from cfdeploy.vehicles.crazyflie.cflib_quirks import CflibWarnings, deferred_link_errors, init_drivers_once, quiet_cflib
 from cfdeploy.vehicles.crazyflie.link_timing import (
     SampleClock,
     connect_timeout_message,
@@ -57,7 +57,7 @@ from cfdeploy.vehicles.crazyflie.link_timing import (
     measure_round_trip,
     ping_round_trip_s,
 )
-from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch
+from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch, is_locked
 from cfdeploy.vehicles.crazyflie.uplink import UplinkWatch
 
 DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
@@ -66,6 +66,7 @@ LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
 OPTIONAL_LOG_VARIABLES = ("acc.z",)
 
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
+SUPERVISOR_PROTOCOL_VERSION = 12  # cflib's supervisor port from here; below, it falls back (and warns)
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
 FIRMWARE_INFO_TIMEOUT_S = 0.3
 
@@ -156,6 +157,7 @@ class CrazyflieBackend(SampledLink, Backend):
         self.cf = None
         self.protocol_version: int | None = None
         self.firmware: dict[str, str] = {}
+        self._version_answered = False
         self._cond = threading.Condition()
         self._sample: Sample | None = None
         self._sample_clock = SampleClock()
@@ -175,11 +177,13 @@ class CrazyflieBackend(SampledLink, Backend):
         self.last_cmd = 0
         self.setpoints_sent = 0
         self._uplink = UplinkWatch(clock)
+        self.library_warnings = CflibWarnings(clock.now)  # installed from open() to close()
 
     # -- connecting ----------------------------------------------------------------------
     def open(self) -> None:
         init_drivers_once()
         quiet_cflib()
+        self.library_warnings.__enter__()
         from cflib.crazyflie import Crazyflie
         from cflib.crtp.crtpstack import CRTPPort
 
@@ -254,6 +258,10 @@ class CrazyflieBackend(SampledLink, Backend):
                 pk.data = (cmd,)
                 self.cf.send_packet(pk)
             got.wait(FIRMWARE_INFO_TIMEOUT_S)  # older firmware does not answer: the manifest says "unknown"
+            self._version_answered = "firmware_version" in self.firmware
+            if not self._version_answered and self.protocol_version is not None:
+                # The version query unanswered: the protocol version is what the firmware said of itself.
+                self.firmware["firmware_version"] = f"unknown (CRTP protocol version {self.protocol_version})"
         finally:
             self.cf.remove_port_callback(CRTPPort.PLATFORM, on_platform)
 
@@ -313,6 +321,36 @@ class CrazyflieBackend(SampledLink, Backend):
         round_trip = ping_round_trip_s(pk)
         if round_trip is not None:
             self._round_trip_s = round_trip
+
+    def features(self) -> dict[str, Any]:
+        """The safety features the firmware offers this flight, as connecting found them (docs/crazyflie.md)."""
+        version = self.protocol_version
+        if version is None:
+            return {}
+        supervisor = version >= SUPERVISOR_PROTOCOL_VERSION
+        return {
+            "supervisor_port": supervisor,  # arming, crash recovery, its state and the keepalive on port 9
+            "supervisor_state_logged": SUPERVISOR_INFO in self._log_variables,  # a lock is seen at connect and in flight
+            "emergency_stop_keepalive": ("supervisor port" if supervisor else "localization port (cflib's legacy fallback)")
+                                        if self.keepalive else "off (--no-keepalive)",
+            "arming": "supervisor port" if supervisor else "auto-armed (no arming request on this protocol version)",
+            "answers_version_query": self._version_answered,
+        }
+
+    def locked(self) -> str | None:
+        """Why the vehicle cannot fly until rebooted (its supervisor's state says locked), or None (or not logged)."""
+        sample = self._sample
+        if sample is not None and is_locked(sample.supervisor_info):
+            return "its supervisor reports it locked (the firmware's emergency stop or keepalive watchdog): a reboot is required"
+        return None
+
+    @property
+    def keepalive_fed(self) -> bool:
+        return self._keepalive_t is not None
+
+    @property
+    def emergency_stopped(self) -> bool:
+        return self._estopped
 
     # -- what the loop uses --------------------------------------------------------------
     def read(self, now: float) -> Measurement | None:
@@ -427,6 +465,7 @@ class CrazyflieBackend(SampledLink, Backend):
         if self._closed:
             return
         self._closed = True
+        self.library_warnings.__exit__()
         cf = self.cf
         if cf is None:
             return
@@ -488,6 +527,7 @@ class CrazyflieBackend(SampledLink, Backend):
             "protocol_version": self.protocol_version,
             "firmware_version": self.firmware.get("firmware_version", "unknown"),
             "device_type": self.firmware.get("device_type", "unknown"),
+            "features": self.features(),
             "log_block": {"variables": list(self._log_variables), "period_ms": self.log_period_ms},
             "newtons_per_cmd": self.newtons_per_cmd,
             "max_cmd": MAX_CMD,

@@ -9,6 +9,7 @@ from cfdeploy.runtime.card import ModelCard
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.safety import DeadManEnvelope, ThrustCalibration, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
 from cfdeploy.vehicles.crazyflie.backend import CrazyflieBackend, check_uri
+from cfdeploy.vehicles.crazyflie.reboot import power_cycle
 from cfdeploy.vehicles.vehicle import CRAZYFLIE, FlightBackend, VehicleKind
 from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 
@@ -49,6 +50,16 @@ class CrazyflieVehicle(VehicleKind):
     def dead_man_envelope(self, vehicle: CrazyflieCalibration, config: Any, limits: Any, rate_hz: float) -> DeadManEnvelope:
         """The firmware keeps the last thrust until the keepalive's watchdog (1 s) or, without it, the commander's (2 s) cuts."""
         return crazyflie_dead_man_envelope(vehicle, keepalive=config.keepalive, round_trip_s=limits.max_round_trip_periods / rate_hz)
+
+    def locked_at_connect(self, backend: CrazyflieBackend) -> str | None:
+        return backend.locked()
+
+    def locks_after_flight(self, backend: CrazyflieBackend, config: Any) -> bool:
+        """The keepalive, once fed, locks the firmware 1 s after the last one; an emergency stop locks it at once."""
+        return backend.keepalive_fed or backend.emergency_stopped
+
+    def reboot(self, uri: str, why: str, now_s: float | None = None) -> dict[str, Any]:
+        return power_cycle(uri, why, now_s)
 
     def manifest_sections(self, vehicle: CrazyflieCalibration, calibration_path: Path, thrust_scale: float,
                           trained_mass_kg: float) -> dict[str, Any]:

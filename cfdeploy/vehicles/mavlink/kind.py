@@ -25,6 +25,9 @@ class MavlinkVehicle(VehicleKind):
     name = MAVLINK
     command_unit = "throttle"
     default_connect_timeout_s = CONNECT_TIMEOUT_S
+    # ArduPilot in GUIDED_NOGPS keeps a vehicle on the floor for about 2 s after the throttle rises (MOT_SPOOL_TIME's
+    # spool-up, then its land detector); PX4's spool-up is shorter. The longer, so a ramp never runs ahead of either.
+    liftoff_spool_s = 2.0
     vbat_unit = "V/cell"
 
     @property

@@ -36,6 +36,7 @@ from sim.devices.crazyflie.link import PROTOCOL_VERSION, LinkService, PlatformSe
 from sim.devices.crazyflie.log import LogService
 from sim.devices.crazyflie.memory import MemoryService
 from sim.devices.crazyflie.param import ParamService
+from sim.devices.crazyflie.power import POWER_PREFIX, power_command, what_it_does
 from sim.devices.crazyflie.supervisor import LocalizationService, SupervisorService
 from sim.devices.udp import HOST, DeviceEvent, LinkFaults, VirtualDevice
 from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
@@ -122,6 +123,7 @@ class VirtualCrazyflie(VirtualDevice):
         self._acc_z_g = 1.0  # the accelerometer's z (g): 1 at rest
         self._range_rng = random.Random(self._seed + 1)
         self._telemetry_silent = False  # inside a telemetry gap (LinkFaults.telemetry_gap_at_s) now
+        self.reboots = 0  # how often the STM32 has booted since start (the power switch, reboot())
         # One object per CRTP service, as cflib's client has them (cf.log, cf.param, cf.commander...).
         self.log = LogService(self._log_values)
         self.param = ParamService(self.protocol_version, self._param_written)
@@ -186,12 +188,31 @@ class VirtualCrazyflie(VirtualDevice):
     def reboot(self) -> None:
         """Power-cycle the firmware (the only way out of the locked state); the plant keeps its state."""
         with self._lock:
-            now = self.elapsed_s()
+            self._boot(self.elapsed_s())
+
+    def _boot(self, now: float) -> None:
+        """The STM32 boots (under the lock): the firmware as after power-on, no log blocks, the params as stored."""
+        self._advance_plant(now)
+        self.firmware.reboot(now)
+        self.log.reset()
+        self.param.reset()
+        self._set_sag(self.calibration.vbat_sag_v)
+        self.reboots += 1
+
+    def _power(self, command: int, args: bytes, addr: tuple[str, int], now: float) -> None:
+        """A power-switch command (``power.py``): the radio chip does it and echoes it, whoever sent it."""
+        action = what_it_does(command, args)
+        if action == "on" and not self.firmware.powered:
+            self._boot(now)
+            self.firmware.note(now, "power: the STM32 booted (power switch)")
+        elif action == "on":  # a reset into the firmware while it runs: a reboot
+            self._boot(now)
+            self.firmware.note(now, "power: the STM32 rebooted (power switch)")
+        elif action in ("off", "all_off") and self.firmware.powered:
             self._advance_plant(now)
-            self.firmware.reboot(now)
+            self.firmware.power_off(now, "the STM32 is off (power switch)" if action == "off" else "all off (power switch)")
             self.log.reset()
-            self.param.reset()
-            self._set_sag(self.calibration.vbat_sag_v)
+        self._queue_out(Packet(0xF, 3, bytes((POWER_PREFIX, command))), addr, now)  # header 0xFF: the echo
 
     def _set_sag(self, sag_v: float) -> None:
         self.plant.set_battery_sag(sag_v)
@@ -245,7 +266,7 @@ class VirtualCrazyflie(VirtualDevice):
             self._telemetry_silent = silent
             self.firmware.note(now, "telemetry silent: the log blocks stream nothing, every request still answered" if silent
                                else "telemetry back: the log blocks stream again")
-        for packet in self.log.stream(now):
+        for packet in self.log.stream(now) if self.firmware.powered else ():
             if not silent:  # the blocks keep their schedule through a gap: they resume on it
                 self._send(packet, now)
 
@@ -281,6 +302,12 @@ class VirtualCrazyflie(VirtualDevice):
 
     # -- the link ----------------------------------------------------------------------------
     def _on_datagram(self, datagram: bytes, addr: tuple[str, int], now: float) -> None:
+        power = power_command(datagram)
+        if power is not None:
+            self._power(*power, addr, now)
+            return
+        if not self.firmware.powered:
+            return  # the STM32 is off: only the radio chip's power switch answers
         if datagram[0] == NULL_HEADER and len(datagram) == 1:
             self._send(Packet(0xF, 3), now, addr)  # the scan probe: any answer will do
             return

@@ -57,7 +57,14 @@ class Firmware:
     def __init__(self) -> None:
         self.reboot(0.0)
 
+    def power_off(self, now_s: float, how: str) -> None:
+        """The STM32 (the firmware's processor) is off: motors off, nothing answers until ``reboot``."""
+        self.powered = False
+        self.setpoint_thrust = 0
+        self.note(now_s, f"power: {how}")
+
     def reboot(self, now_s: float) -> None:
+        self.powered = True  # the STM32 runs (the power switch's SYSOFF stops it, SYSON boots it: power.py)
         self.thrust_locked = True  # the legacy commander's lock, until a zero-thrust setpoint
         self.priority_disabled = True  # no active setpoint source (boot, notify-stop, timeout)
         self.armed = True  # a Crazyflie 2.1+ arms itself
@@ -81,7 +88,7 @@ class Firmware:
     # -- what the motors get --------------------------------------------------------
     @property
     def motor_cmd(self) -> int:
-        if self.locked or not self.armed or self.watchdog in ("none", "shutdown"):
+        if not self.powered or self.locked or not self.armed or self.watchdog in ("none", "shutdown"):
             return 0
         return self.setpoint_thrust
 
@@ -171,6 +178,8 @@ class Firmware:
 
     # -- the watchdogs ------------------------------------------------------------------
     def update(self, now_s: float) -> None:
+        if not self.powered:
+            return
         if self.estop_deadline_s is not None and now_s > self.estop_deadline_s:
             self.estop_deadline_s = None
             self.emergency_stop(now_s, "emergency-stop watchdog: no keepalive for 1 s")

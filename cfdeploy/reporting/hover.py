@@ -1,0 +1,24 @@
+"""What a flight's take-off found of its vehicle's hover, in words: the flight's terminal line and the report's."""
+
+from __future__ import annotations
+
+from typing import Any
+
+CALIBRATE_OVER_PCT = 10.0  # a hover this far from the calibration's is worth a calibration (the integral makes up 8 %)
+
+
+def hover_difference_line(hover: dict[str, Any] | None) -> str | None:
+    """One line on the hover the take-off found beside the calibration's (None before a lift-off was tried); beyond
+    ``CALIBRATE_OVER_PCT`` it suggests ``cfdeploy calibrate``."""
+    if not hover:
+        return None
+    cal_n, cal_units = hover["calibration_hover_n"], hover.get("calibration_hover_units")
+    if hover.get("found_hover_n") is None:
+        return (f"hover: the vehicle never lifted off (ramp to {hover['ramp']['limit_n']:.3f} N); the calibration's is "
+                f"{cal_n:.3f} N: check the battery and calibrate (cfdeploy calibrate)")
+    found_n, pct = hover["found_hover_n"], hover["difference_pct"]
+    units = f" ({hover['found_hover_units']:.0f} units against {cal_units:.0f})" if cal_units is not None else ""
+    line = f"hover: the take-off found {found_n:.3f} N, {pct:+.1f} % from the calibration's {cal_n:.3f} N{units}"
+    if abs(pct) > CALIBRATE_OVER_PCT:
+        line += f"; over {CALIBRATE_OVER_PCT:g} %: calibrate this vehicle (cfdeploy calibrate RUN_DIR --out cal.json)"
+    return line
