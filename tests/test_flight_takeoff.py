@@ -17,6 +17,8 @@ import pytest
 from run_files import phases, profile_csv, read_log
 from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyflie
 
+from cfdeploy.reporting.document import Paragraph
+from cfdeploy.reporting.report import build_report, load_runs
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, default_calibration, load_calibration
@@ -57,18 +59,22 @@ def test_the_studys_vehicle_35_percent_over_the_calibration_lifts_off_finds_its_
     assert truth["z_m"].max() > 0.9  # the vehicle's own record: it flew to the second level
     assert [round(s["r_to"], 3) for s in outcome.metrics["segments"]] == [0.5, 1.0, 0.5]
     assert all(s["M_p"] <= 25.0 for s in outcome.metrics["segments"]), outcome.metrics["segments"]
-    takeoff = manifest_of(outcome)["takeoff"]
+    takeoff = manifest_of(outcome)["hover"]
     # The study's vehicle hovers near 52k to 54k units (its calibration's hover command, drifting with its battery).
     assert 50_000 < takeoff["found_hover_units"] < 56_000 and 30.0 < takeoff["difference_pct"] < 45.0
     assert takeoff["calibration_hover_units"] == pytest.approx(DEFAULT.hover_cmd(), rel=1e-6)
     assert outcome.metrics["safety"]["hover"] == takeoff
+    # The report says how far the vehicle is from its calibration, and what to do about it.
+    doc = build_report(load_runs([outcome.path]))
+    [line] = [b for section in doc.sections for b in section.blocks if isinstance(b, Paragraph) and "hover:" in b.text]
+    assert line.flag and "calibrate this vehicle (cfdeploy calibrate" in line.text and "% from the calibration's" in line.text
 
 
 def test_a_vehicle_30_percent_lighter_than_its_calibration_flies_on_its_own_hover(tmp_path):
     outcome, log, truth = fly_against(tmp_path, replace(DEFAULT, mass_kg=DEFAULT.mass_kg * 0.7), "ddpg")
     assert outcome.exit_code == 0, outcome.metrics["events"]
     assert truth["z_m"].max() > 0.9 and all(s["M_p"] <= 25.0 for s in outcome.metrics["segments"])
-    takeoff = manifest_of(outcome)["takeoff"]
+    takeoff = manifest_of(outcome)["hover"]
     assert -35.0 < takeoff["difference_pct"] < -25.0
 
 
@@ -83,7 +89,7 @@ def test_a_vehicle_whose_full_thrust_is_under_its_weight_is_no_flight(tmp_path):
     assert "calibrate" in event["reason"]
     assert truth["z_m"].max() < 0.01 and truth["motor_cmd"].iloc[-1] == 0  # it never left the floor, motors off
     assert phases(log)[-3:] == ["liftoff", "landed", "disarmed"]
-    assert manifest_of(outcome)["takeoff"]["liftoff"] is False and "overall" not in outcome.metrics
+    assert manifest_of(outcome)["hover"]["liftoff"] is False and "overall" not in outcome.metrics
 
 
 def test_a_vehicle_that_only_floats_on_its_ground_cushion_is_no_flight_either(tmp_path):

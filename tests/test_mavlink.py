@@ -233,6 +233,23 @@ def test_the_take_off_waits_out_the_autopilots_spool_up_and_the_first_step_overs
     assert outcome.metrics["segments"][0]["M_p"] < 25.0
 
 
+@pytest.mark.realtime
+@pytest.mark.parametrize("weight", [0.8, 1.25])
+def test_a_vehicle_whose_hover_is_not_its_calibrations_takes_off_on_the_hover_it_finds(tmp_path, weight):
+    """The plant 20 % lighter or 25 % heavier than --calibration says (and its autopilot's MOT_THST_HOVER with it):
+    the take-off's ramp finds the hover, the flight flies on it and says how far it was off."""
+    from dataclasses import replace
+
+    plant = load_calibration(PLANT_CALIBRATION)
+    with vehicle(calibration=replace(plant, mass_kg=plant.mass_kg * weight)) as v:
+        config = FlightConfig(policy="td3", profile=profile_csv(tmp_path, (0, 0.5)), duration_s=5.0, uri=v.uri, out=tmp_path / "run")
+        outcome = fly(prepare_flight(config))
+    assert outcome.exit_code == 0, outcome.metrics["events"]
+    assert outcome.metrics["segments"][0]["M_p"] < 25.0
+    takeoff = json.loads((tmp_path / "run" / "manifest.json").read_text())["hover"]
+    assert takeoff["difference_pct"] == pytest.approx(100.0 * (weight - 1.0), abs=6.0)
+
+
 # -- the trap: armable, but no altitude ---------------------------------------------------------------
 @pytest.mark.realtime
 def test_an_armable_vehicle_that_never_sends_an_altitude_is_refused_and_never_armed(tmp_path):

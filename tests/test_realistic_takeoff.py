@@ -1,20 +1,19 @@
 """The realistic dry run flies the flight's take-off before its profile, and is measured as a flight is.
 
 A flight does not start its profile with a step from the floor: the safety
-machine's TAKEOFF ramps the reference from the floor to the first level at
-``SafetyLimits.takeoff_rate_m_s``, the policy's integral held until the vehicle
-has left the floor, and its metrics are over the profile's rows, step 1 from
-the floor. ``cfdeploy sim --vehicle realistic`` (the dry run of a flight) flies
-the same take-off, logs it (a ``phase`` column, as a flight's log), and
-measures only its profile, so that ``cfdeploy report SIM FLIGHT`` compares
-like with like. The reduced model (the study's benchmark) still steps from
-rest at t = 0.
+machine's LIFTOFF ramps the thrust until the vehicle lifts off, its TAKEOFF
+ramps the reference from there to the first level at
+``SafetyLimits.takeoff_rate_m_s`` until the vehicle is there, and its metrics
+are over the profile's rows, step 1 from the floor. ``cfdeploy sim --vehicle
+realistic`` (the dry run of a flight) flies the same take-off, by the same
+machine, logs it (a ``phase`` column, as a flight's log), and measures only
+its profile, so that ``cfdeploy report SIM FLIGHT`` compares like with like.
+The reduced model (the study's benchmark) still steps from rest at t = 0.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -25,18 +24,15 @@ from virtual_vehicles import virtual_crazyflie
 
 from cfdeploy.record.run_data import load_run, load_runs
 from cfdeploy.reporting.report import build_report
-from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
 from cfdeploy.runtime.profiles import Profile
-from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration
-from cfdeploy.safety.takeoff import LiftoffWatch, Takeoff
+from cfdeploy.safety import SafetyLimits
 from cfdeploy.session.closed_loop import closed_loop
 from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from cfdeploy.session.flight_loop import SafetySupervisor
 from cfdeploy.session.sim_run import SimConfig
 from cfdeploy.session.simulate import prepare
 
 LIMITS = SafetyLimits()  # the flight's defaults: the dry run reads the same
-TAKEOFF, FLYING = PHASE_CODES["takeoff"], PHASE_CODES["flying"]
+ARMED, LIFTOFF, TAKEOFF, FLYING = (PHASE_CODES[p] for p in ("armed", "liftoff", "takeoff", "flying"))
 DT = 0.01
 SHORT = ((0, 0.5), (3, 0.8))  # a short profile for the dry runs alone
 SHORT_S = 5.0
@@ -53,25 +49,27 @@ def dry_run(tmp_path_factory) -> Path:
 
 
 # -- (a) the take-off is in the log, the metrics are the profile's --------------------------------------------------
-def test_the_dry_run_logs_the_flight_s_take_off_ramp_before_its_profile(dry_run):
+def test_the_dry_run_logs_the_flight_s_take_off_before_its_profile(dry_run):
     log = read_log(dry_run)
     phase = log["phase"].to_numpy()
-    takeoff, flying = log[phase == TAKEOFF], log[phase == FLYING]
-    assert set(phase) == {TAKEOFF, FLYING}
-    first_fly = int(np.argmax(phase == FLYING))
-    assert (phase[:first_fly] == TAKEOFF).all() and (phase[first_fly:] == FLYING).all()  # the take-off, then the profile
+    order = list(dict.fromkeys(phase))
+    assert order == [ARMED, LIFTOFF, TAKEOFF, FLYING]  # the flight's phases, in the flight's order, each once
+    liftoff, takeoff, flying = log[phase == LIFTOFF], log[phase == TAKEOFF], log[phase == FLYING]
     floor = log["y"].iloc[0]
     assert abs(floor) < 1e-9  # the vehicle rests on the floor at the start
-    # The ramp: from the floor at the flight's take-off rate, as long as the flight's (0.5 m at 0.25 m/s: 2 s).
-    duration = (SHORT[0][1] - floor) / LIMITS.takeoff_rate_m_s
-    assert len(takeoff) == round(duration / DT)
-    assert takeoff["r"].iloc[0] == pytest.approx(floor)
-    assert np.diff(takeoff["r"]) / DT == pytest.approx(np.full(len(takeoff) - 1, LIMITS.takeoff_rate_m_s))
+    assert liftoff["u"].isna().all() and liftoff["r"].isna().all()  # the machine's thrust ramp: no policy, no reference
+    # The reference ramp: from where it lifted off, at the flight's take-off rate, to the first level.
+    assert takeoff["r"].iloc[0] == pytest.approx(takeoff["y_meas"].iloc[0], abs=0.01) and takeoff["r"].iloc[0] > LIMITS.liftoff_z_m
+    ramp = np.diff(takeoff["r"].to_numpy()[1:]) / DT
+    assert ramp.max() == pytest.approx(LIMITS.takeoff_rate_m_s) and ramp.min() >= 0.0
+    assert abs(flying["y_meas"].iloc[0] - SHORT[0][1]) <= LIMITS.takeoff_reach_m  # over only at the first level
     # Then the profile, from its first level, on the same clock: the run lasts the take-off and the profile.
-    assert flying["t"].iloc[0] == pytest.approx(duration) and flying["r"].iloc[0] == SHORT[0][1]
-    assert len(flying) == round(SHORT_S / DT)
+    assert flying["r"].iloc[0] == SHORT[0][1] and len(flying) == round(SHORT_S / DT)
     manifest = json.loads((dry_run / "manifest.json").read_text())
-    assert manifest["takeoff"]["rate_m_s"] == LIMITS.takeoff_rate_m_s and manifest["takeoff"]["to_m"] == SHORT[0][1]
+    takeoff_record = manifest["takeoff"]
+    assert takeoff_record["rate_m_s"] == LIMITS.takeoff_rate_m_s and takeoff_record["to_m"] == SHORT[0][1]
+    assert [e["kind"] for e in takeoff_record["events"]] == ["armed", "spool_up", "liftoff", "takeoff_done"]
+    assert abs(takeoff_record["hover"]["difference_pct"]) < 1.0  # the dry run's vehicle is its calibration
     assert manifest["phase_codes"] == PHASE_CODES
 
 
@@ -81,7 +79,7 @@ def test_the_dry_run_measures_its_profile_step_one_from_the_floor(dry_run):
     flying = log[log["phase"] == FLYING]
     first, second = metrics["segments"]
     assert first["r_from"] == pytest.approx(log["y"].iloc[0]) and first["r_to"] == SHORT[0][1]  # from the floor
-    assert flying["y"].iloc[0] > first["r_from"] + 0.1  # the take-off handed the profile a vehicle part of the way up
+    assert abs(flying["y_meas"].iloc[0] - SHORT[0][1]) <= LIMITS.takeoff_reach_m  # handed over at the level (its estimate)
     assert first["t_start"] == 0.0 and second["t_start"] == pytest.approx(SHORT[1][0])  # times from the profile's start
     assert second["r_from"] == SHORT[0][1]
     peak = flying["y"][flying["r"] == SHORT[0][1]].max()
@@ -98,47 +96,14 @@ def test_the_dry_run_read_back_and_measured_again_is_measured_the_same_way(dry_r
             assert b[key] == pytest.approx(a[key], abs=1e-6), key  # the log holds 10 digits
 
 
-# -- (b) the integral is held until lift-off ------------------------------------------------------------------------
-def test_the_integral_is_held_while_the_vehicle_is_on_the_floor(dry_run):
+# -- (b) the policy flies from the lift-off ----------------------------------------------------------------------------
+def test_the_policy_is_not_asked_on_the_floor_and_its_integral_starts_at_the_lift_off(dry_run):
     log = read_log(dry_run)
-    z, integral = log["y_meas"].to_numpy(), log["obs.integral_e"].to_numpy()
-    lifted = int(np.argmax(z > z[0] + LIMITS.liftoff_z_m))  # the first row the vehicle is liftoff_z_m over its floor
-    assert 0 < lifted < np.sum(log["phase"] == TAKEOFF)  # it lifts during the take-off
-    assert (integral[: lifted + 1] == 0.0).all()  # held up to it (the hold is decided a tick ahead, as in flight)
-    assert integral[lifted + 1] != 0.0 and np.any(np.abs(integral[lifted:]) > 1e-3)  # and grows from the next
-
-
-CAL = ThrustCalibration(hover_thrust_n=0.029 * 9.81, max_thrust_n=0.44, newtons_per_unit=0.48 / 65535, name="test vehicle")
-OBS = (ObservationSpec("z", "signal", "m", signal="z"), ObservationSpec("e", "error", "m"))
-CARD = ModelCard("crazyflie", "test", DT, OBS, ActionSpec("thrust", "N", -0.2, 0.2), {"Q": [1.0, 1.0], "R": 1.0})
-
-
-def test_the_dry_run_flies_the_ramp_the_flight_s_machine_flies():
-    profile = Profile("test", (0.0, 1.0), (0.5, 0.7), 2.0)
-    machine = SafetyMachine(profile, CAL, LIMITS)
-    t, z = 100.0, 0.004
-    telemetry = lambda: Telemetry(t_s=t - 0.004, z_m=z, vz_m_s=0.0, vbat_v=3.9, var_z_m2=1e-5)  # noqa: E731
-    assert machine.preflight(t, telemetry(), link_alive=True, card=CARD, round_trip_s=0.002).ok
-    ramp = []
-    while machine.phase is not Phase.FLYING:
-        t += DT
-        asked = machine.reference_m(t) is not None
-        command = machine.step(t, telemetry(), link_alive=True, thrust_n=CAL.hover_thrust_n if asked else math.nan)
-        if command.phase is Phase.TAKEOFF:
-            ramp.append(command.reference_m)
-    takeoff = Takeoff(z, profile.reference(0.0))
-    assert takeoff.limits == LIMITS  # the flight's defaults
-    assert ramp == pytest.approx(list(takeoff.references(1.0 / DT)), abs=1e-9)  # tick for tick, as long
-    assert len(ramp) == math.ceil((0.5 - z) / LIMITS.takeoff_rate_m_s / DT)  # every tick short of the ramp's end
-
-
-def test_the_flight_and_the_dry_run_hold_the_integral_by_one_rule():
-    supervisor = SafetySupervisor(None, SafetyMachine(Profile("test", (0.0,), (0.5,), 2.0), CAL, LIMITS), None, None)
-    watch = LiftoffWatch(LIMITS.liftoff_z_m)
-    heights = (math.nan, 0.004, 0.02, 0.04, 0.01)  # no estimate, the floor, under lift-off, over it, back down
-    assert [watch.on_the_floor(z) for z in heights] == [False, True, True, False, False]
-    assert [supervisor._on_the_floor(Phase.TAKEOFF, z) for z in heights] == [False, True, True, False, False]
-    assert not supervisor._on_the_floor(Phase.FLYING, 0.0)  # only in the take-off
+    phase, integral = log["phase"].to_numpy(), log["obs.integral_e"].to_numpy()
+    first_asked = int(np.argmax(np.isfinite(log["u"].to_numpy())))
+    assert phase[first_asked] == TAKEOFF and set(phase[:first_asked]) <= {ARMED, LIFTOFF, TAKEOFF}
+    assert np.isnan(integral[:first_asked]).all() and abs(integral[first_asked]) < 1e-3  # nothing wound up on the floor
+    assert np.any(np.abs(integral[first_asked:]) > 1e-3)  # and it integrates from there
 
 
 # -- (d) the reduced model and the margin tests step from rest at t = 0 ---------------------------------------------
@@ -175,8 +140,8 @@ DURATION_S = 12.0
 
 @pytest.fixture(scope="module")
 def lqi_flight_and_dry_run(tmp_path_factory) -> tuple[Path, Path]:
-    """The shipped LQI flown on PROFILE against the virtual Crazyflie (about 21 s: a 4 s take-off, the profile, the
-    landing), and its dry run."""
+    """The shipped LQI flown on PROFILE against the virtual Crazyflie (about 23 s: the lift-off and a 4 s take-off,
+    the profile, the landing), and its dry run."""
     root = tmp_path_factory.mktemp("beside")
     profile = profile_csv(root, *PROFILE)
     with virtual_crazyflie(duration_s=60) as vcf:

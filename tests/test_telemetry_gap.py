@@ -58,7 +58,8 @@ def fly_with_a_gap(tmp_path: Path, gap_s: float, hover_s: float = 5.0):
 
 
 def gap_events(result) -> list[str]:
-    return [e["kind"] for e in result.metrics["events"]]
+    """The safety machine's events (not the reboot after the flight)."""
+    return [e["kind"] for e in result.metrics["events"] if e["kind"] != "reboot"]
 
 
 def held(record, gap_at: float, gap_s: float):

@@ -197,30 +197,32 @@ def all_settled(segments: list[dict[str, Any]]) -> bool:
     return all(s.get("t_s") is not None for s in segments if s.get("r_from") != s.get("r_to"))
 
 
-def takeoff_floor(phase: np.ndarray, y: np.ndarray, takeoff_code: float) -> float | None:
-    """Where a flight's take-off began: y at the first TAKEOFF row (``phase == takeoff_code``) with a finite y.
+def takeoff_floor(phase: np.ndarray, y: np.ndarray, takeoff_code: float | tuple[float, ...]) -> float | None:
+    """Where a flight's take-off began: y at its first row (``phase`` one of ``takeoff_code``: LIFTOFF's and
+    TAKEOFF's codes, or TAKEOFF's alone in a log from before LIFTOFF) with a finite y.
 
     A flight's first step is measured from there (``run_metrics``' ``first_from``);
-    None where no TAKEOFF row has a finite y (a flight that never took off).
+    None where no such row has a finite y (a flight that never took off).
     """
     phase, y = np.asarray(phase, dtype=float), np.asarray(y, dtype=float)
-    rows = np.nonzero((phase == takeoff_code) & np.isfinite(y))[0]
+    codes = np.atleast_1d(np.asarray(takeoff_code, dtype=float))
+    rows = np.nonzero(np.isin(phase, codes) & np.isfinite(y))[0]
     return float(y[rows[0]]) if rows.size else None
 
 
-FLOOR_SCOPE = "step 1 from the floor where the take-off began (its z at TAKEOFF's first row)"
+FLOOR_SCOPE = "step 1 from the floor where the take-off began (its z at the take-off's first row)"
 HANDOVER_SCOPE = "step 1 from where the profile began (no take-off with an altitude was logged)"
 
 
 def profile_phase_metrics(t: np.ndarray, phase: np.ndarray, r: np.ndarray, y: np.ndarray, u: np.ndarray, flying_code: float,
-                          takeoff_code: float, period_s: float | None = None, margins: dict[str, Any] | None = None,
+                          takeoff_code: float | tuple[float, ...], period_s: float | None = None, margins: dict[str, Any] | None = None,
                           t0_s: float | None = None) -> dict[str, Any] | None:
     """``run_metrics`` over the profile part of a run that took off first: how a flight and the realistic dry run are measured.
 
     The rows in the profile's phase (``phase == flying_code``: FLYING) with a
     finite r, y and u, t from the profile's start (``t0_s``, default the first
     such row's t), step 1 from the floor where the take-off began
-    (``takeoff_floor``: y at the first TAKEOFF row with one), as a simulation
+    (``takeoff_floor``: y at the take-off's first row with one), as a simulation
     without one measures it from rest. A run with no such row measures step 1
     from the profile's first sample. "scope" says which. None where fewer than
     two rows are left.

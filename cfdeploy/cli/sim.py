@@ -81,8 +81,8 @@ def sim(
         )
         takeoff = run.takeoff()
         if takeoff is not None:
-            out.print(f"take-off first, as a flight's: {fmt(takeoff.floor_z_m)} -> {fmt(takeoff.level_m)} m at "
-                      f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s ({fmt(takeoff.duration_s)} s), the integral held until lift-off; "
+            out.print(f"take-off first, as a flight's: the thrust ramp until lift-off from {fmt(takeoff.floor_z_m)} m, then "
+                      f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s to {fmt(takeoff.level_m)} m, by the flight's safety machine; "
                       "measured over the profile, t from its start, step 1 from the floor")
     for event in outcome.metrics.get("events", []):
         err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")

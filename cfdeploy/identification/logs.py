@@ -5,8 +5,10 @@ Two kinds of log are read the same way into a ``FlightLog``:
 - the tool's own run directories (``cfdeploy.record.read_run``): a flight's
   log.csv has ``t``, ``y`` (the estimate), ``vz`` and ``cmd``, the command as
   sent; a ``sim --vehicle realistic`` run has the estimate as ``y_meas`` and
-  ``obs.vz``, and its command is rebuilt from ``u`` through the thrust law its
-  manifest records (``flight_thrust_law``), the law the run applied;
+  ``obs.vz``, and its command is rebuilt from ``u_applied`` (what the plant
+  got: the take-off's command, then the policy's; ``u`` in a run without a
+  take-off) through the thrust law its manifest records (``flight_thrust_law``),
+  the law the run applied;
 - foreign CSVs (``cfdeploy.record.read_table``), through the same column
   mapping as ``cfdeploy report --import`` (``cfdeploy.record.columns``), with
   the roles time, y (the altitude estimate), vz and cmd (the firmware's thrust
@@ -126,8 +128,10 @@ def _from_run_directory(path: Path, given: dict[str, str]) -> FlightLog:
         if law is None or "u" not in table.columns:
             raise BadInput(f"{where}: no thrust command column (cmd), and no thrust law in the manifest to make one from u "
                            f"(a run of the {run.manifest.plant_name} plant?); give --columns cmd=NAME")
-        cmd = thrust_law_command(table.columns["u"], float(law["hover_thrust_n"]), float(law["newtons_per_cmd"]))
-        mapping["cmd"] = "u through the run's thrust law"
+        # What the plant got (u_applied: the take-off's command, then the policy's), or the policy's u.
+        applied = "u_applied" if "u_applied" in table.columns else "u"
+        cmd = thrust_law_command(table.columns[applied], float(law["hover_thrust_n"]), float(law["newtons_per_cmd"]))
+        mapping["cmd"] = f"{applied} through the run's thrust law"
     digest = hashlib.sha256(where.read_bytes()).hexdigest()
     return FlightLog(str(path), digest, table.columns[t_name], table.columns[z_name], table.columns[vz_name], cmd, mapping,
                      notes=list(run.notes))

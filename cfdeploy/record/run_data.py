@@ -132,7 +132,8 @@ def load_run(path: Path) -> RunData:
     phased = has_phases(m, cols)
     if phased:
         mask = cols["phase"] == float(m.phase_codes.get("flying", FLYING_CODE))
-        floor = takeoff_floor(cols["phase"], cols["y"], float(m.phase_codes.get("takeoff", TAKEOFF_CODE)))
+        codes = tuple(float(m.phase_codes[name]) for name in ("liftoff", "takeoff") if name in m.phase_codes)
+        floor = takeoff_floor(cols["phase"], cols["y"], codes or float(TAKEOFF_CODE))
         if mask.sum() < 2:
             phase = run.metrics.status if run.metrics is not None else "?"
             what = "flight" if m.kind == "flight" else "run"

@@ -27,6 +27,7 @@ from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import MATTERS_MARK, Cell, Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
+from cfdeploy.reporting.hover import takeoff_paragraphs
 from cfdeploy.reporting.tables import TIMING_NOTE, events_table, group_row, profile_text, runs_table, timing_rows
 from sim.plants import PLANTS
 
@@ -120,7 +121,7 @@ def comparison_report(a: RunData, b: RunData) -> Document:
     """Run B beside run A (A the reference: the simulation, where one of them is)."""
     doc = Document(f"{a.label} vs {b.label}", subtitle=f"A = {a.path}; B = {b.path}",
                    flags=[f"{r.label}: {n}" for r in (a, b) for n in r.notes])
-    doc.sections.append(Section("Runs", [runs_table([a, b])]))
+    doc.sections.append(Section("Runs", [runs_table([a, b]), *takeoff_paragraphs([a, b])]))
     warnings = []
     if not _profiles_match(a, b):
         warnings.append(f"the profiles differ ({profile_text(a)} vs {profile_text(b)}): the step metrics are not like for like")

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
+from cfdeploy.reporting.document import Paragraph
+
 CALIBRATE_OVER_PCT = 10.0  # a hover this far from the calibration's is worth a calibration (the integral makes up 8 %)
 
 
 def hover_difference_line(hover: dict[str, Any] | None) -> str | None:
     """One line on the hover the take-off found beside the calibration's (None before a lift-off was tried); beyond
     ``CALIBRATE_OVER_PCT`` it suggests ``cfdeploy calibrate``."""
-    if not hover:
+    if not hover or "calibration_hover_n" not in hover:
         return None
     cal_n, cal_units = hover["calibration_hover_n"], hover.get("calibration_hover_units")
     if hover.get("found_hover_n") is None:
@@ -22,3 +24,17 @@ def hover_difference_line(hover: dict[str, Any] | None) -> str | None:
     if abs(pct) > CALIBRATE_OVER_PCT:
         line += f"; over {CALIBRATE_OVER_PCT:g} %: calibrate this vehicle (cfdeploy calibrate RUN_DIR --out cal.json)"
     return line
+
+
+def takeoff_paragraphs(runs: list[Any]) -> list[Paragraph]:
+    """For each flown run whose manifest has the hover its take-off found (``hover``), its line; flagged beyond
+    ``CALIBRATE_OVER_PCT``, where the vehicle is not its calibration and a simulation of it is not like for like."""
+    out = []
+    for run in runs:
+        hover = run.manifest.sections.get("hover")
+        line = hover_difference_line(hover)
+        if line is None:
+            continue
+        off = hover.get("found_hover_n") is None or abs(hover["difference_pct"]) > CALIBRATE_OVER_PCT
+        out.append(Paragraph(f"{run.label}: {line}", flag=off))
+    return out

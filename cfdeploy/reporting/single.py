@@ -7,6 +7,7 @@ from typing import Any
 from cfdeploy.record.run_data import RunData
 from cfdeploy.reporting.document import Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
+from cfdeploy.reporting.hover import takeoff_paragraphs
 from cfdeploy.reporting.tables import TIMING_NOTE, events_table, metrics_table, runs_table, timing_rows
 from sim.plants import PLANTS
 
@@ -18,6 +19,7 @@ def single_report(run: RunData) -> Document:
     if run.kind == "import":
         source = run.manifest.sections.get("source") or {}
         doc.sections[-1].blocks.append(Paragraph("Imported: " + "; ".join(str(n) for n in source.get("notes", []))))
+    doc.sections[-1].blocks.extend(takeoff_paragraphs([run]))
     blocks: list[Any] = []
     if run.metrics.overall:
         blocks.append(metrics_table(run))

@@ -17,9 +17,10 @@ Two schedules and two supervisors make every run:
   on the deadline grid, so a silent link still gets a decision every period.
 - :class:`ProfileSupervisor` (simulation, :func:`run_loop`): the profile's
   reference, the monitor's fault policy, the command applied as it is; after
-  a :class:`LeadIn` where the run has one (the realistic dry run's take-off:
-  its ticks' references, then the profile's, and a ``phase`` column).
-- ``cfdeploy.session.flight.SafetySupervisor`` (a vehicle): the safety machine's
+  a :class:`LeadIn` where the run has one (the realistic dry run's take-off,
+  flown by the flight's safety machine for as many ticks as it takes; then the
+  profile's, and a ``phase`` column).
+- ``cfdeploy.session.flight_loop.SafetySupervisor`` (a vehicle): the safety machine's
   reference and command, every tick.
 
 Overrun policy ("skip, never burst"): a tick that starts a whole period or
@@ -205,53 +206,73 @@ class Supervisor(Protocol):
 
 
 PHASE_COLUMN = "phase"  # the column a run with a lead-in logs (the codes of log.csv's "phase", as a flight's)
+APPLIED_COLUMN = "u_applied"  # and the command the plant got (the lead-in's, or the policy's: u), in the plant's input unit
+LEAD_IN_COLUMNS = (PHASE_COLUMN, APPLIED_COLUMN)
 
 
 @dataclass(frozen=True)
-class LeadIn:
-    """Ticks a simulation flies before its profile, as a flight does (the realistic dry run's take-off).
+class LeadDecision:
+    """What a lead-in made of one of its ticks: the command to apply (the plant's input), the row's reference and
+    phase code, whether the observation builder holds its integral on the next tick, whether the lead-in is over
+    (this tick is the profile's first, as a flight's FLYING begins on the tick that ends its TAKEOFF), and the event
+    that ends the run instead (None: none)."""
 
-    ``references``: one per tick, from the run's first; the profile's ticks
-    follow, its time from the first of them. The log gets a ``phase``
-    column: ``phase`` on these ticks, ``profile_phase`` on the profile's.
-    ``hold_integral(y_meas)``, asked after each of these ticks with its
-    measured output, says whether the observation builder holds its integral
-    on the next one (``ObservationBuilder.hold_integral``); it holds on the
-    first, and never on the profile's.
+    u: float
+    reference: float
+    phase: int
+    hold_integral: bool
+    over: bool
+    failed: Event | None = None
+
+
+class LeadIn(Protocol):
+    """Ticks a simulation flies before its profile, as a flight does (the realistic dry run's take-off, which the
+    flight's own safety machine flies: ``cfdeploy.session.dry_run_takeoff``), for as many ticks as it takes.
+
+    ``reference(t_s)``: the policy's reference on the tick (None: the policy is not asked); ``decide`` then turns
+    the policy's action into the tick's ``LeadDecision``. The tick that is ``over`` is the profile's first, the
+    profile's time from it; the log gets a ``phase`` column, ``profile_phase`` on the profile's.
+    ``max_ticks`` bounds it: a lead-in that is not over by then ends the run.
     """
 
-    references: tuple[float, ...]
-    phase: int
     profile_phase: int
-    hold_integral: Callable[[float], bool]
+    max_ticks: int
+
+    def reference(self, t_s: float) -> float | None: ...
+
+    def decide(self, t_s: float, measurement: Measurement, u: float) -> LeadDecision: ...
 
 
 class ProfileSupervisor:
     """The simulation's: the profile's references, the monitor's fault policy, the command applied as it is.
 
-    With a ``lead_in``: its ticks first (their references, the integral held
-    as it says, through ``builder``), then the profile's.
+    With a ``lead_in``: its ticks first, decided by it (``LeadIn``: the integral held as it says, through
+    ``builder``), then the profile's.
     """
 
     def __init__(self, backend: Backend, clock, profile: Profile, rate_hz: float, n_ticks: int, monitor: Monitor | None = None,
                  progress: Callable[[float], None] | None = None, lead_in: LeadIn | None = None,
                  builder: ObservationBuilder | None = None):
         dt = 1.0 / rate_hz
-        lead = lead_in.references if lead_in is not None else ()
-        self.references = [*lead, *(profile.reference(k * dt) for k in range(n_ticks))]
-        self.n_ticks, self.progress = len(self.references), progress
-        self.lead_in, self.n_lead, self.builder = lead_in, len(lead), builder
+        self.references = [profile.reference(k * dt) for k in range(n_ticks)]
+        self.n_profile = n_ticks
+        self.n_ticks = n_ticks + (lead_in.max_ticks if lead_in is not None else 0)
+        self.progress = progress
+        self.lead_in, self.builder = lead_in, builder
+        self.n_lead: int | None = None if lead_in is not None else 0  # the lead-in's ticks, once it is over
         if lead_in is not None and builder is None:
             raise ValueError("a lead-in holds the integral through the observation builder: give it")
-        if lead:
-            builder.hold_integral = True  # from the first tick, as a flight's take-off (SafetySupervisor)
         self.check = monitor.check if monitor is not None else None
         self._truth, self._apply, self._now = backend.truth, backend.apply, clock.now  # bound once: they run every tick
 
-    def reference(self, tick: Tick) -> float:
-        return self.references[tick[0]]
+    def reference(self, tick: Tick) -> float | None:
+        if self.n_lead is None:
+            return self.lead_in.reference(tick[2])
+        return self.references[tick[0] - self.n_lead]
 
     def decide(self, tick: Tick, measurement: Measurement | None, r: float | None, u: float, result: LoopResult) -> Decision:
+        if self.n_lead is None:
+            return self._decide_lead(tick, measurement, u, result)
         y_meas = measurement.signals["y"]
         y_true = self._truth()
         y = y_meas if y_true is None else y_true
@@ -261,16 +282,28 @@ class ProfileSupervisor:
         else:
             result.events.append(event)
             result.status = STATUS_BY_EVENT.get(event.kind, "fault")
-        if self.progress is not None and ((tick[0] + 1) & 255) == 0:
-            self.progress((tick[0] + 1) / self.n_ticks)
-        lead_in = self.lead_in
-        if lead_in is None:
-            return r, y, y_meas, (), event is not None
-        k = tick[0]
-        if k < self.n_lead:
-            self.builder.hold_integral = lead_in.hold_integral(y_meas) and k + 1 < self.n_lead
-            return r, y, y_meas, (lead_in.phase,), event is not None
-        return r, y, y_meas, (lead_in.profile_phase,), event is not None
+        k = tick[0] - self.n_lead
+        if self.progress is not None and ((k + 1) & 255) == 0:
+            self.progress((k + 1) / self.n_profile)
+        over = event is not None or k + 1 >= self.n_profile
+        return r, y, y_meas, (() if self.lead_in is None else (self.lead_in.profile_phase, u if event is None else math.nan)), over
+
+    def _decide_lead(self, tick: Tick, measurement: Measurement | None, u: float, result: LoopResult) -> Decision:
+        decision = self.lead_in.decide(tick[2], measurement, u)
+        self._apply(decision.u, self._now())
+        self.builder.hold_integral = decision.hold_integral
+        y_meas = measurement.signals["y"]
+        y_true = self._truth()
+        failed = decision.failed
+        if failed is None and tick[0] + 1 >= self.lead_in.max_ticks and not decision.over:
+            failed = Event(tick[2], "lead_in_too_long", f"the lead-in was not over after {self.lead_in.max_ticks} ticks")
+        if failed is not None:
+            result.events.append(failed)
+            result.status = STATUS_BY_EVENT.get(failed.kind, "fault")
+        elif decision.over:
+            self.n_lead = tick[0]  # the tick the lead-in ends on is the profile's first (a flight's FLYING begins there)
+        return (decision.reference, (y_meas if y_true is None else y_true), y_meas, (decision.phase, decision.u),
+                failed is not None)
 
 
 def run_ticks(backend, controller: Controller, builder: ObservationBuilder, schedule: Schedule, supervisor: Supervisor,
@@ -337,7 +370,7 @@ def run_loop(
     """
     n_ticks = int(round(profile.duration_s * rate_hz))
     columns = loop_columns([o.name for o in builder.spec])
-    result = LoopResult(columns + [PHASE_COLUMN] if lead_in is not None else columns, [])
+    result = LoopResult(columns + list(LEAD_IN_COLUMNS) if lead_in is not None else columns, [])
     supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress, lead_in, builder)
     schedule = DeadlineSchedule(clock, rate_hz, supervisor.n_ticks, max_overruns)
     try:

@@ -56,3 +56,6 @@ TERMINAL = (Phase.DISARMED, Phase.EMERGENCY_STOP)
 
 # log.csv's "phase" column: a flight's every row, and the realistic dry run's (its take-off, then its profile)
 PHASE_CODES = {phase.value: i for i, phase in enumerate(Phase)}
+# the take-off's rows (LIFTOFF's, then TAKEOFF's): step 1 of a flight, and of the realistic dry run, is measured from
+# the altitude at the first of them (the floor)
+TAKEOFF_CODES = (PHASE_CODES[Phase.LIFTOFF.value], PHASE_CODES[Phase.TAKEOFF.value])

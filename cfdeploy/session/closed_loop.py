@@ -18,11 +18,10 @@ import numpy as np
 from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
 from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
-from cfdeploy.runtime.loop import PHASE_COLUMN, DivergenceMonitor, LeadIn, LoopResult, loop_columns, run_loop
+from cfdeploy.runtime.loop import LEAD_IN_COLUMNS, DivergenceMonitor, LeadIn, LoopResult, loop_columns, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
-from cfdeploy.safety.phases import PHASE_CODES, Phase
-from cfdeploy.safety.takeoff import Takeoff
+from cfdeploy.session.dry_run_takeoff import MachineTakeoff
 from cfdeploy.session.sim_run import SimRun
 from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import ActuatorLimits, InputDelay, InputDynamics, InputGain, compose
@@ -36,17 +35,18 @@ STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; dis
 
 
 def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False,
-                takeoff: bool = True) -> LoopResult:
+                takeoff: bool = True, lead_in: LeadIn | None = None) -> LoopResult:
     """One pass of the loop: the plant backend, the run's controller, the given profile.
 
-    On the realistic vehicle the flight's take-off comes first (``SimRun.takeoff``,
-    ``takeoff_lead_in``: its rows have a ``phase`` column, as a flight's log);
-    ``takeoff`` False leaves it out (the margin tests' step from the floor).
+    On the realistic vehicle the flight's take-off comes first (``takeoff_lead_in``: the flight's safety machine
+    flies it; its rows have a ``phase`` column, as a flight's log); ``takeoff`` False leaves it out (the margin
+    tests' step from the floor). ``lead_in``: that take-off, made beforehand (to read what it found afterwards).
     """
     controller = run.controller
     builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
     clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
-    lead_in = takeoff_lead_in(run.takeoff(profile), run.rate_hz) if takeoff else None
+    if lead_in is None and takeoff:
+        lead_in = takeoff_lead_in(run, profile)
     with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
         return run_loop(
             backend, controller, builder, profile, clock, run.rate_hz, "y",
@@ -54,22 +54,20 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
         )
 
 
-def takeoff_lead_in(takeoff: Takeoff | None, rate_hz: float) -> LeadIn | None:
-    """The loop's ticks of a flight's take-off: its ramp tick by tick, logged as TAKEOFF, the profile's as FLYING,
-    the integral held until lift-off by the flight's own rule (``LiftoffWatch``) on the measured altitude."""
+def takeoff_lead_in(run: SimRun, profile: Profile | None = None) -> MachineTakeoff | None:
+    """The flight's take-off before ``profile`` (default: the run's), flown by the flight's safety machine, or None
+    where the run flies none (``SimRun.takeoff``: the realistic vehicle, a first level above the floor)."""
+    takeoff = run.takeoff(profile)
     if takeoff is None:
         return None
-    references = takeoff.references(rate_hz)
-    if not references:
-        return None
-    return LeadIn(references, PHASE_CODES[Phase.TAKEOFF.value], PHASE_CODES[Phase.FLYING.value],
-                  takeoff.liftoff_watch().on_the_floor)
+    return MachineTakeoff(run.vehicle_calibration, takeoff.level_m, run.rate_hz, takeoff.limits)
 
 
 def loop_columns_of(run: SimRun, profile: Profile | None = None) -> list[str]:
-    """The columns of ``closed_loop``'s rows for ``profile`` (default: the run's): the loop's, and "phase" after a take-off."""
+    """The columns of ``closed_loop``'s rows for ``profile`` (default: the run's): the loop's, and after a take-off
+    "phase" and "u_applied" (what the plant got: the take-off's command, or the policy's)."""
     columns = loop_columns([o.name for o in run.controller.card.observations])
-    return columns + [PHASE_COLUMN] if takeoff_lead_in(run.takeoff(profile), run.rate_hz) is not None else columns
+    return columns + list(LEAD_IN_COLUMNS) if run.takeoff(profile) is not None else columns
 
 
 LIMIT_CYCLE_GROWTH = 2.0  # a loop that already oscillates loses stability where its swing passes twice its own

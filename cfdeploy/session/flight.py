@@ -292,5 +292,5 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
 
     # The backend again: what it changed on the vehicle and put back.
     session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=exit_code,
-                   backend=backend.describe(), reboots=reboots, takeoff=machine.hover_record())
+                   backend=backend.describe(), reboots=reboots, hover=machine.hover_record())
     return FlightOutcome(session.path, exit_code, metrics.to_dict(), not_restored=left)

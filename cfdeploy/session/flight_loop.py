@@ -34,7 +34,7 @@ from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine, Telemetry
-from cfdeploy.safety.phases import PHASE_CODES  # log.csv's "phase" column
+from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES  # log.csv's "phase" column; the take-off's rows
 from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, uplink_age_s
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
@@ -207,7 +207,7 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
 
     The take-off hands the profile a vehicle already most of the way to its
     first level, so step 1 is measured from where the take-off began (the
-    estimate's z at TAKEOFF's first row with one: ``takeoff_floor``), as a
+    estimate's z at LIFTOFF's first row with one: ``takeoff_floor``), as a
     simulation measures it from rest; its times still count from the
     profile's start, when the reference reached the level. A flight with no
     such row measures it from the profile's first sample
@@ -216,5 +216,5 @@ def profile_metrics(result: FlightResult, rate_hz: float) -> dict[str, Any] | No
     if result.fly_t_s is None:
         return None
     return profile_phase_metrics(result.array("t"), result.array("phase"), result.array("r"), result.array("y"), result.array("u"),
-                                 PHASE_CODES[Phase.FLYING.value], PHASE_CODES[Phase.TAKEOFF.value], period_s=1.0 / rate_hz,
+                                 PHASE_CODES[Phase.FLYING.value], TAKEOFF_CODES, period_s=1.0 / rate_hz,
                                  t0_s=result.fly_t_s)

@@ -5,11 +5,14 @@ log), feeds each tick's observation to the policy and compares, tick by
 tick, the command that was sent with the policy's. Where something other
 than the policy decided, the tick is marked with what decided:
 
-- a flight's phases other than FLYING (take-off, landing, a failsafe
-  landing; and the ground phases, where the policy does not run), from
-  log.csv's ``phase`` column;
+- a flight's phases other than FLYING (lift-off, take-off, landing, a
+  failsafe landing; and the ground phases, where the policy does not run),
+  from log.csv's ``phase`` column;
 - the safety machine's clamp or rate limit: the thrust sent (``thrust``, N)
-  is not ``hover + thrust_scale * u`` (``safety clip``).
+  is not ``hover + thrust_scale * (hover / calibration's hover) * u``, the
+  hover the take-off found (the manifest's ``takeoff``), or the
+  calibration's for a flight from before the take-off measured it
+  (``safety clip``).
 
 The figure is the largest difference over the ticks the policy decided.
 A float32 graph rounds its command to about ``ROUNDING_SHARE`` of the action
@@ -268,8 +271,16 @@ def replay_run(run_dir: Path, policy: str | Path) -> Replay:
             scale = _find(run.manifest.sections, "thrust_scale") or 1.0
             if hover is None:
                 raise BadInput(f"{run.path}: a flight log without the hover thrust in its manifest; cannot tell the thrust sent")
+            takeoff = run.manifest.sections.get("hover") or {}
+            if takeoff.get("found_hover_n") is not None:
+                # The profile flew on the hover its take-off found, the policy's deviation scaled with it.
+                found = float(takeoff["found_hover_n"])
+                scale, hover = float(scale) * found / float(takeoff["calibration_hover_n"]), found
+                notes.append(f"the command sent: (thrust - {hover:g} N, the hover the take-off found) / "
+                             f"{scale:g} (thrust_scale x found / calibration's hover)")
+            else:
+                notes.append(f"the command sent: (thrust - {float(hover):g} N hover) / thrust_scale {float(scale):g}")
             u_sent = (np.asarray(columns["thrust"], dtype=float) - float(hover)) / float(scale)
-            notes.append(f"the command sent: (thrust - {float(hover):g} N hover) / thrust_scale {float(scale):g}")
     decided = deciders(phase_names, u_logged, u_sent, bound) if run.manifest.kind != "import" else [FOREIGN] * len(u_logged)
     return Replay(run.path, policy, run.manifest.kind, np.asarray(columns.get("tick", np.arange(len(u_logged)))),
                   np.asarray(columns["t"]), u_sent, u_logged, u_policy, decided, bound, notes, differences)

@@ -74,11 +74,11 @@ class SimRun:
         """The flight's take-off this run flies before ``profile`` (default: its own), or None.
 
         The realistic vehicle (the dry run of a flight) flies it where the
-        profile's first level is above the floor: the reference ramps from the
-        floor to that level at the flight's take-off rate, the integral held
-        until lift-off (``cfdeploy.safety.takeoff``, with the flight's default
-        ``SafetyLimits``). The reduced model and the other plants fly none:
-        their step 1 is a step from rest at t = 0, the study's.
+        profile's first level is above the floor, as the flight's safety
+        machine flies it (``cfdeploy.session.dry_run_takeoff``, with the
+        flight's default ``SafetyLimits``): the thrust ramp until it lifts off,
+        then the reference ramp to that level. The reduced model and the other
+        plants fly none: their step 1 is a step from rest at t = 0, the study's.
         """
         if self.vehicle_calibration is None or self.floor_z_m is None:
             return None

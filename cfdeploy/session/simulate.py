@@ -25,10 +25,10 @@ from cfdeploy.record import Manifest, Metrics
 from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.runtime.loop import OVERRUN_POLICY, PHASE_COLUMN, LoopResult
+from cfdeploy.runtime.loop import APPLIED_COLUMN, OVERRUN_POLICY, PHASE_COLUMN, LoopResult
 from cfdeploy.runtime.profiles import load_profile
-from cfdeploy.safety.phases import PHASE_CODES, Phase
-from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, margin_tests
+from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES, Phase
+from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, margin_tests, takeoff_lead_in
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.session.sim_run import PerturbationOptions, SimConfig, SimRun
 from cfdeploy.vehicles.plant import PlantBackend
@@ -242,7 +242,7 @@ def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
 
 def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
     units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit, "u": spec.input_unit,
-             "late": "ms", "compute": "ms", "meas_age": "ms", PHASE_COLUMN: "code"}
+             "late": "ms", "compute": "ms", "meas_age": "ms", PHASE_COLUMN: "code", APPLIED_COLUMN: spec.input_unit}
     for obs in controller.card.observations:
         units[f"obs.{obs.name}"] = obs.unit
     return units
@@ -260,7 +260,7 @@ def _plant_record(run: SimRun) -> dict[str, Any]:
 def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
     cfg = run.config
     takeoff = run.takeoff()
-    flown_first = {} if takeoff is None else {"takeoff": takeoff.describe(run.rate_hz), "phase_codes": PHASE_CODES}
+    flown_first = {} if takeoff is None else {"takeoff": takeoff.describe(), "phase_codes": PHASE_CODES}
     return Manifest(
         kind="sim", status="running", plant=_plant_record(run),
         controller={**run.controller.describe(), "card": run.controller.card.to_dict()},
@@ -289,7 +289,7 @@ def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metric
             if PHASE_COLUMN in result.columns:
                 # The flight's take-off first (the realistic dry run): measured as a flight is, over the profile's rows.
                 measured = profile_phase_metrics(t, result.array(PHASE_COLUMN), r, y, u, PHASE_CODES[Phase.FLYING.value],
-                                                 PHASE_CODES[Phase.TAKEOFF.value], period_s=1.0 / run.rate_hz,
+                                                 TAKEOFF_CODES, period_s=1.0 / run.rate_hz,
                                                  margins=metrics.margins)
                 if measured is not None:
                     measured["scope"] += "; the take-off before it (the flight's) is in the log, not in the metrics"
@@ -326,8 +326,9 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
     label = f"{plant}-{run.controller_label}-{run.scenario.name}-{run.profile.name}"
     session = RunSession.claim(_manifest(run, PlantBackend(run.plant).describe()), cfg.out, cfg.runs_root, label)
     with session.guard():  # from here an exception marks the manifest "failed" (RunFailed: one line, exit 1)
+        lead_in = takeoff_lead_in(run)  # the flight's take-off first, on the realistic vehicle
         with session.log(loop_columns_of(run), _units(run.spec, run.controller)) as log:
-            result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime)
+            result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime, lead_in=lead_in)
         metrics = measure_run(run, result, margins=cfg.margins)
 
     def plot(path: Path) -> None:
@@ -336,5 +337,6 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
                  run.title + ("" if metrics.stable else "  (UNSTABLE)"), y_meas=result.array("y_meas"),
                  u_bounds=run.spec.u_bounds, events=[e.to_dict() for e in metrics.events])
 
-    session.finish(metrics, result.status, plot=plot if result.rows else None)
+    flown = {} if lead_in is None else {"takeoff": {**session.manifest.sections["takeoff"], **lead_in.describe()}}
+    session.finish(metrics, result.status, plot=plot if result.rows else None, **flown)
     return RunOutcome(session.path, result.status, metrics.to_dict())

@@ -66,7 +66,7 @@ class VehicleState:
     emergency_stopped: bool
     watchdog: str
     supervisor_info: int
-    setpoint_count: int
+    setpoint_count: int  # since the device started, over every boot
     unsupported_setpoint_count: int
     log_blocks_started: int
     packets_in: int
@@ -124,6 +124,7 @@ class VirtualCrazyflie(VirtualDevice):
         self._range_rng = random.Random(self._seed + 1)
         self._telemetry_silent = False  # inside a telemetry gap (LinkFaults.telemetry_gap_at_s) now
         self.reboots = 0  # how often the STM32 has booted since start (the power switch, reboot())
+        self._setpoints_before_boot = 0  # the firmware counts its setpoints from boot; the state, since start
         # One object per CRTP service, as cflib's client has them (cf.log, cf.param, cf.commander...).
         self.log = LogService(self._log_values)
         self.param = ParamService(self.protocol_version, self._param_written)
@@ -173,7 +174,7 @@ class VirtualCrazyflie(VirtualDevice):
                 emergency_stopped=fw.emergency_stopped,
                 watchdog=fw.watchdog,
                 supervisor_info=fw.info_bits(),
-                setpoint_count=fw.setpoint_count,
+                setpoint_count=self._setpoints_before_boot + fw.setpoint_count,
                 unsupported_setpoint_count=fw.unsupported_setpoint_count,
                 log_blocks_started=self.log.blocks_started,
                 socket_open=self._sock is not None,
@@ -193,6 +194,7 @@ class VirtualCrazyflie(VirtualDevice):
     def _boot(self, now: float) -> None:
         """The STM32 boots (under the lock): the firmware as after power-on, no log blocks, the params as stored."""
         self._advance_plant(now)
+        self._setpoints_before_boot += self.firmware.setpoint_count
         self.firmware.reboot(now)
         self.log.reset()
         self.param.reset()
