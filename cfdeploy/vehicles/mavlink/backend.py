@@ -92,7 +92,10 @@ PX4_PRESTREAM_S = 1.1  # PX4 switches to OFFBOARD only after a second of setpoin
 CONFIRM_TIMEOUT_S = 2.0  # for a HEARTBEAT to confirm armed / disarmed
 DISARM_TIMEOUT_S = 3.0  # the autopilot's land detector takes about 1 s to agree it is down
 DISARM_RETRY_S = 0.25
-HOVER_TOLERANCE = 0.1  # |calibration's hover throttle - the autopilot's| allowed
+# |the autopilot's hover throttle / the calibration's - 1| allowed: the take-off finds the hover the vehicle has
+# (docs/safety.md, "The take-off"), as far off as the study's own Crazyflie is from its default calibration (35 %);
+# further, the calibration is of another vehicle (its mass and maximum thrust too).
+HOVER_TOLERANCE = 0.4
 
 
 @dataclass
@@ -126,7 +129,7 @@ class MavlinkBackend:
     connect_timeout_s : the HEARTBEAT and the first fresh altitude must come within this.
     rate_hz : the loop's rate: LOCAL_POSITION_NED and GLOBAL_POSITION_INT are asked for at it.
     watchdog_s : ``link_alive`` turns False when the newest altitude is older than this.
-    hover_tolerance : refuse when the autopilot's hover throttle and the calibration's differ by more.
+    hover_tolerance : refuse when the autopilot's hover throttle and the calibration's differ by more than this share of the calibration's.
     """
 
     name = "mavlink"

@@ -149,10 +149,11 @@ class VehicleSetup:
     def check_hover(self) -> None:
         name = self.profile.hover_param
         hover = self.parameters[name]
-        if not (math.isfinite(hover) and abs(hover - self.calibration.hover_throttle) <= self.hover_tolerance):
+        expected = self.calibration.hover_throttle
+        if not (math.isfinite(hover) and abs(hover / expected - 1.0) <= self.hover_tolerance):
             raise BadInput(
-                f"--calibration {self.calibration.name}: its hover throttle {self.calibration.hover_throttle:.3f} and the autopilot's "
-                f"{name} = {hover:.3f} differ by more than {self.hover_tolerance:g}: fly with a calibration of this vehicle"
+                f"--calibration {self.calibration.name}: its hover throttle {expected:.3f} and the autopilot's "
+                f"{name} = {hover:.3f} differ by more than {100 * self.hover_tolerance:g} %: fly with a calibration of this vehicle"
             )
 
     def request_streams(self, rate_hz: float) -> None:
