@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 from typing import Any, Callable
 
-import control
 import numpy as np
 
 from cfdeploy.runtime.card import ObservationSpec
@@ -40,12 +39,14 @@ from sim.plants.base import LinearModel
 NO_MARGIN = "the loop is unstable at the nominal gain and delay: it has no margin (0, measured, not a fallback)"
 
 
-def loop_transfer(model: LinearModel, observations: tuple[ObservationSpec, ...], gain: np.ndarray, period_s: float) -> control.StateSpace:
-    """L(z), the sampled loop broken at the plant input (negative-feedback convention).
+def loop_transfer(model: LinearModel, observations: tuple[ObservationSpec, ...], gain: np.ndarray, period_s: float):
+    """L(z), the sampled loop broken at the plant input (negative-feedback convention), a ``control.StateSpace``.
 
     With the loop broken, the plant is driven by v; the controller's command
     is u = -L v, so the closed loop is stable when 1 + L has no unstable zeros.
     """
+    import control  # a second of import (scipy.signal, pyplot): loaded by the runs that compute linear margins, no others
+
     n = model.A.shape[0]
     plant_d = control.c2d(control.ss(model.A, model.B.reshape(-1, 1), np.eye(n), np.zeros((n, 1))), period_s, method="zoh")
     C = model.C
@@ -92,6 +93,8 @@ def policy_jacobian(act: Callable[[list[float]], float], point: np.ndarray, step
 
 
 def linear_margins(model: LinearModel, observations: tuple[ObservationSpec, ...], gain: np.ndarray, period_s: float) -> dict[str, Any]:
+    import control  # as in loop_transfer
+
     L = loop_transfer(model, observations, gain, period_s)
     gm, pm, _, wpc, wgc, _ = control.stability_margins(L, returnall=True)
     gm, pm, wpc, wgc = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (gm, pm, wpc, wgc))

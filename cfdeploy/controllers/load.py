@@ -14,9 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import onnx
-
-from cfdeploy.controllers.onnx_io import card_of, load_model
+from cfdeploy.controllers.onnx_file import OnnxFile, card_from_metadata, read_onnx
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.planner import PlannerController
 from cfdeploy.runtime.card import ModelCard
@@ -47,18 +45,18 @@ def resolve_policy(policy: str | Path, plant: str | None) -> Path:
 
 @dataclass(frozen=True)
 class ModelFile:
-    """An ONNX file parsed once: the graph and its card (structurally checked, not yet against a plant)."""
+    """An ONNX file read once: the file and its card (structurally checked, not yet against a plant)."""
 
     path: Path
-    model: onnx.ModelProto
+    model: OnnxFile
     card: ModelCard
 
 
 def open_model(path: str | Path) -> ModelFile:
     """Parse an ONNX controller file and read its card; ``BadInput`` for a missing file, a non-model or a bad card."""
     path = Path(path)
-    model = load_model(path)
-    return ModelFile(path, model, card_of(model, path.name))
+    model = read_onnx(path)
+    return ModelFile(path, model, card_from_metadata(model.metadata, path.name))
 
 
 def read_card(path: str | Path) -> ModelCard:

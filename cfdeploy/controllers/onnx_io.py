@@ -7,17 +7,16 @@ never trusts the file: a missing, malformed or unparsable card is a
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from cfdeploy.runtime.card import ModelCard, card_from_dict
+from cfdeploy.controllers.onnx_file import CARD_KEY, card_from_metadata
+from cfdeploy.runtime.card import ModelCard
 from cfdeploy.runtime.errors import BadInput
 
-CARD_KEY = "cfdeploy.card"
 OPSET = 18
 
 
@@ -56,24 +55,7 @@ def load_model(path: Path) -> onnx.ModelProto:
 
 
 def card_of(model: onnx.ModelProto, name: str = "model") -> ModelCard:
-    raw = {p.key: p.value for p in model.metadata_props}.get(CARD_KEY)
-    if raw is None:
-        raise BadInput(f"{name} has no model card (metadata key {CARD_KEY!r}); cfdeploy runs only models exported with one")
-    try:
-        data = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise BadInput(f"{name}: the model card is not valid JSON ({exc.msg} at char {exc.pos})") from None
-    return card_from_dict(data)
-
-
-def non_finite_weights(model: onnx.ModelProto) -> list[str]:
-    """Names of initialisers holding NaN or infinity."""
-    bad = []
-    for init in model.graph.initializer:
-        values = numpy_helper.to_array(init)
-        if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
-            bad.append(init.name)
-    return bad
+    return card_from_metadata({p.key: p.value for p in model.metadata_props}, name)
 
 
 def linear_policy_graph(gain: np.ndarray, low: float, high: float, card: ModelCard) -> onnx.ModelProto:

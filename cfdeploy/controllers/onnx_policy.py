@@ -12,10 +12,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 
-from cfdeploy.controllers.onnx_io import card_of, load_model, non_finite_weights
+from cfdeploy.controllers.onnx_file import OnnxFile, card_from_metadata, read_onnx
 from cfdeploy.runtime.card import check_card
 from cfdeploy.runtime.errors import BadInput
 from sim.plants.base import PlantSpec
@@ -32,13 +31,14 @@ def latency_session_options() -> ort.SessionOptions:
     return options
 
 
-def latency_session(model, name: str) -> ort.InferenceSession:
+def latency_session(model: OnnxFile, name: str) -> ort.InferenceSession:
     """A session set for latency on a checked graph: non-finite weights and graphs onnxruntime refuses are one line."""
-    bad = non_finite_weights(model)
-    if bad:
-        raise BadInput(f"{name}: weight {bad[0]!r} holds NaN or infinity")
+    if model.non_finite:
+        raise BadInput(f"{name}: weight {model.non_finite[0]!r} holds NaN or infinity")
     try:
-        return ort.InferenceSession(model.SerializeToString(), latency_session_options(), providers=["CPUExecutionProvider"])
+        # Weights kept in a file beside the model: onnxruntime finds them from the model's path.
+        source = str(model.path) if model.external else model.data
+        return ort.InferenceSession(source, latency_session_options(), providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime's errors for an invalid graph
         raise BadInput(f"{name}: onnxruntime cannot load the graph ({str(exc).splitlines()[0][:200]})") from None
 
@@ -80,14 +80,14 @@ def bound_run(session: ort.InferenceSession, inputs: dict[str, np.ndarray], outp
 class OnnxController:
     """One ONNX graph as a controller: its card checked against ``spec``, its session set for latency.
 
-    ``model`` is the file already parsed (``cfdeploy.controllers.load.open_model``); without it the file is read here.
+    ``model`` is the file already read (``cfdeploy.controllers.load.open_model``); without it the file is read here.
     """
 
-    def __init__(self, path: Path, spec: PlantSpec, model: onnx.ModelProto | None = None):
+    def __init__(self, path: Path, spec: PlantSpec, model: OnnxFile | None = None):
         path = Path(path)
         if model is None:
-            model = load_model(path)
-        card = check_card(card_of(model, path.name), spec)
+            model = read_onnx(path)
+        card = check_card(card_from_metadata(model.metadata, path.name), spec)
         session = latency_session(model, path.name)
         inputs, outputs = session.get_inputs(), session.get_outputs()
         n_obs = len(card.observations)

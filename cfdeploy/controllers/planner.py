@@ -19,7 +19,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cfdeploy.controllers.onnx_io import card_of, load_model
+from cfdeploy.controllers.onnx_file import card_from_metadata, read_onnx
 from cfdeploy.controllers.onnx_policy import OnnxController, direct_run, latency_session
 from cfdeploy.runtime.card import check_card
 from cfdeploy.runtime.errors import BadInput
@@ -40,8 +40,8 @@ class PlannerController:
         path = prior.path.with_name(Path(info["file"]).name)
         if not path.is_file():
             raise BadInput(f"{prior.path.name}: its planner {path.name} is missing beside it (or run with --no-plan)")
-        model = load_model(path)
-        card = check_card(card_of(model, path.name), spec)
+        model = read_onnx(path)
+        card = check_card(card_from_metadata(model.metadata, path.name), spec)
         if card.export.get("role") != "planner" or card.observations != prior.card.observations or card.period_s != prior.card.period_s:
             raise BadInput(f"{path.name} is not the planner of {prior.path.name} (its card differs: role, observations or period)")
         session = latency_session(model, path.name)

@@ -11,11 +11,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # no screen needed; must precede pyplot
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def _two_panels() -> tuple[Figure, Any, Any]:
+    """A figure with the output above and the command below, drawn by Agg (no screen, and not pyplot's stack)."""
+    fig = Figure(figsize=(9, 6))
+    FigureCanvasAgg(fig)
+    ax_y, ax_u = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    return fig, ax_y, ax_u
 
 
 def plot_run(
@@ -32,7 +38,7 @@ def plot_run(
     u_bounds: tuple[float, float] | None = None,
     events: list[dict] | None = None,
 ) -> None:
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=(3, 2))
+    fig, ax_y, ax_u = _two_panels()
     if y_meas is not None and not np.allclose(y_meas, y):
         ax_y.plot(t, y_meas, color="0.75", lw=0.8, label="measured")
     ax_y.step(t, r, where="post", color="k", ls="--", lw=1.2, label="reference")
@@ -54,7 +60,6 @@ def plot_run(
     ax_y.legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 @dataclass
@@ -68,7 +73,7 @@ class Trace:
 def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | None, title: str, y_unit: str,
                 u_name: str, u_unit: str) -> bytes:
     """Reference and every trace's output above, every trace's command below, against time."""
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=(3, 2))
+    fig, ax_y, ax_u = _two_panels()
     if reference is not None:
         ax_y.step(reference[0], reference[1], where="post", color="k", ls="--", lw=1.2, label="reference")
     for i, trace in enumerate(traces):
@@ -90,5 +95,4 @@ def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | 
 def _png(fig: Any) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
     return buffer.getvalue()
