@@ -17,11 +17,11 @@ from sim.plants.crazyflie_realistic import (
     CrazyflieRealistic,
     calibration_from_dict,
     default_calibration,
-    fit_ground_effect,
     ground_effect_gain,
     load_calibration,
     save_calibration,
 )
+from sim.plants.ground_effect_fit import fit_ground_effect
 
 CAL = default_calibration()
 

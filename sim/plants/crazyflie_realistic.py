@@ -31,7 +31,7 @@ plant adds what the reduced model leaves out:
   first-order thrust lag (time constant ``thrust_tau_s``);
 - linear vertical drag;
 - ground effect, a smooth fit through +27 % at 4 cm, +4 % at 10 cm and +1 % at
-  20 cm (``ground_effect_gain``, ``fit_ground_effect``);
+  20 cm (``ground_effect_gain``; the fit: ``sim.plants.ground_effect_fit``);
 - the floor at z = 0: no penetration, the velocity is reset on contact, and the
   vehicle rests there while its thrust does not carry its weight;
 - a state estimate with white noise (seeded) that arrives through a delay line;
@@ -68,7 +68,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
 from sim.plants.calibration import checked_fields, read_calibration_json
@@ -270,26 +269,6 @@ def ground_effect_gain(z_m: float, floor: float, height_m: float, exponent: floa
         return 0.0
     z = z_m if z_m > 0.0 else 0.0
     return floor / (1.0 + (z / height_m) ** exponent)
-
-
-def fit_ground_effect(points: tuple[tuple[float, float], ...] = DESIGN_GROUND_EFFECT, floor: float = 1.0) -> tuple[float, float]:
-    """(height_m, exponent) of ``ground_effect_gain`` that best fit measured points.
-
-    ``points`` are (height in m, extra thrust fraction) pairs; ``floor`` is the
-    chosen g(0). The fit is least squares on the logarithm of the gain (relative
-    errors). With the default points and floor 1.0 it gives z_h = 0.0249 m and
-    n = 2.227, within 8 % of each point (docs/plants/crazyflie_realistic.md).
-    """
-    z = np.array([p[0] for p in points], dtype=float)
-    g = np.array([p[1] for p in points], dtype=float)
-    if np.any(z <= 0) or np.any(g <= 0) or np.any(g >= floor):
-        raise ValueError("ground-effect points need heights > 0 and gains between 0 and the floor gain")
-
-    def residual(p: np.ndarray) -> np.ndarray:
-        return np.log(floor / (1.0 + (z / p[0]) ** p[1])) - np.log(g)
-
-    result = least_squares(residual, x0=[float(np.median(z)) / 2.0, 2.0], bounds=([1e-4, 0.5], [1.0, 8.0]))
-    return float(result.x[0]), float(result.x[1])
 
 
 # -- the plant -------------------------------------------------------------------------
@@ -539,7 +518,6 @@ __all__ = [
     "UNCERTAINTY_FIELDS",
     "calibration_from_dict",
     "default_calibration",
-    "fit_ground_effect",
     "ground_effect_gain",
     "load_calibration",
     "save_calibration",
