@@ -15,6 +15,7 @@ import pytest
 
 from sim.plants import make_plant, plant_spec
 from sim.plants.auv import Auv
+from sim.plants.base import NonlinearPlant
 
 # The models of docs/study.md, written out again on purpose.
 M_CF = 0.027  # kg
@@ -132,6 +133,18 @@ def test_auv_result_does_not_depend_on_the_integration_step() -> None:
         final.append(plant.x.copy())
     assert np.max(np.abs(final[0])) > 1.0
     np.testing.assert_allclose(final[0], final[1], rtol=1e-6, atol=1e-9)
+
+
+def test_auv_written_out_rk4_is_the_textbook_rk4_to_the_last_bit() -> None:
+    """Auv.advance (its derivative written out over floats, for speed) is NonlinearPlant's RK4 over _derivative, bit for bit."""
+    fast, textbook = make_plant("auv"), make_plant("auv")
+    rng = np.random.default_rng(3)
+    for k in range(400):
+        u, d, dt = float(rng.uniform(-20.0, 20.0)), float(rng.normal()) * (k % 3 == 0), float(rng.choice([0.1, 0.0123, 0.3]))
+        fast.advance(u, dt, d)
+        NonlinearPlant.advance(textbook, u, dt, d)
+        assert fast.x.tolist() == textbook.x.tolist()
+    assert np.max(np.abs(fast.x)) > 1.0
 
 
 def test_auv_heading_keeps_turning_under_a_constant_rudder() -> None:
