@@ -4,15 +4,20 @@ Prints period and lateness p50/p99/max and overruns per rate, and the
 hypervisor's steal time over the run (Linux, /proc/stat): on a virtual
 machine a stall of the whole machine shows there, not in this process.
 Targets at 100 Hz: p99 lateness under 0.2 ms and zero overruns on a 2-core
-machine.
+machine; with two busy processes beside it (``--busy 2`` starts them, each
+``python -c "while True: pass"``, and stops them after): zero overruns in
+30 s and p99 lateness under 0.5 ms.
 
-    python benchmarks/loop_realtime.py [--seconds 30] [--rates 100,500]
+    python benchmarks/loop_realtime.py [--seconds 30] [--rates 100,500] [--busy 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import subprocess
+import sys
 
 import numpy as np
 from rich.console import Console
@@ -33,13 +38,27 @@ def steal_ms() -> float | None:
         return None
 
 
+@contextlib.contextmanager
+def busy_processes(count: int):
+    """``count`` processes that burn a CPU each (the load a shared machine puts beside the loop), stopped on the way out."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--rates", default="100,500")
+    parser.add_argument("--busy", type=int, default=0, help="busy processes to run beside the loop (e.g. 2 on a 2-core machine)")
     args = parser.parse_args()
     console = Console(width=160)
-    table = Table(title=f"real-time loop, {args.seconds:g} s per rate, crazyflie + LQI, spin before each deadline: 1.5 ms or 30 % of the period")
+    load = f", {args.busy} busy processes beside it" if args.busy else ""
+    table = Table(title=f"real-time loop, {args.seconds:g} s per rate, crazyflie + LQI, spin before each deadline: 1.5 ms or 30 % of the period{load}")
     for column in ("rate [Hz]", "ticks", "period p50 [ms]", "period p99 [ms]", "period max [ms]",
                    "late p50 [ms]", "late p99 [ms]", "late max [ms]", "overruns", "steal [ms]"):
         table.add_column(column, justify="right")
@@ -47,9 +66,10 @@ def main() -> None:
         run = prepare(SimConfig(plant="crazyflie", rate_hz=rate, margins=False))
         profile = Profile("hold", (0.0,), (0.5,), args.seconds)
         console.print(f"running {args.seconds:g} s at {rate:g} Hz ...")
-        steal0 = steal_ms()
-        result = closed_loop(run, run.plant, profile, realtime=True)
-        steal1 = steal_ms()
+        with busy_processes(args.busy):
+            steal0 = steal_ms()
+            result = closed_loop(run, run.plant, profile, realtime=True)
+            steal1 = steal_ms()
         late = result.array("late")
         period = np.diff(result.array("t")) * 1e3
         table.add_row(

@@ -65,9 +65,12 @@ def sim(
         run = prepare(config)
         show_progress = (realtime or run.profile.duration_s * run.rate_hz > 200_000) and err.is_interactive
         if show_progress:
-            with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
+            # Drawn from the loop's own progress calls (every 256 ticks), not by rich's refresh thread: a thread at
+            # normal priority that holds the interpreter stalls a --realtime loop whenever other work holds the CPUs.
+            with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True,
+                          auto_refresh=False) as bar:
                 task = bar.add_task("run", total=1.0)
-                outcome = execute(run, progress=lambda f: bar.update(task, completed=f))
+                outcome = execute(run, progress=lambda f: bar.update(task, completed=f, refresh=True))
         else:
             outcome = execute(run)
         if as_json:
