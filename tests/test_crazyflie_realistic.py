@@ -234,3 +234,18 @@ def test_it_is_a_plant_like_the_others_but_not_in_the_registry():
     with pytest.raises(KeyError, match="no parameter 'mass'"):
         CrazyflieRealistic().with_parameters(mass=0.03)
     assert all(isinstance(v, (int, float)) for v in CrazyflieRealistic().parameters().values())
+
+
+@pytest.mark.parametrize(("changes", "expected"), [
+    ({}, (10.73422981126129, 0.8385336978396984, 0.29017979999980253, 4.092491042494211, 4.1)),
+    ({"thrust_exponent": 0.66, "thrust_drift_per_s": 0.001, "vbat_compensation_lag_s": 0.1, "command_delay_s": 0.02},
+     (6.92266290918441, 0.4524765444197598, 0.28648340849215415, 4.092727247829441, 3.7943950626000253)),
+])
+def test_the_integration_lands_where_it_always_did_to_the_last_bit(changes, expected) -> None:
+    """advance() written out for speed: the state after 6 s of climbs, a sink and pushes is the one the method-per-stage
+    RK4 reached before (its figures pinned), with the thrust map's power law, the drift, the lagged reading and the delay."""
+    calibration = dataclasses.replace(CAL, **changes)
+    plant = CrazyflieRealistic(calibration, step_s=0.0025, seed=0)
+    for k in range(600):
+        plant.advance(calibration.hover_cmd() * (1.3 if k < 150 else 0.97 if k < 400 else 1.02), 0.01, 0.002 if k % 40 == 0 else 0.0)
+    assert (plant._z, plant._vz, plant._thrust, plant.vbat_rest_v, plant.vbat_read_v) == expected

@@ -386,7 +386,14 @@ class CrazyflieRealistic(Plant):
         return vz, force / p.mass_kg, dthrust
 
     def advance(self, u: float, duration_s: float, d: float = 0.0) -> None:
-        """Hold thrust command ``u`` (cmd) and external force ``d`` (N) for ``duration_s``."""
+        """Hold thrust command ``u`` (cmd) and external force ``d`` (N) for ``duration_s``.
+
+        RK4 in substeps of ``step_s`` over ``_derivative`` and ``thrust_target_n``
+        written out with what they read of the plant as locals: the same
+        operations in the same order (the same numbers to the last bit,
+        ``test_crazyflie_realistic``), without a method call or a property
+        per stage.
+        """
         if duration_s <= 0.0:
             return
         p = self.params
@@ -396,12 +403,34 @@ class CrazyflieRealistic(Plant):
         delayed = p.command_delay_s > 0.0
         if delayed:  # the motors act on u a delay after it is given, and on the earlier commands till then
             self._pending.append((self.t + p.command_delay_s, u))
-        f = self._derivative
         z, vz, thrust = self._z, self._vz, self._thrust
         discharge = p.vbat_discharge_v_per_s / p.thrust_full_n
         drifting, per_weight = p.drifting, 1.0 / p.weight_n
         lagged = p.vbat_compensation_lag_s > 0.0
         read_follows = 1.0 - math.exp(-h / p.vbat_compensation_lag_s) if lagged else 0.0  # per substep of h
+        floor, height, exponent = self._ge
+        mass, weight, drag, tau = p.mass_kg, p.mass_kg * p.gravity_mps2, p.drag_n_per_mps, p.thrust_tau_s
+        full, drop, compensation_v = p.thrust_full_n, p.vbat_drop_full_v + self.sag_v, p.vbat_compensation_v
+        linear_map, power, empty_v = p.thrust_exponent == 1.0, p.thrust_exponent, p.vbat_empty_v
+        vbat_rest, vbat_read, gain, drawn = self.vbat_rest_v, self.vbat_read_v, self._gain, self.load_drawn_s
+
+        def rates(z: float, vz: float, thrust: float, ratio: float) -> tuple[float, float, float]:
+            vbat = vbat_rest - drop * max(thrust, 0.0) / full  # vbat_for
+            available = max(vbat, 0.0) / compensation_v
+            if lagged and vbat_read > 0.0:
+                ratio *= max(vbat, 0.0) / vbat_read
+            if linear_map and gain == 1.0:
+                target = full * min(ratio, available)
+            else:
+                target = full * gain * min(ratio, available) ** power
+            ge = floor / (1.0 + ((z if z > 0.0 else 0.0) / height) ** exponent) if floor else 0.0
+            force = thrust * (1.0 + ge) - weight - drag * vz + d
+            dthrust = (target - thrust) / tau
+            if z <= 0.0 and vz <= 0.0 and force <= 0.0:
+                return 0.0, 0.0, dthrust  # resting on the floor: the floor carries the rest
+            return vz, force / mass, dthrust
+
+        half, sixth = 0.5 * h, h / 6.0
         t0 = self.t
         for i in range(n):
             if delayed:
@@ -409,27 +438,29 @@ class CrazyflieRealistic(Plant):
                 while self._pending and self._pending[0][0] <= due:
                     self._acting_cmd = self._pending.popleft()[1]
                 u = self._acting_cmd
-            k1 = f(z, vz, thrust, u, d)
-            k2 = f(z + 0.5 * h * k1[0], vz + 0.5 * h * k1[1], thrust + 0.5 * h * k1[2], u, d)
-            k3 = f(z + 0.5 * h * k2[0], vz + 0.5 * h * k2[1], thrust + 0.5 * h * k2[2], u, d)
-            k4 = f(z + h * k3[0], vz + h * k3[1], thrust + h * k3[2], u, d)
-            z += h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-            vz += h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-            thrust += h / 6.0 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            ratio = min(max(u / CMD_FULL, 0.0), 1.0)
+            a1, b1, c1 = rates(z, vz, thrust, ratio)
+            a2, b2, c2 = rates(z + half * a1, vz + half * b1, thrust + half * c1, ratio)
+            a3, b3, c3 = rates(z + half * a2, vz + half * b2, thrust + half * c2, ratio)
+            a4, b4, c4 = rates(z + h * a3, vz + h * b3, thrust + h * c3, ratio)
+            z += sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            vz += sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            thrust += sixth * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
             if z <= 0.0:  # the floor: no penetration, an inelastic contact
                 z = 0.0
                 if vz < 0.0:
                     vz = 0.0
             # The battery's rest voltage falls slowly with the charge drawn (Euler is plenty).
-            self.vbat_rest_v = max(p.vbat_empty_v, self.vbat_rest_v - discharge * max(thrust, 0.0) * h)
+            vbat_rest = max(empty_v, vbat_rest - discharge * max(thrust, 0.0) * h)
             if drifting:  # the gain the firmware's compensation leaves uncorrected drifts with the load drawn
-                self.load_drawn_s += max(thrust, 0.0) * per_weight * h
-                self._gain = p.thrust_gain(self.load_drawn_s)
+                drawn += max(thrust, 0.0) * per_weight * h
+                gain = p.thrust_gain(drawn)
             if lagged:  # the compensation's reading follows the voltage under load
-                self.vbat_read_v += (self.vbat_for(thrust) - self.vbat_read_v) * read_follows
+                vbat_read += (vbat_rest - drop * max(thrust, 0.0) / full - vbat_read) * read_follows
             self._z, self._vz, self._thrust = z, vz, thrust
             self.t = t0 + (i + 1) * h
             self._push_estimate()
+        self.vbat_rest_v, self.vbat_read_v, self._gain, self.load_drawn_s = vbat_rest, vbat_read, gain, drawn
 
     # -- the estimator ---------------------------------------------------------------
     def _push_estimate(self) -> None:
