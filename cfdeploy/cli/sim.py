@@ -14,7 +14,6 @@ from cfdeploy.cli.app import app, err, out
 from cfdeploy.cli.metrics_table import metrics_table
 from cfdeploy.cli.parsing import parse_floats, parse_scales
 from cfdeploy.reporting.format import fmt
-from cfdeploy.reporting.plot_process import plot_helper
 
 
 @app.command()
@@ -49,56 +48,55 @@ def sim(
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
 ) -> None:
     """Run a controller against a software plant and write a run directory."""
-    with plot_helper():  # matplotlib's import, in a helper process, beside this one's and the run's
-        from cfdeploy.session.simulate import PerturbationOptions, SimConfig, execute, prepare
+    from cfdeploy.session.simulate import PerturbationOptions, SimConfig, execute, prepare
 
-        config = SimConfig(
-            plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
-            realtime=realtime, seed=seed, Q=parse_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan,
-            planner_action=planner_action, vehicle=vehicle, calibration=calibration,
-            perturb=PerturbationOptions(
-                disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
-                noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,
-                unmodelled=unmodelled, scale=parse_scales(scale),
-            ),
+    config = SimConfig(
+        plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
+        realtime=realtime, seed=seed, Q=parse_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan,
+        planner_action=planner_action, vehicle=vehicle, calibration=calibration,
+        perturb=PerturbationOptions(
+            disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
+            noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,
+            unmodelled=unmodelled, scale=parse_scales(scale),
+        ),
+    )
+    run = prepare(config)
+    show_progress = (realtime or run.profile.duration_s * run.rate_hz > 200_000) and err.is_interactive
+    if show_progress:
+        # Drawn from the loop's own progress calls (every 256 ticks), not by rich's refresh thread: a thread at
+        # normal priority that holds the interpreter stalls a --realtime loop whenever other work holds the CPUs.
+        with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True,
+                      auto_refresh=False) as bar:
+            task = bar.add_task("run", total=1.0)
+            outcome = execute(run, progress=lambda f: bar.update(task, completed=f, refresh=True))
+    else:
+        outcome = execute(run)
+    if as_json:
+        sys.stdout.write(json.dumps(json.loads((outcome.path / "metrics.json").read_text()), indent=2) + "\n")
+    else:
+        metrics = outcome.metrics
+        if "overall" in metrics:
+            out.print(metrics_table(metrics, run.title))
+        timing = metrics["timing"]
+        out.print(
+            f"timing: period p50 {fmt(timing['period_ms_p50'])} ms, late p99 {fmt(timing['late_ms_p99'])} ms, "
+            f"overruns {timing['overruns']}"
         )
-        run = prepare(config)
-        show_progress = (realtime or run.profile.duration_s * run.rate_hz > 200_000) and err.is_interactive
-        if show_progress:
-            # Drawn from the loop's own progress calls (every 256 ticks), not by rich's refresh thread: a thread at
-            # normal priority that holds the interpreter stalls a --realtime loop whenever other work holds the CPUs.
-            with Progress(TextColumn("simulating"), BarColumn(), TimeRemainingColumn(), console=err, transient=True,
-                          auto_refresh=False) as bar:
-                task = bar.add_task("run", total=1.0)
-                outcome = execute(run, progress=lambda f: bar.update(task, completed=f, refresh=True))
-        else:
-            outcome = execute(run)
-        if as_json:
-            sys.stdout.write(json.dumps(json.loads((outcome.path / "metrics.json").read_text()), indent=2) + "\n")
-        else:
-            metrics = outcome.metrics
-            if "overall" in metrics:
-                out.print(metrics_table(metrics, run.title))
-            timing = metrics["timing"]
-            out.print(
-                f"timing: period p50 {fmt(timing['period_ms_p50'])} ms, late p99 {fmt(timing['late_ms_p99'])} ms, "
-                f"overruns {timing['overruns']}"
-            )
-            takeoff = run.takeoff()
-            if takeoff is not None:
-                out.print(f"take-off first, as a flight's: {fmt(takeoff.floor_z_m)} -> {fmt(takeoff.level_m)} m at "
-                          f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s ({fmt(takeoff.duration_s)} s), the integral held until lift-off; "
-                          "measured over the profile, t from its start, step 1 from the floor")
-        for event in outcome.metrics.get("events", []):
-            err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
-        if outcome.status == "unstable":
-            err.print("[bold red]the closed loop went unstable[/]: the run is marked unstable in metrics.json")
-        if outcome.status == "fault":
-            err.print("[bold red]the controller failed[/]: the run is marked fault in metrics.json")
-        err.print(f"run directory: {outcome.path}")
-        if outcome.status == "interrupted":
-            raise typer.Exit(130)
-        # One rule (README, "Exit codes"): a loop stopped before the profile's end, diverged (unstable) or broken by a
-        # non-finite value (fault), exits 1 with its run directory complete; a run to the end exits 0, stable or not.
-        if outcome.status in ("unstable", "fault"):
-            raise typer.Exit(1)
+        takeoff = run.takeoff()
+        if takeoff is not None:
+            out.print(f"take-off first, as a flight's: {fmt(takeoff.floor_z_m)} -> {fmt(takeoff.level_m)} m at "
+                      f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s ({fmt(takeoff.duration_s)} s), the integral held until lift-off; "
+                      "measured over the profile, t from its start, step 1 from the floor")
+    for event in outcome.metrics.get("events", []):
+        err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
+    if outcome.status == "unstable":
+        err.print("[bold red]the closed loop went unstable[/]: the run is marked unstable in metrics.json")
+    if outcome.status == "fault":
+        err.print("[bold red]the controller failed[/]: the run is marked fault in metrics.json")
+    err.print(f"run directory: {outcome.path}")
+    if outcome.status == "interrupted":
+        raise typer.Exit(130)
+    # One rule (README, "Exit codes"): a loop stopped before the profile's end, diverged (unstable) or broken by a
+    # non-finite value (fault), exits 1 with its run directory complete; a run to the end exits 0, stable or not.
+    if outcome.status in ("unstable", "fault"):
+        raise typer.Exit(1)

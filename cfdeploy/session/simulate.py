@@ -22,7 +22,7 @@ from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.planner import PLANNER_ACTIONS
 from cfdeploy.record import Manifest, Metrics
-from cfdeploy.reporting.plot_process import plot_run
+from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.loop import OVERRUN_POLICY, PHASE_COLUMN, LoopResult
