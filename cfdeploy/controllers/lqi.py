@@ -1,14 +1,11 @@
-"""The LQI baseline: state feedback plus integral action, the continuous LQR of the augmented model.
+"""The LQI baseline: state feedback plus integral action, designed with python-control.
 
 The design model is the plant's linearisation (for the AUV: about
 straight-line motion) augmented with the integral of the error,
 
     d/dt [x; xi] = [[A, 0], [-C, 0]] [x; xi] + [B; 0] u,   xi = integral of (r - y),
 
-and the LQR gives u = -K [x; xi] for the plant's cost weights (Q, R): the
-Riccati equation solved as ``control.lqr`` solves it without slycot
-(``scipy.linalg.solve_continuous_are``, then K = R^-1 B' X), the same
-numbers to the last digit, without python-control's second of import.
+and ``control.lqr`` gives u = -K [x; xi] for the plant's cost weights (Q, R).
 The command is clipped to the plant's actuator bounds and nothing more: no
 anti-windup, as in the study.
 """
@@ -18,8 +15,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import scipy
-from scipy.linalg import solve_continuous_are
 
 from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
 from cfdeploy.runtime.errors import BadInput
@@ -69,12 +64,11 @@ def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = Non
     A, B, C = model.A, model.B.reshape(-1, 1), model.C
     Aa = np.block([[A, np.zeros((n, 1))], [-C, np.zeros((1, 1))]])
     Ba = np.vstack([B, [[0.0]]])
-    Rm = np.array([[R]])
+    import control  # a second of import (scipy.signal, pyplot): paid by the runs that design an LQI, no others
+
     try:
-        X = solve_continuous_are(Aa, Ba, np.diag(Q), Rm)
-        K = np.linalg.solve(Rm, Ba.T @ X)
-        poles, _ = np.linalg.eig(Aa - Ba @ K)
-    except (np.linalg.LinAlgError, ValueError) as exc:  # no stabilising solution for these weights
+        K, _, poles = control.lqr(Aa, Ba, np.diag(Q), np.array([[R]]))
+    except Exception as exc:  # python-control raises several types for a bad design
         raise BadInput(f"LQI design failed for Q = {Q}, R = {R}: {exc}") from None
     observations = tuple(ObservationSpec(name=s, kind="signal", unit=spec.units[s], signal=s) for s in spec.states) + (
         ObservationSpec(name="integral_e", kind="integral_error", unit=f"{spec.output_unit} s"),
@@ -87,10 +81,10 @@ def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = Non
         action=ActionSpec(spec.input_name, spec.input_unit, spec.u_bounds[0], spec.u_bounds[1]),
         cost={"Q": Q, "R": R},
         training={
-            "method": "continuous LQR (scipy.linalg.solve_continuous_are, as control.lqr) on the integrator-augmented linear model",
+            "method": "control.lqr on the integrator-augmented linear model",
             "K": np.asarray(K).ravel().tolist(),
             "closed_loop_poles": [[float(p.real), float(p.imag)] for p in np.atleast_1d(poles)],
-            "scipy_version": scipy.__version__,
+            "control_version": control.__version__,
         },
     )
     return LqiController(np.asarray(K).ravel(), card)
