@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import control
 import numpy as np
 
 from cfdeploy.runtime.card import ActionSpec, ModelCard, ObservationSpec
@@ -65,6 +64,8 @@ def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = Non
     A, B, C = model.A, model.B.reshape(-1, 1), model.C
     Aa = np.block([[A, np.zeros((n, 1))], [-C, np.zeros((1, 1))]])
     Ba = np.vstack([B, [[0.0]]])
+    import control  # a second of import (scipy.signal, pyplot): paid by the runs that design an LQI, no others
+
     try:
         K, _, poles = control.lqr(Aa, Ba, np.diag(Q), np.array([[R]]))
     except Exception as exc:  # python-control raises several types for a bad design
