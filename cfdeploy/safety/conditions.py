@@ -45,7 +45,8 @@ class LiftoffState:
     The ramp: ``start_n`` at ``t0_s``, rising ``rate_n_s``, held at ``limit_n``
     (the calibration's maximum) from ``at_limit_s``. ``rising_since_s``: since
     when the lift-off conditions have held. ``found_n``: the hover as measured
-    so far (None before the lift-off); ``frozen`` once the profile begins.
+    so far (None before the lift-off); ``frozen`` once the profile begins, from
+    when ``flying_n`` follows the vehicle (where ``hover_track_s`` is not 0).
     """
 
     t0_s: float
@@ -63,6 +64,8 @@ class LiftoffState:
     found_n: float | None = None
     envelope_hover_n: float | None = None
     frozen: bool = False
+    flying_n: float | None = None  # the hover flown on in FLYING, following the vehicle (SafetyLimits.hover_track_s)
+    flying_range_n: tuple[float, float] | None = None  # its lowest and highest over the flight
 
     @property
     def at_limit_s(self) -> float:
@@ -158,7 +161,9 @@ def track_liftoff(s: FlightState, phase: Phase, k: Tick) -> None:
     """The take-off's samples for the hover search (a new one each tick it has one), and since when the lift-off
     conditions have held (LIFTOFF: z over the floor by liftoff_z_m and vz over liftoff_vz_m_s)."""
     lo, tel = s.liftoff, k.telemetry
-    if lo is None or lo.frozen or phase not in (Phase.LIFTOFF, Phase.TAKEOFF) or tel is None:
+    if lo is None or tel is None or phase not in (Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING):
+        return
+    if phase is Phase.FLYING and not s.limits.hover_track_s > 0:
         return
     if not (math.isfinite(tel.z_m) and math.isfinite(tel.vz_m_s)) or k.age_s > s.limits.stale_telemetry_s:
         return

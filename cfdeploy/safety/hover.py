@@ -95,6 +95,16 @@ class HoverSearch:
             return
         self.samples.append((t, height_m, vz_m_s))
 
+    def forget_before(self, t_s: float) -> None:
+        """Drop what is older than ``t_s`` (arrival clock): a long flight's search keeps only its recent window."""
+        t = t_s - self.shift_s
+        cut = bisect_right([s[0] for s in self.samples], t)
+        del self.samples[:cut]
+        i = bisect_right(self._t, t - self.lag_s * 10.0) - 1  # keep the command the oldest sample's rotor thrust needs
+        if i > 0:
+            for lst in (self._t, self._command, self._rotor, self._impulse):
+                del lst[:i]
+
     def estimate(self, since_s: float = -math.inf, min_height_m: float = -math.inf, min_span_s: float = 0.0) -> float | None:
         """The hover over the off-floor samples dated from ``since_s`` (arrival clock), at least ``min_height_m`` over the
         floor, if they span ``min_span_s``; None where they do not (or where the stretch says nothing: a free fall)."""

@@ -162,6 +162,13 @@ class SafetyLimits:
         "thrust the vehicle sat on the floor with (a bound that holds whatever the ground effect): an estimate gone wrong "
         "high cannot make the envelope think the vehicle weaker than that.",
     )
+    hover_track_s: float = _limit(
+        5.0,
+        "In FLYING the hover follows the vehicle with this time constant, measured as the take-off measured it (over the "
+        "last 2 s of flight): a battery sags the real Crazyflie's hover by 4 % over 15 s, which a policy's integral "
+        "makes up only slowly. Five times slower than a step settles, so it follows the battery, not the steps; 0 keeps "
+        "the take-off's hover for the whole flight.",
+    )
     takeoff_rate_m_s: float = _limit(
         0.25, "The reference ramps to the first level (0.5 m in 2 s) instead of stepping a policy trained near hover from the floor."
     )

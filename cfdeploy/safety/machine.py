@@ -42,6 +42,8 @@ from cfdeploy.safety.takeoff import ramp_reference, takeoff_duration_s
 # The hover's refinement in TAKEOFF: over the last second of the climb, at least this high (the ground effect a few
 # percent at most there) and at least this long (vz's noise then weighs 0.3 % against g).
 HOVER_WINDOW_S, HOVER_MIN_HEIGHT_M, HOVER_MIN_SPAN_S = 1.0, 0.1, 0.3
+# In FLYING: measured over the last 2 s (1 s at least), then followed with SafetyLimits.hover_track_s.
+TRACK_WINDOW_S, TRACK_MIN_SPAN_S = 2.0, 1.0
 MAX_HOVER_OF_MAX = 0.95  # a hover found is at most this share of the vehicle's thrust: the policy keeps some room above
 
 # The rows each phase evaluates, in table order (the order is the precedence).
@@ -211,6 +213,8 @@ class SafetyMachine:
             "liftoff_thrust_n": lo.liftoff_thrust_n, "liftoff_thrust_units": units(lo.liftoff_thrust_n),
             "liftoff_hover_n": lo.liftoff_estimate_n,
             "floor_bound_n": lo.search.floor_bound_n, "envelope_hover_n": lo.envelope_hover_n,
+            "flying_hover_n": lo.flying_n, "flying_hover_range_n": list(lo.flying_range_n) if lo.flying_range_n else None,
+            "track_s": self.limits.hover_track_s,
             "ramp": {"start_n": lo.start_n, "rate_n_s": lo.rate_n_s, "limit_n": lo.limit_n},
             "method": "the lift-off and the climb's vertical dynamics (cfdeploy.safety.hover): H = g (integral of the rotor "
                       "thrust x (1 + ground effect) dt - drag dz) / (dvz + g dt) over the samples off the floor",
@@ -369,8 +373,9 @@ class SafetyMachine:
             self._set_hover(lo.liftoff_estimate_n)
         elif self.phase is Phase.FLYING:
             s.fly_t_s = t_s
-            if s.liftoff is not None:
-                s.liftoff.frozen = True  # the profile flies on the hover the take-off found
+            if s.liftoff is not None:  # the profile starts on the hover the take-off found; it follows the vehicle from here
+                s.liftoff.frozen = True
+                s.liftoff.flying_n = s.liftoff.found_n
         elif self.phase in LANDING_PHASES and previous not in LANDING_PHASES:
             lim = self.limits
             self._landing = LandingController(self.calibration.hover_thrust_n, lim.landing_rate_m_s, lim.landing_omega_rad_s,
@@ -393,24 +398,38 @@ class SafetyMachine:
                                  cal.max_thrust_n, hover, search, spool_s=lim.liftoff_spool_s)
 
     def _search_hover(self, t_s: float, thrust_n: float) -> None:
-        """Feed the hover search the command just formed; in TAKEOFF, refine the hover from the climb so far."""
+        """Feed the hover search the command just formed; in TAKEOFF, refine the hover from the climb so far; in FLYING,
+        let it follow the vehicle (a sagging battery) with the time constant ``hover_track_s``."""
         lo = self._state.liftoff
-        if lo is None or lo.frozen or self.phase not in (Phase.LIFTOFF, Phase.TAKEOFF):
+        if lo is None or self.phase not in (Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING):
             return
+        if self.phase is Phase.FLYING and not self.limits.hover_track_s > 0:
+            return
+        dt = t_s - lo.search._t[-1] if lo.search._t else 0.0
         lo.search.sent(t_s, thrust_n)
         if self.phase is Phase.LIFTOFF:
             self._bound_envelope(max(lo.calibration_hover_n, lo.search.floor_bound_n))
-        else:
+        elif self.phase is Phase.TAKEOFF:
             refined = lo.search.estimate(since_s=t_s - HOVER_WINDOW_S, min_height_m=HOVER_MIN_HEIGHT_M, min_span_s=HOVER_MIN_SPAN_S)
             if refined is not None:
                 self._set_hover(refined)
+        else:
+            lo.search.forget_before(t_s - 2.0 * TRACK_WINDOW_S)
+            measured = lo.search.estimate(since_s=t_s - TRACK_WINDOW_S, min_height_m=HOVER_MIN_HEIGHT_M, min_span_s=TRACK_MIN_SPAN_S)
+            if measured is not None and lo.flying_n is not None:
+                self._set_hover(lo.flying_n + min(max(dt, 0.0) / self.limits.hover_track_s, 1.0) * (measured - lo.flying_n))
 
     def _set_hover(self, found_n: float) -> None:
         """Fly on ``found_n`` from now on (the policy's thrust about it, the landings and holds on it), bounded by the
         vehicle's thrust; the envelope counts with it as far as ``envelope_hover_n`` trusts it."""
         s, lo, cal = self._state, self._state.liftoff, self._calibration
         found = min(max(found_n, cal.min_thrust_n + 1e-6), MAX_HOVER_OF_MAX * cal.max_thrust_n)
-        lo.found_n = found
+        if lo.frozen:  # FLYING: the take-off's hover stays on record; the one flown on follows the vehicle
+            lo.flying_n = found
+            low, high = lo.flying_range_n or (found, found)
+            lo.flying_range_n = (min(low, found), max(high, found))
+        else:
+            lo.found_n = found
         s.calibration = replace(s.calibration, hover_thrust_n=found)
         if s.reckoning is not None:
             s.reckoning.hover_n = found

@@ -40,10 +40,11 @@ from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, upli
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 # What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
 # the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, the link, and how long
-# since the vehicle last answered anything (an acknowledgement, any packet: NaN where the backend cannot tell).
-FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link", "heard_age")
+# since the vehicle last answered anything (an acknowledgement, any packet: NaN where the backend cannot tell), and the
+# hover the tick's policy thrust was taken about (the take-off's, then following the vehicle: docs/safety.md).
+FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link", "heard_age", "hover")
 FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive",
-                "heard_age": "ms"}
+                "heard_age": "ms", "hover": "N"}
 
 
 class StopRequests:
@@ -124,7 +125,8 @@ class SafetySupervisor:
         telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
         link_alive = backend.link_alive(start)
         heard_age_s = uplink_age_s(backend, start)
-        thrust_n = machine.hover_thrust_n + self.thrust_scale * machine.hover_ratio * u  # about the hover the take-off found
+        hover_n = machine.hover_thrust_n
+        thrust_n = hover_n + self.thrust_scale * machine.hover_ratio * u  # about the hover the take-off found
         command = machine.step(
             start, telemetry, link_alive=link_alive, thrust_n=thrust_n, overruns=result.overruns,
             stop_requests=self.stops.count, stop_source=self.stops.source,
@@ -149,7 +151,7 @@ class SafetySupervisor:
             (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
             float(measurement.signals.get("acc_z", math.nan)) if measurement is not None else math.nan,
             command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
-            heard_age_s * 1e3 if heard_age_s is not None else math.nan,
+            heard_age_s * 1e3 if heard_age_s is not None else math.nan, hover_n,
         )
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)

@@ -272,7 +272,12 @@ def replay_run(run_dir: Path, policy: str | Path) -> Replay:
             if hover is None:
                 raise BadInput(f"{run.path}: a flight log without the hover thrust in its manifest; cannot tell the thrust sent")
             takeoff = run.manifest.sections.get("hover") or {}
-            if takeoff.get("found_hover_n") is not None:
+            if "hover" in columns and takeoff.get("calibration_hover_n"):
+                # Each tick's policy thrust was taken about the hover logged with it (following the vehicle in FLYING).
+                hover = np.asarray(columns["hover"], dtype=float)
+                scale = float(scale) * hover / float(takeoff["calibration_hover_n"])
+                notes.append("the command sent: (thrust - the tick's hover) / (thrust_scale x hover / calibration's hover)")
+            elif takeoff.get("found_hover_n") is not None:
                 # The profile flew on the hover its take-off found, the policy's deviation scaled with it.
                 found = float(takeoff["found_hover_n"])
                 scale, hover = float(scale) * found / float(takeoff["calibration_hover_n"]), found
@@ -280,7 +285,7 @@ def replay_run(run_dir: Path, policy: str | Path) -> Replay:
                              f"{scale:g} (thrust_scale x found / calibration's hover)")
             else:
                 notes.append(f"the command sent: (thrust - {float(hover):g} N hover) / thrust_scale {float(scale):g}")
-            u_sent = (np.asarray(columns["thrust"], dtype=float) - float(hover)) / float(scale)
+            u_sent = (np.asarray(columns["thrust"], dtype=float) - np.asarray(hover, dtype=float)) / np.asarray(scale, dtype=float)
     decided = deciders(phase_names, u_logged, u_sent, bound) if run.manifest.kind != "import" else [FOREIGN] * len(u_logged)
     return Replay(run.path, policy, run.manifest.kind, np.asarray(columns.get("tick", np.arange(len(u_logged)))),
                   np.asarray(columns["t"]), u_sent, u_logged, u_policy, decided, bound, notes, differences)
