@@ -20,7 +20,7 @@ from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyfl
 from cfdeploy.reporting.document import Paragraph
 from cfdeploy.reporting.report import build_report, load_runs
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
+from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, default_calibration, load_calibration
 
 pytestmark = pytest.mark.realtime
@@ -63,6 +63,11 @@ def test_the_studys_vehicle_35_percent_over_the_calibration_lifts_off_finds_its_
     # The study's vehicle hovers near 52k to 54k units (its calibration's hover command, drifting with its battery).
     assert 50_000 < takeoff["found_hover_units"] < 56_000 and 30.0 < takeoff["difference_pct"] < 45.0
     assert takeoff["calibration_hover_units"] == pytest.approx(DEFAULT.hover_cmd(), rel=1e-6)
+    # In FLYING the hover followed the vehicle: its battery sags, so it needs more thrust as the flight goes on.
+    low, high = takeoff["flying_hover_range_n"]
+    assert takeoff["flying_hover_n"] > takeoff["found_hover_n"] and high > low
+    logged = log["hover"][log["phase"] == PHASE_CODES["flying"]]
+    assert logged.iloc[0] == pytest.approx(takeoff["found_hover_n"]) and logged.iloc[-1] == pytest.approx(takeoff["flying_hover_n"], rel=1e-3)
     assert outcome.metrics["safety"]["hover"] == takeoff
     # The report says how far the vehicle is from its calibration, and what to do about it.
     doc = build_report(load_runs([outcome.path]))
