@@ -132,12 +132,12 @@ def lqi_flight(tmp_path_factory) -> Path:
 def test_a_flight_measures_step_one_from_the_floor_and_the_lqi_settles_it(lqi_flight):
     metrics = json.loads((lqi_flight / "metrics.json").read_text())
     log = read_log(lqi_flight)
-    floor = log["y"][log["phase"] == PHASE_CODES["takeoff"]].dropna().iloc[0]
+    floor = log["y"][log["phase"] == PHASE_CODES["liftoff"]].dropna().iloc[0]  # where the take-off's thrust ramp began
     flying = log[log["phase"] == PHASE_CODES["flying"]]
     handed_over = flying["y"].iloc[0]
     step = metrics["segments"][0]
     assert step["r_from"] == pytest.approx(floor, abs=1e-9) and abs(step["r_from"]) < 0.1  # the floor reading
-    assert handed_over > step["r_from"] + 0.1  # where the take-off handed over: higher up
+    assert handed_over > step["r_from"] + 0.4  # where the take-off handed over: at the first level (within 5 cm)
     assert step["r_to"] == 0.5 and metrics["segments"][1]["r_from"] == 0.5
     assert step["t_s"] is not None and step["t_s"] < PROFILE[1][0]  # the shipped LQI settles step 1
     # M_p in percent of the step from the floor, over the profile's rows.
