@@ -16,7 +16,7 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
 - ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
 - ``landing.py``: the built-in landing controller;
-- ``blind.py``: dead reckoning, what HOLD and BLIND_DESCENT fly on through a telemetry gap;
+- ``dead_reckoning.py``: dead reckoning, what HOLD and BLIND_DESCENT fly on through a telemetry gap;
 - ``takeoff.py``: the take-off's ramp and the lift-off rule that holds the policy's integral (the realistic dry
   run flies the same take-off);
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
@@ -53,7 +53,7 @@ Driving it, per tick (every time on the measurement's clock)::
     sys.exit(machine.exit_code)                       # 0, or 1 after any failsafe
 """
 
-from cfdeploy.safety.blind import DeadReckoning
+from cfdeploy.safety.dead_reckoning import DeadReckoning
 from cfdeploy.safety.docs import envelope_table_markdown, limits_table_markdown, state_diagram_mermaid, transition_table_markdown
 from cfdeploy.safety.envelope import DeadManEnvelope, WorstCase, crazyflie_dead_man_envelope, worst_case
 from cfdeploy.safety.inputs import HasPlant, ReferenceProfile, Telemetry

@@ -3,8 +3,8 @@
 Three kinds, by when they are decided (``table.py`` binds each row to one):
 
 - preflight checks, ``(PreflightInputs) -> reason or None``: a reason refuses the start;
-- tick conditions, ``(FlightState, Tick) -> reason or None``: a reason takes the row;
-- command limits, ``(FlightState, Tick, thrust_n) -> (thrust_n, acted)``: the thrust after the limit.
+- tick conditions, ``(FlightState, TickInputs) -> reason or None``: a reason takes the row;
+- command limits, ``(FlightState, TickInputs, thrust_n) -> (thrust_n, acted)``: the thrust after the limit.
 
 Each function is named after the kind of the row it decides. They decide
 only: which phase change follows, and which row wins when several hold, is
@@ -19,10 +19,10 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
-from cfdeploy.safety.blind import DeadReckoning
+from cfdeploy.safety.dead_reckoning import DeadReckoning
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.hover import HoverSearch
-from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, Tick, age_s
+from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, TickInputs, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import BLIND, FLOWN, LANDING_PHASES, Phase
 from cfdeploy.safety.takeoff import takeoff_over
@@ -34,8 +34,8 @@ ON_FLOOR_M, RESTING_VZ_M_S = 0.01, 0.02
 CUSHION_M = 0.1  # under this over the floor a vehicle may float on its ground cushion (+4 % thrust at 10 cm) without flying
 
 PreflightCheck = Callable[[PreflightInputs], "str | None"]
-TickCondition = Callable[["FlightState", Tick], "str | None"]
-CommandLimit = Callable[["FlightState", Tick, float], "tuple[float, bool]"]
+TickCondition = Callable[["FlightState", TickInputs], "str | None"]
+CommandLimit = Callable[["FlightState", TickInputs, float], "tuple[float, bool]"]
 
 
 @dataclass
@@ -120,7 +120,7 @@ class FlightState:
 # -- the trackers --------------------------------------------------------------------------------
 
 
-def track_battery(s: FlightState, phase: Phase, k: Tick) -> None:
+def track_battery(s: FlightState, phase: Phase, k: TickInputs) -> None:
     """Low battery must hold in every sample for low_battery_hold_s; a missing sample neither starts nor resets it."""
     if phase not in FLOWN:
         s.low_battery_since_s = None
@@ -135,7 +135,7 @@ def track_battery(s: FlightState, phase: Phase, k: Tick) -> None:
         s.low_battery_since_s = None
 
 
-def track_overruns(s: FlightState, k: Tick) -> None:
+def track_overruns(s: FlightState, k: TickInputs) -> None:
     """Keep the overrun count as it was ``overrun_window_s`` ago, so the condition counts the last window only."""
     history = s.overrun_history
     history.append((k.t_s, k.overruns))
@@ -143,7 +143,7 @@ def track_overruns(s: FlightState, k: Tick) -> None:
         s.overruns_before_window = history.popleft()[1]
 
 
-def track_touchdown(s: FlightState, phase: Phase, k: Tick) -> None:
+def track_touchdown(s: FlightState, phase: Phase, k: TickInputs) -> None:
     """Since when the vehicle has looked landed (z low, and |vz| low or the landing past its time): it must hold."""
     lim = s.limits
     looks_landed = phase in LANDING_PHASES and k.z < lim.touchdown_z_m and (
@@ -154,7 +154,7 @@ def track_touchdown(s: FlightState, phase: Phase, k: Tick) -> None:
         s.touchdown_since_s = k.t_s
 
 
-def track_liftoff(s: FlightState, phase: Phase, k: Tick) -> None:
+def track_liftoff(s: FlightState, phase: Phase, k: TickInputs) -> None:
     """The take-off's samples for the hover search (a new one each tick it has one), and since when the lift-off
     conditions have held (LIFTOFF: z over the floor by liftoff_z_m and vz over liftoff_vz_m_s)."""
     lo, tel = s.liftoff, k.telemetry
@@ -171,7 +171,7 @@ def track_liftoff(s: FlightState, phase: Phase, k: Tick) -> None:
         lo.rising_since_s = (lo.rising_since_s if lo.rising_since_s is not None else tel.t_s) if rising else None
 
 
-def track_tracking(s: FlightState, phase: Phase, k: Tick) -> None:
+def track_tracking(s: FlightState, phase: Phase, k: TickInputs) -> None:
     """Since when FLYING's tracking error |r - z| has been over max_tracking_error_m (reset under it)."""
     if phase is not Phase.FLYING or s.fly_t_s is None or not math.isfinite(k.z):
         s.off_track_since_s = None
@@ -183,13 +183,13 @@ def track_tracking(s: FlightState, phase: Phase, k: Tick) -> None:
         s.off_track_since_s = k.t_s
 
 
-def track_rotor_thrust(s: FlightState, k: Tick) -> None:
+def track_rotor_thrust(s: FlightState, k: TickInputs) -> None:
     """The rotor thrust now, by the envelope's lag, under the command held since the last tick."""
     if s.envelope is not None and s.last_t_s is not None:
         s.rotor_thrust_n = s.envelope.rotor_after_n(s.rotor_thrust_n, s.last_thrust_n, k.t_s - s.last_t_s)
 
 
-def track_dead_reckoning(s: FlightState, phase: Phase, k: Tick) -> None:
+def track_dead_reckoning(s: FlightState, phase: Phase, k: TickInputs) -> None:
     """The dead-reckoned state now: reset by each new sample (dated back by the estimator's delay), carried on under
     the thrust sent since. Kept in every airborne phase, so a gap starts from the state just before it; a sample that
     ends a gap first says how far off the reckoning was (``reckoning_error_m``)."""
@@ -280,7 +280,7 @@ def preflight_calibration(p: PreflightInputs) -> str | None:
 # -- tick conditions -------------------------------------------------------------------------------
 
 
-def host_stalled(s: FlightState, k: Tick) -> str | None:
+def host_stalled(s: FlightState, k: TickInputs) -> str | None:
     gap = k.t_s - s.last_t_s if s.last_t_s is not None else 0.0
     if gap > s.limits.max_host_stall_s:
         return (f"the host did not run for {gap:.2f} s (its process was stopped or starved; limit {s.limits.max_host_stall_s:g} s): "
@@ -288,7 +288,7 @@ def host_stalled(s: FlightState, k: Tick) -> str | None:
     return None
 
 
-def link_lost(s: FlightState, k: Tick) -> str | None:
+def link_lost(s: FlightState, k: TickInputs) -> str | None:
     if k.link_alive:
         return None
     if k.link_lost_reason:
@@ -296,7 +296,7 @@ def link_lost(s: FlightState, k: Tick) -> str | None:
     return "the link is lost: motors off (the firmware would keep the last thrust for 2 s)"
 
 
-def stale_telemetry(s: FlightState, k: Tick) -> str | None:
+def stale_telemetry(s: FlightState, k: TickInputs) -> str | None:
     if k.telemetry is None:
         return "no telemetry received"
     age = k.age_s
@@ -305,11 +305,11 @@ def stale_telemetry(s: FlightState, k: Tick) -> str | None:
     return None
 
 
-def _uplink_heard(s: FlightState, k: Tick) -> bool:
+def _uplink_heard(s: FlightState, k: TickInputs) -> bool:
     return k.uplink_age_s is not None and k.uplink_age_s <= s.limits.max_uplink_silence_s
 
 
-def telemetry_gap(s: FlightState, k: Tick) -> str | None:
+def telemetry_gap(s: FlightState, k: TickInputs) -> str | None:
     if k.telemetry is None or k.age_s <= s.limits.stale_telemetry_s or not _uplink_heard(s, k):
         return None
     r = s.reckoning
@@ -318,7 +318,7 @@ def telemetry_gap(s: FlightState, k: Tick) -> str | None:
             f"vehicle answered {k.uplink_age_s * 1e3:.0f} ms ago: the uplink works{where}")
 
 
-def link_silent(s: FlightState, k: Tick) -> str | None:
+def link_silent(s: FlightState, k: TickInputs) -> str | None:
     if _uplink_heard(s, k):
         return None
     heard = "the backend cannot tell" if k.uplink_age_s is None else f"nothing for {k.uplink_age_s * 1e3:.0f} ms"
@@ -327,7 +327,7 @@ def link_silent(s: FlightState, k: Tick) -> str | None:
             "watchdog and the dead-man envelope bound what it does")
 
 
-def telemetry_back(s: FlightState, k: Tick) -> str | None:
+def telemetry_back(s: FlightState, k: TickInputs) -> str | None:
     tel = k.telemetry
     if tel is None or s.gap_sample_t_s is None or tel.t_s <= s.gap_sample_t_s or k.age_s > s.limits.stale_telemetry_s:
         return None
@@ -338,7 +338,7 @@ def telemetry_back(s: FlightState, k: Tick) -> str | None:
     return f"telemetry back after {tel.t_s - s.gap_sample_t_s:.2f} s without: z = {tel.z_m:.3f} m, vz = {tel.vz_m_s:+.3f} m/s{off}"
 
 
-def gap_too_long(s: FlightState, k: Tick) -> str | None:
+def gap_too_long(s: FlightState, k: TickInputs) -> str | None:
     if s.hold is None or k.t_s - s.hold[0] < s.limits.gap_hold_s - 1e-9:
         return None
     r = s.reckoning
@@ -346,7 +346,7 @@ def gap_too_long(s: FlightState, k: Tick) -> str | None:
             f"{s.limits.landing_rate_m_s:g} m/s from the dead-reckoned z = {r.z_m:.3f} m")
 
 
-def blind_touchdown(s: FlightState, k: Tick) -> str | None:
+def blind_touchdown(s: FlightState, k: TickInputs) -> str | None:
     r = s.reckoning
     if r is None or r.z_m > -s.limits.blind_overshoot_m:
         return None
@@ -354,43 +354,43 @@ def blind_touchdown(s: FlightState, k: Tick) -> str | None:
             "whatever the estimate's error, motors off")
 
 
-def estimate_not_finite(s: FlightState, k: Tick) -> str | None:
+def estimate_not_finite(s: FlightState, k: TickInputs) -> str | None:
     if math.isfinite(k.z) and math.isfinite(k.vz):
         return None
     return f"the state estimate is not finite (z = {k.z!r}, vz = {k.vz!r}): nothing to land on"
 
 
-def geofence_floor(s: FlightState, k: Tick) -> str | None:
+def geofence_floor(s: FlightState, k: TickInputs) -> str | None:
     if k.z < s.limits.min_z_m:
         return f"estimated z = {k.z:.3f} m is under the floor limit {s.limits.min_z_m:g} m: the estimator is wrong"
     return None
 
 
-def ceiling(s: FlightState, k: Tick) -> str | None:
+def ceiling(s: FlightState, k: TickInputs) -> str | None:
     if k.z > s.limits.ceiling_z_m:
         return f"z = {k.z:.3f} m is over the ceiling {s.limits.ceiling_z_m:g} m"
     return None
 
 
-def stop_requested(s: FlightState, k: Tick) -> str | None:
+def stop_requested(s: FlightState, k: TickInputs) -> str | None:
     return f"{k.stop_source} received" if k.new_stop else None
 
 
-def non_finite_action(s: FlightState, k: Tick) -> str | None:
+def non_finite_action(s: FlightState, k: TickInputs) -> str | None:
     return None if math.isfinite(k.thrust_n) else f"the controller returned thrust {k.thrust_n!r}"
 
 
-def geofence_z(s: FlightState, k: Tick) -> str | None:
+def geofence_z(s: FlightState, k: TickInputs) -> str | None:
     return f"z = {k.z:.3f} m is over the geofence {s.limits.max_z_m:g} m" if k.z > s.limits.max_z_m else None
 
 
-def geofence_vz(s: FlightState, k: Tick) -> str | None:
+def geofence_vz(s: FlightState, k: TickInputs) -> str | None:
     if abs(k.vz) > s.limits.max_abs_vz_m_s:
         return f"|vz| = {abs(k.vz):.3f} m/s is over the limit {s.limits.max_abs_vz_m_s:g} m/s"
     return None
 
 
-def low_battery(s: FlightState, k: Tick) -> str | None:
+def low_battery(s: FlightState, k: TickInputs) -> str | None:
     since = s.low_battery_since_s
     if since is None or k.telemetry is None:
         return None
@@ -400,7 +400,7 @@ def low_battery(s: FlightState, k: Tick) -> str | None:
     return None
 
 
-def overruns(s: FlightState, k: Tick) -> str | None:
+def overruns(s: FlightState, k: TickInputs) -> str | None:
     recent = k.overruns - s.overruns_before_window
     if recent > s.limits.max_overruns:
         return (f"{recent} loop overruns within {s.limits.overrun_window_s:g} s exceed the limit {s.limits.max_overruns} "
@@ -408,7 +408,7 @@ def overruns(s: FlightState, k: Tick) -> str | None:
     return None
 
 
-def spool_up(s: FlightState, k: Tick) -> str | None:
+def spool_up(s: FlightState, k: TickInputs) -> str | None:
     if s.armed_t_s is not None and k.t_s - s.armed_t_s >= s.limits.arm_s - 1e-9:
         return f"unlocked (zero thrust for {k.t_s - s.armed_t_s:.2f} s); the thrust ramps up from the floor at z = {k.z:.3f} m"
     return None
@@ -418,7 +418,7 @@ def _thrust_words(s: FlightState, thrust_n: float) -> str:
     return f"{thrust_n:.3f} N ({s.calibration.units(thrust_n):.0f} units)"
 
 
-def liftoff(s: FlightState, k: Tick) -> str | None:
+def liftoff(s: FlightState, k: TickInputs) -> str | None:
     lo = s.liftoff
     if lo.rising_since_s is None or k.telemetry.t_s - lo.rising_since_s < s.limits.liftoff_hold_s - 1e-9:
         return None
@@ -426,7 +426,7 @@ def liftoff(s: FlightState, k: Tick) -> str | None:
             f"calibration's hover is {_thrust_words(s, lo.calibration_hover_n)}): z = {k.z:.3f} m, vz = {k.vz:+.3f} m/s")
 
 
-def no_liftoff(s: FlightState, k: Tick) -> str | None:
+def no_liftoff(s: FlightState, k: TickInputs) -> str | None:
     lo = s.liftoff
     if k.t_s - lo.at_limit_s < s.limits.liftoff_timeout_s - 1e-9:
         return None
@@ -435,14 +435,14 @@ def no_liftoff(s: FlightState, k: Tick) -> str | None:
             "battery and calibrate (cfdeploy calibrate)")
 
 
-def takeoff_done(s: FlightState, k: Tick) -> str | None:
+def takeoff_done(s: FlightState, k: TickInputs) -> str | None:
     t0, _, r1, duration = s.takeoff
     if not takeoff_over(k.t_s - t0, duration) or not abs(k.z - r1) <= s.limits.takeoff_reach_m:
         return None
     return f"reached the first reference {r1:g} m (z = {k.z:.3f} m, {k.t_s - t0:.2f} s after the lift-off)"
 
 
-def takeoff_not_reached(s: FlightState, k: Tick) -> str | None:
+def takeoff_not_reached(s: FlightState, k: TickInputs) -> str | None:
     t0, _, r1, duration = s.takeoff
     late = k.t_s - t0 - duration
     if late < s.limits.takeoff_reach_timeout_s - 1e-9:
@@ -456,7 +456,7 @@ def takeoff_not_reached(s: FlightState, k: Tick) -> str | None:
             f"{s.limits.takeoff_reach_m:g} m within {s.limits.takeoff_reach_timeout_s:g} s): the policy does not fly this vehicle")
 
 
-def not_following(s: FlightState, k: Tick) -> str | None:
+def not_following(s: FlightState, k: TickInputs) -> str | None:
     since = s.off_track_since_s
     if since is None or k.t_s - since < s.limits.max_tracking_error_s - 1e-9:
         return None
@@ -465,13 +465,13 @@ def not_following(s: FlightState, k: Tick) -> str | None:
             f"{r:g} m (limit {s.limits.max_tracking_error_m:g} m for {s.limits.max_tracking_error_s:g} s)")
 
 
-def profile_done(s: FlightState, k: Tick) -> str | None:
+def profile_done(s: FlightState, k: TickInputs) -> str | None:
     if k.t_s - s.fly_t_s >= s.profile.duration_s - 1e-9:
         return f"the profile ended after {s.profile.duration_s:g} s"
     return None
 
 
-def touchdown(s: FlightState, k: Tick) -> str | None:
+def touchdown(s: FlightState, k: TickInputs) -> str | None:
     lim = s.limits
     since = s.touchdown_since_s
     if since is None or k.t_s - since < lim.touchdown_hold_s - 1e-9:
@@ -482,20 +482,20 @@ def touchdown(s: FlightState, k: Tick) -> str | None:
     return f"on the floor (z = {k.z:.3f} m) past the landing timeout, |vz| = {abs(k.vz):.3f} m/s{held}"
 
 
-def disarm(s: FlightState, k: Tick) -> str | None:
+def disarm(s: FlightState, k: TickInputs) -> str | None:
     return "motors off on the floor"
 
 
 # -- command limits --------------------------------------------------------------------------------
 
 
-def thrust_clamp(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+def thrust_clamp(s: FlightState, k: TickInputs, thrust_n: float) -> tuple[float, bool]:
     lo, hi = s.calibration.min_thrust_n, s.calibration.max_thrust_n
     clamped = min(max(thrust_n, lo), hi)
     return clamped, clamped != thrust_n
 
 
-def thrust_rate_limit(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+def thrust_rate_limit(s: FlightState, k: TickInputs, thrust_n: float) -> tuple[float, bool]:
     dt = 0.0 if s.last_t_s is None else max(k.t_s - s.last_t_s, 0.0)
     max_step = s.limits.max_thrust_rate_n_s * dt
     delta = thrust_n - s.last_thrust_n
@@ -504,7 +504,7 @@ def thrust_rate_limit(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, 
     return s.last_thrust_n + math.copysign(max_step, delta), True
 
 
-def dead_man_envelope(s: FlightState, k: Tick, thrust_n: float) -> tuple[float, bool]:
+def dead_man_envelope(s: FlightState, k: TickInputs, thrust_n: float) -> tuple[float, bool]:
     """At most the thrust that, held until the firmware cuts and then cut, keeps the vehicle under the envelope's top."""
     envelope = s.envelope
     if envelope is None or not (math.isfinite(k.z) and math.isfinite(k.vz)):

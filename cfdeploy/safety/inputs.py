@@ -1,7 +1,7 @@
 """What the safety layer is handed: the vehicle's telemetry, the profile, the model card, and one decision's inputs.
 
 ``Telemetry``, ``ReferenceProfile`` and ``HasPlant`` are what a caller
-passes in; ``PreflightInputs`` and ``Tick`` bundle what one preflight or one
+passes in; ``PreflightInputs`` and ``TickInputs`` bundle what one preflight or one
 tick sees, as the conditions (``conditions.py``) read it.
 """
 
@@ -65,7 +65,7 @@ class PreflightInputs:
 
 
 @dataclass(frozen=True)
-class Tick:
+class TickInputs:
     """What one tick of ``SafetyMachine.step`` was handed."""
 
     t_s: float

@@ -5,7 +5,7 @@ check and refuses with all that hold; a tick takes at most one phase change,
 the first row in table order that holds from the phase; the command limits
 act after, in table order), what each phase sends (zero thrust to unlock,
 the policy's thrust, the landing controller's, motors off, the emergency
-stop, the hold and the blind descent on the dead-reckoned state: ``blind.py``),
+stop, the hold and the blind descent on the dead-reckoned state: ``dead_reckoning.py``),
 the phase clocks the conditions read, and the exit code. Which
 condition triggers what is the table's; whether a condition holds is
 conditions.py's. The package docstring (``cfdeploy.safety``) shows how to
@@ -32,7 +32,7 @@ from cfdeploy.safety.conditions import (
 )
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.hover import HoverSearch, envelope_hover_n
-from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
+from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, TickInputs
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
@@ -283,7 +283,7 @@ class SafetyMachine:
             echo), on a backend that can tell; None (the default): it cannot, and a telemetry gap is
             then the link's (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         """
-        tick = Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
+        tick = TickInputs(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
                     policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s,
                     uplink_age_s=uplink_age_s)
         self._stops_seen = max(self._stops_seen, stop_requests)
@@ -434,13 +434,13 @@ class SafetyMachine:
         else:
             s.hold, s.blind = None, (t_s, z)
 
-    def _state_age_s(self, tick: Tick) -> float:
+    def _state_age_s(self, tick: TickInputs) -> float:
         """How old the telemetry's state is when a command based on it reaches the vehicle: the estimator's delay,
         the telemetry's age on the host and the link's round trip (as far as they are known)."""
         age = tick.age_s if math.isfinite(tick.age_s) else 0.0
         return self.calibration.state_delay_s + max(age, 0.0) + (tick.round_trip_s or 0.0)
 
-    def _command(self, tick: Tick, events: tuple[Event, ...]) -> Command:
+    def _command(self, tick: TickInputs, events: tuple[Event, ...]) -> Command:
         phase = self.phase
         if phase is Phase.ARMED:
             s = self._state
@@ -455,7 +455,7 @@ class SafetyMachine:
             z_ref, vz_ref = self._blind_reference(tick.t_s) if phase in BLIND else (self._state.reckoning.z_m, 0.0)
             lim = self.limits
             source, reference = "dead_reckoning", z_ref
-            hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (blind.py)
+            hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (dead_reckoning.py)
             requested = self._state.reckoning.thrust_n(hold_at, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
         elif phase is Phase.LIFTOFF:
             source, requested, reference = "takeoff", self._state.liftoff.ramp_n(tick.t_s), None

@@ -1,6 +1,6 @@
 """The cflib backend: a Crazyflie (real, over radio://, or virtual, over udp://) as a Backend.
 
-It owns the link and nothing else: the flight loop (``cfdeploy.session.flight``) owns
+It owns the link and nothing else: the flight loop (``cfdeploy.session.flight_loop``) owns
 time and the safety machine owns every decision. What it adds to cflib
 (docs/crazyflie.md):
 

@@ -1,7 +1,7 @@
 """The MAVLink backend: a PX4 or ArduPilot multirotor, through pymavlink, as a flight backend.
 
 It owns the link and nothing else, like the cflib backend: the flight loop
-(``cfdeploy.session.flight``) owns time and the safety machine owns every decision.
+(``cfdeploy.session.flight_loop``) owns time and the safety machine owns every decision.
 ``--uri mavlink:<pymavlink connection string>`` selects it (``udpin:HOST:PORT``,
 ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial device
 ``/dev/ttyACM0[,BAUD]``); the string is checked before anything is opened
