@@ -115,14 +115,14 @@ def test_the_machine_holds_a_bang_bang_climb_to_the_envelope_and_says_the_integr
     machine = SafetyMachine(Profile("test", (0.0,), (1.0,), 5.0), THRUST, limits, envelope=ENVELOPE)
     t = 10.0
     card = type("Card", (), {"plant": "crazyflie"})()
-    assert machine.preflight(t, Telemetry(t, 0.0, 0.0, 3.9, 1e-5), link_alive=True, card=card).ok
+    assert machine.preflight(t, Telemetry(t, 0.0, 0.0, 3.9, 1e-5, link_alive=True), card=card).ok
     held = []
     for _ in range(300):  # the vehicle sits at 0.5 m while the policy asks for full thrust: the envelope holds it
         t += 0.01
         asked = THRUST.max_thrust_n if machine.reference_m(t) is not None else math.nan
         # on the floor until its thrust ramps up, seen rising at 0.5 m, then sitting there
         z, vz = (0.0, 0.0) if machine.phase is Phase.ARMED else (0.5, 0.1) if machine.phase is Phase.LIFTOFF else (0.5, 0.0)
-        command = machine.step(t, Telemetry(t - 0.002, z, vz, 3.9), link_alive=True, thrust_n=asked)
+        command = machine.step(t, Telemetry(t - 0.002, z, vz, 3.9, link_alive=True), thrust_n=asked)
         if "dead_man_envelope" in command.limited and command.source == "policy":
             held.append(command)
     assert machine.phase in (Phase.TAKEOFF, Phase.FLYING) and len(held) > 100

@@ -43,7 +43,7 @@ def land_over_a_slow_link(one_way_s: float, z0: float, vz0: float, seed: int = 0
     plant = CrazyflieRealistic(VEHICLE, step_s=0.001, seed=seed)
     envelope = crazyflie_dead_man_envelope(VEHICLE, round_trip_s=LIMITS.max_round_trip_periods * DT)
     machine = SafetyMachine(Profile("hold", (0.0,), (0.5,), 100.0), THRUST, LIMITS, envelope=envelope)
-    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5), link_alive=True, card=CARD, round_trip_s=0.002).ok
+    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5, link_alive=True, round_trip_s=0.002), card=CARD).ok
     up: deque[tuple[float, float, float]] = deque()  # (arrival, z, vz) of each sample
     down: deque[tuple[float, float]] = deque()  # (arrival, thrust) of each command
     seen, thrust_n, contacts, stops = (0.0, 0.0), 0.0, [], 0
@@ -63,10 +63,10 @@ def land_over_a_slow_link(one_way_s: float, z0: float, vz0: float, seed: int = 0
         up.append((t + one_way_s, estimate["z"], estimate["vz"]))
         while up and up[0][0] <= t:
             seen = up.popleft()[1:]
-        telemetry = Telemetry(t, seen[0], seen[1], 4.0)
+        telemetry = Telemetry(t, seen[0], seen[1], 4.0, link_alive=True, round_trip_s=2 * one_way_s)
         r = machine.reference_m(t)
         policy = THRUST.hover_thrust_n + 0.029 * (4.0 * (r - seen[0]) - 4.0 * seen[1]) if r is not None else math.nan
-        command = machine.step(t, telemetry, link_alive=True, thrust_n=policy, stop_requests=stops, round_trip_s=2 * one_way_s)
+        command = machine.step(t, telemetry, thrust_n=policy, stop_requests=stops)
         down.append((t + one_way_s, 0.0 if command.motors_off else command.thrust_n))
         if command.done and t > 3.0 and not down:
             if float(plant.x[0]) == 0.0:
@@ -86,21 +86,21 @@ def test_the_landing_touches_down_gently_whatever_the_link_delays(one_way_ms, z0
 
 def test_a_bounce_seen_late_at_its_lowest_is_not_a_touchdown():
     machine = SafetyMachine(Profile("hold", (0.0,), (0.5,), 0.1), THRUST, LIMITS)
-    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5), link_alive=True, card=CARD).ok
+    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5, link_alive=True), card=CARD).ok
     t, z, command = 0.0, 0.0, None
     while machine.phase is not Phase.LANDING:
         t += DT
         z, vz = through_liftoff(z, command, THRUST.hover_thrust_n, DT)
         z = machine.reference_m(t) or z
-        command = machine.step(t, Telemetry(t, z, vz, 4.0), link_alive=True, thrust_n=THRUST.hover_thrust_n)
+        command = machine.step(t, Telemetry(t, z, vz, 4.0, link_alive=True), thrust_n=THRUST.hover_thrust_n)
     # Down into the cushion and back up: under the touchdown height, slow, for less than the hold.
     bounce = [(0.012, -0.04), (0.01, 0.0), (0.012, 0.04), (0.03, 0.3), (0.06, 0.3)]
     for z, vz in bounce:
         t += DT
-        assert machine.step(t, Telemetry(t, z, vz, 4.0), link_alive=True).phase is Phase.LANDING
+        assert machine.step(t, Telemetry(t, z, vz, 4.0, link_alive=True)).phase is Phase.LANDING
     for _ in range(int(LIMITS.touchdown_hold_s / DT) + 1):  # then down for good
         t += DT
-        command = machine.step(t, Telemetry(t, 0.0, 0.0, 4.0), link_alive=True)
+        command = machine.step(t, Telemetry(t, 0.0, 0.0, 4.0, link_alive=True))
     assert command.phase is Phase.LANDED and "for 0.1" in command.events[0].reason
 
 

@@ -82,8 +82,11 @@ class Flight:
         return Telemetry(**values)
 
     def preflight(self, link_alive: bool = True, card=CARD, telemetry="nominal", round_trip_s=0.002, **over):
-        return self.m.preflight(self.t, self.telemetry(**over) if telemetry == "nominal" else telemetry, link_alive=link_alive, card=card,
-                                round_trip_s=round_trip_s)
+        if telemetry == "nominal":
+            telemetry = self.telemetry(**over)
+        if telemetry is not None:  # the newest sample with the link's state, as a backend reads it
+            telemetry = telemetry.with_link(link_alive, round_trip_s=round_trip_s)
+        return self.m.preflight(self.t, telemetry, card=card)
 
     def tick(self, *, link_alive=True, thrust_n=None, overruns=0, stop=False, telemetry="nominal", uplink_age_s="nominal", **over):
         self.t += DT
@@ -94,8 +97,9 @@ class Flight:
         if telemetry == "nominal":
             telemetry = self.frozen if self.frozen is not None and not over else self.telemetry(**over)
         uplink = self.uplink_age_s if uplink_age_s == "nominal" else uplink_age_s
-        self.last = self.m.step(self.t, telemetry, link_alive=link_alive, thrust_n=thrust_n, overruns=overruns,
-                                stop_requests=self.stops, uplink_age_s=uplink)
+        if telemetry is not None:  # the newest sample with the link's state, as a backend reads it
+            telemetry = telemetry.with_link(link_alive, uplink_age_s=uplink)
+        self.last = self.m.step(self.t, telemetry, thrust_n=thrust_n, overruns=overruns, stop_requests=self.stops)
         self._follow(self.last)
         return self.last
 
@@ -526,7 +530,7 @@ class DoubleIntegrator:
         self.z, self.vz, self.mass_kg = z, 0.0, mass_kg
 
     def telemetry(self, t: float) -> Telemetry:
-        return Telemetry(t, self.z, self.vz, 3.9)
+        return Telemetry(t, self.z, self.vz, 3.9, link_alive=True)
 
     @property
     def true_z(self) -> float:
@@ -554,7 +558,7 @@ class RealisticVehicle:
 
     def telemetry(self, t: float) -> Telemetry:
         s = self.plant.signals()
-        return Telemetry(t, s["z"], s["vz"], s["vbat"])
+        return Telemetry(t, s["z"], s["vz"], s["vbat"], link_alive=True)
 
     @property
     def true_z(self) -> float:
@@ -575,7 +579,7 @@ def fly(profile: Profile, vehicle=None, calibration: ThrustCalibration = CAL, st
     vehicle = vehicle or DoubleIntegrator()
     machine = SafetyMachine(profile, calibration, LIMITS)
     t = 0.0
-    assert machine.preflight(t, vehicle.telemetry(t), link_alive=True, card=CARD).ok
+    assert machine.preflight(t, vehicle.telemetry(t), card=CARD).ok
     rows, stops = [], 0
     while t < max_s:
         t = round(t + DT, 9)
@@ -585,7 +589,7 @@ def fly(profile: Profile, vehicle=None, calibration: ThrustCalibration = CAL, st
         r = machine.reference_m(t)
         # As the flight loop asks: about the hover the take-off found, the deviation scaled with it.
         thrust = machine.hover_thrust_n + machine.hover_ratio * pd_policy(r, tel) if r is not None else math.nan
-        command = machine.step(t, tel, link_alive=True, thrust_n=thrust, stop_requests=stops)
+        command = machine.step(t, tel, thrust_n=thrust, stop_requests=stops)
         rows.append((t, command, vehicle.true_z, tel))
         if command.done:
             break
@@ -761,6 +765,7 @@ def test_limits_name_the_bad_field():
 def test_telemetry_from_a_backend_measurement():
     tel = Telemetry.from_measurement(Measurement(1.5, {"y": 0.4, "z": 0.41, "vz": -0.1, "vbat": 3.8, "var_z": 1e-4}))
     assert (tel.t_s, tel.z_m, tel.vz_m_s, tel.vbat_v, tel.var_z_m2) == (1.5, 0.41, -0.1, 3.8, 1e-4)
+    assert tel.link_alive and (tel.lost_reason, tel.uplink_age_s, tel.round_trip_s) == (None, None, None)
     assert Telemetry.from_measurement(Measurement(0.0, {"y": 0.2})).z_m == 0.2
 
 

@@ -14,7 +14,11 @@ from typing import Any
 
 @dataclass
 class Measurement:
-    """Signals (interface units, by name, including "y") and the clock time they were sampled at."""
+    """A plant's signals (interface units, by name, including "y") and the clock time they were sampled at.
+
+    What the in-process plant backend reads. A vehicle's backend reads a ``Telemetry`` instead
+    (``cfdeploy.runtime.telemetry``): the loop reads both alike, through ``t_s`` and ``signals``.
+    """
 
     t_s: float
     signals: dict[str, float]
@@ -30,6 +34,7 @@ class Backend:
         """Connect and get ready to be read (preflight checks belong here)."""
 
     def read(self, now: float) -> Measurement:
+        """The newest measurement at ``now`` (a vehicle's backend reads a ``Telemetry``: its sample and its link's state)."""
         raise NotImplementedError
 
     def apply(self, u: float, now: float) -> None:
@@ -57,45 +62,3 @@ class Backend:
             self.safe_stop()
         finally:
             self.close()
-
-
-class SampledLink:
-    """What both vehicle backends share: the newest sample, why the link is lost, and the loop's waits on them.
-
-    A subclass sets ``clock`` (the loop's), ``watchdog_s``, ``_cond`` (a
-    ``threading.Condition``) and, under it, ``_sample`` (newest first, with
-    ``seq`` and ``t_s``) and ``_lost_reason``, notifying on every change.
-    """
-
-    clock: Any
-    watchdog_s: float
-    _cond: Any
-    _sample: Any
-    _lost_reason: str | None
-
-    @property
-    def sample(self) -> Any:
-        return self._sample
-
-    @property
-    def lost_reason(self) -> str | None:
-        return self._lost_reason
-
-    def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
-        """Wait until a sample newer than ``after_seq`` is in (True), the link is lost, or the clock passes ``until_s``."""
-        with self._cond:
-            while True:
-                sample = self._sample
-                if sample is not None and sample.seq > after_seq:
-                    return True
-                if self._lost_reason is not None:
-                    return False
-                remaining = until_s - self.clock.now()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-
-    def link_alive(self, now: float) -> bool:
-        """False once the link is lost, or when the newest sample is older than ``watchdog_s``."""
-        sample = self._sample
-        return self._lost_reason is None and sample is not None and now - sample.t_s <= self.watchdog_s

@@ -1,7 +1,9 @@
 """The one fixed-rate control loop, for every backend and both clocks.
 
 :func:`run_ticks` is the loop. Each tick waits for its start (a
-:class:`Schedule`), reads the measurement, asks a :class:`Supervisor` for the
+:class:`Schedule`), reads the measurement (a plant's ``Measurement``, a
+vehicle's ``Telemetry``: the loop reads both through ``t_s`` and
+``signals``), asks a :class:`Supervisor` for the
 reference (None: the policy is not in control this tick), builds the
 observation from the model card, asks the controller, lets the supervisor
 decide and apply the command, and records one row with its timing: how late
@@ -46,6 +48,7 @@ from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile
+from cfdeploy.runtime.telemetry import Telemetry
 
 # The overrun policy of every schedule, as manifests state it (the module's docstring says why).
 OVERRUN_POLICY = ("skip, never burst: a tick that starts a whole period or more after its deadline skips the ticks it "
@@ -201,7 +204,8 @@ class Supervisor(Protocol):
     def reference(self, tick: Tick) -> float | None:
         """The reference for this tick, or None where the policy is not in control."""
 
-    def decide(self, tick: Tick, measurement: Measurement | None, r: float | None, u: float, result: LoopResult) -> Decision:
+    def decide(self, tick: Tick, measurement: Measurement | Telemetry | None, r: float | None, u: float,
+               result: LoopResult) -> Decision:
         """Apply (or withhold) the command for this tick; events and status go into ``result``."""
 
 

@@ -11,7 +11,8 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``phases.py``: the vocabulary, ``Phase`` and ``Action``;
 - ``limits.py``: every threshold with its reason (``SafetyLimits``) and the
   vehicle's ``ThrustCalibration``;
-- ``inputs.py``: what the machine is handed (``Telemetry``, the profile, the card);
+- ``inputs.py``: what the machine is handed (the vehicle's ``Telemetry``, the profile, the card) and one decision's
+  inputs (``PreflightInputs``, ``TickInputs``);
 - ``conditions.py`` (detection): whether each row holds, with the reason;
 - ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
 - ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
@@ -24,9 +25,10 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 
 The machine is pure: no I/O, no threads, no clock. Time is passed in (on the
 clock the measurements are stamped with) and the caller sends what it says.
-It knows nothing of cflib or MAVLink: a backend translates its link status
-into ``link_alive`` and the output thrust into its own command units
-(``ThrustCalibration.units``).
+It knows nothing of cflib or MAVLink: a backend hands it one record per
+sample, ``Telemetry`` (``cfdeploy.runtime.telemetry``: the state and the
+link's, its status translated into ``link_alive``), and translates the output
+thrust into its own command units (``ThrustCalibration.units``).
 
 Phases (docs/safety.md has the full diagram, generated from the table)::
 
@@ -39,13 +41,13 @@ Phases (docs/safety.md has the full diagram, generated from the table)::
 Driving it, per tick (every time on the measurement's clock)::
 
     machine = SafetyMachine(profile, calibration, SafetyLimits(), envelope=envelope)  # envelope: None, or the vehicle's
-    result = machine.preflight(now, telemetry, link_alive=True, card=controller.card)
+    result = machine.preflight(now, backend.read(now), card=controller.card)  # the Telemetry, the link's state in it
     if not result.ok:
         raise BadInput(result.message())              # exit code 2
     while True:
         r = machine.reference_m(now)                  # None: the policy is not in control
         thrust_n = calibration.hover_thrust_n + policy(obs(r)) if r is not None else math.nan
-        command = machine.step(now, telemetry, link_alive=..., thrust_n=thrust_n,
+        command = machine.step(now, backend.read(now), thrust_n=thrust_n,
                                overruns=loop_overruns, stop_requests=signals_received)
         send(command)                                 # thrust, or motors off, or emergency stop
         if command.done:
@@ -53,10 +55,11 @@ Driving it, per tick (every time on the measurement's clock)::
     sys.exit(machine.exit_code)                       # 0, or 1 after any failsafe
 """
 
+from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety.dead_reckoning import DeadReckoning
 from cfdeploy.safety.docs import envelope_table_markdown, limits_table_markdown, state_diagram_mermaid, transition_table_markdown
 from cfdeploy.safety.envelope import DeadManEnvelope, WorstCase, crazyflie_dead_man_envelope, worst_case
-from cfdeploy.safety.inputs import HasPlant, ReferenceProfile, Telemetry
+from cfdeploy.safety.inputs import HasPlant, ReferenceProfile
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import G0_M_S2, SafetyLimits, ThrustCalibration, crazyflie_thrust_calibration
 from cfdeploy.safety.machine import Command, PreflightResult, SafetyMachine, preflight_refusals

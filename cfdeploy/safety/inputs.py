@@ -1,8 +1,10 @@
 """What the safety layer is handed: the vehicle's telemetry, the profile, the model card, and one decision's inputs.
 
-``Telemetry``, ``ReferenceProfile`` and ``HasPlant`` are what a caller
-passes in; ``PreflightInputs`` and ``TickInputs`` bundle what one preflight or one
-tick sees, as the conditions (``conditions.py``) read it.
+The telemetry (``cfdeploy.runtime.telemetry.Telemetry``: the sample and the
+link's state), a ``ReferenceProfile`` and a ``HasPlant`` are what a caller
+passes in; ``PreflightInputs`` and ``TickInputs`` bundle what one preflight or
+one tick sees, as the conditions (``conditions.py``) read it: the link's state
+as the telemetry says it, and nothing heard where there is none yet.
 """
 
 from __future__ import annotations
@@ -11,26 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from cfdeploy.runtime.backend import Measurement
+from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
-
-
-@dataclass(frozen=True)
-class Telemetry:
-    """The newest sample from the vehicle, stamped on the loop's clock."""
-
-    t_s: float  # when it was sampled (received), on the clock passed to step()
-    z_m: float
-    vz_m_s: float
-    vbat_v: float | None = None
-    var_z_m2: float | None = None  # the estimator's variance on z, where the vehicle reports it
-
-    @classmethod
-    def from_measurement(cls, measurement: Measurement) -> "Telemetry":
-        """Signals "z" (or "y"), "vz", and where present "vbat" and "var_z"."""
-        s = measurement.signals
-        z = s.get("z", s.get("y", math.nan))
-        return cls(measurement.t_s, float(z), float(s.get("vz", math.nan)), s.get("vbat"), s.get("var_z"))
 
 
 class ReferenceProfile(Protocol):
@@ -56,12 +40,19 @@ class PreflightInputs:
 
     t_s: float
     telemetry: Telemetry | None
-    link_alive: bool
     card: HasPlant | None
     calibration: ThrustCalibration | None
     limits: SafetyLimits
     plant: str
-    round_trip_s: float | None = None  # the link's measured round trip (None: the backend cannot measure it)
+
+    @property
+    def link_alive(self) -> bool:
+        return self.telemetry is not None and self.telemetry.link_alive
+
+    @property
+    def round_trip_s(self) -> float | None:
+        """The link's measured round trip (None: the backend cannot measure it)."""
+        return None if self.telemetry is None else self.telemetry.round_trip_s
 
 
 @dataclass(frozen=True)
@@ -70,15 +61,29 @@ class TickInputs:
 
     t_s: float
     telemetry: Telemetry | None
-    link_alive: bool
     thrust_n: float
     overruns: int
     new_stop: bool
     stop_source: str
     policy_asked: bool  # the phase was the policy's when the caller asked reference_m()
-    link_lost_reason: str | None = None
-    round_trip_s: float | None = None  # the link's latest measured round trip (None: not measured)
-    uplink_age_s: float | None = None  # how long since the vehicle last answered anything (None: the backend cannot tell)
+
+    @property
+    def link_alive(self) -> bool:
+        return self.telemetry is not None and self.telemetry.link_alive
+
+    @property
+    def link_lost_reason(self) -> str | None:
+        return None if self.telemetry is None else self.telemetry.lost_reason
+
+    @property
+    def round_trip_s(self) -> float | None:
+        """The link's latest measured round trip (None: not measured)."""
+        return None if self.telemetry is None else self.telemetry.round_trip_s
+
+    @property
+    def uplink_age_s(self) -> float | None:
+        """How long since the vehicle last answered anything (None: the backend cannot tell)."""
+        return None if self.telemetry is None else self.telemetry.uplink_age_s
 
     @property
     def age_s(self) -> float:

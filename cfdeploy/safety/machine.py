@@ -56,15 +56,16 @@ _COMMAND_ROWS = {phase: tuple(r for r in TRANSITIONS if r.when == COMMAND and ph
 def preflight_refusals(
     t_s: float,
     telemetry: Telemetry | None,
-    link_alive: bool,
     card: HasPlant | None,
     calibration: ThrustCalibration | None,
     limits: SafetyLimits,
     plant: str = "crazyflie",
-    round_trip_s: float | None = None,
 ) -> tuple[Event, ...]:
-    """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely."""
-    inputs = PreflightInputs(t_s, telemetry, link_alive, card, calibration, limits, plant, round_trip_s)
+    """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely.
+
+    The link's state (alive, round trip) is the telemetry's; with none yet, nothing has been heard.
+    """
+    inputs = PreflightInputs(t_s, telemetry, card, calibration, limits, plant)
     out = []
     for row in _PREFLIGHT_ROWS:
         reason = row.check(inputs)
@@ -217,15 +218,15 @@ class SafetyMachine:
         }
 
     # -- preflight ----------------------------------------------------------------------------
-    def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None,
-                  round_trip_s: float | None = None) -> PreflightResult:
+    def preflight(self, t_s: float, telemetry: Telemetry | None, *, card: HasPlant | None) -> PreflightResult:
         """Run every preflight check; arm if all pass. Refusals are recorded (exit code 2).
 
-        round_trip_s : the link's round trip as the backend measured it (None: it cannot).
+        telemetry : the newest sample with the link's state (alive, and its round trip as the backend
+            measured it: None where it cannot); None: nothing heard yet.
         """
         if self.phase is not Phase.PREFLIGHT:
             raise RuntimeError(f"preflight() in phase {self.phase.value}: it runs once, before arming")
-        refusals = preflight_refusals(t_s, telemetry, link_alive, card, self.calibration, self.limits, self.plant, round_trip_s)
+        refusals = preflight_refusals(t_s, telemetry, card, self.calibration, self.limits, self.plant)
         self.events.extend(refusals)
         self.refused = bool(refusals)
         if not refusals:
@@ -258,34 +259,29 @@ class SafetyMachine:
         t_s: float,
         telemetry: Telemetry | None,
         *,
-        link_alive: bool,
         thrust_n: float = math.nan,
         overruns: int = 0,
         stop_requests: int = 0,
         stop_source: str = "SIGINT (Ctrl-C)",
-        link_lost_reason: str | None = None,
-        round_trip_s: float | None = None,
-        uplink_age_s: float | None = None,
     ) -> Command:
         """One tick: take at most one transition of the table, then form the command.
 
-        telemetry : the newest sample (None: none yet); its age is ``t_s - telemetry.t_s``.
-        link_alive : the backend's word on its link.
+        telemetry : the newest sample with the link's state as the backend read it (None: nothing heard
+            yet, the link not alive); the sample's age is ``t_s - telemetry.t_s``. Of the link:
+            ``link_alive``, the backend's word on it; ``lost_reason``, why it is lost, for the event;
+            ``round_trip_s``, its latest measured round trip (None: not measured): the landing predicts the
+            vehicle that far ahead, with the estimator's delay and the telemetry's age; ``uplink_age_s``,
+            how long since the vehicle last answered anything (a radio acknowledgement, an echo), on a
+            backend that can tell; None: it cannot, and a telemetry gap is then the link's
+            (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         thrust_n : the controller's total thrust (N), asked with ``reference_m(t_s)``;
             ignored when the policy is not in control, a fault when not finite while it is.
         overruns : the loop's overrun count so far (the machine counts those within ``overrun_window_s``).
         stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
             it every tick is safe); ``stop_source`` names the latest for the event.
-        link_lost_reason : the backend's word on why its link is lost, for the event (optional).
-        round_trip_s : the link's latest measured round trip (optional): the landing predicts the
-            vehicle that far ahead, with the estimator's delay and the telemetry's age.
-        uplink_age_s : how long since the vehicle last answered anything (a radio acknowledgement, an
-            echo), on a backend that can tell; None (the default): it cannot, and a telemetry gap is
-            then the link's (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         """
-        tick = TickInputs(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
-                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s,
-                    uplink_age_s=uplink_age_s)
+        tick = TickInputs(t_s, telemetry, float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
+                          policy_asked=self.phase in POLICY_PHASES)
         self._stops_seen = max(self._stops_seen, stop_requests)
         track_battery(self._state, self.phase, tick)
         track_overruns(self._state, tick)

@@ -23,7 +23,8 @@ from typing import Any
 from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.loop import LeadDecision
-from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, Telemetry, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
+from cfdeploy.runtime.telemetry import Telemetry
+from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
 from cfdeploy.safety.phases import PHASE_CODES
 from sim.plants.crazyflie_realistic import CrazyflieCalibration
 
@@ -64,16 +65,16 @@ class MachineTakeoff:
         return self.machine.reference_m(t_s)
 
     def decide(self, t_s: float, measurement: Measurement, u: float) -> LeadDecision:
-        telemetry = Telemetry.from_measurement(measurement)
+        telemetry = Telemetry.from_measurement(measurement)  # the plant's, over a link that never fails
         machine = self.machine
         if not self._armed:
             self._armed = True
-            verdict = machine.preflight(t_s, telemetry, link_alive=True, card=_CARD)
+            verdict = machine.preflight(t_s, telemetry, card=_CARD)
             if not verdict.ok:
                 return LeadDecision(0.0, math.nan, PHASE_CODES[Phase.PREFLIGHT.value], False, False,
                                     Event(t_s, "takeoff_refused", verdict.message()))
         thrust_n = machine.hover_thrust_n + machine.hover_ratio * u  # as a flight asks (its thrust_scale is 1 here)
-        command = machine.step(t_s, telemetry, link_alive=True, thrust_n=thrust_n)
+        command = machine.step(t_s, telemetry, thrust_n=thrust_n)
         plant_u = (0.0 if command.motors_off else command.thrust_n) - self.weight_n
         failed = next((Event(e.t_s, e.kind, e.reason) for e in command.events if machine.failsafe), None)
         reference = command.reference_m if command.reference_m is not None else math.nan

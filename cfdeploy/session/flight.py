@@ -36,7 +36,7 @@ from cfdeploy.runtime.clock import RealTimeClock, realtime_thread
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.loop import OVERRUN_POLICY
 from cfdeploy.runtime.profiles import Profile, load_profile
-from cfdeploy.safety import DeadManEnvelope, SafetyLimits, SafetyMachine, Telemetry, ThrustCalibration
+from cfdeploy.safety import DeadManEnvelope, SafetyLimits, SafetyMachine, ThrustCalibration
 from cfdeploy.session.flight_loop import (
     FLIGHT_UNITS,
     PHASE_CODES,
@@ -50,7 +50,7 @@ from cfdeploy.session.flight_loop import (
 from cfdeploy.session.run_session import RunSession
 from cfdeploy.session.vehicle_lock import VehicleLock
 from cfdeploy.vehicles.crazyflie import DEFAULT_URI
-from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, measured_round_trip_s, own_failsafe, vehicle_for_uri
+from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, vehicle_for_uri
 from sim.plants import PLANTS
 from sim.plants.crazyflie import CrazyflieParams
 
@@ -242,10 +242,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
         backend = connect(flight, clock, reboots)
         try:
             now = clock.now()
-            measurement = backend.read(now)
-            telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
-            verdict = machine.preflight(now, telemetry, link_alive=backend.link_alive(now), card=flight.controller.card,
-                                        round_trip_s=measured_round_trip_s(backend))
+            verdict = machine.preflight(now, backend.read(now), card=flight.controller.card)
             if not verdict.ok:
                 raise BadInput(verdict.message())
             label = f"flight-{flight.controller.path.stem}-{flight.profile.name}"
@@ -260,7 +257,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                 with session.log(columns, _units(flight)) as log:
                     result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
                                              max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale)
-                if machine.failsafe and (said := own_failsafe(backend)) is not None:
+                if machine.failsafe and (said := backend.own_failsafe()) is not None:
                     machine.note(clock.now(), "vehicle_failsafe", said, "emergency_stop")  # the vehicle's own, before ours
             except BadInput:  # the vehicle refused to arm: nothing flew
                 session.abandon("refused")

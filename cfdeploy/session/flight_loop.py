@@ -33,9 +33,10 @@ from cfdeploy.runtime.clock import RealTimeClock
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
-from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine, Telemetry
+from cfdeploy.runtime.telemetry import Telemetry
+from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine
 from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES  # log.csv's "phase" column; the take-off's rows
-from cfdeploy.vehicles.vehicle import FlightBackend, measured_round_trip_s, uplink_age_s
+from cfdeploy.vehicles.vehicle import FlightBackend
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
 # What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
@@ -119,18 +120,11 @@ class SafetySupervisor:
     def reference(self, tick: Tick) -> float | None:
         return self.machine.reference_m(tick[1])
 
-    def decide(self, tick: Tick, measurement: Any, r: float | None, u: float, result: FlightResult) -> Decision:
+    def decide(self, tick: Tick, telemetry: Telemetry | None, r: float | None, u: float, result: FlightResult) -> Decision:
         backend, machine, start = self.backend, self.machine, tick[1]
-        telemetry = Telemetry.from_measurement(measurement) if measurement is not None else None
-        link_alive = backend.link_alive(start)
-        heard_age_s = uplink_age_s(backend, start)
         thrust_n = machine.hover_thrust_n + self.thrust_scale * machine.hover_ratio * u  # about the hover the take-off found
-        command = machine.step(
-            start, telemetry, link_alive=link_alive, thrust_n=thrust_n, overruns=result.overruns,
-            stop_requests=self.stops.count, stop_source=self.stops.source,
-            link_lost_reason=None if link_alive else backend.lost_reason, round_trip_s=measured_round_trip_s(backend),
-            uplink_age_s=heard_age_s,
-        )
+        command = machine.step(start, telemetry, thrust_n=thrust_n, overruns=result.overruns,
+                               stop_requests=self.stops.count, stop_source=self.stops.source)
         if command.emergency_stop:
             backend.emergency_stop()
         else:
@@ -144,13 +138,17 @@ class SafetySupervisor:
             self.builder.hold_integral = command.windup
             if command.phase in BLIND:
                 self.builder.skip_gap()  # the policy resumes where it left off: no integral over the gap
-        extras = (
-            PHASE_CODES[command.phase.value], telemetry.vz_m_s if telemetry is not None else math.nan,
-            (telemetry.vbat_v if telemetry is not None and telemetry.vbat_v is not None else math.nan),
-            float(measurement.signals.get("acc_z", math.nan)) if measurement is not None else math.nan,
-            command.thrust_n, backend.last_cmd if not command.emergency_stop else 0, 1.0 if link_alive else 0.0,
-            heard_age_s * 1e3 if heard_age_s is not None else math.nan,
-        )
+        if telemetry is None:
+            vz = vbat = acc_z = heard_ms = math.nan
+            link = 0.0
+        else:
+            vz = telemetry.vz_m_s
+            vbat = telemetry.vbat_v if telemetry.vbat_v is not None else math.nan
+            acc_z = telemetry.acc_z_g if telemetry.acc_z_g is not None else math.nan
+            link = 1.0 if telemetry.link_alive else 0.0
+            heard_ms = telemetry.uplink_age_s * 1e3 if telemetry.uplink_age_s is not None else math.nan
+        extras = (PHASE_CODES[command.phase.value], vz, vbat, acc_z, command.thrust_n,
+                  backend.last_cmd if not command.emergency_stop else 0, link, heard_ms)
         if self.progress is not None and (tick[0] % 10 == 0 or command.events):
             self.progress(command.phase.value, z)
         return (command.reference_m if command.reference_m is not None else math.nan), z, z, extras, command.done

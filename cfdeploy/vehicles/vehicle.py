@@ -1,8 +1,9 @@
 """The flight-backend protocol: what the flight loop and ``fly()`` use of a real vehicle's link.
 
-One loop serves every backend (docs/architecture.md): ``cfdeploy.session.flight`` is typed
-against ``FlightBackend`` only, and a backend reads the measurement and
-applies the command, nothing more. Two implement it:
+One loop serves every backend (docs/architecture.md): the flight (``cfdeploy.session.flight``
+and its loop, ``cfdeploy.session.flight_loop``) is typed against ``FlightBackend`` only, and
+a backend reads the telemetry (one ``Telemetry`` per read: the newest sample and the
+link's state) and applies the command, nothing more. Two implement it:
 
 - ``cfdeploy.vehicles.crazyflie.CrazyflieBackend``: cflib, ``radio://`` and
   ``udp://`` (the virtual Crazyflie); thrust in firmware command units, the
@@ -24,33 +25,23 @@ from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any, Protocol
 
-from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.card import ModelCard
+from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety import DeadManEnvelope, ThrustCalibration
 
 CRAZYFLIE = "crazyflie"
 MAVLINK = "mavlink"
 
 
-class TelemetrySample(Protocol):
-    """The newest sample the loop is paced by: a sequence number and its arrival on the loop's clock."""
-
-    seq: int
-    t_s: float
-
-
 class FlightBackend(Protocol):
-    """Exactly what ``cfdeploy.session.flight`` calls. ``apply`` takes TOTAL thrust in newtons."""
+    """Exactly what the flight calls. ``apply`` takes TOTAL thrust in newtons."""
 
     name: str
     last_cmd: float  # the last command in the backend's own unit, as sent (log.csv's "cmd")
 
     @property
-    def sample(self) -> TelemetrySample | None: ...
-
-    @property
-    def lost_reason(self) -> str | None:
-        """Why the link counts as lost (None while it does not)."""
+    def sample(self) -> Telemetry | None:
+        """The newest sample as it arrived (the link's state unset: ``read`` adds it), which the loop is paced by."""
 
     def open(self) -> None:
         """Connect under the backend's own timeout; BadInput in one line when nothing usable answers."""
@@ -58,10 +49,8 @@ class FlightBackend(Protocol):
     def wait_for_sample(self, after_seq: int, until_s: float) -> bool:
         """Block until a sample newer than ``after_seq`` arrives (True) or the loop's clock passes ``until_s``."""
 
-    def read(self, now: float) -> Measurement | None:
-        """The newest sample as signals y, z, vz (and vbat where known), stamped with its arrival."""
-
-    def link_alive(self, now: float) -> bool: ...
+    def read(self, now: float) -> Telemetry | None:
+        """The newest sample, stamped with its arrival, with the link's state at ``now`` (None: no sample yet)."""
 
     def arm(self, now: float) -> None:
         """Called once preflight passed, right before the first tick."""
@@ -80,32 +69,16 @@ class FlightBackend(Protocol):
 
     def close(self) -> None: ...
 
+    def own_failsafe(self, timeout_s: float = 0.5) -> str | None:
+        """What the vehicle's own failsafe did while the host could not see it, in words, or None (it did nothing,
+        or the backend cannot tell)."""
+
     def not_restored(self) -> list[str]:
         """What the flight changed on the vehicle and could not put back, in words (empty when all was put back)."""
 
     def link_figures(self) -> dict[str, Any]: ...
 
     def describe(self) -> dict[str, Any]: ...
-
-
-# What a backend may also offer (the Crazyflie's does); a flight asks through these, and a backend without them
-# answers None: it is not measured, or not known.
-def measured_round_trip_s(backend: Any) -> float | None:
-    """The link's round trip (s) as the backend measures it (``round_trip_s()``: at connect, then in flight), or None."""
-    measure = getattr(backend, "round_trip_s", None)
-    return measure() if measure is not None else None
-
-
-def uplink_age_s(backend: Any, now: float) -> float | None:
-    """How long since the vehicle last answered anything (``uplink_age_s(now)``), or None where the backend cannot tell."""
-    measure = getattr(backend, "uplink_age_s", None)
-    return measure(now) if measure is not None else None
-
-
-def own_failsafe(backend: Any, timeout_s: float = 0.5) -> str | None:
-    """What the vehicle's own failsafe did while the host could not see it, in words (``own_failsafe()``), or None."""
-    report = getattr(backend, "own_failsafe", None)
-    return report(timeout_s) if report is not None else None
 
 
 class VehicleKind(ABC):

@@ -44,11 +44,11 @@ import math
 import re
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
-from cfdeploy.runtime.backend import Backend, Measurement, SampledLink
+from cfdeploy.runtime.backend import Backend
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.telemetry import SampledLink, Telemetry
 from cfdeploy.vehicles.crazyflie.cflib_quirks import CflibWarnings, deferred_link_errors, init_drivers_once, quiet_cflib
 from cfdeploy.vehicles.crazyflie.link_timing import (
     SampleClock,
@@ -91,21 +91,6 @@ def check_uri(uri: str) -> str:
         f"--uri {uri!r} is not a Crazyflie URI; expected radio://DONGLE/CHANNEL/RATE/ADDRESS "
         f"(e.g. {DEFAULT_URI}) or udp://HOST:PORT (e.g. udp://127.0.0.1:19850)"
     )
-
-
-@dataclass
-class Sample:
-    """One log sample: values, the vehicle's timestamp (ms), and when it was sent and arrived on the loop's clock."""
-
-    seq: int
-    t_s: float  # its arrival, on the loop's clock; for a sample delivered late, when the vehicle sent it
-    vehicle_ms: int
-    z_m: float
-    vz_m_s: float
-    vbat_v: float
-    acc_z_g: float = math.nan  # the accelerometer's z, in g (NaN where the firmware does not log it)
-    supervisor_info: int | None = None  # the supervisor's state bits (None where the firmware does not log them)
-    arrived_s: float = math.nan  # its arrival, on the loop's clock
 
 
 class CrazyflieBackend(SampledLink, Backend):
@@ -159,7 +144,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self.firmware: dict[str, str] = {}
         self._version_answered = False
         self._cond = threading.Condition()
-        self._sample: Sample | None = None
+        self._sample: Telemetry | None = None  # the newest, as it arrived (``read`` adds the link's state)
+        self._supervisor_info: int | None = None  # the newest sample's supervisor state bits (None: not logged)
         self._sample_clock = SampleClock()
         self._own = OwnFailsafeWatch()
         self._first_vehicle_ms: int | None = None
@@ -301,10 +287,12 @@ class CrazyflieBackend(SampledLink, Backend):
             sent = self._sample_clock.sent_s(now, (self._first_vehicle_ms + self._vehicle_span_ms) / 1000.0)
             info = data.get(SUPERVISOR_INFO)
             self._own.sample(sent, info)
-            self._sample = Sample(
-                0 if previous is None else previous.seq + 1, sent, int(timestamp),
-                float(data["stateEstimate.z"]), float(data["stateEstimate.vz"]), float(data["pm.vbat"]),
-                float(data.get("acc.z", math.nan)), None if info is None else int(info), now,
+            acc_z = data.get("acc.z")
+            self._supervisor_info = None if info is None else int(info)
+            self._sample = Telemetry(
+                sent, float(data["stateEstimate.z"]), float(data["stateEstimate.vz"]), float(data["pm.vbat"]),
+                acc_z_g=None if acc_z is None else float(acc_z), seq=0 if previous is None else previous.seq + 1,
+                vehicle_ms=int(timestamp), arrived_s=now,
             )
             self._cond.notify_all()
 
@@ -339,8 +327,7 @@ class CrazyflieBackend(SampledLink, Backend):
 
     def locked(self) -> str | None:
         """Why the vehicle cannot fly until rebooted (its supervisor's state says locked), or None (or not logged)."""
-        sample = self._sample
-        if sample is not None and is_locked(sample.supervisor_info):
+        if self._sample is not None and is_locked(self._supervisor_info):
             return "its supervisor reports it locked (the firmware's emergency stop or keepalive watchdog): a reboot is required"
         return None
 
@@ -353,12 +340,13 @@ class CrazyflieBackend(SampledLink, Backend):
         return self._estopped
 
     # -- what the loop uses --------------------------------------------------------------
-    def read(self, now: float) -> Measurement | None:
+    def read(self, now: float) -> Telemetry | None:
+        """The newest sample with the link's state at ``now``: alive (and else why not), the uplink's age, the round trip."""
         sample = self._sample
         if sample is None:
             return None
-        return Measurement(sample.t_s, {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s, "vbat": sample.vbat_v,
-                                        "acc_z": sample.acc_z_g})
+        alive = self.link_alive(now)
+        return sample.with_link(alive, None if alive else self._lost_reason, self._uplink.age_s(now), self._round_trip_s)
 
     def uplink_age_s(self, now: float) -> float | None:
         """How long since anything came from the vehicle (an acknowledgement, any packet); None before connecting."""

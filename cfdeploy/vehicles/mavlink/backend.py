@@ -42,7 +42,7 @@ What it does, in order (docs/mavlink.md has the why of each step):
   pre-stream stops at the first one, so a host that stops deciding leaves the
   autopilot's own setpoint timeout to act (GUID_TIMEOUT: altitude hold;
   COM_OF_LOSS_T: PX4's offboard-loss action), then its link-loss failsafe.
-- ``link_alive``: no socket error, the autopilot still in our mode (a mode the
+- ``link_alive`` (in every ``read``'s telemetry): no socket error, the autopilot still in our mode (a mode the
   pilot or a failsafe picked ends our control), and the newest altitude at most
   ``watchdog_s`` old. Each LOCAL_POSITION_NED is a sample only if its
   time_boot_ms is newer than the last one's (a repeat is not fresh).
@@ -72,12 +72,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
-from cfdeploy.runtime.backend import Measurement
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
+from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.vehicles.mavlink import events as kinds
 from cfdeploy.vehicles.mavlink import run_record
 from cfdeploy.vehicles.mavlink.autopilots import AUTOPILOTS, PX4, AutopilotProfile, mode_name
@@ -194,6 +194,10 @@ class MavlinkBackend:
     def link_alive(self, now: float) -> bool:
         return self.link.link_alive(now)
 
+    def own_failsafe(self, timeout_s: float = 0.5) -> str | None:
+        """None: this backend cannot tell (its ``lost_reason`` names what the autopilot's own failsafes do)."""
+        return None
+
     # -- small helpers -------------------------------------------------------------------------
     @property
     def profile(self) -> AutopilotProfile | None:
@@ -262,15 +266,14 @@ class MavlinkBackend:
             self._send_setpoint(0.0, now)
 
     # -- what the loop uses --------------------------------------------------------------------------
-    def read(self, now: float) -> Measurement | None:
+    def read(self, now: float) -> Telemetry | None:
+        """The newest altitude, the battery per cell where SYS_STATUS gave it (the safety limits are a LiPo cell's),
+        and the link's state at ``now``: alive, and else why not. The uplink's age and the round trip it cannot tell."""
         sample = self.link.sample
         if sample is None:
             return None
-        signals = {"y": sample.z_m, "z": sample.z_m, "vz": sample.vz_m_s}
-        vbat_cell_v = self.link.report.vbat_cell_v
-        if vbat_cell_v is not None:
-            signals["vbat"] = vbat_cell_v  # per cell: the safety limits are a LiPo cell's
-        return Measurement(sample.t_s, signals)
+        alive = self.link.link_alive(now)
+        return replace(sample, vbat_v=self.link.report.vbat_cell_v).with_link(alive, None if alive else self.lost_reason)
 
     def arm(self, now: float) -> None:
         """Switch PX4 to OFFBOARD (after a second of setpoints) and arm; BadInput when the autopilot refuses."""

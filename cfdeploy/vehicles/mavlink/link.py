@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from cfdeploy.runtime.backend import SampledLink
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.telemetry import SampledLink, Telemetry
 from cfdeploy.vehicles.mavlink.protocol import GCS_COMPONENT_ID, GCS_SYSTEM_ID, UINT16_MAX, VERSION_TYPES, mavlink, mavutil
 from cfdeploy.vehicles.mavlink.uri import Connection
 
@@ -38,17 +38,6 @@ STATUSTEXT_WAIT_S = 0.3  # after a refusal, for the autopilot's reason
 REPLY_TIMEOUT_S = 0.5  # one request and its answer on the link
 RETRIES = 3
 LINK_SILENT_S = 2.5  # no HEARTBEAT for this long: no link to send anything over
-
-
-@dataclass(frozen=True)
-class AltitudeSample:
-    """One LOCAL_POSITION_NED, up-positive, stamped on the loop's clock when it arrived."""
-
-    seq: int
-    t_s: float  # arrival, on the loop's clock
-    vehicle_ms: int  # its time_boot_ms
-    z_m: float
-    vz_m_s: float
 
 
 @dataclass(frozen=True)
@@ -166,7 +155,7 @@ class Link(SampledLink):
         # what the receive thread keeps (under cond)
         self.target: tuple[int, int] | None = None  # (system, component) of the autopilot
         self.heartbeat: Heartbeat | None = None
-        self._sample: AltitudeSample | None = None
+        self._sample: Telemetry | None = None  # the newest LOCAL_POSITION_NED, up-positive, stamped when it arrived
         self.altitude = AltitudeCount()
         self.report = VehicleReport()
         self.acks: dict[int, tuple[int, float]] = {}
@@ -405,7 +394,8 @@ class Link(SampledLink):
                 count.span_ms += vehicle_ms - previous.vehicle_ms
             count.received += 1
             # NED: z and vz are down-positive; the loop works up-positive.
-            self._sample = AltitudeSample(0 if previous is None else previous.seq + 1, now, vehicle_ms, -float(msg.z), -float(msg.vz))
+            self._sample = Telemetry(now, -float(msg.z), -float(msg.vz), seq=0 if previous is None else previous.seq + 1,
+                                     vehicle_ms=vehicle_ms, arrived_s=now)
             self._cond.notify_all()
 
     def _on_global_position(self, msg: Any, now: float) -> None:
