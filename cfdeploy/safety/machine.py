@@ -5,7 +5,7 @@ check and refuses with all that hold; a tick takes at most one phase change,
 the first row in table order that holds from the phase; the command limits
 act after, in table order), what each phase sends (zero thrust to unlock,
 the policy's thrust, the landing controller's, motors off, the emergency
-stop, the hold and the blind descent on the dead-reckoned state: ``blind.py``),
+stop, the hold and the blind descent on the dead-reckoned state: ``dead_reckoning.py``),
 the phase clocks the conditions read, and the exit code. Which
 condition triggers what is the table's; whether a condition holds is
 conditions.py's. The package docstring (``cfdeploy.safety``) shows how to
@@ -32,7 +32,7 @@ from cfdeploy.safety.conditions import (
 )
 from cfdeploy.safety.envelope import DeadManEnvelope
 from cfdeploy.safety.hover import HoverSearch, envelope_hover_n
-from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, Tick
+from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, TickInputs
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
@@ -58,15 +58,16 @@ _COMMAND_ROWS = {phase: tuple(r for r in TRANSITIONS if r.when == COMMAND and ph
 def preflight_refusals(
     t_s: float,
     telemetry: Telemetry | None,
-    link_alive: bool,
     card: HasPlant | None,
     calibration: ThrustCalibration | None,
     limits: SafetyLimits,
     plant: str = "crazyflie",
-    round_trip_s: float | None = None,
 ) -> tuple[Event, ...]:
-    """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely."""
-    inputs = PreflightInputs(t_s, telemetry, link_alive, card, calibration, limits, plant, round_trip_s)
+    """Every preflight refusal, in table order (empty: the vehicle may arm). Pure: poll it freely.
+
+    The link's state (alive, round trip) is the telemetry's; with none yet, nothing has been heard.
+    """
+    inputs = PreflightInputs(t_s, telemetry, card, calibration, limits, plant)
     out = []
     for row in _PREFLIGHT_ROWS:
         reason = row.check(inputs)
@@ -221,15 +222,15 @@ class SafetyMachine:
         }
 
     # -- preflight ----------------------------------------------------------------------------
-    def preflight(self, t_s: float, telemetry: Telemetry | None, *, link_alive: bool, card: HasPlant | None,
-                  round_trip_s: float | None = None) -> PreflightResult:
+    def preflight(self, t_s: float, telemetry: Telemetry | None, *, card: HasPlant | None) -> PreflightResult:
         """Run every preflight check; arm if all pass. Refusals are recorded (exit code 2).
 
-        round_trip_s : the link's round trip as the backend measured it (None: it cannot).
+        telemetry : the newest sample with the link's state (alive, and its round trip as the backend
+            measured it: None where it cannot); None: nothing heard yet.
         """
         if self.phase is not Phase.PREFLIGHT:
             raise RuntimeError(f"preflight() in phase {self.phase.value}: it runs once, before arming")
-        refusals = preflight_refusals(t_s, telemetry, link_alive, card, self.calibration, self.limits, self.plant, round_trip_s)
+        refusals = preflight_refusals(t_s, telemetry, card, self.calibration, self.limits, self.plant)
         self.events.extend(refusals)
         self.refused = bool(refusals)
         if not refusals:
@@ -262,34 +263,29 @@ class SafetyMachine:
         t_s: float,
         telemetry: Telemetry | None,
         *,
-        link_alive: bool,
         thrust_n: float = math.nan,
         overruns: int = 0,
         stop_requests: int = 0,
         stop_source: str = "SIGINT (Ctrl-C)",
-        link_lost_reason: str | None = None,
-        round_trip_s: float | None = None,
-        uplink_age_s: float | None = None,
     ) -> Command:
         """One tick: take at most one transition of the table, then form the command.
 
-        telemetry : the newest sample (None: none yet); its age is ``t_s - telemetry.t_s``.
-        link_alive : the backend's word on its link.
+        telemetry : the newest sample with the link's state as the backend read it (None: nothing heard
+            yet, the link not alive); the sample's age is ``t_s - telemetry.t_s``. Of the link:
+            ``link_alive``, the backend's word on it; ``lost_reason``, why it is lost, for the event;
+            ``round_trip_s``, its latest measured round trip (None: not measured): the landing predicts the
+            vehicle that far ahead, with the estimator's delay and the telemetry's age; ``uplink_age_s``,
+            how long since the vehicle last answered anything (a radio acknowledgement, an echo), on a
+            backend that can tell; None: it cannot, and a telemetry gap is then the link's
+            (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         thrust_n : the controller's total thrust (N), asked with ``reference_m(t_s)``;
             ignored when the policy is not in control, a fault when not finite while it is.
         overruns : the loop's overrun count so far (the machine counts those within ``overrun_window_s``).
         stop_requests : how many Ctrl-C / SIGTERM have arrived so far (a counter, so passing
             it every tick is safe); ``stop_source`` names the latest for the event.
-        link_lost_reason : the backend's word on why its link is lost, for the event (optional).
-        round_trip_s : the link's latest measured round trip (optional): the landing predicts the
-            vehicle that far ahead, with the estimator's delay and the telemetry's age.
-        uplink_age_s : how long since the vehicle last answered anything (a radio acknowledgement, an
-            echo), on a backend that can tell; None (the default): it cannot, and a telemetry gap is
-            then the link's (stale_telemetry). Given, a gap while it answers is held (docs/safety.md).
         """
-        tick = Tick(t_s, telemetry, bool(link_alive), float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
-                    policy_asked=self.phase in POLICY_PHASES, link_lost_reason=link_lost_reason, round_trip_s=round_trip_s,
-                    uplink_age_s=uplink_age_s)
+        tick = TickInputs(t_s, telemetry, float(thrust_n), int(overruns), stop_requests > self._stops_seen, stop_source,
+                          policy_asked=self.phase in POLICY_PHASES)
         self._stops_seen = max(self._stops_seen, stop_requests)
         track_battery(self._state, self.phase, tick)
         track_overruns(self._state, tick)
@@ -453,13 +449,13 @@ class SafetyMachine:
         else:
             s.hold, s.blind = None, (t_s, z)
 
-    def _state_age_s(self, tick: Tick) -> float:
+    def _state_age_s(self, tick: TickInputs) -> float:
         """How old the telemetry's state is when a command based on it reaches the vehicle: the estimator's delay,
         the telemetry's age on the host and the link's round trip (as far as they are known)."""
         age = tick.age_s if math.isfinite(tick.age_s) else 0.0
         return self.calibration.state_delay_s + max(age, 0.0) + (tick.round_trip_s or 0.0)
 
-    def _command(self, tick: Tick, events: tuple[Event, ...]) -> Command:
+    def _command(self, tick: TickInputs, events: tuple[Event, ...]) -> Command:
         phase = self.phase
         if phase is Phase.ARMED:
             s = self._state
@@ -474,7 +470,7 @@ class SafetyMachine:
             z_ref, vz_ref = self._blind_reference(tick.t_s) if phase in BLIND else (self._state.reckoning.z_m, 0.0)
             lim = self.limits
             source, reference = "dead_reckoning", z_ref
-            hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (blind.py)
+            hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (dead_reckoning.py)
             requested = self._state.reckoning.thrust_n(hold_at, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
         elif phase is Phase.LIFTOFF:
             source, requested, reference = "takeoff", self._state.liftoff.ramp_n(tick.t_s), None
