@@ -59,6 +59,11 @@ class HoverSearch:
     samples: list[tuple[float, float, float]] = field(default_factory=list)
     floor_bound_n: float = 0.0  # the most rotor thrust the vehicle has sat on the floor with
 
+    @property
+    def last_sent_s(self) -> float | None:
+        """When the newest command was sent (None before the first)."""
+        return self._t[-1] if self._t else None
+
     def sent(self, t_s: float, thrust_n: float) -> None:
         """The thrust commanded at ``t_s`` (held until the next)."""
         if self._t and t_s <= self._t[-1]:

@@ -401,7 +401,7 @@ class SafetyMachine:
             return
         if self.phase is Phase.FLYING and not self.limits.hover_track_s > 0:
             return
-        dt = t_s - lo.search._t[-1] if lo.search._t else 0.0
+        dt = t_s - lo.search.last_sent_s if lo.search.last_sent_s is not None else 0.0
         lo.search.sent(t_s, thrust_n)
         if self.phase is Phase.LIFTOFF:
             self._bound_envelope(max(lo.calibration_hover_n, lo.search.floor_bound_n))
