@@ -18,8 +18,8 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
 - ``landing.py``: the built-in landing controller;
 - ``dead_reckoning.py``: dead reckoning, what HOLD and BLIND_DESCENT fly on through a telemetry gap;
-- ``takeoff.py``: the take-off's ramp and the lift-off rule that holds the policy's integral (the realistic dry
-  run flies the same take-off);
+- ``takeoff.py``: the take-off's reference ramp (the realistic dry run flies the same take-off);
+- ``hover.py``: this flight's hover, measured from the lift-off, the climb and the flight;
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
 - ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
 
