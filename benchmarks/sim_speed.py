@@ -20,8 +20,8 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.record import LogWriter
-from cfdeploy.session.closed_loop import closed_loop, loop_columns_of
-from cfdeploy.session.simulate import SimConfig, _units, prepare
+from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, takeoff_lead_in
+from cfdeploy.session.simulate import SimConfig, prepare
 from sim.plants import PLANTS
 
 ROWS = {**{name: (name, "reduced") for name in PLANTS}, "crazyflie_realistic": ("crazyflie", "realistic")}
@@ -40,7 +40,7 @@ def main() -> None:
         for name in args.only.split(",") if args.only else ROWS:
             plant, vehicle = ROWS[name]
             run = prepare(SimConfig(plant=plant, profile="step", duration_s=args.seconds, margins=False, vehicle=vehicle))
-            columns = loop_columns_of(run)
+            columns, units = loop_columns_of(run, takeoff_lead_in(run))  # the realistic vehicle's take-off: its columns
             bare, logged = [], []
             closed_loop(run, run.plant, run.profile)  # warm caches (matrix exponentials)
             for i in range(args.repeats):
@@ -48,7 +48,7 @@ def main() -> None:
                 closed_loop(run, run.plant, run.profile)
                 bare.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                with LogWriter(Path(tmp) / f"{name}-{i}.csv", columns, _units(run.spec, run.controller)) as log:
+                with LogWriter(Path(tmp) / f"{name}-{i}.csv", columns, units) as log:
                     closed_loop(run, run.plant, run.profile, sink=log)
                 logged.append(time.perf_counter() - t0)  # the last rows are written when the log closes
             ticks = len(closed_loop(run, run.plant, run.profile).rows)  # the realistic vehicle's take-off comes first

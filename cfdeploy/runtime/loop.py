@@ -44,6 +44,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from cfdeploy.runtime.backend import Backend, Measurement
+from cfdeploy.runtime.columns import loop_columns
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.observation import ObservationBuilder
@@ -99,11 +100,6 @@ class LoopResult:
 
 class RowSink(Protocol):
     def append(self, row: tuple) -> None: ...
-
-
-def loop_columns(obs_names: list[str]) -> list[str]:
-    """Names of one row's fields, in order (units are added by the log writer)."""
-    return ["tick", "t", "r", "y", "y_meas", "u", *(f"obs.{name}" for name in obs_names), "late", "compute", "meas_age"]
 
 
 # A tick, as a plain tuple (made every tick: a named tuple costs half a microsecond more, a dataclass more still):
@@ -207,11 +203,6 @@ class Supervisor(Protocol):
     def decide(self, tick: Tick, measurement: Measurement | Telemetry | None, r: float | None, u: float,
                result: LoopResult) -> Decision:
         """Apply (or withhold) the command for this tick; events and status go into ``result``."""
-
-
-PHASE_COLUMN = "phase"  # the column a run with a lead-in logs (the codes of log.csv's "phase", as a flight's)
-APPLIED_COLUMN = "u_applied"  # and the command the plant got (the lead-in's, or the policy's: u), in the plant's input unit
-LEAD_IN_COLUMNS = (PHASE_COLUMN, APPLIED_COLUMN)
 
 
 @dataclass(frozen=True)
@@ -373,8 +364,7 @@ def run_loop(
     up to it is kept.
     """
     n_ticks = int(round(profile.duration_s * rate_hz))
-    columns = loop_columns([o.name for o in builder.spec])
-    result = LoopResult(columns + list(LEAD_IN_COLUMNS) if lead_in is not None else columns, [])
+    result = LoopResult(loop_columns([o.name for o in builder.spec], lead_in=lead_in is not None), [])
     supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress, lead_in, builder)
     schedule = DeadlineSchedule(clock, rate_hz, supervisor.n_ticks, max_overruns)
     try:

@@ -18,7 +18,8 @@ import numpy as np
 from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
 from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
-from cfdeploy.runtime.loop import LEAD_IN_COLUMNS, DivergenceMonitor, LeadIn, LoopResult, loop_columns, run_loop
+from cfdeploy.runtime.columns import loop_columns, loop_units
+from cfdeploy.runtime.loop import DivergenceMonitor, LeadIn, LoopResult, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
 from cfdeploy.session.dry_run_takeoff import MachineTakeoff
@@ -63,11 +64,12 @@ def takeoff_lead_in(run: SimRun, profile: Profile | None = None) -> MachineTakeo
     return MachineTakeoff(run.vehicle_calibration, takeoff.level_m, run.rate_hz, takeoff.limits)
 
 
-def loop_columns_of(run: SimRun, profile: Profile | None = None) -> list[str]:
-    """The columns of ``closed_loop``'s rows for ``profile`` (default: the run's): the loop's, and after a take-off
-    "phase" and "u_applied" (what the plant got: the take-off's command, or the policy's)."""
-    columns = loop_columns([o.name for o in run.controller.card.observations])
-    return columns + list(LEAD_IN_COLUMNS) if run.takeoff(profile) is not None else columns
+def loop_columns_of(run: SimRun, lead_in: LeadIn | None) -> tuple[list[str], dict[str, str]]:
+    """The columns of ``closed_loop``'s rows with ``lead_in`` (``takeoff_lead_in``'s) and their units, as the loop
+    declares them (``cfdeploy.runtime.columns``): after a take-off "phase" and "u_applied" (what the plant got)."""
+    observations = run.controller.card.observations
+    return (loop_columns([o.name for o in observations], lead_in=lead_in is not None),
+            loop_units(run.spec.output_unit, run.spec.input_unit, observations))
 
 
 LIMIT_CYCLE_GROWTH = 2.0  # a loop that already oscillates loses stability where its swing passes twice its own

@@ -38,11 +38,11 @@ from cfdeploy.runtime.loop import OVERRUN_POLICY
 from cfdeploy.runtime.profiles import Profile, load_profile
 from cfdeploy.safety import DeadManEnvelope, SafetyLimits, SafetyMachine, ThrustCalibration
 from cfdeploy.session.flight_loop import (
-    FLIGHT_UNITS,
     PHASE_CODES,
     PHASE_MARGIN,
     StopRequests,
     flight_columns,
+    flight_units,
     link_and_timing_figures,
     profile_metrics,
     run_flight_loop,
@@ -159,14 +159,6 @@ def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifes
     )
 
 
-def _units(flight: Flight) -> dict[str, str]:
-    units = {"t": "s", "r": "m", "y": "m", "y_meas": "m", "u": "N", "late": "ms", "compute": "ms", "meas_age": "ms", **FLIGHT_UNITS,
-             "cmd": flight.kind.command_unit, "vbat": flight.kind.vbat_unit}
-    for obs in flight.controller.card.observations:
-        units[f"obs.{obs.name}"] = obs.unit
-    return units
-
-
 @dataclass
 class FlightOutcome:
     path: Path
@@ -254,7 +246,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                 on_connected(session.path)
             columns = flight_columns([o.name for o in flight.controller.card.observations])
             try:
-                with session.log(columns, _units(flight)) as log:
+                with session.log(columns, flight_units(flight.controller, flight.kind.command_unit, flight.kind.vbat_unit)) as log:
                     result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
                                              max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale)
                 if machine.failsafe and (said := backend.own_failsafe()) is not None:

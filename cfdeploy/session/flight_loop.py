@@ -30,8 +30,9 @@ import numpy as np
 from cfdeploy.analysis.metrics import profile_phase_metrics
 from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
 from cfdeploy.runtime.clock import RealTimeClock
+from cfdeploy.runtime.columns import FLIGHT_COLUMNS, FLIGHT_UNITS, loop_columns, loop_units
 from cfdeploy.runtime.controller import Controller
-from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, loop_columns, run_ticks
+from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine
@@ -39,13 +40,6 @@ from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES  # log.csv's "phas
 from cfdeploy.vehicles.vehicle import FlightBackend
 
 PHASE_MARGIN = 0.3  # of a period: how long past its deadline a tick waits for a late sample
-# What a flight logs beyond the loop's columns: the safety phase, the telemetry identification needs (vz, battery,
-# the accelerometer's z where the vehicle logs it), the thrust asked for, the command as sent, the link, and how long
-# since the vehicle last answered anything (an acknowledgement, any packet: NaN where the backend cannot tell), and the
-# hover the tick's policy thrust was taken about (the take-off's, then following the vehicle: docs/safety.md).
-FLIGHT_COLUMNS = ("phase", "vz", "vbat", "acc_z", "thrust", "cmd", "link", "heard_age", "hover")
-FLIGHT_UNITS = {"phase": "code", "vz": "m/s", "vbat": "V", "acc_z": "g", "thrust": "N", "cmd": "units", "link": "alive",
-                "heard_age": "ms", "hover": "N"}
 
 
 class StopRequests:
@@ -84,7 +78,14 @@ class FlightResult(LoopResult):
 
 
 def flight_columns(obs_names: list[str]) -> list[str]:
+    """A flight's row: the loop's columns, then ``FLIGHT_COLUMNS`` (``cfdeploy.runtime.columns``)."""
     return [*loop_columns(obs_names), *FLIGHT_COLUMNS]
+
+
+def flight_units(controller: Controller, command_unit: str, vbat_unit: str) -> dict[str, str]:
+    """The unit of each of a flight's columns: the loop's (altitude in m, thrust in N), the flight's, and the vehicle's
+    command and battery units."""
+    return {**loop_units("m", "N", controller.card.observations), **FLIGHT_UNITS, "cmd": command_unit, "vbat": vbat_unit}
 
 
 class SafetySupervisor:

@@ -29,6 +29,7 @@ from cfdeploy.analysis.metrics import run_metrics, segment_bounds
 from cfdeploy.record import Manifest, Metrics, read_table
 from cfdeploy.record.columns import IMPORT_ROLES as ROLES
 from cfdeploy.record.columns import columns_list, find_column, guess_columns, header_words, time_scale
+from cfdeploy.runtime.columns import loop_units
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.run_session import RunSession
 from sim.plants import PLANTS, make_plant
@@ -220,8 +221,7 @@ def import_log(
     session = RunSession.claim(manifest, out, runs_root, f"import-{_slug(path.stem)}")
     with session.guard():  # an exception from here on marks the manifest "failed"
         log_columns = ["tick", "t", "r", "y", "y_meas", "u", *extra_names.values()]
-        units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit,
-                 "u": spec.input_unit if has_u else "-"}
+        units = loop_units(spec.output_unit, spec.input_unit if has_u else "-", ())
         for name, slug in extra_names.items():
             units[slug] = table.units.get(name, "-")
         extra_values = [table.columns[name][index] for name in extra]

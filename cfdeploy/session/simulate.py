@@ -23,9 +23,10 @@ from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.planner import PLANNER_ACTIONS
 from cfdeploy.record import Manifest, Metrics
 from cfdeploy.reporting.figures import plot_run
+from cfdeploy.runtime.columns import PHASE_COLUMN
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.runtime.loop import APPLIED_COLUMN, OVERRUN_POLICY, PHASE_COLUMN, LoopResult
+from cfdeploy.runtime.loop import OVERRUN_POLICY, LoopResult
 from cfdeploy.runtime.profiles import load_profile
 from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES, Phase
 from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, margin_tests, takeoff_lead_in
@@ -240,14 +241,6 @@ def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
         raise BadInput(f"--calibration: {exc}") from None
 
 
-def _units(spec: PlantSpec, controller: Controller) -> dict[str, str]:
-    units = {"t": "s", "r": spec.output_unit, "y": spec.output_unit, "y_meas": spec.output_unit, "u": spec.input_unit,
-             "late": "ms", "compute": "ms", "meas_age": "ms", PHASE_COLUMN: "code", APPLIED_COLUMN: spec.input_unit}
-    for obs in controller.card.observations:
-        units[f"obs.{obs.name}"] = obs.unit
-    return units
-
-
 def _plant_record(run: SimRun) -> dict[str, Any]:
     """The manifest's plant: the realistic Crazyflie is the same plant as the reduced one, with a vehicle model and a
     calibration (so a dry run and a flight of it are runs of one plant, and report side by side)."""
@@ -327,7 +320,7 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
     session = RunSession.claim(_manifest(run, PlantBackend(run.plant).describe()), cfg.out, cfg.runs_root, label)
     with session.guard():  # from here an exception marks the manifest "failed" (RunFailed: one line, exit 1)
         lead_in = takeoff_lead_in(run)  # the flight's take-off first, on the realistic vehicle
-        with session.log(loop_columns_of(run), _units(run.spec, run.controller)) as log:
+        with session.log(*loop_columns_of(run, lead_in)) as log:
             result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime, lead_in=lead_in)
         metrics = measure_run(run, result, margins=cfg.margins)
 
