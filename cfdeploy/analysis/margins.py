@@ -16,7 +16,7 @@
 
 A loop already unstable at the nominal gain has no margin: 0 dB and 0 s,
 with ``reason`` saying so. A margin that does not exist for a controller
-(a sampling planner's, ``cfdeploy.session.closed_loop``) is None, never 0.
+(a sampling planner's, ``cfdeploy.analysis.margin_search``) is None, never 0.
 
 GM_dB is the upward gain margin, 20 log10(k) at the limit; where the loop
 also has a lower limit (k < 1, e.g. an open-loop unstable plant) it is given

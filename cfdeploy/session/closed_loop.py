@@ -1,22 +1,21 @@
 """Closed loops of a prepared simulation: one pass of the loop, and the margin tests that run it again and again.
 
 ``closed_loop`` runs a ``SimRun``'s controller on a given plant and profile
-(the run itself, an acceptance test, a margin probe). ``margin_tests`` gives
-both kinds of margin for the run's loop: linear where the controller is
-linear (or its Jacobian at the operating point), empirical always, by
-bisection on loops with a gain or an input delay put in (docs/metrics.md).
+(the run itself, an acceptance test, a margin probe). ``margin_tests`` makes
+the loops the margin tests run (the run's plant with a gain and an input
+delay put in, ``loop_with(gain, delay_s)``) and hands them to
+``cfdeploy.analysis.margin_search``, which searches them: linear margins where
+the controller is linear (or its Jacobian at the operating point), empirical
+always, by bisection (docs/metrics.md).
 """
 
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any, Callable
 
-import numpy as np
-
-from cfdeploy.analysis.margins import empirical_margins, linear_margins, observation_steps, policy_jacobian
-from cfdeploy.analysis.metrics import SETTLING_BAND, oscillation_growing
+from cfdeploy.analysis import margin_search
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.runtime.columns import loop_columns, loop_units
 from cfdeploy.runtime.loop import DivergenceMonitor, LeadIn, LoopResult, run_loop
@@ -72,101 +71,22 @@ def loop_columns_of(run: SimRun, lead_in: LeadIn | None) -> tuple[list[str], dic
             loop_units(run.spec.output_unit, run.spec.input_unit, observations))
 
 
-LIMIT_CYCLE_GROWTH = 2.0  # a loop that already oscillates loses stability where its swing passes twice its own
-
-
-@dataclass(frozen=True)
-class Floors:
-    """The swings of the error and of the command below which the margin test ignores an oscillation."""
-
-    e: float
-    u: float
-    e_max: float  # the largest error the last quarter may hold: the step's size (the loop came back to its reference)
-    limit_cycle: dict[str, float] | None = None  # the nominal loop's own sustained swings, where it has one
-
-
-def _default_floors(spec: PlantSpec, size: float) -> Floors:
-    return Floors(SETTLING_BAND * size * 0.1, 0.001 * (spec.u_bounds[1] - spec.u_bounds[0]), size)
-
-
-def _swings(result: LoopResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return result.array("t"), result.array("r") - result.array("y"), result.array("u")
-
-
-def _holds(result: LoopResult, floors: Floors) -> bool:
-    """The empirical margin tests' verdict on one loop: it ran to the end, neither e nor u keeps swinging, and it came back.
-
-    An oscillation the plant filters out of y (a command chattering at the
-    Nyquist rate) is still a loss of stability: u is looked at too. A loop
-    whose saturated command has lost the reference, wandering with a swing
-    that neither grows nor shrinks, is caught by its error: over the last
-    quarter it must stay within the step's size.
-    """
-    if result.status != "complete":
-        return False
-    t, e, u = _swings(result)
-    if float(np.max(np.abs(e[-(len(e) // 4 or 1):]))) > floors.e_max:
-        return False
-    return not (oscillation_growing(t, e, floors.e) or oscillation_growing(t, u, floors.u))
-
-
-def _floors_of(nominal: LoopResult, spec: PlantSpec, size: float) -> Floors:
-    """The margin test's floors for this loop: raised past a limit cycle the nominal loop already holds.
-
-    A policy that is not smooth at its operating point (a kink, a dead zone)
-    can hold a small sustained oscillation at the nominal gain, which no gain
-    or delay need have caused: then the loop loses stability where that
-    swing grows past ``LIMIT_CYCLE_GROWTH`` times its own, or it diverges.
-    """
-    floors = _default_floors(spec, size)
-    if nominal.status != "complete" or _holds(nominal, floors):
-        return floors
-    t, e, u = _swings(nominal)
-    q = len(t) // 4
-    if float(np.max(np.abs(e[-q:]))) > floors.e_max:
-        return floors  # not a small cycle about the reference: the loop is lost at the nominal gain already
-    e_swing, u_swing = float(np.ptp(e[-q:])), float(np.ptp(u[-q:]))
-    return Floors(max(floors.e, LIMIT_CYCLE_GROWTH * e_swing), max(floors.u, LIMIT_CYCLE_GROWTH * u_swing), floors.e_max,
-                  {"e_swing": e_swing, "u_swing": u_swing})
-
-
-def _search(run: SimRun, loop_with: Callable[[float, float], LoopResult], spec: PlantSpec, size: float,
-            allow: Callable[[float, float], bool] | None = None) -> dict[str, Any]:
-    """The empirical margins of the loop ``loop_with(gain, delay_s)`` runs; its nominal loop is run first."""
-    nominal = loop_with(1.0, 0.0)
-    floors = _floors_of(nominal, spec, size)
-
-    def stable_with(gain: float, delay_s: float) -> bool:
-        if allow is not None and allow(gain, delay_s):
-            return True
-        return _holds(nominal if (gain, delay_s) == (1.0, 0.0) else loop_with(gain, delay_s), floors)
-
-    margins = empirical_margins(stable_with, period_s=1.0 / run.rate_hz)
-    if floors.limit_cycle is not None:
-        unit, input_unit = spec.output_unit, spec.input_unit
-        margins["limit_cycle"] = floors.limit_cycle
-        margins["note"] = (f"the nominal loop already holds a limit cycle of its own (error swing {floors.limit_cycle['e_swing']:.3g} "
-                           f"{unit}, command swing {floors.limit_cycle['u_swing']:.3g} {input_unit}, peak to peak): the margins "
-                           f"are where that swing grows past {LIMIT_CYCLE_GROWTH:g} times, or the loop diverges")
-    return margins
-
-
-PLANNER_NOT_DEFINED = ("not defined: a sampling planner draws its command anew at every tick, so its loop never comes to "
-                       "rest and a gain or delay at which it stops doing so does not exist")
+def _margin_test_profile(run: SimRun, reference: float | None = None) -> tuple[Profile, float]:
+    """The margin tests' step (the plant's, twice its usual length) and its size."""
+    step = builtin_profile("step", run.spec, reference)
+    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
+    return test, abs(test.references[0]) or 1.0
 
 
 def realistic_margins(run: SimRun) -> dict[str, Any]:
-    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle.
+    """The empirical margins of a Crazyflie controller on the noise-free realistic vehicle
+    (``cfdeploy.analysis.margin_search.realistic_margins``).
 
     The same test as ``margin_tests``: a gain, then an input
     delay, bisected at the plant input on the 1 m step from the floor, twice
-    its usual length (a step: not the take-off ramp a dry run flies first);
-    stable while neither the error's nor the command's swing stops shrinking.
+    its usual length (a step: not the take-off ramp a dry run flies first).
     """
-    spec = run.spec
-    step = builtin_profile("step", spec)
-    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
-    size = abs(test.references[0]) or 1.0
+    test, size = _margin_test_profile(run)
     calibration = noise_free(run.vehicle_calibration or default_calibration())
 
     def loop_with(gain: float, delay_s: float) -> LoopResult:
@@ -175,18 +95,12 @@ def realistic_margins(run: SimRun) -> dict[str, Any]:
             extra.append((InputDelay, {"delay_s": delay_s}))
         return closed_loop(run, compose(RealisticVehicle(calibration), extra), test, takeoff=False)
 
-    # Below hover thrust the vehicle rests on the floor, which this test cannot tell from a stable loop:
-    # the downward gain margin is not searched (every gain under 1 counts as stable, so it ends at its limit).
-    margins = _search(run, loop_with, spec, size, allow=lambda gain, delay_s: gain < 1.0)
-    margins["GM_low_dB"] = None
-    return {"empirical": margins, "GM_dB": margins["GM_dB"], "DM_s": margins["DM_s"], "headline": "empirical",
-            "plant": "crazyflie_realistic (noise-free estimate; downward gain margin not searched)"}
+    return margin_search.realistic_margins(loop_with, run.spec, size, 1.0 / run.rate_hz)
 
 
 def margin_tests(run: SimRun) -> dict[str, Any]:
-    """Both kinds of margin for the run's loop: linear where the controller is linear, empirical always.
-
-    On the realistic vehicle: its empirical margins (``realistic_margins``).
+    """Both kinds of margin for the run's loop (``cfdeploy.analysis.margin_search.margin_tests``), on the loops this
+    run driver makes for it. On the realistic vehicle: its empirical margins (``realistic_margins``).
 
     The empirical test runs the plant's step (the scenario's reference) for
     twice its usual length on the plant with the run's structural
@@ -199,44 +113,16 @@ def margin_tests(run: SimRun) -> dict[str, Any]:
     structural = [(cls, kwargs) for cls, kwargs in run.perturbations if cls in STRUCTURAL]
     base_delay = next((kwargs["delay_s"] for cls, kwargs in structural if cls is InputDelay), 0.0)
     structural = [(cls, kwargs) for cls, kwargs in structural if cls is not InputDelay]
-    step = builtin_profile("step", spec, run.scenario.step_reference)
-    test = Profile("margin-test", step.times_s, step.references, 2.0 * step.duration_s)
-    size = abs(test.references[0]) or 1.0
-
+    test, size = _margin_test_profile(run, run.scenario.step_reference)
     plant_with = _plant_with(run, spec, structural, base_delay)
     prior_policy = getattr(run.controller, "smooth_policy", None)  # a sampling planner: its policy prior
-    if prior_policy is not None:
-        # Not defined for the planner; the prior's (a smooth policy, the planner's starting point) are given beside.
-        prior = replace(run, controller=prior_policy)
-        empirical = {"method": "empirical", "stable": None, "GM_dB": None, "DM_s": None, "GM_low_dB": None,
-                     "not_defined": PLANNER_NOT_DEFINED,
-                     "prior": _search(prior, lambda gain, delay_s: closed_loop(prior, plant_with(gain, delay_s), test), spec, size)}
-    else:
-        empirical = _search(run, lambda gain, delay_s: closed_loop(run, plant_with(gain, delay_s), test), spec, size)
-    margins: dict[str, Any] = {"empirical": empirical, "linear": None}
-    gain = run.controller.linear_gain()
-    note = "of the linear model; input delay, actuator limits and dynamics are not in it"
-    if gain is None:
-        # Any other controller: its Jacobian at the operating point the nominal step settles at.
-        nominal = closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test)
-        if nominal.status == "complete":
-            names = [f"obs.{o.name}" for o in run.controller.card.observations]
-            point = np.array([nominal.array(name)[-1] for name in names])
-            smooth = getattr(run.controller, "smooth_policy", run.controller)  # a sampling planner: its policy prior
-            gain = policy_jacobian(smooth.act, point, observation_steps(run.controller.card.observations, size))
-            what = "the policy" if smooth is run.controller else "the policy prior (the planner samples; its Jacobian is not defined)"
-            note = (f"Jacobian of {what} at the operating point where the nominal step settles (obs = "
-                    f"{np.round(point, 6).tolist()}); " + note)
-    if gain is not None:
-        model = make_plant(spec.name, scale=run.config.perturb.scale).linearize()
-        margins["linear"] = linear_margins(model, run.controller.card.observations, gain, 1.0 / run.rate_hz)
-        margins["linear"]["note"] = note
-    margins["GM_dB"] = margins["empirical"]["GM_dB"]
-    margins["DM_s"] = margins["empirical"]["DM_s"]
-    margins["headline"] = "empirical"
-    if "not_defined" in empirical:
-        margins["not_defined"] = empirical["not_defined"]
-    return margins
+    prior = replace(run, controller=prior_policy) if prior_policy is not None else None
+    return margin_search.margin_tests(
+        lambda gain, delay_s: closed_loop(run, plant_with(gain, delay_s), test), run.controller, spec, size, 1.0 / run.rate_hz,
+        settle=lambda: closed_loop(run, compose(make_plant(spec.name, scale=run.config.perturb.scale), structural), test),
+        linear_model=lambda: make_plant(spec.name, scale=run.config.perturb.scale).linearize(),
+        prior_loop_with=None if prior is None else (lambda gain, delay_s: closed_loop(prior, plant_with(gain, delay_s), test)),
+    )
 
 
 def _plant_with(run: SimRun, spec: PlantSpec, structural: list[Perturbation], base_delay: float) -> Callable[[float, float], Plant]:

@@ -240,7 +240,7 @@ def run_job(job: Job) -> dict[str, Any]:
     started = time.perf_counter()
     out: dict[str, Any] = {"kind": job.kind, "test": job.test.key, "controller": job.controller, "seed": job.seed}
     if job.kind == "margins":
-        # A sampling planner's margins are not defined (cfdeploy.session.closed_loop.PLANNER_NOT_DEFINED): its policy
+        # A sampling planner's margins are not defined (cfdeploy.analysis.margin_search.PLANNER_NOT_DEFINED): its policy
         # prior's are measured instead (the prior runs alone, without the planner) and reported beside, as the prior's.
         plan = not _has_planner(job.model)
         scenario_job = job if job.per_test else replace(job, test=replace(job.test, scenario="nominal"))

@@ -6,7 +6,7 @@
   keeps it, and its cell: a number, "n/d" where the margin is not defined
   (a sampling planner), "none" where the nominal loop is already unstable,
   and "(lc)" after a number measured from a limit cycle the loop already
-  holds (``cfdeploy.session.closed_loop``).
+  holds (``cfdeploy.analysis.margin_search``).
 - ``study_table``: each controller's nominal M_p and t_s beside the study's
   (``cfdeploy.criteria.study_figures``), with the verdict.
 """
@@ -16,10 +16,10 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
+from cfdeploy.analysis.margin_search import PLANNER_NOT_DEFINED
 from cfdeploy.criteria.study_figures import WORSE_MARK, compare
 from cfdeploy.reporting.document import Cell, Table
 from cfdeploy.reporting.format import fmt
-from cfdeploy.session.closed_loop import PLANNER_NOT_DEFINED
 from cfdeploy.study.study_tables import COMPARISON_COLUMNS, comparison_cells
 
 RESPONSE_LEGEND = ("response: 'settled', every step entered and stayed in its band of 2 % around the reference; "
