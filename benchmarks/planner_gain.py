@@ -16,17 +16,18 @@ from rich.console import Console
 from rich.table import Table
 
 from cfdeploy.controllers.load import read_card
+from cfdeploy.record import Metrics
 from cfdeploy.session.closed_loop import closed_loop
-from cfdeploy.session.simulate import SimConfig, measure, prepare
+from cfdeploy.session.simulate import SimConfig, measure_run, prepare
 from cfdeploy.study.model_table import shipped_models
 from sim.scenarios import SCENARIOS
 
 KEYS = ("t_r", "M_p", "t_s", "e_ss", "ISE", "ITAE", "IACE", "IACER")
 
 
-def metrics(path, plant: str, scenario: str, plan: bool, seed: int) -> dict:
+def metrics(path, plant: str, scenario: str, plan: bool, seed: int) -> Metrics:
     run = prepare(SimConfig(plant=plant, policy=str(path), scenario=scenario, plan=plan, seed=seed, margins=False))
-    return measure(run, closed_loop(run, run.plant, run.profile), margins=False)
+    return measure_run(run, closed_loop(run, run.plant, run.profile), margins=False)
 
 
 def main() -> None:
@@ -52,7 +53,7 @@ def main() -> None:
                 for label, runs in (("planner", planned), ("prior", [prior])):
                     cells = []
                     for key in KEYS:
-                        values = [r["overall"].get(key) for r in runs]
+                        values = [(r.overall or {}).get(key) for r in runs]
                         values = [v for v in values if v is not None]
                         if not values:
                             cells.append("-")
@@ -60,7 +61,7 @@ def main() -> None:
                             cells.append(f"{np.mean(values):.4g} ± {np.std(values):.2g}")
                         else:
                             cells.append(f"{values[0]:.4g}")
-                    stable = all(r.get("stable") for r in runs)
+                    stable = all(r.stable for r in runs)
                     table.add_row(scenario, f"{label} x{len(runs)}", "yes" if stable else "NO", *cells)
             console.print(table)
 

@@ -41,7 +41,7 @@ def test_under_the_training_cost_a_response_that_never_overshoots_pays_for_its_l
     lqi_runs, ppo_runs = ModelRuns(NMP / "lqi.onnx", "nmp"), ModelRuns(NMP / "ppo.onnx", "nmp")
     lqi, ppo = training_cost("nmp", lqi_runs.result()), training_cost("nmp", ppo_runs.result())
     # The LQI does not overshoot: the integral of its error never comes back, and it pays for it every second.
-    assert lqi_runs.metrics()["overall"]["M_p"] < 0.5 and lqi.integral_e_end > 1.0
+    assert lqi_runs.metrics().overall["M_p"] < 0.5 and lqi.integral_e_end > 1.0
     # The shipped PPO overshoots (28 %) and returns the integral to zero: a fraction of the LQI's cost.
-    assert ppo_runs.metrics()["overall"]["M_p"] > 5 and abs(ppo.integral_e_end) < 0.1
+    assert ppo_runs.metrics().overall["M_p"] > 5 and abs(ppo.integral_e_end) < 0.1
     assert ppo.J < lqi.J / 10

@@ -10,14 +10,14 @@ from repo_paths import ROOT
 from cfdeploy.analysis.metrics import response_label
 from cfdeploy.record import Metrics
 from cfdeploy.session.closed_loop import closed_loop
-from cfdeploy.session.simulate import PerturbationOptions, SimConfig, measure, prepare
+from cfdeploy.session.simulate import PerturbationOptions, SimConfig, measure_run, prepare
 from sim.perturbations import InputGain, compose
 
 
 def _run(plant: str = "nmp", gain: float | None = None, **perturb) -> dict:
     run = prepare(SimConfig(plant=plant, controller="lqi", margins=False, perturb=PerturbationOptions(**perturb)))
     plant_ = run.plant if gain is None else compose(run.plant, [(InputGain, {"gain": gain})])
-    return measure(run, closed_loop(run, plant_, run.profile), margins=False)
+    return measure_run(run, closed_loop(run, plant_, run.profile), margins=False).to_dict()  # as metrics.json has it
 
 
 def test_a_loop_held_out_of_the_band_by_noise_is_stable_and_not_settled():

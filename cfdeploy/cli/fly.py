@@ -48,20 +48,20 @@ def fly(
         task = bar.add_task(f"connecting to {flight.config.uri}")
         with _ShowWaits(lambda text: bar.update(task, description=text)):  # what connecting waits for (the EKF, ...)
             outcome = run_flight(flight, progress=lambda phase, z: bar.update(task, description=f"{phase}: z = {z:.2f} m"))
-    metrics = outcome.metrics
-    if "overall" in metrics:
+    metrics = outcome.record
+    if metrics.measured:
         out.print(metrics_table(metrics, f"flight / {flight.controller.path.stem} / {flight.profile.name}"))
-    link = metrics["link"]
+    link = metrics.link
     out.print(
         f"link: telemetry age p50 {fmt(link['telemetry_age_ms_p50'])} ms, p99 {fmt(link['telemetry_age_ms_p99'])} ms, "
         f"loss {fmt(link['telemetry_loss'])}, round trip {fmt(link['round_trip_ms'])} ms"
     )
-    for event in metrics["safety"]["events"]:
+    for event in metrics.safety["events"]:
         if event["action"] in ("failsafe_landing", "emergency_stop", "no_flight"):
             err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['action']}: {event['reason']}")
         elif event["kind"] in ("reboot", "vehicle_locked", "cflib_warning"):
             err.print(f"[yellow]{event['kind']}[/]: {event['reason']}", highlight=False)
-    if (hover_line := hover_difference_line(metrics["safety"].get("hover"))) is not None:
+    if (hover_line := hover_difference_line(metrics.safety.get("hover"))) is not None:
         err.print(hover_line, highlight=False)
     for event in link.get("autopilot_events", []):  # a MAVLink vehicle: what was left to the autopilot, and why
         if event["kind"] in HANDOVER_KINDS:
@@ -69,7 +69,7 @@ def fly(
     if outcome.not_restored:
         err.print(f"[bold yellow]not put back on the vehicle[/]: {'; '.join(outcome.not_restored)}; set it right from a ground station",
                   highlight=False, soft_wrap=True)
-    err.print(f"ended {metrics['safety']['phase']}; run directory: {outcome.path}")
+    err.print(f"ended {metrics.safety['phase']}; run directory: {outcome.path}")
     if outcome.exit_code:
         raise typer.Exit(outcome.exit_code)
 

@@ -163,14 +163,14 @@ def accept_printed(model: Path, plant: str) -> bool:
     passed = True
     for check in acceptance(model, plant):
         passed &= check.passed
-        segments = check.metrics.get("segments") or []
+        segments = check.metrics.segments
         figures = "; ".join(
             f"step {i + 1}: " + ", ".join(f"{k} {fmt(seg.get(k))}" for k in _FIGURES)
             for i, seg in enumerate(segments) if seg["r_to"] != seg["r_from"]
         )
         mark = "[green]pass[/]" if check.passed else "[bold red]FAIL[/]"
         reason = "" if check.passed else f" {check.reason}"
-        out.print(f"{model} ({plant}) {check.name}: {mark}{reason} (status {check.metrics.get('status')}"
+        out.print(f"{model} ({plant}) {check.name}: {mark}{reason} (status {check.metrics.status}"
                   f"{'; ' + figures if figures else ''})", highlight=False, soft_wrap=True)
     return passed
 

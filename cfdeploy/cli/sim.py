@@ -74,10 +74,10 @@ def sim(
     if as_json:
         sys.stdout.write(json.dumps(json.loads((outcome.path / "metrics.json").read_text()), indent=2) + "\n")
     else:
-        metrics = outcome.metrics
-        if "overall" in metrics:
+        metrics = outcome.record
+        if metrics.measured:
             out.print(metrics_table(metrics, run.title))
-        timing = metrics["timing"]
+        timing = metrics.timing
         out.print(
             f"timing: period p50 {fmt(timing['period_ms_p50'])} ms, late p99 {fmt(timing['late_ms_p99'])} ms, "
             f"overruns {timing['overruns']}"
@@ -87,8 +87,8 @@ def sim(
             out.print(f"take-off first, as a flight's: the thrust ramp until lift-off from {fmt(takeoff.floor_z_m)} m, then "
                       f"{fmt(takeoff.limits.takeoff_rate_m_s)} m/s to {fmt(takeoff.level_m)} m, by the flight's safety machine; "
                       "measured over the profile, t from its start, step 1 from the floor")
-    for event in outcome.metrics.get("events", []):
-        err.print(f"[bold red]{event['kind']}[/] at t = {event['t_s']:.3f} s: {event['reason']}")
+    for event in outcome.record.events:
+        err.print(f"[bold red]{event.kind}[/] at t = {event.t_s:.3f} s: {event.reason}")
     if outcome.status == "unstable":
         err.print("[bold red]the closed loop went unstable[/]: the run is marked unstable in metrics.json")
     if outcome.status == "fault":

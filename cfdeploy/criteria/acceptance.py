@@ -9,11 +9,11 @@ each with a 20 ms input delay and 0.01 m of altitude noise.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from cfdeploy.criteria.model_runs import ModelRuns
+from cfdeploy.record import Metrics
 from cfdeploy.session.simulate import PerturbationOptions
 
 E_SS_LIMIT = 0.02  # fraction of the step
@@ -24,15 +24,15 @@ class Check:
     name: str
     passed: bool
     reason: str
-    metrics: dict[str, Any] = field(default_factory=dict)
+    metrics: Metrics  # the run the check judged
 
 
-def judge(name: str, metrics: dict[str, Any]) -> Check:
+def judge(name: str, metrics: Metrics) -> Check:
     """Stable, every step settled within its segment, e_ss under 2 % of each step."""
-    if not metrics.get("stable") or metrics["status"] != "complete":
-        why = metrics.get("instability") if metrics["status"] == "complete" else None
-        return Check(name, False, f"unstable ({why or metrics['status']})", metrics)
-    for i, seg in enumerate(metrics["segments"]):
+    if not metrics.stable or metrics.status != "complete":
+        why = metrics.instability if metrics.status == "complete" else None
+        return Check(name, False, f"unstable ({why or metrics.status})", metrics)
+    for i, seg in enumerate(metrics.segments):
         step = abs(seg["r_to"] - seg["r_from"])
         if step == 0:
             continue

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
+from cfdeploy.record import Metrics
 from cfdeploy.runtime.loop import LoopResult
 from cfdeploy.session.closed_loop import closed_loop
-from cfdeploy.session.simulate import PerturbationOptions, SimConfig, SimRun, default_profile, measure, prepare
+from cfdeploy.session.simulate import PerturbationOptions, SimConfig, SimRun, default_profile, measure_run, prepare
 
 
 class ModelRuns:
@@ -27,16 +27,16 @@ class ModelRuns:
         self.path = path
         self.plant = plant
         self._loops: dict[tuple[str, str, str], tuple[SimRun, LoopResult]] = {}
-        self._metrics: dict[tuple[tuple[str, str, str], bool], dict[str, Any]] = {}
+        self._metrics: dict[tuple[tuple[str, str, str], bool], Metrics] = {}
 
     def metrics(self, scenario: str = "nominal", profile: str | None = None, margins: bool = False,
-                perturb: PerturbationOptions | None = None) -> dict[str, Any]:
-        """metrics.json's content for the run; ``profile`` None is the plant's benchmark profile."""
+                perturb: PerturbationOptions | None = None) -> Metrics:
+        """The run's metrics (what its metrics.json would hold); ``profile`` None is the plant's benchmark profile."""
         perturb = perturb or PerturbationOptions()
         key = (scenario, profile or default_profile(self.plant), repr(perturb))
         if (key, margins) not in self._metrics:
             run, result = self._loop(key, scenario, profile, perturb, margins)
-            self._metrics[(key, margins)] = measure(run, result, margins=margins)
+            self._metrics[(key, margins)] = measure_run(run, result, margins=margins)
         return self._metrics[(key, margins)]
 
     def result(self, scenario: str = "nominal", profile: str | None = None, perturb: PerturbationOptions | None = None) -> LoopResult:

@@ -151,8 +151,8 @@ def study_comparison(plant: str, controller: str, runs: ModelRuns, others: list[
 
     ``margins``: take the nominal figures from the run measured with margins (the table's), the same loop either way.
     """
-    overall = runs.metrics(scenario="nominal", margins=margins)["overall"]
-    holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).get("stable")) for scenario in others}
+    overall = runs.metrics(scenario="nominal", margins=margins).overall or {}
+    holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).stable) for scenario in others}
     return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds)
 
 

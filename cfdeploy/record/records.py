@@ -19,7 +19,7 @@ import socket
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 from cfdeploy.analysis.metrics import all_settled, response_label
 from cfdeploy.record.directory import RUN_FORMAT
@@ -198,6 +198,11 @@ class Metrics:
         return self.overall is not None
 
     @property
+    def instability(self) -> str | None:
+        """How a loop that ran to its end lost stability (``run_metrics``' "instability"), or None."""
+        return self.sections.get("instability")
+
+    @property
     def response(self) -> str:
         """settled, not settled, unstable, fault or interrupted (``cfdeploy.analysis.metrics.response_label``)."""
         settled = self.settled
@@ -216,6 +221,14 @@ class Metrics:
         if "settled" in measured:
             self.settled = bool(measured.pop("settled"))
         self.sections.update(measured)
+        return self
+
+    def leave_out(self, keys: Iterable[str]) -> "Metrics":
+        """The figures ``keys`` as None, overall and in every step: what a log without the columns they need cannot tell."""
+        keys = tuple(keys)
+        for scope in (self.overall or {}, *self.segments):
+            for key in keys:
+                scope[key] = None
         return self
 
     def to_dict(self) -> dict[str, Any]:

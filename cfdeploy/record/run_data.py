@@ -96,9 +96,10 @@ class RunData:
         return ("real" if self.real else "sim", self.plant, self.controller_id, self.scenario, tuple(self.profile_steps))
 
 
-def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.ndarray | None, period_s: float | None,
-                   first_from: float | None = None) -> dict[str, Any]:
-    """run_metrics where some columns may be missing: the metrics that need them are left out (None).
+def measure_arrays(metrics: Metrics, t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.ndarray | None,
+                   period_s: float | None, first_from: float | None = None) -> Metrics:
+    """``metrics`` with run_metrics' measurement put in, where some columns may be missing: the metrics that need
+    them are left out (None).
 
     ``first_from``: where the first step began (a flight's take-off floor), as ``run_metrics`` takes it.
     """
@@ -106,10 +107,8 @@ def measure_arrays(t: np.ndarray, r: np.ndarray | None, y: np.ndarray, u: np.nda
                            first_from=first_from)
     blank = METRIC_GROUPS["tracking"] if r is None else ()
     blank += METRIC_GROUPS["control signal"] if u is None else ()
-    for scope in (measured["overall"], *measured["segments"]):
-        for key in blank:
-            scope[key] = None
-    return measured
+    metrics.stable = bool(measured.pop("stable"))
+    return metrics.with_measurement(measured).leave_out(blank)
 
 
 def has_phases(manifest: Manifest, columns: dict[str, np.ndarray]) -> bool:
@@ -158,9 +157,7 @@ def load_run(path: Path) -> RunData:
             raise BadInput(f"{path / 'log.csv'}: fewer than two rows with a time and an output: nothing to measure")
         if not (has_r or has_u):
             raise BadInput(f"{path / 'log.csv'} has neither a reference ('r') nor a command ('u'): nothing to measure")
-        measured = measure_arrays(t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None, m.period_s, floor)
-        metrics.stable = bool(measured.pop("stable"))
-        metrics.with_measurement(measured)
+        measure_arrays(metrics, t[keep], r[keep] if has_r else None, y[keep], u[keep] if has_u else None, m.period_s, floor)
         if run.metrics is not None:
             notes.append("metrics.json has no metrics: they are measured again from log.csv")
     timing = timing_integrity(cols["t"], m.rate_hz, cols.get("late"), cols.get("meas_age"))

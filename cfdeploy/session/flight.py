@@ -163,8 +163,13 @@ def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifes
 class FlightOutcome:
     path: Path
     exit_code: int
-    metrics: dict[str, Any]
+    record: Metrics  # what metrics.json holds
     not_restored: list[str] = field(default_factory=list)  # what was changed on the vehicle and not put back
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """metrics.json's content, as written (``record.to_dict()``)."""
+        return self.record.to_dict()
 
 
 def connect(flight: Flight, clock: RealTimeClock, reboots: list[dict[str, Any]]) -> FlightBackend:
@@ -282,4 +287,4 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     # The backend again: what it changed on the vehicle and put back.
     session.finish(metrics, machine.phase.value, plot=plot if result.rows else None, exit_code=exit_code,
                    backend=backend.describe(), reboots=reboots, hover=machine.hover_record())
-    return FlightOutcome(session.path, exit_code, metrics.to_dict(), not_restored=left)
+    return FlightOutcome(session.path, exit_code, metrics, not_restored=left)

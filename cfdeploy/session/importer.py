@@ -42,7 +42,12 @@ class ImportOutcome:
     path: Path
     mapping: dict[str, str]  # role -> source column (or "constant VALUE")
     notes: list[str] = field(default_factory=list)  # what the import decided, for the user
-    metrics: dict[str, Any] = field(default_factory=dict)
+    record: Metrics | None = None  # what metrics.json holds
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """metrics.json's content, as written (``record.to_dict()``)."""
+        return self.record.to_dict() if self.record is not None else {}
 
 
 def _hover_thrust_n(plant: str) -> float | None:
@@ -188,10 +193,6 @@ def import_log(
         notes.append("no command column: the control-signal metrics (IACE, IACER, u_max) are left out; --columns u=NAME")
     period = float(np.median(np.diff(t)))
     measured = run_metrics(t, r, y, u if has_u else np.zeros_like(t), period_s=period)
-    if not has_u:
-        for scope in (measured["overall"], *measured["segments"]):
-            for key in ("IACE", "IACER", "u_max"):
-                scope[key] = None
     stable = measured.pop("stable")
     timing = timing_integrity(t, nominal)
     timing["rate_hz_nominal_source"] = "--rate" if rate_hz is not None else f"the {plant} plant's control rate"
@@ -230,7 +231,7 @@ def import_log(
                 log.append((k, t[k], r[k], y[k], y[k], u[k], *(v[k] for v in extra_values)))
         metrics = Metrics(status="imported", stable=stable, timing=timing, has_margins_key=False,
                           sections={"scope": "every row of the log; t from its first row" + (f"; {offset_note}" if offset_note else "")})
-        metrics.with_measurement(measured)
+        metrics.with_measurement(measured).leave_out(() if has_u else ("IACE", "IACER", "u_max"))
     label = controller or path.stem
 
     def plot(plot_path: Path) -> None:
@@ -238,5 +239,5 @@ def import_log(
                  spec.input_unit, f"imported / {label} / {path.name}")
 
     session.finish(metrics, "imported", plot=plot)
-    return ImportOutcome(session.path, mapping, notes, metrics.to_dict())
+    return ImportOutcome(session.path, mapping, notes, record=metrics)
 

@@ -295,16 +295,16 @@ def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metric
     return metrics
 
 
-def measure(run: SimRun, result: LoopResult, margins: bool = True) -> dict[str, Any]:
-    """metrics.json's content for a finished loop (``measure_run``, as a dict)."""
-    return measure_run(run, result, margins).to_dict()
-
-
 @dataclass
 class RunOutcome:
     path: Path
     status: str
-    metrics: dict[str, Any]
+    record: Metrics  # what metrics.json holds
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """metrics.json's content, as written (``record.to_dict()``)."""
+        return self.record.to_dict()
 
 
 def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> RunOutcome:
@@ -332,4 +332,4 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
 
     flown = {} if lead_in is None else {"takeoff": {**session.manifest.sections["takeoff"], **lead_in.describe()}}
     session.finish(metrics, result.status, plot=plot if result.rows else None, **flown)
-    return RunOutcome(session.path, result.status, metrics.to_dict())
+    return RunOutcome(session.path, result.status, metrics)

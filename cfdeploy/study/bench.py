@@ -60,7 +60,7 @@ from cfdeploy.record import write_json
 from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table, Trace, overlay_png, write_document
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
-from cfdeploy.session.simulate import SimConfig, default_profile, measure, prepare
+from cfdeploy.session.simulate import SimConfig, default_profile, measure_run, prepare
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text, response_cell, study_table
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
 from cfdeploy.study.ray_engine import cpu_count, ray_session, run_tasks
@@ -249,10 +249,11 @@ def run_job(job: Job) -> dict[str, Any]:
     else:
         run = _sim_run(job, seed=job.seed)
         result = closed_loop(run, run.plant, run.profile)
-        metrics = measure(run, result, margins=False)
-        out.update({"status": metrics["status"], "stable": metrics["stable"], "settled": metrics.get("settled"),
-                    "instability": metrics.get("instability"), "overall": metrics.get("overall"),
-                    "segments": metrics.get("segments")})
+        metrics = measure_run(run, result, margins=False)
+        measured = metrics.measured
+        out.update({"status": metrics.status, "stable": metrics.stable, "settled": metrics.settled,
+                    "instability": metrics.instability, "overall": metrics.overall,
+                    "segments": metrics.segments if measured else None})
         if job.trace:
             out["trace"] = _trace(result)
     out["wall_s"] = time.perf_counter() - started

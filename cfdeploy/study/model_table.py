@@ -69,9 +69,10 @@ def catalog_markdown(root: Path | None = None) -> str:
                       "|---" * (len(METRIC_KEYS) + 2) + "|"]
             for path in paths:
                 metrics = runs[path].metrics(scenario=scenario, margins=scenario == "nominal")
-                margins = margin_summary(metrics["margins"], planner=False) if metrics.get("margins") else None
-                row = [margin_text(margins, k) if margins and k in ("GM_dB", "DM_s") else fmt(metrics["overall"].get(k)) for k in METRIC_KEYS]
-                response = response_label(metrics["status"], metrics.get("stable"), metrics.get("settled"))
+                margins = margin_summary(metrics.margins, planner=False) if metrics.measured and metrics.margins else None
+                row = [margin_text(margins, k) if margins and k in ("GM_dB", "DM_s") else fmt((metrics.overall or {}).get(k))
+                       for k in METRIC_KEYS]
+                response = response_label(metrics.status, metrics.stable, metrics.settled)
                 lines.append(f"| {path.stem} | " + " | ".join(row) + f" | {response} |")
             lines.append("")
         lines += study_lines(plant, paths, runs, tests[1:])

@@ -46,7 +46,7 @@ def realistic_section(paths: list[Path]) -> list[str]:
     """The markdown lines of the realistic-vehicle section for the Crazyflie's controllers ``paths``."""
     results = {path: realistic_metrics(path) for path in paths}
     lqi = next((m for p, m in results.items() if p.stem == "lqi"), None)
-    lqi_iacer = lqi["overall"]["IACER"] if lqi is not None else None
+    lqi_iacer = lqi.overall["IACER"] if lqi is not None else None
     lines = [
         "", "### realistic vehicle (the dry run of a flight; default calibration)", "",
         f"Measured with `{COMMAND.format(name='X')}`: thrust map and lag, drag, ground",
@@ -59,10 +59,10 @@ def realistic_section(paths: list[Path]) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for path, metrics in results.items():
-        segments = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
+        segments = [s for s in metrics.segments if s["r_to"] != s["r_from"]]
         overshoot = [s["M_p"] for s in segments]
         settling = [s["t_s"] for s in segments]
-        iacer = metrics["overall"]["IACER"]
+        iacer = metrics.overall["IACER"]
         ratio = iacer / lqi_iacer if lqi_iacer else None
         met = meets_flight_targets(metrics, lqi_iacer)
         card = read_card(path)

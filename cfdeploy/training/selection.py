@@ -38,6 +38,7 @@ from cfdeploy.criteria.acceptance import acceptance
 from cfdeploy.criteria.flight_targets import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S, realistic_metrics
 from cfdeploy.criteria.model_runs import ModelRuns
 from cfdeploy.criteria.study_figures import other_tests, study_comparison, study_nominal
+from cfdeploy.record import Metrics
 from cfdeploy.runtime.errors import BadInput
 
 CRITERIA = ("acceptance", "study", "flight")
@@ -106,7 +107,7 @@ def _acceptance_part(onnx: Path, plant: str) -> tuple[int, float, list[str], Any
     runs = ModelRuns(onnx, plant)
     checks = acceptance(onnx, plant, runs)
     failed = [c.name for c in checks if not c.passed]
-    ise = (runs.metrics(profile="step").get("overall") or {}).get("ISE")
+    ise = (runs.metrics(profile="step").overall or {}).get("ISE")
     tiebreak = float(ise) if ise is not None and math.isfinite(ise) else math.inf
     return len(failed), tiebreak, failed, runs
 
@@ -138,20 +139,20 @@ _LQI_IACER: dict[str | None, float] = {}
 def lqi_iacer(calibration: str | None) -> float:
     """The shipped LQI's IACER on the dry run of the multi-step profile on the realistic vehicle of ``calibration``."""
     if calibration not in _LQI_IACER:
-        _LQI_IACER[calibration] = float(realistic_metrics("lqi", calibration)["overall"]["IACER"])
+        _LQI_IACER[calibration] = float(realistic_metrics("lqi", calibration).overall["IACER"])
     return _LQI_IACER[calibration]
 
 
-def flight_shortfall(metrics: dict[str, Any], lqi: float) -> tuple[float, str]:
+def flight_shortfall(metrics: Metrics, lqi: float) -> tuple[float, str]:
     """How far one dry run is from the flight targets (``cfdeploy.criteria.flight_targets``), and the figures as text."""
-    if metrics.get("status") != "complete":
-        return 4.0 * 3 + 2.0, f"the run stopped ({metrics.get('status')})"
-    steps = [s for s in metrics["segments"] if s["r_to"] != s["r_from"]]
+    if metrics.status != "complete":
+        return 4.0 * 3 + 2.0, f"the run stopped ({metrics.status})"
+    steps = [s for s in metrics.segments if s["r_to"] != s["r_from"]]
     shortfall = 0.0
     for s in steps:  # a unit per target's worth over, at most 2 each (a step that does not settle: 2)
         shortfall += min(2.0, max(0.0, (s["M_p"] or 0.0) / MAX_OVERSHOOT_PCT - 1.0))
         shortfall += 2.0 if s["t_s"] is None else min(2.0, max(0.0, s["t_s"] / MAX_SETTLING_S - 1.0))
-    ratio = float(metrics["overall"]["IACER"]) / lqi
+    ratio = float(metrics.overall["IACER"]) / lqi
     shortfall += min(2.0, max(0.0, ratio / MAX_IACER_RATIO - 1.0))
     text = ("M_p " + "/".join(_fmt(s["M_p"]) for s in steps) + " %, t_s " + "/".join(_fmt(s["t_s"]) for s in steps)
             + f" s, IACER {ratio:.2f} x LQI")
@@ -166,7 +167,7 @@ def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[fl
         part, text = flight_shortfall(metrics, lqi_iacer(calibration))
         shortfall += part
         texts.append(f"{Path(calibration).stem if calibration else 'default'}: {text}")
-        ise = (metrics.get("overall") or {}).get("ISE")
+        ise = (metrics.overall or {}).get("ISE")
         ises.append(float(ise) if ise is not None and math.isfinite(ise) else math.inf)
     # Among checkpoints fit to fly, the one that tracks best on the vehicles themselves (the dry runs' mean ISE).
     tiebreak = sum(ises) / len(ises)
