@@ -4,7 +4,7 @@ PX4's failsafe framework is the model: the safety logic is its own state
 machine, separate from the controllers, and every fault -> action transition
 is a row of one written-down table, ``TRANSITIONS``. The code evaluates the
 table (each row carries the check that decides it), the docs render it
-(docs/safety.md) and the tests run every row (tests/test_safety.py).
+(docs/safety.md) and the tests run every row (tests/safety/test_safety.py).
 
 As in PX4, mechanism, policy and detection are apart, one module each:
 

@@ -1,4 +1,4 @@
-"""The table, the limits and the dead-man envelope's figures rendered for docs/safety.md, which holds a copy (tests/test_safety.py checks they agree).
+"""The table, the limits and the dead-man envelope's figures rendered for docs/safety.md, which holds a copy (tests/safety/test_safety.py checks they agree).
 
 ``python -m cfdeploy.safety`` prints the four blocks: the state diagram
 (mermaid), the transition table, the limits table and the envelope's worst

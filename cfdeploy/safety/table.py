@@ -5,7 +5,7 @@ written down here, once, as data; the conditions themselves are in
 ``conditions.py`` (detection) and how the table is evaluated (one phase
 change per tick, first row in table order wins, the command limits after)
 in ``machine.py`` (mechanism). docs/safety.md renders the table
-(``docs.py``) and tests/test_safety.py runs every row from every phase it
+(``docs.py``) and tests/safety/test_safety.py runs every row from every phase it
 leaves.
 """
 

@@ -5,7 +5,7 @@ link delays every sample on its way up and every command on its way down by
 up to 75 ms (five times the round trip preflight accepts), the landing
 starts from a dive, a hover or a climb, and the vehicle's true speed at every
 contact with the floor must stay under ``max_touchdown_m_s``, the cut after
-touchdown included. ``tests/test_host_faults.py`` flies the same through
+touchdown included. ``tests/safety/test_host_faults.py`` flies the same through
 cflib against the virtual Crazyflie.
 """
 

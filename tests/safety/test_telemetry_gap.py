@@ -7,7 +7,7 @@ for good. What it did meanwhile is asserted from its own record (its true z,
 vz and motor command at every physics step), not from the host's log: a short
 gap is held and the flight completes its profile; a longer one descends blind
 and lands under 0.5 m/s. A link mute both ways is still an emergency stop
-(tests/test_flight.py).
+(tests/vehicles/test_flight.py).
 """
 
 from __future__ import annotations

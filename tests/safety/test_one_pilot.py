@@ -1,6 +1,6 @@
 """One vehicle, one pilot: the host's lock per vehicle URI, and the virtual Crazyflie's one peer at a time.
 
-The flight with two hosts is in tests/test_host_faults.py; here the two
+The flight with two hosts is in tests/safety/test_host_faults.py; here the two
 pieces it stands on: the lock (taken, refused in one line, released on every
 path out, SIGKILL included) and the virtual vehicle, which like a real one
 does not let a second peer take it over.

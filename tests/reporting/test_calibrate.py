@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import assert_one_line_error, cfdeploy
+from repo_paths import REAL_FLIGHT
 
 from cfdeploy.identification import FlightLog, calibration_with, fit_calibration
 from cfdeploy.identification.model import AltitudeModel
@@ -16,10 +18,7 @@ from cfdeploy.record.columns import guess_columns, parse_columns_option
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.vehicles.crazyflie.kind import VEHICLE
 from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration, load_calibration
-from tests.cli_helpers import assert_one_line_error, cfdeploy
 
-ROOT = Path(__file__).resolve().parents[1]
-REAL_FLIGHT = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
 COLUMNS = "time=Time,y=Altitude,vz=Velocity,cmd=PWM"
 CAL = default_calibration()
 

@@ -6,7 +6,8 @@ import re
 import subprocess
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo_paths import ROOT
+
 # A path into the tree: a top-level folder of the repository, then a file with an extension we ship.
 PATH = re.compile(r"(?<![\w./-])((?:cfdeploy|sim|tests|docs|benchmarks|trained_models)/[\w./-]*\.(?:py|md|json|csv|onnx|toml))(?![\w/])")
 TEMPLATE = re.compile(r"[<>{}*]")  # trained_models/<plant>/td3.onnx and the like name a pattern, not a file

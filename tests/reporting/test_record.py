@@ -9,17 +9,17 @@ keep reading them.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 from cli_helpers import cfdeploy
+from repo_paths import ROOT
 
 from cfdeploy.record import Manifest, Metrics, read_run
 from cfdeploy.record.run_data import load_run, load_runs
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
 
-OLD = Path(__file__).parent / "data" / "format1_runs"
+OLD = ROOT / "tests" / "data" / "format1_runs"
 
 
 def test_a_simulation_written_before_the_restructuring_reads_with_its_metrics():
