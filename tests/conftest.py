@@ -11,11 +11,15 @@ Markers (registered in pyproject.toml, so a misspelt one is an error):
 is the quick run and leaves all three out; plain ``pytest`` runs everything.
 
 The helpers are plain modules beside this file, each named for what it owns:
-``cli_helpers`` (the CLI in this process, the one-line error check),
+``cli_helpers`` (the CLI in this process, a subprocess's end, the one-line
+error check), ``crazyflie_safety`` (the realistic Crazyflie's calibration,
+thrust law, default limits and dead-man envelope, and a safety machine armed
+on the floor), ``ideal_vehicle`` (an ideal vehicle through the take-off),
 ``repo_paths`` (the repository's files: ROOT, MODELS, REAL_FLIGHT), ``run_files``
 (profile CSVs in, log.csv out: ``profile_csv``, ``read_log``, ``phases``,
 ``wait_for_phase``) and ``virtual_vehicles`` (the virtual Crazyflie and MAVLink
-vehicle on free loopback ports). They are functions, not fixtures, because the
+vehicle on free loopback ports, their own records, and cflib's link to the
+Crazyflie with its unlock). They are functions, not fixtures, because the
 tests call them with arguments, several times in one test, at collection time
 (``MODELS`` in a parametrize) and from module-scoped fixtures, which cannot use
 function-scoped ones; and they are not in this file because a conftest.py is not

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 import sys
 import time
 import warnings
@@ -29,17 +28,6 @@ from sim.perturbations import InputGain, MeasurementNoise, StepDisturbance
 from sim.plants import make_plant
 
 SIM_RUN = ROOT / "tests" / "data" / "format1_runs" / "v0.1-sim-nmp-lqi"  # a run directory to report, read only
-
-
-def assert_one_line_failure(proc: subprocess.CompletedProcess, *words: str) -> str:
-    """Exit code 1 and one line on stderr, ``cfdeploy: error: ...``, holding every word; no traceback."""
-    assert proc.returncode == 1, (proc.returncode, proc.stderr)
-    assert "Traceback" not in proc.stderr, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), proc.stderr
-    for word in words:
-        assert word.lower() in lines[0].lower(), (word, lines[0])
-    return lines[0]
 
 
 def manifest(run_dir) -> dict:
@@ -84,8 +72,8 @@ def test_an_exception_in_the_loop_marks_the_manifest_failed(tmp_path, monkeypatc
 
     monkeypatch.setattr(simulate, "closed_loop", exhausted)
     out = tmp_path / "run"
-    line = assert_one_line_failure(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "the run failed", "MemoryError",
-                                   str(out))
+    line = assert_one_line_error(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "the run failed", "MemoryError",
+                                 str(out), exit_code=1)
     assert "marked failed" in line
     written = manifest(out)
     assert written["status"] == "failed" and written["exit_code"] == 1 and written["finished_utc"]
@@ -100,7 +88,7 @@ def test_an_exception_while_measuring_marks_the_manifest_failed(tmp_path, monkey
 
     monkeypatch.setattr(simulate, "measure_run", broken)
     out = tmp_path / "run"
-    assert_one_line_failure(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "RuntimeError: the margins exploded")
+    assert_one_line_error(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "RuntimeError: the margins exploded", exit_code=1)
     written = manifest(out)
     assert written["status"] == "failed"
     assert written["error"]["line"] == "RuntimeError: the margins exploded"
@@ -114,8 +102,8 @@ def test_a_plot_that_fails_keeps_the_runs_status_and_says_so(tmp_path, monkeypat
 
     monkeypatch.setattr(simulate, "plot_run", broken)
     out = tmp_path / "run"
-    assert_one_line_failure(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "ended complete", "plot failed",
-                            "no figure today")
+    assert_one_line_error(cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", out), "ended complete", "plot failed",
+                          "no figure today", exit_code=1)
     written = manifest(out)
     assert written["status"] == "complete" and "no figure today" in written["error"]["line"]
     assert json.loads((out / "metrics.json").read_text())["status"] == "complete"

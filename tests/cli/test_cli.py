@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from cli_helpers import cfdeploy
+from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import ROOT
 
 from cfdeploy.analysis.metrics import METRIC_KEYS
@@ -142,13 +142,7 @@ def test_a_profile_file_is_followed(tmp_path):
 )
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path, args, words):
     out = tmp_path / "run"
-    proc = cfdeploy("sim", *args, "--out", str(out))
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr
-    for word in words:
-        assert word in lines[0]
+    assert_one_line_error(cfdeploy("sim", *args, "--out", str(out)), *words, match_case=True)
     assert not out.exists()  # nothing half-written
 
 
@@ -166,12 +160,7 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, args, words):
 def test_malformed_profile_file_names_the_problem(tmp_path, content, words):
     profile = tmp_path / "bad.csv"
     profile.write_text(content)
-    proc = cfdeploy("sim", "--profile", str(profile), "--out", str(tmp_path / "run"))
-    assert proc.returncode == 2
-    line = proc.stderr.strip()
-    assert "\n" not in line
-    for word in words:
-        assert word in line
+    assert_one_line_error(cfdeploy("sim", "--profile", str(profile), "--out", str(tmp_path / "run")), *words, match_case=True)
 
 
 @pytest.mark.slow
@@ -207,8 +196,7 @@ def test_existing_run_is_never_overwritten(tmp_path):
     out = tmp_path / "run"
     assert cfdeploy("sim", "--plant", "nmp", "--no-margins", "--out", str(out)).returncode == 0
     before = (out / "log.csv").read_bytes()
-    proc = cfdeploy("sim", "--plant", "tms", "--no-margins", "--out", str(out))
-    assert proc.returncode == 2 and "not empty" in proc.stderr
+    assert_one_line_error(cfdeploy("sim", "--plant", "tms", "--no-margins", "--out", str(out)), "not empty", match_case=True)
     assert (out / "log.csv").read_bytes() == before
 
 

@@ -13,14 +13,12 @@ import csv
 import numpy as np
 import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
-from repo_paths import ROOT
+from repo_paths import REAL_FLIGHT
 from run_files import profile_csv
 from virtual_vehicles import virtual_crazyflie
 
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 from cfdeploy.session.replay import POLICY, ROUNDING_SHARE, replay_run
-
-REAL_LOG = ROOT / "tests" / "data" / "flights" / "td3_real_flight_1m.csv"
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +64,7 @@ def test_the_replay_command_prints_the_figure_and_writes_every_tick(flown, tmp_p
 
 def test_the_imported_real_flight_gives_a_figure_per_tick(tmp_path):
     run = tmp_path / "imported"
-    proc = cfdeploy("report", "--import", REAL_LOG, "--import-out", run, "--controller", "td3", "--out", tmp_path / "r.md")
+    proc = cfdeploy("report", "--import", REAL_FLIGHT, "--import-out", run, "--controller", "td3", "--out", tmp_path / "r.md")
     assert proc.returncode == 0, proc.stderr
     result = replay_run(run, "td3")
     assert len(result.tick) == 1371 and np.all(np.isfinite(result.difference))

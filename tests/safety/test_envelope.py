@@ -13,23 +13,14 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from crazyflie_safety import LIMITS, THRUST, VEHICLE, arm, dead_man_envelope, envelope_top_m
 
 from cfdeploy.runtime.profiles import Profile
-from cfdeploy.safety import (
-    Phase,
-    SafetyLimits,
-    SafetyMachine,
-    Telemetry,
-    crazyflie_dead_man_envelope,
-    crazyflie_thrust_calibration,
-)
-from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration
+from cfdeploy.safety import Phase, SafetyMachine, Telemetry
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
-VEHICLE = default_calibration()
-THRUST = crazyflie_thrust_calibration(VEHICLE)
-LIMITS = SafetyLimits()
-ENVELOPE = crazyflie_dead_man_envelope(VEHICLE, keepalive=True, round_trip_s=0.03)
-TOP = ENVELOPE.top_m(LIMITS.ceiling_z_m, LIMITS.max_impact_m_s)
+ENVELOPE = dead_man_envelope(keepalive=True, round_trip_s=0.03)
+TOP = envelope_top_m(ENVELOPE)
 
 
 def last_setpoint(z_m: float, vz_m_s: float, rotor_n: float, thrust_n: float, hold_s: float, delay_s: float) -> tuple[float, float]:
@@ -102,7 +93,7 @@ def test_the_largest_allowed_command_is_found_and_more_is_over_the_top():
 
 
 def test_without_the_keepalive_the_firmware_holds_twice_as_long_and_the_envelope_is_tighter():
-    unkept = crazyflie_dead_man_envelope(VEHICLE, keepalive=False, round_trip_s=0.03)
+    unkept = dead_man_envelope(keepalive=False, round_trip_s=0.03)
     assert unkept.hold_s == 2 * ENVELOPE.hold_s == 2.0
     kept_n = ENVELOPE.max_thrust_n(0.5, 0.0, THRUST.hover_thrust_n, TOP, 0.0, THRUST.max_thrust_n)
     unkept_n = unkept.max_thrust_n(0.5, 0.0, THRUST.hover_thrust_n, TOP, 0.0, THRUST.max_thrust_n)
@@ -114,8 +105,7 @@ def test_the_machine_holds_a_bang_bang_climb_to_the_envelope_and_says_the_integr
     limits = replace(LIMITS, liftoff_thrust_start=1.0)
     machine = SafetyMachine(Profile("test", (0.0,), (1.0,), 5.0), THRUST, limits, envelope=ENVELOPE)
     t = 10.0
-    card = type("Card", (), {"plant": "crazyflie"})()
-    assert machine.preflight(t, Telemetry(t, 0.0, 0.0, 3.9, 1e-5, link_alive=True), card=card).ok
+    arm(machine, t, vbat_v=3.9)
     held = []
     for _ in range(300):  # the vehicle sits at 0.5 m while the policy asks for full thrust: the envelope holds it
         t += 0.01

@@ -17,18 +17,17 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import assert_one_line_error, ended
+from crazyflie_safety import LIMITS, dead_man_envelope, envelope_top_m
 from repo_paths import ROOT
 from run_files import PHASE_CODES, phases, profile_csv, read_log
-from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyflie
+from virtual_vehicles import floor_contacts, read_vehicle_record, record_events, virtual_crazyflie
 
-from cfdeploy.safety import SafetyLimits, crazyflie_dead_man_envelope
 from cfdeploy.session.vehicle_lock import VehicleLock
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
-from sim.plants.crazyflie_realistic import default_calibration
 
 pytestmark = pytest.mark.realtime
-LIMITS = SafetyLimits()
-ENVELOPE_TOP_M = crazyflie_dead_man_envelope(default_calibration()).top_m(LIMITS.ceiling_z_m, LIMITS.max_impact_m_s)
+ENVELOPE_TOP_M = envelope_top_m(dead_man_envelope())
 
 
 def fly_process(vcf: VirtualCrazyflie, out: Path, *options: str) -> subprocess.Popen:
@@ -37,15 +36,6 @@ def fly_process(vcf: VirtualCrazyflie, out: Path, *options: str) -> subprocess.P
         [sys.executable, "-m", "cfdeploy", "fly", "--policy", "td3", "--uri", vcf.uri, "--out", str(out), *options],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-
-
-def assert_one_line_stderr(returncode: int, stderr: str, *words: str) -> str:
-    """Exit code 2 and one line on stderr, ``cfdeploy: error: ...``, holding every word (any case); that line."""
-    lines = stderr.strip().splitlines()
-    assert returncode == 2 and len(lines) == 1 and lines[0].startswith("cfdeploy: error: "), (returncode, stderr)
-    for word in words:
-        assert word.lower() in lines[0].lower(), (word, lines[0])
-    return lines[0]
 
 
 def wait_for_rows(out: Path, predicate, timeout_s: float) -> None:
@@ -92,19 +82,13 @@ def test_a_host_killed_just_after_the_climb_step_leaves_the_vehicle_under_the_en
 
 
 # -- a slow link ------------------------------------------------------------------------------------
-def floor_contacts(record, after_s: float = 0.0) -> list[float]:
-    """The vehicle's true speed at each contact with the floor after ``after_s``, from its own record."""
-    z, vz, t = (record[c].to_numpy() for c in ("z_m", "vz_mps", "t_s"))
-    return [-float(vz[i - 1]) for i in range(1, len(z)) if z[i] == 0.0 and z[i - 1] > 0.0 and t[i] > after_s]
-
-
 def test_a_link_too_slow_for_the_loop_is_refused_before_anything_flies(tmp_path):
     record_path, out = tmp_path / "vehicle.csv", tmp_path / "run"
     with virtual_crazyflie(duration_s=60.0, log_path=record_path, faults=LinkFaults(latency_ms=50.0)) as vcf:
         proc = fly_process(vcf, out, "--profile", "step", "--connect-timeout", "25")
-        _, stderr = proc.communicate(timeout=40)
+        refused = ended(proc, 40)
     # 50 ms each way: the round trip is about 100 ms, where 3 periods of 10 ms are the most a flight accepts.
-    line = assert_one_line_stderr(proc.returncode, stderr, "preflight refused", "round trip", "30 ms")
+    line = assert_one_line_error(refused, "preflight refused", "round trip", "30 ms")
     measured_ms = float(line.split("round trip is ")[1].split(" ms")[0])
     assert 95.0 <= measured_ms <= 200.0, line
     assert (read_vehicle_record(record_path)["motor_cmd"] == 0).all()  # not one setpoint with thrust
@@ -114,8 +98,8 @@ def test_a_link_too_slow_for_the_loop_is_refused_before_anything_flies(tmp_path)
 def test_connecting_over_a_150_ms_link_says_what_it_measured(tmp_path):
     with virtual_crazyflie(duration_s=30.0, faults=LinkFaults(latency_ms=150.0)) as vcf:
         proc = fly_process(vcf, tmp_path / "run", "--connect-timeout", "3")
-        _, stderr = proc.communicate(timeout=20)
-    line = assert_one_line_stderr(proc.returncode, stderr, "answered", "packets", "round trip", "too slow")
+        refused = ended(proc, 20)
+    line = assert_one_line_error(refused, "answered", "packets", "round trip", "too slow")
     answered = int(line.split("answered ")[1].split(" packets")[0])
     round_trip_ms = float(line.split("round trip ")[1].split(" ms")[0])
     assert 3 <= answered <= 15 and 290.0 <= round_trip_ms <= 400.0, line  # 3 s of 300 ms request-reply pairs
@@ -186,9 +170,8 @@ def test_a_second_flight_on_the_same_vehicle_refuses_before_it_sends_anything(tm
             wait_for_rows(first_out, lambda log: log["phase"] == PHASE_CODES["flying"], 20.0)
             packets_before = vcf.state().packets_in
             second = fly_process(vcf, second_out, "--profile", profile_csv(tmp_path, (0, 0.5), name="second.csv"))
-            _, stderr = second.communicate(timeout=30)
-            assert_one_line_stderr(second.returncode, stderr, vcf.uri, "already being flown", f"pid {first.pid}", str(first_out),
-                                   "one vehicle, one pilot")
+            assert_one_line_error(ended(second, 30), vcf.uri, "already being flown", f"pid {first.pid}", str(first_out),
+                                  "one vehicle, one pilot")
             _, first_stderr = first.communicate(timeout=30)
         finally:
             first.kill()

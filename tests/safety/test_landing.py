@@ -16,24 +16,13 @@ from collections import deque
 
 import numpy as np
 import pytest
+from crazyflie_safety import LIMITS, THRUST, VEHICLE, arm, dead_man_envelope
 from ideal_vehicle import through_liftoff
 
 from cfdeploy.runtime.profiles import Profile
-from cfdeploy.safety import (
-    LandingController,
-    Phase,
-    SafetyLimits,
-    SafetyMachine,
-    Telemetry,
-    crazyflie_dead_man_envelope,
-    crazyflie_thrust_calibration,
-)
-from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration
+from cfdeploy.safety import LandingController, Phase, SafetyMachine, Telemetry
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
-VEHICLE = default_calibration()
-THRUST = crazyflie_thrust_calibration(VEHICLE)
-LIMITS = SafetyLimits()
-CARD = type("Card", (), {"plant": "crazyflie", "period_s": 0.01})()
 DT = 0.01
 
 
@@ -41,9 +30,9 @@ def land_over_a_slow_link(one_way_s: float, z0: float, vz0: float, seed: int = 0
     """Hover at 0.5 m under a PD policy, put the vehicle at (z0, vz0), Ctrl-C: the machine lands it over a link that
     delays each way by ``one_way_s``. Every floor contact's true speed with the phase it came in, and the events."""
     plant = CrazyflieRealistic(VEHICLE, step_s=0.001, seed=seed)
-    envelope = crazyflie_dead_man_envelope(VEHICLE, round_trip_s=LIMITS.max_round_trip_periods * DT)
+    envelope = dead_man_envelope(round_trip_s=LIMITS.max_round_trip_periods * DT)
     machine = SafetyMachine(Profile("hold", (0.0,), (0.5,), 100.0), THRUST, LIMITS, envelope=envelope)
-    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5, link_alive=True, round_trip_s=0.002), card=CARD).ok
+    arm(machine, 0.0, vbat_v=4.0, round_trip_s=0.002)
     up: deque[tuple[float, float, float]] = deque()  # (arrival, z, vz) of each sample
     down: deque[tuple[float, float]] = deque()  # (arrival, thrust) of each command
     seen, thrust_n, contacts, stops = (0.0, 0.0), 0.0, [], 0
@@ -86,7 +75,7 @@ def test_the_landing_touches_down_gently_whatever_the_link_delays(one_way_ms, z0
 
 def test_a_bounce_seen_late_at_its_lowest_is_not_a_touchdown():
     machine = SafetyMachine(Profile("hold", (0.0,), (0.5,), 0.1), THRUST, LIMITS)
-    assert machine.preflight(0.0, Telemetry(0.0, 0.0, 0.0, 4.0, 1e-5, link_alive=True), card=CARD).ok
+    arm(machine, 0.0, vbat_v=4.0)
     t, z, command = 0.0, 0.0, None
     while machine.phase is not Phase.LANDING:
         t += DT

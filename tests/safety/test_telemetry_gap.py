@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from run_files import phases, profile_csv, read_log
-from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyflie
+from virtual_vehicles import floor_contacts, read_vehicle_record, record_events, virtual_crazyflie
 
 from cfdeploy.safety import SafetyLimits
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
@@ -27,12 +27,6 @@ from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 pytestmark = pytest.mark.realtime
 LIMITS = SafetyLimits()
 HOVER_M = 1.0
-
-
-def floor_contacts(record, after_s: float) -> list[float]:
-    """The vehicle's true speed at each contact with the floor after ``after_s``, from its own record."""
-    z, vz, t = (record[c].to_numpy() for c in ("z_m", "vz_mps", "t_s"))
-    return [-float(vz[i - 1]) for i in range(1, len(z)) if z[i] == 0.0 and z[i - 1] > 0.0 and t[i] > after_s]
 
 
 def fly_with_a_gap(tmp_path: Path, gap_s: float, hover_s: float = 5.0):

@@ -7,41 +7,13 @@ sees it. Driven through the real cflib over UDP on loopback.
 
 from __future__ import annotations
 
-import threading
 import time
-from contextlib import contextmanager
 
-import cflib.crtp
 import pytest
-from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
-from cflib.crtp.udpdriver import UdpDriver
 from cli_helpers import assert_one_line_error, cfdeploy
-from virtual_vehicles import free_udp_port, read_vehicle_record, record_events, virtual_crazyflie
+from virtual_vehicles import HOVER_PLUS, free_udp_port, link, read_vehicle_record, record_events, unlock, virtual_crazyflie
 
-from sim.devices.crazyflie import SHUTDOWN_S, VirtualCrazyflie
-
-if UdpDriver not in cflib.crtp.CLASSES:
-    cflib.crtp.init_drivers()
-
-HOVER_PLUS = 45000  # above the 29 g hover command (~38.8k): climbs
-
-
-@contextmanager
-def link(vcf: VirtualCrazyflie, timeout_s: float = 5.0):
-    """A fully connected SyncCrazyflie; fails the test instead of hanging (cflib's open_link can block forever)."""
-    scf = SyncCrazyflie(vcf.uri)
-    fully = threading.Event()
-    scf.cf.fully_connected.add_callback(lambda uri: fully.set())
-    opener = threading.Thread(target=scf.open_link, daemon=True)
-    opener.start()
-    opener.join(timeout_s)
-    if opener.is_alive() or not fully.wait(timeout_s):
-        scf.cf.close_link()
-        pytest.fail(f"cflib did not connect to {vcf.uri} within {timeout_s} s")
-    try:
-        yield scf
-    finally:
-        scf.close_link()
+from sim.devices.crazyflie import SHUTDOWN_S
 
 
 @pytest.mark.realtime
@@ -49,7 +21,7 @@ def test_the_record_shows_a_climb_the_watchdog_and_the_fall_as_the_vehicle_lived
     path = tmp_path / "vehicle.csv"
     with virtual_crazyflie(duration_s=15.0, log_path=path) as vcf, link(vcf) as scf:
         cf = scf.cf
-        cf.commander.send_setpoint(0.0, 0.0, 0.0, 0)  # the unlock setpoint
+        unlock(vcf, cf)
         t0 = time.monotonic()
         while time.monotonic() - t0 < 0.4:
             cf.commander.send_setpoint(0.0, 0.0, 0.0, HOVER_PLUS)

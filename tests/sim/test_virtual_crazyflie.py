@@ -14,16 +14,15 @@ import sys
 import threading
 import time
 import warnings
-from contextlib import contextmanager
 
 import cflib.crtp
 import pytest
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
-from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.crazyflie.syncLogger import SyncLogger
 from cflib.crtp.udpdriver import UdpDriver
-from virtual_vehicles import virtual_crazyflie
+from cli_helpers import assert_one_line_error
+from virtual_vehicles import HOVER_PLUS, link, send_one, unlock, virtual_crazyflie
 
 from sim.devices.crazyflie import (
     BIT_IS_LOCKED,
@@ -38,34 +37,10 @@ from sim.devices.crazyflie import (
 if UdpDriver not in cflib.crtp.CLASSES:
     cflib.crtp.init_drivers()
 
-CONNECT_TIMEOUT_S = 5.0
-HOVER_PLUS = 45000  # above the 29 g hover command (~38.8k): climbs
-
 
 def vehicle(duration_s: float = 15.0, **options) -> VirtualCrazyflie:
     """A virtual Crazyflie for a short session over the link (``options``: ``faults``, ``protocol_version``, ...)."""
     return virtual_crazyflie(duration_s=duration_s, **options)
-
-
-@contextmanager
-def link(vcf: VirtualCrazyflie, timeout_s: float = CONNECT_TIMEOUT_S):
-    """A fully connected SyncCrazyflie; fails the test instead of hanging (cflib's open_link can block forever)."""
-    scf = SyncCrazyflie(vcf.uri)
-    fully = threading.Event()
-    scf.cf.fully_connected.add_callback(lambda uri: fully.set())
-    opener = threading.Thread(target=scf.open_link, daemon=True)
-    opener.start()
-    opener.join(timeout_s)
-    if opener.is_alive() or not scf.is_link_open():
-        scf.cf.close_link()
-        pytest.fail(f"cflib did not connect to {vcf.uri} within {timeout_s} s")
-    if not fully.wait(timeout_s):
-        scf.close_link()
-        pytest.fail(f"cflib connected to {vcf.uri} but never reported fully connected")
-    try:
-        yield scf
-    finally:
-        scf.close_link()
 
 
 def send_for(cf: Crazyflie, thrust: int, seconds: float, period_s: float = 0.01) -> None:
@@ -76,18 +51,6 @@ def send_for(cf: Crazyflie, thrust: int, seconds: float, period_s: float = 0.01)
         cf.commander.send_setpoint(0.0, 0.0, 0.0, thrust)
         k += 1
         time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
-
-
-def send_one(vcf: VirtualCrazyflie, cf: Crazyflie, thrust: int) -> None:
-    """Send one setpoint and wait until the vehicle has acted on it."""
-    count = vcf.state().setpoint_count
-    cf.commander.send_setpoint(0.0, 0.0, 0.0, thrust)
-    assert vcf.wait_for(lambda s: s.setpoint_count > count, 1.0)
-
-
-def unlock(vcf: VirtualCrazyflie, cf: Crazyflie) -> None:
-    send_one(vcf, cf, 0)
-    assert not vcf.state().thrust_locked
 
 
 def log_config(name: str, period_ms: int, *variables: str) -> LogConfig:
@@ -453,8 +416,7 @@ def test_the_command_line_refuses_bad_faults_in_one_line():
         text=True,
         timeout=10.0,
     )
-    assert result.returncode == 2
-    assert result.stderr.strip().count("\n") == 0 and "loss" in result.stderr
+    assert_one_line_error(result, "loss", match_case=True)
 
 
 # -- the firmware logic alone (no link) --------------------------------------------------------

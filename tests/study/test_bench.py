@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from cli_helpers import cfdeploy
+from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import MODELS
 
 from cfdeploy.session.simulate import SimConfig, execute, prepare
@@ -116,12 +116,7 @@ def test_realistic_runs_differ_by_seed_and_still_track():
     ],
 )
 def test_bad_bench_options_are_one_line(tmp_path, args, words):
-    proc = cfdeploy("bench", *args, "--out", tmp_path / "b")
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cfdeploy: error: ")
-    for word in words:
-        assert word in lines[0]
+    assert_one_line_error(cfdeploy("bench", *args, "--out", tmp_path / "b"), *words, match_case=True)
     assert not (tmp_path / "b").exists()
 
 

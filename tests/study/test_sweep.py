@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import MODELS, ROOT
+from virtual_vehicles import free_tcp_port
 
 from cfdeploy.controllers.load import read_card
 from cfdeploy.study.bench import Job, bench_tests, run_job
@@ -32,13 +33,6 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason=
 PNG = b"\x89PNG\r\n\x1a\n"
 RAY = Path(sys.executable).with_name("ray")
 HEAD_START_S = 120
-
-
-def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago: nothing listens there."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float) -> None:

@@ -14,7 +14,7 @@ import onnxruntime as ort
 import pandas as pd
 import pytest
 import torch
-from cli_helpers import cfdeploy
+from cli_helpers import assert_one_line_error, cfdeploy
 
 from cfdeploy.controllers.load import load_policy
 from cfdeploy.controllers.planner import PlannerController
@@ -249,7 +249,7 @@ def test_the_paper_s_elite_draw_is_an_option_and_the_manifest_says_which_action_
     assert manifest_elite["controller"]["planner_action"].startswith("elite")
     assert not np.array_equal(log_mean[u].to_numpy(), log_elite[u].to_numpy())
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", trained.onnx_path, "--planner-action", "best", "--out", tmp_path / "bad")
-    assert proc.returncode == 2 and "--planner-action" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert_one_line_error(proc, "--planner-action", match_case=True)
 
 
 @pytest.mark.train
@@ -266,8 +266,7 @@ def test_a_missing_planner_is_one_line(trained, tmp_path):
     lonely = tmp_path / "tdmpc2.onnx"
     lonely.write_bytes(trained.onnx_path.read_bytes())
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", lonely, "--no-margins", "--out", tmp_path / "run")
-    assert proc.returncode == 2
-    assert "tdmpc2.planner.onnx is missing" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert_one_line_error(proc, "tdmpc2.planner.onnx is missing", match_case=True)
     assert cfdeploy("sim", "--plant", "nmp", "--policy", lonely, "--no-margins", "--no-plan", "--duration", "2",
                     "--out", tmp_path / "prior").returncode == 0
 
@@ -275,5 +274,4 @@ def test_a_missing_planner_is_one_line(trained, tmp_path):
 @pytest.mark.train
 def test_the_planner_graph_given_as_the_policy_is_one_line(trained, tmp_path):
     proc = cfdeploy("sim", "--plant", "nmp", "--policy", trained.planner_path, "--no-margins", "--out", tmp_path / "run")
-    assert proc.returncode == 2
-    assert "is a planner graph" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert_one_line_error(proc, "is a planner graph", match_case=True)

@@ -12,7 +12,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
-from cli_helpers import cfdeploy
+from cli_helpers import assert_one_line_error, cfdeploy
 from gymnasium.utils.env_checker import check_env
 
 from cfdeploy import __version__
@@ -289,7 +289,7 @@ def test_an_export_missing_the_gate_by_float32_rounding_computes_in_float64(trai
     # A graph that is wrong, not imprecise, still fails: the rounding check is not a back door.
     monkeypatch.setattr(export, "ROUNDING_SHARE", float32_error / 2 / (spec.u_bounds[1] - spec.u_bounds[0]))
     proc = cfdeploy("models", "export", tmp_path / "td3.zip")
-    assert proc.returncode == 1 and "parity error" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert_one_line_error(proc, "parity error", exit_code=1, match_case=True)
 
 
 @pytest.mark.train
@@ -310,8 +310,7 @@ def test_models_export_exports_a_saved_training_again(trained, tmp_path):
     (tmp_path / "broken.zip").write_bytes(b"not a zip")
     shutil.copy(tmp_path / "ppo.train.json", tmp_path / "broken.train.json")
     for bad, named in ((tmp_path / "missing.zip", "no such saved training"), (tmp_path / "broken.zip", "cannot load it")):
-        proc = cfdeploy("models", "export", bad)
-        assert proc.returncode == 2 and named in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert_one_line_error(cfdeploy("models", "export", bad), named, match_case=True)
 
 
 # -- end to end through the CLI ---------------------------------------------------------------------
@@ -366,12 +365,9 @@ def test_action_repeat_holds_the_action_and_sums_the_cost_of_the_periods_it_held
 def test_a_bad_speed_setting_is_one_line_and_exit_2(tmp_path):
     for option, value in (("--envs", 0), ("--action-repeat", 0), ("--gradient-steps", 0), ("--steps", 0), ("--actor-lr", 2)):
         proc = cfdeploy("train", "--plant", "nmp", "--algo", "td3", option, value, "--out", tmp_path / "m")
-        assert proc.returncode == 2, (option, proc.stderr)
-        assert len(proc.stderr.strip().splitlines()) == 1 and option.lstrip("-").split("-")[0] in proc.stderr
-    proc = cfdeploy("train", "--plant", "nmpx", "--algo", "td3", "--fast", "--out", tmp_path / "m")
-    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "nmpx" in proc.stderr
-    proc = cfdeploy("train", "--plant", "nmp", "--algo", "tdmpc2", "--envs", 2, "--out", tmp_path / "m")
-    assert proc.returncode == 2 and "TD-MPC2" in proc.stderr
+        assert_one_line_error(proc, option.lstrip("-").split("-")[0], match_case=True)
+    assert_one_line_error(cfdeploy("train", "--plant", "nmpx", "--algo", "td3", "--fast", "--out", tmp_path / "m"), "nmpx", match_case=True)
+    assert_one_line_error(cfdeploy("train", "--plant", "nmp", "--algo", "tdmpc2", "--envs", 2, "--out", tmp_path / "m"), "TD-MPC2", match_case=True)
     assert not (tmp_path / "m").exists()
 
 
