@@ -1,4 +1,4 @@
-"""cfdeploy replay (issue 15): every logged command recomputed through a policy, tick by tick.
+"""cfdeploy replay: every logged command recomputed through a policy, tick by tick.
 
 A virtual flight of the shipped TD3 (real time, on 127.0.0.1) replays with no
 difference beyond float32 rounding over the ticks the policy decided, and

@@ -1,4 +1,4 @@
-"""Bring your own policy (issue 15): a foreign ONNX actor carded with one command, run, and checked.
+"""Bring your own policy (docs/bring_your_own_policy.md): a foreign ONNX actor carded with one command, run, and checked.
 
 The actor observes [integral of e (clipped at 5), x1, x2] of the nmp plant
 and outputs 25 * tanh(.): a gain that settles the plant only with the

@@ -77,9 +77,9 @@ def test_the_bound_holds_from_random_states_and_rotor_thrusts():
     assert checked > 140
 
 
-def test_full_thrust_from_a_hover_at_half_a_metre_is_what_the_issue_saw_and_the_envelope_forbids_it():
+def test_full_thrust_held_from_a_hover_at_half_a_metre_passes_the_ceiling_and_the_envelope_forbids_it():
     top, impact = last_setpoint(0.58, 0.3, THRUST.hover_thrust_n, THRUST.max_thrust_n, 1.0, ENVELOPE.delay_s)
-    assert top > LIMITS.ceiling_z_m and impact > LIMITS.max_impact_m_s  # the issue: 0.58 -> 2.77 m, 6.7 m/s
+    assert top > LIMITS.ceiling_z_m and impact > LIMITS.max_impact_m_s  # held until the cut: 0.58 -> 2.77 m, and 6.7 m/s at the floor
     assert ENVELOPE.apex_m(0.58, 0.3, THRUST.hover_thrust_n, THRUST.max_thrust_n) >= top  # the bound is a bound
     allowed = ENVELOPE.max_thrust_n(0.58, 0.3, THRUST.hover_thrust_n, TOP, 0.0, THRUST.max_thrust_n)
     assert THRUST.hover_thrust_n < allowed < THRUST.max_thrust_n  # it still climbs, just not that hard

@@ -73,7 +73,7 @@ def test_a_host_killed_just_after_the_climb_step_leaves_the_vehicle_under_the_en
     assert 0.0 < cut_s - killed_s <= 1.1  # the keepalive's watchdog: within a second of the last keepalive
     assert after["motor_cmd"].iloc[0] > 0  # it was climbing on its last setpoint when the host died
     apex, impact = after["z_m"].max(), -after["vz_mps"].min()
-    assert apex < ENVELOPE_TOP_M < LIMITS.ceiling_z_m, apex  # without the envelope: 4.3 m (the issue saw 2.77 m)
+    assert apex < ENVELOPE_TOP_M < LIMITS.ceiling_z_m, apex  # without the envelope: 4.3 m (from a hover at 0.58 m: 2.77 m)
     assert impact < LIMITS.max_impact_m_s, impact  # without it: 8.2 m/s
     # The host's own log ends at the kill, flushed (the flight's run directory is all a user has of the host's side).
     log = read_log(out)

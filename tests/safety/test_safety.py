@@ -397,7 +397,7 @@ def test_stale_telemetry_at_100_ms_stops_within_one_tick(offset_s):
         assert f.m.phase is Phase.FLYING
     assert [e.kind for e in command.events] == ["stale_telemetry"]
     assert LIMITS.stale_telemetry_s - 1e-9 <= age <= LIMITS.stale_telemetry_s + DT + 1e-9
-    assert age < 0.150  # the budget from the last packet
+    assert age < 0.150  # the emergency stop comes within 150 ms of the last packet (docs/safety.md)
     assert command.phase is Phase.EMERGENCY_STOP and command.thrust_n == 0.0 and command.emergency_stop
 
 
