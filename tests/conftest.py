@@ -1,4 +1,11 @@
-"""What the whole test suite shares: the markers' rule, and where the shared helpers live.
+"""What the whole test suite shares: the markers' rule, and where the tests and their shared helpers live.
+
+The tests are grouped as the code is, a folder per layer, each file in the
+folder of the layer it exercises (docs/architecture.md, "The tests"):
+``sim/``, ``runtime/``, ``safety/``, ``vehicles/``, ``training/``, ``study/``,
+``reporting/`` (what a run measures and keeps) and ``cli/`` (the command line
+as a user meets it). Every test file's name is unique in the whole tree, so
+pytest's default import mode never mixes up two modules of one name.
 
 Markers (registered in pyproject.toml, so a misspelt one is an error):
 
@@ -10,7 +17,8 @@ Markers (registered in pyproject.toml, so a misspelt one is an error):
 ``realtime`` and ``train`` imply ``slow`` (the hook below), so ``pytest -m "not slow"``
 is the quick run and leaves all three out; plain ``pytest`` runs everything.
 
-The helpers are plain modules beside this file, each named for what it owns:
+The helpers are plain modules beside this file (pytest puts tests/ on
+``sys.path``: ``pythonpath`` in pyproject.toml), each named for what it owns:
 ``cli_helpers`` (the CLI in this process, a subprocess's end, the one-line
 error check), ``crazyflie_safety`` (the realistic Crazyflie's calibration,
 thrust law, default limits and dead-man envelope, and a safety machine armed
