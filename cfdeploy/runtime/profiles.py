@@ -22,6 +22,11 @@ from sim.plants.base import PlantSpec
 
 BUILTIN = ("step", "multistep", "ident")
 
+
+def default_profile(plant: str) -> str:
+    """A plant's benchmark test: the multistep profile for the Crazyflie, the step from rest for the others."""
+    return "multistep" if plant == "crazyflie" else "step"
+
 # The identification profile, in fractions of the plant's step reference: a hover hides model errors, so the steps
 # (up and down, of several sizes) and a square chirp of shrinking half-periods (1 s down to 0.2 s, between 0.5 and
 # 0.7) carry what a calibration is fitted to: the thrust-to-weight, the lag, and how both move over the flight.

@@ -26,7 +26,7 @@ from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.loop import APPLIED_COLUMN, OVERRUN_POLICY, PHASE_COLUMN, LoopResult
-from cfdeploy.runtime.profiles import load_profile
+from cfdeploy.runtime.profiles import default_profile, load_profile
 from cfdeploy.safety.phases import PHASE_CODES, TAKEOFF_CODES, Phase
 from cfdeploy.session.closed_loop import closed_loop, loop_columns_of, margin_tests, takeoff_lead_in
 from cfdeploy.session.run_session import RunSession
@@ -59,10 +59,6 @@ MAX_TICKS = 10_000_000
 
 def controller_label(config: SimConfig, policy_path: Path | None) -> str:
     return policy_path.stem if policy_path is not None else (config.controller or "lqi")
-
-
-def default_profile(plant: str) -> str:
-    return "multistep" if plant == "crazyflie" else "step"
 
 
 def _check_perturbation_numbers(options: PerturbationOptions) -> None:
