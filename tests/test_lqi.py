@@ -77,7 +77,7 @@ def test_crazyflie_lqi_gain_equals_lqr_on_the_double_integrator(Q, R) -> None:
     K_ref, _, _ = control.lqr(Aa, Ba, np.diag(Qw), np.array([[Rw]]))
     assert np.allclose(controller.K, np.ravel(K_ref), rtol=1e-6)
     # u = -K [z, vz, integral of e], clipped to the actuator's bounds.
-    obs = [0.1, -0.2, 0.05]
+    obs = [0.001, -0.002, 0.0005]  # inside the bounds: the study's weights give gains ten times the old ones'
     assert controller.act(obs) == pytest.approx(float(-np.ravel(K_ref) @ obs))
     assert controller.act([-100.0, 0.0, 0.0]) == controller.card.action.high
     assert np.allclose(controller.linear_gain(), -np.ravel(K_ref))

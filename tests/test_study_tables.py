@@ -17,13 +17,18 @@ def test_the_data_file_ships_with_the_package_and_covers_every_plant_and_learned
     assert (resources.files("cfdeploy.criteria") / "data" / "study_nominal.json").is_file()
     table = study_nominal()
     assert "Agyei, Sarhadi, Polani" in table.source and "nominal" in table.test
-    assert table.units == {"M_p": "% of the step", "t_s": "s"}
+    assert table.units["M_p"] == "% of the step" and table.units["t_s"] == "s"
     for plant in PLANTS:
         for algorithm in LEARNED:
             figure = table.figure(plant, algorithm)
             assert figure is not None, (plant, algorithm)
             assert math.isfinite(figure.M_p) and figure.M_p >= 0.0 and figure.t_s > 0.0
-    assert table.figure("nmp", "lqi") is None  # the study's table has no LQI
+    # Every table has an LQI column: its whole row is kept.
+    for plant in PLANTS:
+        lqi = table.figure(plant, "lqi")
+        assert lqi is not None and {"t_r", "ISE", "ITAE", "IACE", "IACER", "u_max"} <= set(lqi.row), plant
+    assert table.figure("tms", "lqi").row["IACE"] == 15.18 and table.figure("nmp", "lqi") == StudyFigure(0.0, 7.7)
+    assert table.figure("nmp", "mine") is None  # a controller of ours
 
 
 def test_the_bound_is_five_points_of_overshoot_and_a_tenth_more_settling_time():
@@ -38,7 +43,8 @@ def test_the_bound_is_five_points_of_overshoot_and_a_tenth_more_settling_time():
     assert not unsettled.within and "never settles" in unsettled.text
     lost = verdict(table, study, M_p=0.0, t_s=1.0, holds={"perturbed": True, "operational": False})
     assert not lost.within and lost.short == ["operational not held"]
-    assert compare("nmp", "lqi", 0.0, 7.8, {}).verdict is None  # nothing to compare with
+    assert compare("nmp", "lqi", 0.0, 7.8, {}).verdict.within  # the study's LQI: 0 % and 7.7 s
+    assert compare("nmp", "mine", 0.0, 7.8, {}).verdict is None  # nothing to compare with
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +66,7 @@ def test_the_bench_puts_the_study_beside_ours_and_marks_what_is_worse(nmp_bench)
     for controller in ("lqi", "ddpg", "td3"):
         assert verdicts[controller]["ours"]["M_p"] == nominal[controller]["M_p"]["mean"]
         assert verdicts[controller]["holds"] == {"perturbed": data["summary"]["nmp/perturbed/step"][controller]["stable"] == [1, 1]}
-    assert verdicts["lqi"]["verdict"] is None and verdicts["lqi"]["study"] is None
+    assert verdicts["lqi"]["verdict"] == "within" and verdicts["lqi"]["study"] == {"M_p": 0.0, "t_s": 7.7}
     for controller, figure in (("ddpg", table.figure("nmp", "ddpg")), ("td3", table.figure("nmp", "td3"))):
         ours = verdicts[controller]
         worse = (ours["ours"]["M_p"] > figure.M_p + 5.0 or ours["ours"]["t_s"] > 1.1 * figure.t_s or not all(ours["holds"].values()))
@@ -77,7 +83,7 @@ def test_the_bench_puts_the_study_beside_ours_and_marks_what_is_worse(nmp_bench)
     assert "| 0 | " in ddpg_row and "| 6.1 |" in ddpg_row  # the study's figures beside ours
     assert "within" in ddpg_row and "✗" not in ddpg_row
     assert "✗ worse: M_p +" in td3_row and td3_row.endswith("** ! |")  # marked in every rendering
-    assert "✗" not in lqi_row and lqi_row.endswith("| - |")
+    assert "✗" not in lqi_row and "| 7.7 |" in lqi_row and lqi_row.endswith("| within |")
     assert "Agyei, Sarhadi, Polani" in text and "at most 1.1 times" in text
     html = (nmp_bench / "bench.html").read_text()
     assert html.count('<td class="matters" title="a difference that matters">✗ worse: M_p +') == 1

@@ -15,14 +15,22 @@ import numpy as np
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.onnx_io import linear_policy_graph
 from sim.plants import PLANTS, make_plant
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
 
 def export_lqi(plant: str, path: Path, samples: int = 10_000) -> float:
-    """The plant's LQI as a linear ONNX graph with its card; returns the parity error against the Python LQI."""
+    """The plant's LQI as a linear ONNX graph with its card; returns the parity error against the Python LQI.
+
+    The Crazyflie's is its flight LQI (``sim.plants.crazyflie.FLIGHT_Q``, ``FLIGHT_R``: what ``cfdeploy fly
+    --policy lqi`` flies); every other plant's is designed on its own (the study's) weights.
+    """
     import onnx
     import onnxruntime as ort
 
-    controller = design_lqi(make_plant(plant))
+    if plant == "crazyflie":  # the shipped Crazyflie LQI is the one that flies: on the flight weights
+        controller = design_lqi(make_plant(plant), list(FLIGHT_Q), FLIGHT_R, weights="flight")
+    else:
+        controller = design_lqi(make_plant(plant))
     card = controller.card
     graph = linear_policy_graph(controller.linear_gain(), card.action.low, card.action.high, card)
     rng = np.random.default_rng(0)

@@ -48,9 +48,16 @@ class LqiController:
         return {"algorithm": "lqi", "K": self.K.tolist(), "card_sha256": self.card.sha256()}
 
 
-def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = None, period_s: float | None = None) -> LqiController:
-    """Design the LQI for ``plant`` from its cost weights (or the overrides given)."""
+def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = None, period_s: float | None = None,
+               weights: str | None = None) -> LqiController:
+    """Design the LQI for ``plant`` from its cost weights (or the overrides given).
+
+    ``weights`` names the weights in the card's cost: "study" for the plant's own (the study's), "custom" for
+    overrides, unless told (the Crazyflie's flight LQI: "flight").
+    """
     spec = plant.spec
+    if weights is None:
+        weights = "study" if Q is None and R is None else "custom"
     Q = list(spec.Q) if Q is None else [float(q) for q in Q]
     R = spec.R if R is None else float(R)
     n = len(spec.states)
@@ -79,7 +86,7 @@ def design_lqi(plant: Plant, Q: list[float] | None = None, R: float | None = Non
         period_s=period_s or spec.period_s,
         observations=observations,
         action=ActionSpec(spec.input_name, spec.input_unit, spec.u_bounds[0], spec.u_bounds[1]),
-        cost={"Q": Q, "R": R},
+        cost={"Q": Q, "R": R, "weights": weights},
         training={
             "method": "control.lqr on the integrator-augmented linear model",
             "K": np.asarray(K).ravel().tolist(),

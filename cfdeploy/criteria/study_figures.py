@@ -3,20 +3,25 @@
 The study ("Deep Reinforcement Learning in Applied Control: Challenges,
 Analysis, and Insights", Agyei, Sarhadi, Polani) gives, in its results table
 of the nominal test, the overshoot M_p (% of the step) and the settling time
-t_s (s) of each learned controller on each plant. They are kept in
+t_s (s) of each controller on each plant, the LQI's included. They are kept in
 ``cfdeploy/criteria/data/study_nominal.json`` with their source, their test,
 their units and the bound of "as good as the study's"; this module is the one
-reader of that file.
+reader of that file. For the LQI the file keeps the study's whole row (t_r,
+ISE, ITAE, IACE, IACER, u_max and, except on the Crazyflie, GM_dB and DM_s):
+the LQI is fixed by the cost weights (Q, R), so its row is the study's weights
+made visible (``cfdeploy.study.study_weights`` identifies them from it).
 
 The bound (``verdict``): ours is within it when its nominal M_p is at most
 the study's plus ``M_p_points`` and its nominal t_s at most ``t_s_ratio``
 times the study's, and it holds each of its plant's other tests (perturbed;
 the AUV's operational too): stable, in every seed. A controller that never
-settles has no t_s and is worse. The study has no LQI figures in this table.
+settles has no t_s and is worse.
 
     >>> table = study_nominal()
     >>> table.figure("nmp", "td3")
     StudyFigure(M_p=0.1, t_s=3.3)
+    >>> table.figure("tms", "lqi").row["IACE"]
+    15.18
     >>> verdict(table, table.figure("nmp", "td3"), M_p=4.0, t_s=3.5, holds={"perturbed": True}).within
     True
 """
@@ -41,6 +46,8 @@ WORSE_MARK = "✗"  # before the verdict of a controller worse than the study's
 class StudyFigure:
     M_p: float  # % of the step
     t_s: float  # s
+    # Every figure the study gives for it, by metrics.json's keys (M_p and t_s too); the LQI's is its whole row.
+    row: dict[str, float] = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -57,10 +64,11 @@ class StudyTable:
         """The table as bench.json carries it: source, test, units, bound and every figure."""
         return {"source": self.source, "test": self.test, "units": self.units,
                 "bound": {"M_p_points": self.M_p_points, "t_s_ratio": self.t_s_ratio, "text": self.bound_text},
-                "figures": {plant: {algo: {"M_p": f.M_p, "t_s": f.t_s} for algo, f in algos.items()} for plant, algos in self.figures.items()}}
+                "figures": {plant: {algo: {"M_p": f.M_p, "t_s": f.t_s, **f.row} for algo, f in algos.items()}
+                            for plant, algos in self.figures.items()}}
 
     def figure(self, plant: str, algorithm: str) -> StudyFigure | None:
-        """The study's figure of ``algorithm`` on ``plant``; None where it has none (the LQI, a controller of ours)."""
+        """The study's figure of ``algorithm`` on ``plant``; None where it has none (a controller of ours)."""
         return self.figures.get(plant, {}).get(algorithm)
 
 
@@ -68,7 +76,8 @@ class StudyTable:
 def study_nominal(path: Path = DATA) -> StudyTable:
     """The study's nominal-test figures, read from the package's data file."""
     raw = json.loads(Path(path).read_text())
-    figures = {plant: {algo: StudyFigure(float(v["M_p"]), float(v["t_s"])) for algo, v in algos.items()}
+    figures = {plant: {algo: StudyFigure(float(v["M_p"]), float(v["t_s"]), {key: float(x) for key, x in v.items()})
+                       for algo, v in algos.items()}
                for plant, algos in raw["figures"].items()}
     bound = raw["bound"]
     return StudyTable(raw["source"], raw["test"], dict(raw["units"]), float(bound["M_p_points"]), float(bound["t_s_ratio"]),

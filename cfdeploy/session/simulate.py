@@ -43,6 +43,7 @@ from sim.perturbations import (
 )
 from sim.plants import PLANTS, make_plant
 from sim.plants.base import Plant, PlantSpec
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
@@ -213,8 +214,11 @@ def prepare(config: SimConfig) -> SimRun:
     if config.R is not None and not math.isfinite(config.R):
         raise BadInput(f"--R must be a finite weight > 0, not {config.R:g}")
     if controller is None:
-        # Designed on the nominal model: parameter scaling is a perturbation it does not know of.
-        controller = design_lqi(make_plant(spec.name), config.Q, config.R, period_s=1.0 / rate_hz)
+        # Designed on the nominal model: parameter scaling is a perturbation it does not know of. The realistic vehicle
+        # (the dry run of a flight) gets the flight LQI, on the flight weights (the study's are unfit to fly).
+        flight = calibration is not None and config.Q is None and config.R is None
+        Q, R = (list(FLIGHT_Q), FLIGHT_R) if flight else (config.Q, config.R)
+        controller = design_lqi(make_plant(spec.name), Q, R, period_s=1.0 / rate_hz, weights="flight" if flight else None)
     elif config.Q is not None or config.R is not None:
         raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
     return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path),

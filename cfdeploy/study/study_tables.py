@@ -28,4 +28,4 @@ def bound_note(table: StudyTable | None = None) -> str:
     return (f"Study: {table.source}; {table.test}. M_p in {table.units['M_p']}, t_s in {table.units['t_s']}. Ours: the worst "
             f"step of the same test. Within the bound: {table.bound_text}. 'other tests': held where stable in every "
             f"seed. {WORSE_MARK} worse: which part of the bound ours misses and by how much (points of M_p over it, "
-            f"t_s as a multiple of the study's); '-': the study has no figure (its table has no LQI).")
+            f"t_s as a multiple of the study's); '-': the study has no figure (a controller of ours it does not have).")

@@ -48,6 +48,7 @@ import numpy as np
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.runtime.errors import BadInput
 from sim.plants import make_plant
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
 CONTROLLERS = ("lqi",)
 
@@ -87,7 +88,12 @@ class Demonstrations:
 
 def lqi_gains(plant: str, obs_names: list[str]) -> np.ndarray:
     """The plant's LQI as a row of gains over the learned controllers' observation (0 where the LQI does not look)."""
-    lqi = design_lqi(make_plant(plant))
+    if plant == "crazyflie":
+        # The flight LQI: the study's weights' LQI has a delay margin of 40 ms and diverges under the training's
+        # action repeat and input delay; the flight weights' flies them (and is the LQI the vehicle flies).
+        lqi = design_lqi(make_plant(plant), list(FLIGHT_Q), FLIGHT_R, weights="flight")
+    else:
+        lqi = design_lqi(make_plant(plant))
     gains = np.zeros(len(obs_names))
     for spec, gain in zip(lqi.card.observations, lqi.linear_gain()):
         gains[obs_names.index(spec.name)] = gain

@@ -36,7 +36,8 @@ SPEC = PlantSpec(
     episode_s=25.0,
     step_reference=10.0,
     reference_range=(-90.0, 90.0),
-    Q=(0.0, 0.0, 1.0, 1.0),
+    # The study's weights, identified from its LQI row (python -m cfdeploy.study.study_weights --plant auv; docs/study.md).
+    Q=(0.0, 0.0, 0.0, 0.1336),
     R=1.0,
     divergence_bound=1000.0,
 )

@@ -14,6 +14,12 @@ import numpy as np
 
 from sim.plants.base import LinearModel, LinearPlant, PlantSpec, signal_rows
 
+# The flight weights: what the flight LQI (trained_models/crazyflie/lqi.onnx, the realistic vehicle's LQI and its dry
+# run) is designed on. The study's weights (SPEC.Q, SPEC.R) make an LQI that saturates its thrust on every step and is
+# unfit to fly: on the realistic vehicle it overshoots by 100 to 360 % and never settles (docs/study.md).
+FLIGHT_Q = (5.0, 0.5, 10.0)
+FLIGHT_R = 20.0
+
 SPEC = PlantSpec(
     name="crazyflie",
     title="Crazyflie 2.1+ altitude (reduced linear model, m z'' = dT)",
@@ -27,8 +33,9 @@ SPEC = PlantSpec(
     episode_s=15.0,
     step_reference=1.0,
     reference_range=(0.0, 2.5),
-    Q=(5.0, 0.5, 10.0),
-    R=20.0,
+    # The study's weights, identified from its LQI row (python -m cfdeploy.study.study_weights --plant crazyflie).
+    Q=(13.85, 0.0001142, 909.9),
+    R=1.0,
     divergence_bound=10.0,
     multistep_levels=(0.5, 1.0, 0.5),
     multistep_hold_s=10.0,

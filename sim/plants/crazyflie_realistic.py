@@ -71,6 +71,7 @@ import numpy as np
 
 from sim.plants.base import LinearModel, Plant, PlantSpec, signal_rows
 from sim.plants.calibration import checked_fields, read_calibration_json
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
 CMD_FULL = 65535  # the thrust command's full scale (uint16)
 CALIBRATIONS_DIR = Path(__file__).resolve().parent / "calibrations"
@@ -287,9 +288,10 @@ SPEC = PlantSpec(
     episode_s=15.0,
     step_reference=1.0,
     reference_range=(0.0, 2.5),
-    # The reduced model's weights, with R carried from N^2 to cmd^2 through the default map.
-    Q=(5.0, 0.5, 0.0, 10.0),
-    R=20.0 * _DEFAULT.newtons_per_cmd**2,
+    # The flight weights (sim.plants.crazyflie.FLIGHT_Q, FLIGHT_R), with R carried from N^2 to cmd^2 through the
+    # default map.
+    Q=(FLIGHT_Q[0], FLIGHT_Q[1], 0.0, FLIGHT_Q[2]),
+    R=FLIGHT_R * _DEFAULT.newtons_per_cmd**2,
     divergence_bound=10.0,
 )
 

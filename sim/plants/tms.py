@@ -30,7 +30,8 @@ SPEC = PlantSpec(
     episode_s=25.0,
     step_reference=1.0,
     reference_range=(-2.0, 2.0),
-    Q=(1.0, 1.0, 1.0, 1.0, 1.0),
+    # The study's weights, identified from its LQI row (python -m cfdeploy.study.study_weights --plant tms; docs/study.md).
+    Q=(0.1111, 0.05179, 7.172, 2.629, 7.091),
     R=1.0,
     divergence_bound=100.0,
 )
