@@ -13,13 +13,15 @@ As in PX4, mechanism, policy and detection are apart, one module each:
   vehicle's ``ThrustCalibration``;
 - ``inputs.py``: what the machine is handed (the vehicle's ``Telemetry``, the profile, the card) and one decision's
   inputs (``PreflightInputs``, ``TickInputs``);
-- ``conditions.py`` (detection): whether each row holds, with the reason;
+- ``conditions.py`` (detection): whether each row holds, with the reason (``FlightState``: what the rows read);
+- ``takeoff_conditions.py`` (detection): the take-off's rows, ARMED -> LIFTOFF -> TAKEOFF -> FLYING;
 - ``table.py`` (policy): ``TRANSITIONS``, which condition triggers what;
 - ``envelope.py``: the dead-man envelope, the bound on what a dying host's last command can do;
 - ``landing.py``: the built-in landing controller;
 - ``dead_reckoning.py``: dead reckoning, what HOLD and BLIND_DESCENT fly on through a telemetry gap;
-- ``takeoff.py``: the take-off's reference ramp (the realistic dry run flies the same take-off);
-- ``hover.py``: this flight's hover, measured from the lift-off, the climb and the flight;
+- ``takeoff.py``: the take-off's ramps, LIFTOFF's thrust (``LiftoffState``) and TAKEOFF's reference (the realistic
+  dry run flies the same take-off);
+- ``hover.py``: this flight's hover, measured from the lift-off, the climb and the flight (``HoverSearch``);
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
 - ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
 

@@ -9,7 +9,8 @@ Three kinds, by when they are decided (``table.py`` binds each row to one):
 Each function is named after the kind of the row it decides. They decide
 only: which phase change follows, and which row wins when several hold, is
 the table's and the machine's. The reasons carry the measured value and the
-limit; they are what the events and the user read.
+limit; they are what the events and the user read. The take-off's rows
+(ARMED -> LIFTOFF -> TAKEOFF -> FLYING) are decided in ``takeoff_conditions.py``.
 """
 
 from __future__ import annotations
@@ -21,64 +22,14 @@ from typing import Callable
 
 from cfdeploy.safety.dead_reckoning import DeadReckoning
 from cfdeploy.safety.envelope import DeadManEnvelope
-from cfdeploy.safety.hover import HoverSearch
 from cfdeploy.safety.inputs import PreflightInputs, ReferenceProfile, TickInputs, age_s
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import BLIND, FLOWN, LANDING_PHASES, Phase
-from cfdeploy.safety.takeoff import takeoff_over
-
-# A take-off's sample this close over the floor, and not rising faster (two sigma of the estimate's noise), is of a
-# vehicle resting on it: its weight is more than the rotor thrust then (ground effect only adds lift). A vehicle whose
-# thrust just passed its weight is still this slow for about 0.1 s of the ramp: the bound is a few percent generous.
-ON_FLOOR_M, RESTING_VZ_M_S = 0.01, 0.02
-CUSHION_M = 0.1  # under this over the floor a vehicle may float on its ground cushion (+4 % thrust at 10 cm) without flying
+from cfdeploy.safety.takeoff import LiftoffState
 
 PreflightCheck = Callable[[PreflightInputs], "str | None"]
 TickCondition = Callable[["FlightState", TickInputs], "str | None"]
 CommandLimit = Callable[["FlightState", TickInputs, float], "tuple[float, bool]"]
-
-
-@dataclass
-class LiftoffState:
-    """LIFTOFF's ramp and the take-off's search for this flight's hover (``hover.py``).
-
-    The ramp: ``start_n`` at ``t0_s``, rising ``rate_n_s``, held at ``limit_n``
-    (the calibration's maximum) from ``at_limit_s``. ``rising_since_s``: since
-    when the lift-off conditions have held. ``found_n``: the hover as measured
-    so far (None before the lift-off); ``frozen`` once the profile begins, from
-    when ``flying_n`` follows the vehicle (where ``hover_track_s`` is not 0).
-    """
-
-    t0_s: float
-    floor_z_m: float
-    start_n: float
-    rate_n_s: float
-    limit_n: float
-    calibration_hover_n: float
-    search: HoverSearch
-    spool_s: float = 0.0  # the ramp holds at its start this long (an autopilot spooling up keeps the vehicle down)
-    rising_since_s: float | None = None
-    liftoff_t_s: float | None = None
-    liftoff_thrust_n: float | None = None  # the ramp's command when the lift-off was seen
-    liftoff_estimate_n: float | None = None  # the hover the lift-off told (the climb refines it into found_n)
-    found_n: float | None = None
-    envelope_hover_n: float | None = None
-    frozen: bool = False
-    flying_n: float | None = None  # the hover flown on in FLYING, following the vehicle (SafetyLimits.hover_track_s)
-    flying_range_n: tuple[float, float] | None = None  # its lowest and highest over the flight
-
-    @property
-    def at_limit_s(self) -> float:
-        return self.t0_s + self.spool_s + max(self.limit_n - self.start_n, 0.0) / self.rate_n_s
-
-    def spooling(self, t_s: float) -> bool:
-        return t_s - self.t0_s < self.spool_s
-
-    def ramp_n(self, t_s: float) -> float:
-        return min(self.start_n + self.rate_n_s * max(t_s - self.t0_s - self.spool_s, 0.0), self.limit_n)
-
-    def height_m(self, z_m: float) -> float:
-        return z_m - self.floor_z_m
 
 
 @dataclass
@@ -155,25 +106,6 @@ def track_touchdown(s: FlightState, phase: Phase, k: TickInputs) -> None:
         s.touchdown_since_s = None
     elif s.touchdown_since_s is None:
         s.touchdown_since_s = k.t_s
-
-
-def track_liftoff(s: FlightState, phase: Phase, k: TickInputs) -> None:
-    """The take-off's samples for the hover search (a new one each tick it has one), and since when the lift-off
-    conditions have held (LIFTOFF: z over the floor by liftoff_z_m and vz over liftoff_vz_m_s)."""
-    lo, tel = s.liftoff, k.telemetry
-    if lo is None or tel is None or phase not in (Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING):
-        return
-    if phase is Phase.FLYING and not s.limits.hover_track_s > 0:
-        return
-    if not (math.isfinite(tel.z_m) and math.isfinite(tel.vz_m_s)) or k.age_s > s.limits.stale_telemetry_s:
-        return
-    height = lo.height_m(tel.z_m)
-    # (while an autopilot spools up, what it gives the motors is not what was sent: no bound from then)
-    resting = phase is Phase.LIFTOFF and height < ON_FLOOR_M and tel.vz_m_s < RESTING_VZ_M_S and not lo.spooling(tel.t_s)
-    lo.search.observe(tel.t_s, height, tel.vz_m_s, on_floor=resting)
-    if phase is Phase.LIFTOFF:
-        rising = height > s.limits.liftoff_z_m and tel.vz_m_s > s.limits.liftoff_vz_m_s
-        lo.rising_since_s = (lo.rising_since_s if lo.rising_since_s is not None else tel.t_s) if rising else None
 
 
 def track_tracking(s: FlightState, phase: Phase, k: TickInputs) -> None:
@@ -413,54 +345,6 @@ def overruns(s: FlightState, k: TickInputs) -> str | None:
     return None
 
 
-def spool_up(s: FlightState, k: TickInputs) -> str | None:
-    if s.armed_t_s is not None and k.t_s - s.armed_t_s >= s.limits.arm_s - 1e-9:
-        return f"unlocked (zero thrust for {k.t_s - s.armed_t_s:.2f} s); the thrust ramps up from the floor at z = {k.z:.3f} m"
-    return None
-
-
-def _thrust_words(s: FlightState, thrust_n: float) -> str:
-    return f"{thrust_n:.3f} N ({s.calibration.units(thrust_n):.0f} units)"
-
-
-def liftoff(s: FlightState, k: TickInputs) -> str | None:
-    lo = s.liftoff
-    if lo.rising_since_s is None or k.telemetry.t_s - lo.rising_since_s < s.limits.liftoff_hold_s - 1e-9:
-        return None
-    return (f"lifted off at thrust {_thrust_words(s, lo.ramp_n(k.t_s))} ({k.t_s - lo.t0_s:.2f} s into the ramp; the "
-            f"calibration's hover is {_thrust_words(s, lo.calibration_hover_n)}): z = {k.z:.3f} m, vz = {k.vz:+.3f} m/s")
-
-
-def no_liftoff(s: FlightState, k: TickInputs) -> str | None:
-    lo = s.liftoff
-    if k.t_s - lo.at_limit_s < s.limits.liftoff_timeout_s - 1e-9:
-        return None
-    return (f"the vehicle did not lift off at thrust {_thrust_words(s, lo.limit_n)} held {k.t_s - lo.at_limit_s:.1f} s "
-            f"(the calibration's hover is {_thrust_words(s, lo.calibration_hover_n)}): motors off, no flight; check the "
-            "battery and calibrate (cfdeploy calibrate)")
-
-
-def takeoff_done(s: FlightState, k: TickInputs) -> str | None:
-    t0, _, r1, duration = s.takeoff
-    if not takeoff_over(k.t_s - t0, duration) or not abs(k.z - r1) <= s.limits.takeoff_reach_m:
-        return None
-    return f"reached the first reference {r1:g} m (z = {k.z:.3f} m, {k.t_s - t0:.2f} s after the lift-off)"
-
-
-def takeoff_not_reached(s: FlightState, k: TickInputs) -> str | None:
-    t0, _, r1, duration = s.takeoff
-    late = k.t_s - t0 - duration
-    if late < s.limits.takeoff_reach_timeout_s - 1e-9:
-        return None
-    lo = s.liftoff
-    if lo is not None and lo.height_m(k.z) < CUSHION_M:
-        return (f"the vehicle did not lift off past its ground cushion (z = {k.z:.3f} m {late:.1f} s after the take-off's ramp "
-                f"reached {r1:g} m, thrust {_thrust_words(s, s.last_thrust_n)}; the calibration's hover is "
-                f"{_thrust_words(s, lo.calibration_hover_n)}): check the battery and calibrate (cfdeploy calibrate)")
-    return (f"the vehicle is at z = {k.z:.3f} m {late:.1f} s after the take-off's ramp reached {r1:g} m (limit "
-            f"{s.limits.takeoff_reach_m:g} m within {s.limits.takeoff_reach_timeout_s:g} s): the policy does not fly this vehicle")
-
-
 def not_following(s: FlightState, k: TickInputs) -> str | None:
     since = s.off_track_since_s
     if since is None or k.t_s - since < s.limits.max_tracking_error_s - 1e-9:
@@ -526,8 +410,9 @@ def dead_man_envelope(s: FlightState, k: TickInputs, thrust_n: float) -> tuple[f
     return bound, bound < thrust_n
 
 
-#: Every condition written above, by when it is decided. table.py checks on import that each is
-#: bound to a row of that kind and that every row is bound to one of these: none is left over.
+#: Every condition written above, by when it is decided (the take-off's: takeoff_conditions.TICK_CONDITIONS).
+#: table.py checks on import that each is bound to a row of that kind and that every row is bound to one of
+#: these: none is left over.
 PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
     preflight_link, preflight_round_trip, preflight_telemetry, preflight_battery, preflight_estimator, preflight_card,
     preflight_calibration,
@@ -535,7 +420,6 @@ PREFLIGHT_CHECKS: tuple[PreflightCheck, ...] = (
 TICK_CONDITIONS: tuple[TickCondition, ...] = (
     host_stalled, link_lost, telemetry_gap, link_silent, stale_telemetry, estimate_not_finite, geofence_floor, ceiling,
     stop_requested, non_finite_action, geofence_z, geofence_vz, low_battery, overruns, telemetry_back, gap_too_long,
-    blind_touchdown, spool_up, liftoff, no_liftoff, takeoff_done, takeoff_not_reached, not_following, profile_done, touchdown,
-    disarm,
+    blind_touchdown, not_following, profile_done, touchdown, disarm,
 )
 COMMAND_LIMITS: tuple[CommandLimit, ...] = (thrust_clamp, thrust_rate_limit, dead_man_envelope)

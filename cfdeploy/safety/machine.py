@@ -8,7 +8,7 @@ the policy's thrust, the landing controller's, motors off, the emergency
 stop, the hold and the blind descent on the dead-reckoned state: ``dead_reckoning.py``),
 the phase clocks the conditions read, and the exit code. Which
 condition triggers what is the table's; whether a condition holds is
-conditions.py's. The package docstring (``cfdeploy.safety``) shows how to
+conditions.py's (and takeoff_conditions.py's). The package docstring (``cfdeploy.safety``) shows how to
 drive it.
 """
 
@@ -21,10 +21,8 @@ from typing import Any
 from cfdeploy.runtime.events import Event
 from cfdeploy.safety.conditions import (
     FlightState,
-    LiftoffState,
     track_battery,
     track_dead_reckoning,
-    track_liftoff,
     track_overruns,
     track_rotor_thrust,
     track_touchdown,
@@ -37,7 +35,8 @@ from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
 from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
-from cfdeploy.safety.takeoff import ramp_reference, takeoff_duration_s
+from cfdeploy.safety.takeoff import LiftoffState, ramp_reference, takeoff_duration_s
+from cfdeploy.safety.takeoff_conditions import track_liftoff
 
 # The hover's refinement in TAKEOFF: over the last second of the climb, at least this high (the ground effect a few
 # percent at most there) and at least this long (vz's noise then weighs 0.3 % against g).

@@ -2,7 +2,8 @@
 
 PX4's failsafe framework is the model: which condition triggers what is
 written down here, once, as data; the conditions themselves are in
-``conditions.py`` (detection) and how the table is evaluated (one phase
+``conditions.py`` and, for the take-off's rows, ``takeoff_conditions.py``
+(detection) and how the table is evaluated (one phase
 change per tick, first row in table order wins, the command limits after)
 in ``machine.py`` (mechanism). docs/safety.md renders the table
 (``docs.py``) and tests/test_safety.py runs every row from every phase it
@@ -15,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from cfdeploy.safety import conditions as detect
+from cfdeploy.safety import takeoff_conditions as detect_takeoff
 from cfdeploy.safety.conditions import CommandLimit, PreflightCheck, TickCondition
 from cfdeploy.safety.phases import AIRBORNE, BLIND, FLOWN, LANDING_PHASES, POLICY_PHASES, SEEN, Action, Phase
 
@@ -29,7 +31,7 @@ class Transition:
 
     ``condition`` is in words; ``{field}`` placeholders are SafetyLimits fields,
     filled in when rendered. ``check`` is the code that decides it, of the
-    kind ``when`` says (conditions.py); None only for the ARM row, which holds
+    kind ``when`` says (conditions.py, takeoff_conditions.py); None only for the ARM row, which holds
     when no refusal does. ``target`` None: the phase does not change (a limit
     on the command). ``failsafe``: taking it makes the process exit 1.
     """
@@ -130,21 +132,21 @@ TRANSITIONS: tuple[Transition, ...] = (
                detect.blind_touchdown, Action.MOTORS_OFF, P.LANDED),
     # the normal path
     Transition("spool_up", TICK, (P.ARMED,), "zero thrust (the unlock setpoint) sent for {arm_s:g} s",
-               detect.spool_up, Action.LIFT_OFF, P.LIFTOFF),
+               detect_takeoff.spool_up, Action.LIFT_OFF, P.LIFTOFF),
     Transition("liftoff", TICK, (P.LIFTOFF,),
                "z over the floor by {liftoff_z_m:g} m and vz over {liftoff_vz_m_s:g} m/s for {liftoff_hold_s:g} s (the thrust "
                "ramping from {liftoff_thrust_start:g} hovers at {liftoff_thrust_rate:g} hovers/s): this flight's hover is found",
-               detect.liftoff, Action.TAKE_OFF, P.TAKEOFF),
+               detect_takeoff.liftoff, Action.TAKE_OFF, P.TAKEOFF),
     Transition("no_liftoff", TICK, (P.LIFTOFF,),
                "no lift-off with the ramp at the calibration's max_thrust_n for {liftoff_timeout_s:g} s",
-               detect.no_liftoff, Action.NO_FLIGHT, P.LANDED, True),
+               detect_takeoff.no_liftoff, Action.NO_FLIGHT, P.LANDED, True),
     Transition("takeoff_done", TICK, (P.TAKEOFF,),
                "the reference ramp (from the lift-off's z at {takeoff_rate_m_s:g} m/s) reached the profile's first reference, "
                "and z is within {takeoff_reach_m:g} m of it",
-               detect.takeoff_done, Action.FLY_PROFILE, P.FLYING),
+               detect_takeoff.takeoff_done, Action.FLY_PROFILE, P.FLYING),
     Transition("takeoff_not_reached", TICK, (P.TAKEOFF,),
                "z not within {takeoff_reach_m:g} m of the first reference {takeoff_reach_timeout_s:g} s after the ramp reached it",
-               detect.takeoff_not_reached, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
+               detect_takeoff.takeoff_not_reached, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
     Transition("not_following", TICK, (P.FLYING,),
                "|r - z| over {max_tracking_error_m:g} m for {max_tracking_error_s:g} s (the vehicle does not follow the profile)",
                detect.not_following, Action.FAILSAFE_LAND, P.FAILSAFE_LANDING, True),
@@ -187,12 +189,13 @@ def row_for(kind: str, phase: Phase) -> Transition:
 def _check_table() -> None:
     """Fails on import: a row without its one check, a check without a row, or two rows for one (kind, phase).
 
-    Every row but the ARM one carries a check written in conditions.py for its
-    ``when``; the rows of one kind share one check, and no check serves two
+    Every row but the ARM one carries a check written in conditions.py (or
+    takeoff_conditions.py) for its ``when``; the rows of one kind share one check, and no check serves two
     kinds; every check written there is bound to a row.
     """
     written: dict[str, tuple[Callable[..., object], ...]] = {
-        PREFLIGHT: detect.PREFLIGHT_CHECKS, TICK: detect.TICK_CONDITIONS, COMMAND: detect.COMMAND_LIMITS,
+        PREFLIGHT: detect.PREFLIGHT_CHECKS, TICK: detect.TICK_CONDITIONS + detect_takeoff.TICK_CONDITIONS,
+        COMMAND: detect.COMMAND_LIMITS,
     }
     check_of: dict[str, Callable[..., object] | None] = {}
     kind_of: dict[Callable[..., object], str] = {}
@@ -202,7 +205,7 @@ def _check_table() -> None:
             if row.check is not None:
                 raise RuntimeError(f"safety table: the ARM row {row.kind!r} holds when no refusal does; it takes no check")
         elif row.check not in written[row.when]:
-            raise RuntimeError(f"safety table: {row.when} row {row.kind!r} has no {row.when} check from conditions.py")
+            raise RuntimeError(f"safety table: {row.when} row {row.kind!r} has no {row.when} check from conditions.py or takeoff_conditions.py")
         if check_of.setdefault(row.kind, row.check) is not row.check:
             raise RuntimeError(f"safety table: the rows of {row.kind!r} carry different checks")
         if row.check is not None and kind_of.setdefault(row.check, row.kind) != row.kind:
