@@ -22,6 +22,7 @@ As in PX4, mechanism, policy and detection are apart, one module each:
 - ``takeoff.py``: the take-off's ramps, LIFTOFF's thrust (``LiftoffState``) and TAKEOFF's reference (the realistic
   dry run flies the same take-off);
 - ``hover.py``: this flight's hover, measured from the lift-off, the climb and the flight (``HoverSearch``);
+- ``flight_hover.py``: the hover the machine flies on (``FlightHover``): found, followed, and the manifest's record of it;
 - ``machine.py`` (mechanism): ``SafetyMachine``, which evaluates the table and forms the ``Command``;
 - ``docs.py``: the table rendered for docs/safety.md (``python -m cfdeploy.safety`` prints it).
 

@@ -21,7 +21,7 @@ two questions: the estimate over the samples since a time (``estimate``), and
 the highest rotor thrust the vehicle sat on the floor with (``floor_bound_n``:
 its weight is at least that, whatever the ground effect, since ground effect
 only adds lift). It is pure: the machine feeds it and decides what to do with
-its answers (``machine.py``, docs/safety.md "The take-off").
+its answers (``flight_hover.py``, docs/safety.md "The take-off").
 """
 
 from __future__ import annotations

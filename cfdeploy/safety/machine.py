@@ -8,14 +8,15 @@ the policy's thrust, the landing controller's, motors off, the emergency
 stop, the hold and the blind descent on the dead-reckoned state: ``dead_reckoning.py``),
 the phase clocks the conditions read, and the exit code. Which
 condition triggers what is the table's; whether a condition holds is
-conditions.py's (and takeoff_conditions.py's). The package docstring (``cfdeploy.safety``) shows how to
-drive it.
+conditions.py's (and takeoff_conditions.py's); the hover it flies on, found
+by the take-off and followed in FLYING, is flight_hover.py's. The package
+docstring (``cfdeploy.safety``) shows how to drive it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from cfdeploy.runtime.events import Event
@@ -29,21 +30,14 @@ from cfdeploy.safety.conditions import (
     track_tracking,
 )
 from cfdeploy.safety.envelope import DeadManEnvelope
-from cfdeploy.safety.hover import HoverSearch, envelope_hover_n
+from cfdeploy.safety.flight_hover import FlightHover
 from cfdeploy.safety.inputs import HasPlant, PreflightInputs, ReferenceProfile, Telemetry, TickInputs
 from cfdeploy.safety.landing import LandingController
 from cfdeploy.safety.limits import SafetyLimits, ThrustCalibration
 from cfdeploy.safety.phases import AIRBORNE, BLIND, LANDING_PHASES, POLICY_PHASES, TERMINAL, Action, Phase
 from cfdeploy.safety.table import COMMAND, PREFLIGHT, TICK, TRANSITIONS, Transition, row_for
-from cfdeploy.safety.takeoff import LiftoffState, ramp_reference, takeoff_duration_s
+from cfdeploy.safety.takeoff import ramp_reference, takeoff_duration_s
 from cfdeploy.safety.takeoff_conditions import track_liftoff
-
-# The hover's refinement in TAKEOFF: over the last second of the climb, at least this high (the ground effect a few
-# percent at most there) and at least this long (vz's noise then weighs 0.3 % against g).
-HOVER_WINDOW_S, HOVER_MIN_HEIGHT_M, HOVER_MIN_SPAN_S = 1.0, 0.1, 0.3
-# In FLYING: measured over the last 2 s (1 s at least), then followed with SafetyLimits.hover_track_s.
-TRACK_WINDOW_S, TRACK_MIN_SPAN_S = 2.0, 1.0
-MAX_HOVER_OF_MAX = 0.95  # a hover found is at most this share of the vehicle's thrust: the policy keeps some room above
 
 # The rows each phase evaluates, in table order (the order is the precedence).
 _PREFLIGHT_ROWS = tuple(r for r in TRANSITIONS if r.when == PREFLIGHT and r.action is Action.REFUSE)
@@ -163,8 +157,7 @@ class SafetyMachine:
         self.limit_first_t_s: dict[str, float] = {}
         self._stops_seen = 0
         self._landing: LandingController | None = None
-        self._calibration = calibration  # as given: the take-off's hover replaces the one the flight flies on
-        self._envelope = envelope
+        self._hover = FlightHover(self._state, calibration, envelope)  # the take-off's hover replaces the calibration's
 
     @property
     def profile(self) -> ReferenceProfile:
@@ -185,40 +178,17 @@ class SafetyMachine:
     @property
     def hover_thrust_n(self) -> float:
         """The hover this flight flies on: the calibration's until the take-off has found the vehicle's own."""
-        return self._state.calibration.hover_thrust_n
+        return self._hover.hover_thrust_n
 
     @property
     def hover_ratio(self) -> float:
         """The hover flown on over the calibration's: the policy's thrust deviation is scaled by it (a vehicle that
         needs 35 % more thrust to hover needs 35 % more to accelerate as the policy asks)."""
-        return self.hover_thrust_n / self._calibration.hover_thrust_n
+        return self._hover.ratio
 
     def hover_record(self) -> dict[str, Any] | None:
         """What the take-off found, for the manifest and metrics.json: None before a lift-off was tried."""
-        lo = self._state.liftoff
-        if lo is None:
-            return None
-        cal = self._calibration
-        found = lo.found_n
-
-        def units(n: float | None) -> float | None:
-            return None if n is None else cal.units(n)
-
-        return {
-            "calibration_hover_n": lo.calibration_hover_n, "calibration_hover_units": units(lo.calibration_hover_n),
-            "found_hover_n": found, "found_hover_units": units(found),
-            "difference_pct": None if found is None else 100.0 * (found / lo.calibration_hover_n - 1.0),
-            "liftoff": lo.liftoff_t_s is not None,
-            "liftoff_t_s": lo.liftoff_t_s, "liftoff_after_s": None if lo.liftoff_t_s is None else lo.liftoff_t_s - lo.t0_s,
-            "liftoff_thrust_n": lo.liftoff_thrust_n, "liftoff_thrust_units": units(lo.liftoff_thrust_n),
-            "liftoff_hover_n": lo.liftoff_estimate_n,
-            "floor_bound_n": lo.search.floor_bound_n, "envelope_hover_n": lo.envelope_hover_n,
-            "flying_hover_n": lo.flying_n, "flying_hover_range_n": list(lo.flying_range_n) if lo.flying_range_n else None,
-            "track_s": self.limits.hover_track_s,
-            "ramp": {"start_n": lo.start_n, "rate_n_s": lo.rate_n_s, "limit_n": lo.limit_n},
-            "method": "the lift-off and the climb's vertical dynamics (cfdeploy.safety.hover): H = g (integral of the rotor "
-                      "thrust x (1 + ground effect) dt - drag dz) / (dvz + g dt) over the samples off the floor",
-        }
+        return self._hover.record()
 
     # -- preflight ----------------------------------------------------------------------------
     def preflight(self, t_s: float, telemetry: Telemetry | None, *, card: HasPlant | None) -> PreflightResult:
@@ -301,7 +271,7 @@ class SafetyMachine:
                 break
         command = self._command(tick, tuple(raised))
         self._state.last_t_s, self._state.last_thrust_n = t_s, command.thrust_n
-        self._search_hover(t_s, command.thrust_n)
+        self._hover.sent(self.phase, t_s, command.thrust_n)
         return command
 
     # -- results ------------------------------------------------------------------------------
@@ -353,24 +323,14 @@ class SafetyMachine:
         elif self.phase in BLIND:
             self._enter_gap(previous, t_s)
         elif self.phase is Phase.LIFTOFF:
-            self._start_liftoff(t_s, z)
+            self._hover.start_liftoff(t_s, z)
         elif self.phase is Phase.TAKEOFF:
             r1 = float(self.profile.reference(0.0))
             s.takeoff = (t_s, z, r1, takeoff_duration_s(z, r1, self.limits))
-            lo = s.liftoff
-            lo.liftoff_t_s, lo.liftoff_thrust_n = t_s, lo.ramp_n(t_s)
-            # What the lift-off tells of the hover: no less than the thrust the vehicle sat on the floor with, no more than
-            # what lifted it (with the ground cushion under it, where the vehicle's model has one); within those, the
-            # calibration's. The climb refines it (_search_hover).
-            env = self._envelope
-            ceiling_n = lo.liftoff_thrust_n * (1.0 + env.ground_effect(max(lo.height_m(z), 0.0))) if env is not None else math.inf
-            lo.liftoff_estimate_n = min(max(lo.calibration_hover_n, lo.search.floor_bound_n), ceiling_n)
-            self._set_hover(lo.liftoff_estimate_n)
+            self._hover.lifted_off(t_s, z)
         elif self.phase is Phase.FLYING:
             s.fly_t_s = t_s
-            if s.liftoff is not None:  # the profile starts on the hover the take-off found; it follows the vehicle from here
-                s.liftoff.frozen = True
-                s.liftoff.flying_n = s.liftoff.found_n
+            self._hover.profile_begins()  # on the hover the take-off found; it follows the vehicle from here
         elif self.phase in LANDING_PHASES and previous not in LANDING_PHASES:
             lim = self.limits
             self._landing = LandingController(self.calibration.hover_thrust_n, lim.landing_rate_m_s, lim.landing_omega_rad_s,
@@ -379,63 +339,6 @@ class SafetyMachine:
             self._landing.sent(s.last_t_s if s.last_t_s is not None else t_s, s.last_thrust_n)  # what the rotors have now
             s.landing_deadline_s = t_s + max(z, 0.0) / lim.landing_rate_m_s + lim.landing_timeout_margin_s
         return event
-
-    # -- the take-off's hover ------------------------------------------------------------------
-    def _start_liftoff(self, t_s: float, z: float) -> None:
-        s, lim, cal, env = self._state, self.limits, self._calibration, self._envelope
-        hover = cal.hover_thrust_n
-        search = HoverSearch(
-            lag_s=env.lag_s if env is not None else 0.0, shift_s=cal.state_delay_s + cal.command_delay_s,
-            ground_effect=env.ground_effect if env is not None else (lambda height: 0.0),
-            drag_n_per_mps=env.drag_n_per_mps if env is not None else 0.0,
-        )
-        s.liftoff = LiftoffState(t_s, z if math.isfinite(z) else 0.0, lim.liftoff_thrust_start * hover, lim.liftoff_thrust_rate * hover,
-                                 cal.max_thrust_n, hover, search, spool_s=lim.liftoff_spool_s)
-
-    def _search_hover(self, t_s: float, thrust_n: float) -> None:
-        """Feed the hover search the command just formed; in TAKEOFF, refine the hover from the climb so far; in FLYING,
-        let it follow the vehicle (a sagging battery) with the time constant ``hover_track_s``."""
-        lo = self._state.liftoff
-        if lo is None or self.phase not in (Phase.LIFTOFF, Phase.TAKEOFF, Phase.FLYING):
-            return
-        if self.phase is Phase.FLYING and not self.limits.hover_track_s > 0:
-            return
-        dt = t_s - lo.search.last_sent_s if lo.search.last_sent_s is not None else 0.0
-        lo.search.sent(t_s, thrust_n)
-        if self.phase is Phase.LIFTOFF:
-            self._bound_envelope(max(lo.calibration_hover_n, lo.search.floor_bound_n))
-        elif self.phase is Phase.TAKEOFF:
-            refined = lo.search.estimate(since_s=t_s - HOVER_WINDOW_S, min_height_m=HOVER_MIN_HEIGHT_M, min_span_s=HOVER_MIN_SPAN_S)
-            if refined is not None:
-                self._set_hover(refined)
-        else:
-            lo.search.forget_before(t_s - 2.0 * TRACK_WINDOW_S)
-            measured = lo.search.estimate(since_s=t_s - TRACK_WINDOW_S, min_height_m=HOVER_MIN_HEIGHT_M, min_span_s=TRACK_MIN_SPAN_S)
-            if measured is not None and lo.flying_n is not None:
-                self._set_hover(lo.flying_n + min(max(dt, 0.0) / self.limits.hover_track_s, 1.0) * (measured - lo.flying_n))
-
-    def _set_hover(self, found_n: float) -> None:
-        """Fly on ``found_n`` from now on (the policy's thrust about it, the landings and holds on it), bounded by the
-        vehicle's thrust; the envelope counts with it as far as ``envelope_hover_n`` trusts it."""
-        s, lo, cal = self._state, self._state.liftoff, self._calibration
-        found = min(max(found_n, cal.min_thrust_n + 1e-6), MAX_HOVER_OF_MAX * cal.max_thrust_n)
-        if lo.frozen:  # FLYING: the take-off's hover stays on record; the one flown on follows the vehicle
-            lo.flying_n = found
-            low, high = lo.flying_range_n or (found, found)
-            lo.flying_range_n = (min(low, found), max(high, found))
-        else:
-            lo.found_n = found
-        s.calibration = replace(s.calibration, hover_thrust_n=found)
-        if s.reckoning is not None:
-            s.reckoning.hover_n = found
-        self._bound_envelope(envelope_hover_n(found, lo.calibration_hover_n, lo.search.floor_bound_n, self.limits.max_hover_error))
-
-    def _bound_envelope(self, hover_n: float) -> None:
-        """The dead-man envelope of a vehicle that hovers at ``hover_n`` (its mass in the calibration's newtons)."""
-        s, lo, env = self._state, self._state.liftoff, self._envelope
-        lo.envelope_hover_n = hover_n
-        if env is not None:
-            s.envelope = replace(env, mass_kg=env.mass_kg * hover_n / lo.calibration_hover_n)
 
     def _enter_gap(self, previous: Phase, t_s: float) -> None:
         s = self._state
