@@ -1,7 +1,8 @@
 """The cflib backend: a Crazyflie (real, over radio://, or virtual, over udp://) as a Backend.
 
-It owns the link and nothing else: the flight loop (``cfdeploy.session.flight_loop``) owns
-time and the safety machine owns every decision. What it adds to cflib
+It owns the link and nothing else: the flight loop (``cfdeploy.session.flight_loop``)
+owns time and the safety machine owns every decision; its URI is checked
+before anything is opened (``uri.py``). What it adds to cflib
 (docs/crazyflie.md):
 
 - its own connect timeout: cflib's ``open_link`` can wait forever (its UDP
@@ -10,10 +11,11 @@ time and the safety machine owns every decision. What it adds to cflib
   the vehicle answered, the error says what was measured: ``link_timing``);
 - the link's round trip (``round_trip_s``): at connect, for preflight; in
   flight, for the landing's prediction and the dead-man envelope;
+- the firmware's version, device type and safety features (``firmware.py``);
 - one log block (``stateEstimate.z``, ``stateEstimate.vz``, ``pm.vbat`` at
-  10 ms; ``acc.z`` and ``supervisor.info`` where offered), each sample
-  stamped on the loop's clock when it arrives, or, delivered late (queued
-  while the host was stopped), when the vehicle sent it (``SampleClock``);
+  10 ms; ``acc.z`` and ``supervisor.info`` where offered: ``log_block.py``),
+  each sample stamped on the loop's clock when it arrives, or, delivered late
+  (queued while the host was stopped), when the vehicle sent it (``SampleClock``);
 - what the vehicle's own failsafe did (``own_failsafe``, from its supervisor's
   state: ``own_failsafe.py``);
 - its own watchdog on the age of the newest sample: cflib notices a dead
@@ -41,7 +43,6 @@ time and the safety machine owns every decision. What it adds to cflib
 from __future__ import annotations
 
 import math
-import re
 import threading
 import time
 from typing import Any
@@ -50,48 +51,15 @@ from cfdeploy.runtime.backend import Backend
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.telemetry import SampledLink, Telemetry
 from cfdeploy.vehicles.crazyflie.cflib_quirks import CflibWarnings, deferred_link_errors, init_drivers_once, quiet_cflib
-from cfdeploy.vehicles.crazyflie.link_timing import (
-    SampleClock,
-    connect_timeout_message,
-    echo_probe,
-    measure_round_trip,
-    ping_round_trip_s,
-)
+from cfdeploy.vehicles.crazyflie.firmware import firmware_features, read_firmware_info
+from cfdeploy.vehicles.crazyflie.link_timing import connect_timeout_message, echo_probe, measure_round_trip, ping_round_trip_s
+from cfdeploy.vehicles.crazyflie.log_block import LOG_VARIABLES, SampleCount, log_config, offered_log_variables
 from cfdeploy.vehicles.crazyflie.own_failsafe import SUPERVISOR_INFO, OwnFailsafeWatch, is_locked
 from cfdeploy.vehicles.crazyflie.uplink import UplinkWatch
-
-DEFAULT_URI = "radio://0/80/2M/E7E7E7E7E7"
-LOG_VARIABLES = ("stateEstimate.z", "stateEstimate.vz", "pm.vbat")
-# Logged where the firmware offers it: what identification needs beyond the altitude (docs/crazyflie.md).
-OPTIONAL_LOG_VARIABLES = ("acc.z",)
+from cfdeploy.vehicles.crazyflie.uri import check_uri
 
 MAX_CMD = 60000  # the firmware clips the legacy thrust here
-SUPERVISOR_PROTOCOL_VERSION = 12  # cflib's supervisor port from here; below, it falls back (and warns)
 KEEPALIVE_PERIOD_S = 0.1  # the firmware cuts after 1 s without one: ten chances, so a lossy link does not trip it
-FIRMWARE_INFO_TIMEOUT_S = 0.3
-
-_RADIO_URI = re.compile(r"^radio://(?P<dev>\d+|\*)/(?P<channel>\d+)(?:/(?P<rate>250K|1M|2M))?(?:/(?P<address>[0-9A-Fa-f]{1,10}))?(?:\?.*)?$")
-_UDP_URI = re.compile(r"^udp://(?P<host>[A-Za-z0-9.\-]+):(?P<port>\d+)$")
-
-
-def check_uri(uri: str) -> str:
-    """``uri`` if cflib can open it (radio:// or udp://), else BadInput naming the problem."""
-    uri = str(uri).strip()
-    match = _RADIO_URI.match(uri)
-    if match:
-        if int(match["channel"]) > 125:
-            raise BadInput(f"--uri {uri}: a radio channel is between 0 and 125, not {match['channel']}")
-        return uri
-    match = _UDP_URI.match(uri)
-    if match:
-        if not 1 <= int(match["port"]) <= 65535:
-            raise BadInput(f"--uri {uri}: a UDP port is between 1 and 65535, not {match['port']}")
-        return uri
-    raise BadInput(
-        f"--uri {uri!r} is not a Crazyflie URI; expected radio://DONGLE/CHANNEL/RATE/ADDRESS "
-        f"(e.g. {DEFAULT_URI}) or udp://HOST:PORT (e.g. udp://127.0.0.1:19850)"
-    )
-
 
 class CrazyflieBackend(SampledLink, Backend):
     """A Crazyflie through cflib. ``apply(thrust_n, now)`` takes TOTAL thrust in newtons.
@@ -146,11 +114,8 @@ class CrazyflieBackend(SampledLink, Backend):
         self._cond = threading.Condition()
         self._sample: Telemetry | None = None  # the newest, as it arrived (``read`` adds the link's state)
         self._supervisor_info: int | None = None  # the newest sample's supervisor state bits (None: not logged)
-        self._sample_clock = SampleClock()
+        self._count = SampleCount()  # the samples by the vehicle's clock: when each was sent, how many came
         self._own = OwnFailsafeWatch()
-        self._first_vehicle_ms: int | None = None
-        self._received = 0
-        self._vehicle_span_ms = 0  # unwrapped vehicle time from the first sample to the newest
         self._lost_reason: str | None = None
         self._latency_ms: list[float] = []
         self._log_config = None
@@ -212,7 +177,7 @@ class CrazyflieBackend(SampledLink, Backend):
             raise BadInput(f"no vehicle answered at {self.uri} within {self.connect_timeout_s:g} s")
         self._opened = True
         self.protocol_version = int(cf.platform.get_protocol_version())
-        self._read_firmware_info()
+        self._version_answered = read_firmware_info(cf, self.protocol_version, self.firmware)
         self._round_trip_s = measure_round_trip(cf, deadline)
         self.cf.add_header_callback(self._on_ping, CRTPPort.LINKCTRL, 0)  # from now on, the round trip as it is
         self._uplink.attach(self.cf)  # from now on, when anything last came from the vehicle
@@ -223,44 +188,9 @@ class CrazyflieBackend(SampledLink, Backend):
         answer to cflib's own pings (every 0.1 s), which the landing's prediction and the envelope count."""
         return self._round_trip_s
 
-    def _read_firmware_info(self) -> None:
-        """Firmware version and device type: cflib fetches neither, the platform port answers both."""
-        from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
-
-        got = threading.Event()
-        names = {1: "firmware_version", 2: "device_type"}
-
-        def on_platform(pk) -> None:
-            if pk.channel == 1 and pk.data and pk.data[0] in names:
-                self.firmware[names[pk.data[0]]] = bytes(pk.data[1:]).split(b"\0")[0].decode("utf-8", "replace")
-                if len(self.firmware) == len(names):
-                    got.set()
-
-        self.cf.add_port_callback(CRTPPort.PLATFORM, on_platform)
-        try:
-            for cmd in names:
-                pk = CRTPPacket()
-                pk.set_header(CRTPPort.PLATFORM, 1)
-                pk.data = (cmd,)
-                self.cf.send_packet(pk)
-            got.wait(FIRMWARE_INFO_TIMEOUT_S)  # older firmware does not answer: the manifest says "unknown"
-            self._version_answered = "firmware_version" in self.firmware
-            if not self._version_answered and self.protocol_version is not None:
-                # The version query unanswered: the protocol version is what the firmware said of itself.
-                self.firmware["firmware_version"] = f"unknown (CRTP protocol version {self.protocol_version})"
-        finally:
-            self.cf.remove_port_callback(CRTPPort.PLATFORM, on_platform)
-
     def _start_log(self, deadline: float) -> None:
-        from cflib.crazyflie.log import LogConfig
-
-        config = LogConfig(name="cfdeploy", period_in_ms=self.log_period_ms)
-        toc = getattr(self.cf.log, "toc", None)
-        offered = [name for name in (*OPTIONAL_LOG_VARIABLES, SUPERVISOR_INFO)
-                   if toc is not None and toc.get_element_by_complete_name(name) is not None]
-        self._log_variables = (*LOG_VARIABLES, *offered)
-        for name in self._log_variables:
-            config.add_variable(name, "uint16_t" if name == SUPERVISOR_INFO else "float")
+        self._log_variables = offered_log_variables(self.cf)
+        config = log_config(self.log_period_ms, self._log_variables)
         try:
             self.cf.log.add_config(config)
         except (KeyError, AttributeError) as exc:
@@ -279,12 +209,7 @@ class CrazyflieBackend(SampledLink, Backend):
         now = self.clock.now()
         with self._cond:
             previous = self._sample
-            if previous is None:
-                self._first_vehicle_ms = int(timestamp)
-            else:
-                self._vehicle_span_ms += (int(timestamp) - previous.vehicle_ms) & 0xFFFFFF  # 24-bit ms counter
-            self._received += 1
-            sent = self._sample_clock.sent_s(now, (self._first_vehicle_ms + self._vehicle_span_ms) / 1000.0)
+            sent = self._count.sent_s(now, int(timestamp), None if previous is None else previous.vehicle_ms)
             info = data.get(SUPERVISOR_INFO)
             self._own.sample(sent, info)
             acc_z = data.get("acc.z")
@@ -312,18 +237,7 @@ class CrazyflieBackend(SampledLink, Backend):
 
     def features(self) -> dict[str, Any]:
         """The safety features the firmware offers this flight, as connecting found them (docs/crazyflie.md)."""
-        version = self.protocol_version
-        if version is None:
-            return {}
-        supervisor = version >= SUPERVISOR_PROTOCOL_VERSION
-        return {
-            "supervisor_port": supervisor,  # arming, crash recovery, its state and the keepalive on port 9
-            "supervisor_state_logged": SUPERVISOR_INFO in self._log_variables,  # a lock is seen at connect and in flight
-            "emergency_stop_keepalive": ("supervisor port" if supervisor else "localization port (cflib's legacy fallback)")
-                                        if self.keepalive else "off (--no-keepalive)",
-            "arming": "supervisor port" if supervisor else "auto-armed (no arming request on this protocol version)",
-            "answers_version_query": self._version_answered,
-        }
+        return firmware_features(self.protocol_version, self._log_variables, self.keepalive, self._version_answered)
 
     def locked(self) -> str | None:
         """Why the vehicle cannot fly until rebooted (its supervisor's state says locked), or None (or not logged)."""
@@ -486,14 +400,10 @@ class CrazyflieBackend(SampledLink, Backend):
     def link_figures(self) -> dict[str, Any]:
         """Telemetry packets received and lost (from the gaps in the vehicle's timestamps), round trip."""
         with self._cond:
-            received, span = self._received, self._vehicle_span_ms
-        expected = span / self.log_period_ms + 1 if received else 0
+            counted = self._count.figures(self.log_period_ms)
         latency = self._latency_ms
         return {
-            "telemetry_received": received,
-            "telemetry_expected": round(expected) if received else 0,
-            "telemetry_loss": (max(0.0, 1.0 - received / expected) if expected else None),
-            "telemetry_late": self._sample_clock.late,
+            **counted,
             "round_trip_ms": (float(sorted(latency)[len(latency) // 2]) if latency else None),
             "round_trip_note": "cflib's link statistics (a 95th percentile of its echo pings, every 0.1 s), median over the flight",
             "setpoints_sent": self.setpoints_sent,

@@ -8,8 +8,9 @@ from typing import Any
 from cfdeploy.runtime.card import ModelCard
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.safety import DeadManEnvelope, ThrustCalibration, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
-from cfdeploy.vehicles.crazyflie.backend import CrazyflieBackend, check_uri
+from cfdeploy.vehicles.crazyflie.backend import CrazyflieBackend
 from cfdeploy.vehicles.crazyflie.reboot import power_cycle
+from cfdeploy.vehicles.crazyflie.uri import check_uri
 from cfdeploy.vehicles.vehicle import CRAZYFLIE, FlightBackend, VehicleKind
 from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 
