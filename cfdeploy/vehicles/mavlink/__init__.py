@@ -6,12 +6,14 @@ One module per concern:
 - ``calibration``: ``MavlinkCalibration`` (total thrust to normalised throttle) and its loader.
 - ``protocol``: the MAVLink numbers and names, from pymavlink.
 - ``autopilots``: what differs between PX4 and ArduPilot (profiles, modes by name and number).
-- ``link``: the connection, the receive thread and what it keeps (HEARTBEATs, altitude samples, ACKs,
-  parameters), and the requests that wait for their answer.
+- ``connection``: the pymavlink connection, opened under its own deadline.
+- ``link``: the receive thread and what it keeps (HEARTBEATs, altitude samples, ACKs, parameters), and the
+  requests that wait for their answer.
 - ``setup``: setting the vehicle up for thrust control before the loop (its own link-loss failsafe on), and
   putting it back.
 - ``events``: the kinds of event the backend records of what it and the autopilot did.
 - ``backend``: ``MavlinkBackend``: open, arm, apply, disarm, emergency_stop, safe_stop, close.
+- ``leaving``: how ``safe_stop`` leaves the vehicle: disarmed on the ground, LAND in the air, or to its failsafe.
 - ``run_record``: what the backend puts in the run directory (the manifest's backend section, the link figures).
 - ``kind``: the MAVLink vehicle as a kind of vehicle (``VehicleKind``), and its connect timeout.
 

@@ -5,9 +5,11 @@ It owns the link and nothing else, like the cflib backend: the flight loop
 ``--uri mavlink:<pymavlink connection string>`` selects it (``udpin:HOST:PORT``,
 ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial device
 ``/dev/ttyACM0[,BAUD]``); the string is checked before anything is opened
-(``cfdeploy.vehicles.mavlink.uri``). The link itself, its receive thread and
-what it keeps are ``cfdeploy.vehicles.mavlink.link``; what differs between
-the autopilots is ``cfdeploy.vehicles.mavlink.autopilots``.
+(``cfdeploy.vehicles.mavlink.uri``). The connection is opened by
+``cfdeploy.vehicles.mavlink.connection``; the link's receive thread and what
+it keeps are ``cfdeploy.vehicles.mavlink.link``; how ``safe_stop`` leaves the
+vehicle is ``cfdeploy.vehicles.mavlink.leaving``; what differs between the
+autopilots is ``cfdeploy.vehicles.mavlink.autopilots``.
 
 What it does, in order (docs/mavlink.md has the why of each step):
 
@@ -82,16 +84,16 @@ from cfdeploy.vehicles.mavlink import events as kinds
 from cfdeploy.vehicles.mavlink import run_record
 from cfdeploy.vehicles.mavlink.autopilots import AUTOPILOTS, PX4, AutopilotProfile, mode_name
 from cfdeploy.vehicles.mavlink.calibration import MavlinkCalibration
-from cfdeploy.vehicles.mavlink.link import Heartbeat, Link, open_connection
-from cfdeploy.vehicles.mavlink.protocol import RESULT_NAMES, TYPE_MASK_ATTITUDE_THRUST, mavlink, result_name
+from cfdeploy.vehicles.mavlink.connection import open_connection
+from cfdeploy.vehicles.mavlink.leaving import leave_safe
+from cfdeploy.vehicles.mavlink.link import Heartbeat, Link
+from cfdeploy.vehicles.mavlink.protocol import TYPE_MASK_ATTITUDE_THRUST, mavlink, result_name
 from cfdeploy.vehicles.mavlink.setup import ModeWatch, VehicleSetup
 from cfdeploy.vehicles.mavlink.uri import parse_connection
 
 PRESTREAM_PERIOD_S = 0.05  # 20 Hz: PX4 wants more than 2 Hz
 PX4_PRESTREAM_S = 1.1  # PX4 switches to OFFBOARD only after a second of setpoints
 CONFIRM_TIMEOUT_S = 2.0  # for a HEARTBEAT to confirm armed / disarmed
-DISARM_TIMEOUT_S = 3.0  # the autopilot's land detector takes about 1 s to agree it is down
-DISARM_RETRY_S = 0.25
 # |the autopilot's hover throttle / the calibration's - 1| allowed: the take-off finds the hover the vehicle has
 # (docs/safety.md, "The take-off"), as far off as the study's own Crazyflie is from its default calibration (35 %);
 # further, the calibration is of another vehicle (its mass and maximum thrust too).
@@ -161,7 +163,7 @@ class MavlinkBackend:
         self.link = Link(clock, self.watchdog_s, calibration.battery_cells, on_heartbeat=self._on_heartbeat,
                          on_tick=self._on_tick)
         self.watch = ModeWatch()
-        self.setup = VehicleSetup(self.link, self.uri, calibration, self.watch, self._event,
+        self.setup = VehicleSetup(self.link, self.uri, calibration, self.watch, self.record_event,
                                   connect_timeout_s=self.connect_timeout_s, hover_tolerance=self.hover_tolerance)
         self.control = Control()
         self.prestream = Prestream()
@@ -211,7 +213,7 @@ class MavlinkBackend:
     def autopilot(self) -> str | None:
         return self.profile.name if self.profile is not None else None
 
-    def _event(self, kind: str, reason: str, action: str) -> None:
+    def record_event(self, kind: str, reason: str, action: str) -> None:
         self.events.append(Event(self.clock.now(), kind, reason, action))
 
     # -- connecting ------------------------------------------------------------------------------
@@ -266,7 +268,7 @@ class MavlinkBackend:
         prestream = self.prestream
         if prestream.on and not self.control.handed_over and now >= prestream.next_s:
             prestream.next_s = now + PRESTREAM_PERIOD_S
-            self._send_setpoint(0.0, now)
+            self.send_setpoint(0.0, now)
 
     # -- what the loop uses --------------------------------------------------------------------------
     def read(self, now: float) -> Telemetry | None:
@@ -300,9 +302,9 @@ class MavlinkBackend:
             left = self.watch.left
         if left is not None:
             raise BadInput(f"{self.setup.label()}: {left} while arming")
-        self._event(kinds.ARMED, f"armed in {profile.control_mode}; heading {math.degrees(yaw):.1f} deg held level", "arm")
+        self.record_event(kinds.ARMED, f"armed in {profile.control_mode}; heading {math.degrees(yaw):.1f} deg held level", "arm")
 
-    def _send_setpoint(self, throttle: float, now: float) -> None:
+    def send_setpoint(self, throttle: float, now: float) -> None:
         target = self.link.target
         if target is None:
             return
@@ -323,9 +325,9 @@ class MavlinkBackend:
             return
         if throttle > 0.0:
             self.control.thrust_sent = True
-        self._send_setpoint(throttle, now)
+        self.send_setpoint(throttle, now)
 
-    def _ask_disarm(self) -> None:
+    def ask_disarm(self) -> None:
         """MAV_CMD_COMPONENT_ARM_DISARM 0, its ACK not awaited. Never forced (21196): that cuts the motors in the air."""
         self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
 
@@ -338,7 +340,7 @@ class MavlinkBackend:
         control = self.control
         control.disarm_requested = True
         if self.link.target is not None and control.armed_by_us and not control.handed_over:
-            self._ask_disarm()
+            self.ask_disarm()
 
     def emergency_stop(self) -> None:
         """Never a motor cut in the air: on the ground disarm, in the air hand over to the autopilot's LAND."""
@@ -352,14 +354,14 @@ class MavlinkBackend:
             self.watch.control_mode = None  # mode changes from here on are the autopilot's
         if left is not None or not control.armed_by_us:
             if left is not None:
-                self._event(kinds.EMERGENCY_STOP, f"emergency stop: nothing sent, {left}", "none")
+                self.record_event(kinds.EMERGENCY_STOP, f"emergency stop: nothing sent, {left}", "none")
             return
         if not control.thrust_sent:
-            self._ask_disarm()
-            self._event(kinds.EMERGENCY_STOP, "emergency stop on the ground: disarm asked", "disarm")
+            self.ask_disarm()
+            self.record_event(kinds.EMERGENCY_STOP, "emergency stop on the ground: disarm asked", "disarm")
             return
         self._ask_land()
-        self._event(
+        self.record_event(
             kinds.EMERGENCY_STOP,
             f"emergency stop in the air: setpoints stopped, {self.profile.land_mode} asked (if it does not arrive, "
             "its own failsafes act)",
@@ -377,65 +379,9 @@ class MavlinkBackend:
         if self.link.conn is None or self.profile is None:
             return
         try:
-            self._leave_safe()
+            leave_safe(self)
         finally:
             self.setup.restore()
-
-    def _leave_safe(self) -> None:
-        link, control = self.link, self.control
-        hb = link.heartbeat
-        armed = hb is not None and hb.armed
-        if not armed and not control.armed_by_us:
-            return
-        if not link.lives():
-            self._event(kinds.LINK_LOST, f"no link at the end: the autopilot's own failsafes act ({self.setup.failsafes()})", "none")
-            return
-        if self.watch.left is not None:
-            if armed:
-                self._event(kinds.LEFT_TO_AUTOPILOT, f"left to the autopilot: {self.watch.left}", "none")
-            return
-        if control.disarm_requested or not control.thrust_sent:  # on the ground: the machine landed it, or it never lifted
-            if not self._disarm_on_ground():
-                self._request_land(kinds.DISARM_FAILED, "the autopilot did not disarm on the floor")
-        elif armed:  # it may be in the air and the machine did not land it: an exception, or an emergency stop
-            self._request_land(kinds.ENDED_IN_AIR, "the flight ended in the air")
-
-    def _disarm_on_ground(self) -> bool:
-        """Zero throttle and disarm, again every 0.25 s, until the HEARTBEAT says disarmed (ArduPilot refuses
-        a disarm until its land detector agrees, about 1 s after touchdown)."""
-        link = self.link
-        t0 = self.clock.now()
-        deadline = time.monotonic() + DISARM_TIMEOUT_S
-        next_ask = 0.0
-        while time.monotonic() < deadline:
-            now = self.clock.now()
-            if not self.control.handed_over:
-                self._send_setpoint(0.0, now)
-            if time.monotonic() >= next_ask:
-                next_ask = time.monotonic() + DISARM_RETRY_S
-                self._ask_disarm()
-                link.request_heartbeat()
-            if link.wait_armed(False, time.monotonic() + PRESTREAM_PERIOD_S, t0):
-                self._event(kinds.DISARMED, f"disarmed on the ground after {self.clock.now() - t0:.2f} s", "disarm")
-                return True
-            if link.socket_error is not None:
-                return False
-        return False
-
-    def _request_land(self, kind: str, why: str) -> None:
-        t0 = self.clock.now()
-        with self.link.cond:
-            self.watch.control_mode = None
-        self.control.handed_over = True
-        profile = self.profile
-        result = self.link.command(mavlink.MAV_CMD_DO_SET_MODE, *profile.mode_params(profile.land_mode), retries=2)
-        if result is None:
-            self._event(kind, f"{why}: {profile.land_mode} asked, no answer: nothing reaches the autopilot, "
-                              "its own failsafes act", "land")
-            return
-        said = RESULT_NAMES.get(result, str(result))
-        self._event(kind, f"{why}: {profile.land_mode} asked ({said}{self.link.recent_statustext(t0)}); "
-                          "the autopilot lands and disarms", "land")
 
     def close(self) -> None:
         """Stop the receive thread and close the connection. Idempotent."""

@@ -1,7 +1,6 @@
-"""The link to one autopilot: the pymavlink connection, the receive thread, and what it keeps.
+"""The link to one autopilot: the receive thread on its pymavlink connection, and what it keeps.
 
-``open_connection`` opens the connection under its own deadline. ``Link``
-runs the receive thread, which stamps every message on the loop's clock and
+``Link`` runs the receive thread (on a connection ``connection.py`` opened), which stamps every message on the loop's clock and
 keeps, under one condition variable, what the backend asks about: the
 vehicle's HEARTBEAT, its altitude (LOCAL_POSITION_NED, a sample only when its
 time_boot_ms is newer than the last one's), battery, heading and landed state,
@@ -15,7 +14,6 @@ lock. What the answers mean for the flight is the backend's.
 
 from __future__ import annotations
 
-import os
 import struct
 import threading
 import time
@@ -24,10 +22,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.telemetry import SampledLink, Telemetry
-from cfdeploy.vehicles.mavlink.protocol import GCS_COMPONENT_ID, GCS_SYSTEM_ID, UINT16_MAX, VERSION_TYPES, mavlink, mavutil
-from cfdeploy.vehicles.mavlink.uri import Connection
+from cfdeploy.vehicles.mavlink.connection import first_line
+from cfdeploy.vehicles.mavlink.protocol import UINT16_MAX, VERSION_TYPES, mavlink
 
 # Our GCS HEARTBEAT at 5 Hz, not MAVLink's usual 1 Hz: the autopilot's link-loss failsafe (FS_GCS_TIMEOUT,
 # COM_DL_LOSS_T) counts these, and at 1 Hz a 30 % lossy link would miss five in a row about once in 7 minutes.
@@ -73,55 +70,6 @@ class VehicleReport:
     global_count: int = 0
     yaw_rad: float | None = None
     landed_state: int | None = None
-
-
-def first_line(text: Any) -> str:
-    return next((line.strip() for line in str(text).splitlines() if line.strip()), str(type(text).__name__))
-
-
-def open_connection(connection: Connection, deadline: float, connect_timeout_s: float) -> Any:
-    """pymavlink's connection for ``connection``, opened by ``deadline`` (monotonic); BadInput in one line otherwise."""
-    if getattr(mavutil.mavlink, "WIRE_PROTOCOL_VERSION", "2.0") != "2.0":  # imported before MAVLINK20 was set
-        os.environ["MAVLINK20"] = "1"
-        mavutil.set_dialect(mavutil.current_dialect)
-    c = connection
-    result: dict[str, Any] = {}
-
-    def connect() -> None:
-        try:
-            kwargs: dict[str, Any] = {"source_system": GCS_SYSTEM_ID, "source_component": GCS_COMPONENT_ID,
-                                      "autoreconnect": False, "dialect": "ardupilotmega"}
-            if c.kind == "serial":
-                kwargs["baud"] = c.baud
-            if c.kind == "tcp":
-                kwargs["retries"] = 0  # one try; pymavlink otherwise prints and sleeps between them
-            result["conn"] = mavutil.mavlink_connection(c.device, **kwargs)
-        except BaseException as exc:  # noqa: BLE001 - every failure is the user's link, said in one line
-            result["error"] = exc
-
-    if c.kind in ("udpin", "udpout", "udpbcast"):
-        connect()  # binding or making a socket never blocks
-    else:  # a TCP connect or a serial open can block: under the deadline, on a thread
-        opener = threading.Thread(target=connect, name="mavlink-connect", daemon=True)
-        opener.start()
-        opener.join(max(deadline - time.monotonic(), 0.1))
-        if opener.is_alive():
-            raise BadInput(f"no vehicle answered at {c.uri} within {connect_timeout_s:g} s (the connection did not open)")
-    if "error" not in result and hasattr(result["conn"], "handle_eof"):
-        # pymavlink's TCP link prints "EOF on TCP socket" and reads empty forever when the peer closes:
-        # make it an error the receive thread reports, once.
-        def peer_closed() -> None:
-            raise ConnectionError("the peer closed the connection")
-
-        result["conn"].handle_eof = peer_closed
-        result["conn"].handle_disconnect = peer_closed
-    if "error" in result:
-        exc = result["error"]
-        what = {"udpin": "cannot listen on", "tcpin": "cannot listen on", "serial": "cannot open"}.get(c.kind, "cannot reach")
-        target = c.device if c.kind == "serial" else f"{c.host}:{c.port}"
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else first_line(exc)
-        raise BadInput(f"{c.uri}: {what} {target}: {reason}")
-    return result["conn"]
 
 
 class Link(SampledLink):
