@@ -7,7 +7,8 @@ each time the vehicle advances its plant (every pass of its serve loop, at
 least every ``sim.devices.udp.TICK_S``), with the vehicle's clock (``t_s``,
 s since it started), the columns the vehicle names (its true z and vz, the
 motor command it applies, armed or locked...) and, last, the events of its
-firmware or autopilot since the row before (``events``, joined by "; ").
+firmware or autopilot since the row before (``events``, joined by "; "):
+each a ``DeviceEvent``, a pair of time and text.
 Each row is flushed when written, so a reader (a test, ``tail -f``) sees it
 at once and nothing is lost when the process dies.
 
@@ -21,9 +22,19 @@ import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, NamedTuple
 
 EVENT_SEPARATOR = "; "
+
+
+class DeviceEvent(NamedTuple):
+    """One event of a virtual vehicle: when, on its clock (s since start), and what, in words.
+
+    A NamedTuple: code that wants the pair unpacks it (``for t, text in events``).
+    """
+
+    t_s: float
+    text: str
 
 
 def _cell(value: Any) -> Any:

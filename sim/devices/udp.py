@@ -14,11 +14,9 @@ The loop sleeps in ``select`` until a datagram arrives or something falls due
 (the next tick, a delayed datagram, the vehicle's streams, the end, the mute
 or death time): a vehicle keeps time as well as the host lets a thread.
 
-Link faults, by the vehicle's clock (s since ``start``): packet loss (seeded,
-each datagram in each direction, from ``loss_from_s`` on), added one-way
-latency and jitter (each direction; order kept), going mute at a time (socket
-open, nothing received or sent), dying at a time (socket closed: the peer sees
-the link fail).
+The link faults and their draws are ``sim.devices.link_faults``'s (packet
+loss, latency and jitter, going mute, dying, a telemetry gap); the server
+applies them to every datagram, and mutes and dies on time.
 
 One peer at a time (``_take_peer``): while the peer that has the link is
 heard from, a datagram from a second address is ignored and noted, as a real
@@ -26,8 +24,8 @@ vehicle answers one pilot; a peer silent for ``_peer_timeout_s`` is gone, and
 the next one takes the link (noted too).
 
 Every virtual vehicle logs what happens to it (its firmware's decisions, the
-link's mute and death) as ``DeviceEvent`` pairs of time and text; given a
-``log_path``, it also writes its own record (``sim.devices.record``): its true
+link's mute and death) as ``DeviceEvent`` pairs of time and text
+(``sim.devices.record``); given a ``log_path``, it also writes its own record: its true
 state at every physics step, with those events, flushed as it goes. A
 vehicle names the record's columns (``_record_columns``), gives their values
 (``_record_values``) and its live event list (``_event_list``), and calls
@@ -40,80 +38,23 @@ from __future__ import annotations
 
 import math
 import os
-import random
 import select
 import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, TypeVar
 
+from sim.devices.link_faults import FaultDraws, LinkFaults
 from sim.devices.record import VehicleRecord
 
 HOST = "127.0.0.1"
 TICK_S = 0.005  # how often the serve loop wakes when nothing else is due
 
 _Device = TypeVar("_Device", bound="VirtualDevice")
-
-
-class DeviceEvent(NamedTuple):
-    """One event of a virtual vehicle: when, on its clock (s since start), and what, in words.
-
-    A NamedTuple: code that wants the pair unpacks it (``for t, text in events``).
-    """
-
-    t_s: float
-    text: str
-
-
-@dataclass(frozen=True)
-class LinkFaults:
-    """What goes wrong on the link, by the vehicle's clock (s since start).
-
-    loss : probability that a datagram is dropped, each direction.
-    loss_from_s : loss applies from this time on (so a link can connect first).
-    latency_ms, jitter_ms : each datagram, each direction, is delayed by
-        latency + U(-jitter, +jitter) ms (never below 0), in order.
-    mute_at_s : from then on nothing is received or sent; the socket stays open.
-    die_at_s : then the socket closes and the vehicle stops.
-    telemetry_gap_at_s, telemetry_gap_s : the downlink's telemetry silent for ``telemetry_gap_s`` from
-        ``telemetry_gap_at_s`` on, the uplink working: the vehicle still receives and acts on every packet
-        and answers every request, but streams none of its telemetry (the virtual Crazyflie's log
-        blocks; the virtual MAVLink vehicle refuses the fault).
-    seed : seed of the loss and jitter draws.
-    """
-
-    loss: float = 0.0
-    loss_from_s: float = 0.0
-    latency_ms: float = 0.0
-    jitter_ms: float = 0.0
-    mute_at_s: float | None = None
-    die_at_s: float | None = None
-    seed: int = 0
-    telemetry_gap_at_s: float | None = None
-    telemetry_gap_s: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.loss <= 1.0:
-            raise ValueError(f"packet loss must be between 0 and 1, not {self.loss}")
-        for name in ("loss_from_s", "latency_ms", "jitter_ms", "telemetry_gap_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, not {value}")
-        for name in ("mute_at_s", "die_at_s", "telemetry_gap_at_s"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite time >= 0 s, not {value}")
-        if (self.telemetry_gap_at_s is None) != (self.telemetry_gap_s == 0.0):
-            raise ValueError("a telemetry gap needs both its start (telemetry_gap_at_s) and its length (telemetry_gap_s > 0)")
-
-    def telemetry_silent(self, now: float) -> bool:
-        """Whether the telemetry is silent at ``now`` (the downlink's gap, the uplink working)."""
-        at = self.telemetry_gap_at_s
-        return at is not None and at <= now < at + self.telemetry_gap_s
 
 
 def _keep_own_time(priority: int = 10) -> bool:
@@ -165,10 +106,9 @@ class VirtualDevice:
         self._client: tuple[str, int] | None = None
         self._client_heard_s = -math.inf
         self._refused_peers: set[tuple[str, int]] = set()
-        self._link_rng = random.Random(self.faults.seed)
+        self._draws = FaultDraws(self.faults.seed)  # the seeded loss and delay of each datagram, in turn
         self._incoming: deque[tuple[float, bytes, tuple[str, int]]] = deque()
         self._outgoing: deque[tuple[float, bytes, tuple[str, int]]] = deque()
-        self._last_due = {"in": 0.0, "out": 0.0}
         self._counts = {"in": 0, "out": 0, "dropped_in": 0, "dropped_out": 0}
         self._muted = False
         self._dead = False
@@ -401,19 +341,6 @@ class VirtualDevice:
             sock.close()
 
     # -- the link ----------------------------------------------------------------------------
-    def _lost(self, now: float) -> bool:
-        faults = self.faults
-        return faults.loss > 0.0 and now >= faults.loss_from_s and self._link_rng.random() < faults.loss
-
-    def _due(self, now: float, direction: str) -> float:
-        faults = self.faults
-        delay = faults.latency_ms
-        if faults.jitter_ms > 0.0:
-            delay += self._link_rng.uniform(-faults.jitter_ms, faults.jitter_ms)
-        due = max(now + max(delay, 0.0) / 1000.0, self._last_due[direction])
-        self._last_due[direction] = due
-        return due
-
     def _receive(self, sock: socket.socket, now: float) -> None:
         for _ in range(256):
             try:
@@ -425,10 +352,10 @@ class VirtualDevice:
             if self._muted or not datagram:
                 continue
             self._counts["in"] += 1
-            if self._lost(now):
+            if self._draws.lost(self.faults, now):
                 self._counts["dropped_in"] += 1
                 continue
-            self._incoming.append((self._due(now, "in"), datagram, addr))
+            self._incoming.append((self._draws.due(self.faults, now, "in"), datagram, addr))
 
     def _process_incoming(self, now: float) -> None:
         """Hand every datagram whose delay is over to ``_on_datagram``, in the order they came."""
@@ -441,10 +368,10 @@ class VirtualDevice:
         if addr is None or self._muted:
             return
         self._counts["out"] += 1
-        if self._lost(now):
+        if self._draws.lost(self.faults, now):
             self._counts["dropped_out"] += 1
             return
-        self._outgoing.append((self._due(now, "out"), self._encode(message), addr))
+        self._outgoing.append((self._draws.due(self.faults, now, "out"), self._encode(message), addr))
 
     def _flush_outgoing(self, sock: socket.socket, now: float) -> None:
         while self._outgoing and self._outgoing[0][0] <= now:

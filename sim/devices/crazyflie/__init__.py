@@ -30,7 +30,7 @@ client, one object per service, each in its own module:
 - ``device``: ``VirtualCrazyflie``, the UDP device that composes them on
   ``sim.devices.udp``'s ``VirtualDevice``, and ``serve_in_foreground``.
 
-Link faults (``LinkFaults``; they and the UDP server are ``sim.devices.udp``'s):
+Link faults (``LinkFaults``: ``sim.devices.link_faults``; the UDP server is ``sim.devices.udp``'s):
 packet loss (seeded, each datagram in each direction, from ``loss_from_s`` on),
 added one-way latency and jitter (each direction; order kept), going mute at a
 time (socket open, nothing received or sent), dying at a time (socket closed:
@@ -73,7 +73,9 @@ from sim.devices.crazyflie.firmware import (
 from sim.devices.crazyflie.link import DEVICE_TYPE, FIRMWARE_VERSION, PROTOCOL_VERSION
 from sim.devices.crazyflie.log import LOG_TOC
 from sim.devices.crazyflie.param import PARAM_TOC
-from sim.devices.udp import HOST, TICK_S, DeviceEvent, LinkFaults
+from sim.devices.link_faults import LinkFaults
+from sim.devices.record import DeviceEvent
+from sim.devices.udp import HOST, TICK_S
 
 __all__ = [
     "BIT_AUTO_ARMED",

@@ -38,7 +38,9 @@ from sim.devices.crazyflie.memory import MemoryService
 from sim.devices.crazyflie.param import ParamService
 from sim.devices.crazyflie.power import POWER_PREFIX, power_command, what_it_does
 from sim.devices.crazyflie.supervisor import LocalizationService, SupervisorService
-from sim.devices.udp import HOST, DeviceEvent, LinkFaults, VirtualDevice
+from sim.devices.link_faults import LinkFaults
+from sim.devices.record import DeviceEvent
+from sim.devices.udp import HOST, VirtualDevice
 from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
 
 DEFAULT_PORT = 19850

@@ -57,7 +57,7 @@ MPC_THR_HOVER, disarm COM_DISARM_LAND after landing, integer parameters encoded
 bytewise.
 
 Link faults and the UDP server are those of every virtual vehicle
-(``sim.devices.udp``; ``LinkFaults``): loss each datagram each way from
+(``sim.devices.udp``; ``LinkFaults``, ``sim.devices.link_faults``): loss each datagram each way from
 ``loss_from_s``, latency and jitter (order kept), mute at a time (socket open,
 nothing in or out), die at a time (socket closed). It binds 127.0.0.1 only,
 stops by itself after ``duration_s``, and never imports ``cfdeploy``.
@@ -69,6 +69,7 @@ plant, and the MAVLink messages it sends and handles, and
 ``serve_in_foreground`` for ``cfdeploy emulate --mavlink``, its one command line).
 """
 
+from sim.devices.link_faults import LinkFaults
 from sim.devices.mavlink.autopilot import Autopilot
 from sim.devices.mavlink.vehicle import (
     DEFAULT_CALIBRATION,
@@ -78,7 +79,7 @@ from sim.devices.mavlink.vehicle import (
     VirtualMavlinkVehicle,
     serve_in_foreground,
 )
-from sim.devices.udp import HOST, TICK_S, LinkFaults
+from sim.devices.udp import HOST, TICK_S
 
 __all__ = [
     "DEFAULT_CALIBRATION", "DEFAULT_GCS_PORT", "DEFAULT_PORT", "HOST", "TICK_S", "Autopilot", "LinkFaults", "MavlinkVehicleState",

@@ -19,8 +19,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from sim.devices.link_faults import LinkFaults
 from sim.devices.mavlink.autopilot import ACCEPTED, COMPONENT_ID, REAL32, SYSTEM_ID, UNSUPPORTED, Autopilot
-from sim.devices.udp import HOST, LinkFaults, VirtualDevice
+from sim.devices.udp import HOST, VirtualDevice
 from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, CMD_FULL, CrazyflieCalibration, CrazyflieRealistic, load_calibration
 
 DEFAULT_PORT = 14555
