@@ -28,7 +28,7 @@ import pandas as pd
 
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
 from sim.devices.crazyflie import VirtualCrazyflie
-from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, default_calibration, load_calibration
+from sim.plants.crazyflie_calibration import CALIBRATIONS_DIR, default_calibration, load_calibration
 
 VEHICLES = {
     "matched": default_calibration,

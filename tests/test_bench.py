@@ -14,7 +14,7 @@ from repo_paths import MODELS
 from cfdeploy.session.simulate import SimConfig, execute, prepare
 from cfdeploy.study.bench import BenchConfig, BenchTest, Job, plan, run_job
 from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
-from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -15,7 +15,8 @@ from cfdeploy.identification.model import AltitudeModel
 from cfdeploy.record.columns import guess_columns, parse_columns_option
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.vehicles.crazyflie.kind import VEHICLE
-from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration, load_calibration
+from sim.plants.crazyflie_calibration import default_calibration, load_calibration
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 from tests.cli_helpers import assert_one_line_error, cfdeploy
 
 ROOT = Path(__file__).resolve().parents[1]

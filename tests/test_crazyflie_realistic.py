@@ -10,17 +10,8 @@ import pytest
 
 from sim.perturbations import InputDelay, MeasurementNoise, compose
 from sim.plants import PLANTS
-from sim.plants.crazyflie_realistic import (
-    DEFAULT_CALIBRATION,
-    DESIGN_GROUND_EFFECT,
-    SPEC,
-    CrazyflieRealistic,
-    calibration_from_dict,
-    default_calibration,
-    ground_effect_gain,
-    load_calibration,
-    save_calibration,
-)
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION, calibration_from_dict, default_calibration, load_calibration, save_calibration
+from sim.plants.crazyflie_realistic import DESIGN_GROUND_EFFECT, SPEC, CrazyflieRealistic, ground_effect_gain
 from sim.plants.ground_effect_fit import fit_ground_effect
 
 CAL = default_calibration()

@@ -23,7 +23,8 @@ from cfdeploy.safety import (
     crazyflie_dead_man_envelope,
     crazyflie_thrust_calibration,
 )
-from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
 VEHICLE = default_calibration()
 THRUST = crazyflie_thrust_calibration(VEHICLE)

@@ -21,7 +21,7 @@ from cfdeploy.reporting.document import Paragraph
 from cfdeploy.reporting.report import build_report, load_runs
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.flight import PHASE_CODES, FlightConfig, fly, prepare_flight
-from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, default_calibration, load_calibration
+from sim.plants.crazyflie_calibration import CALIBRATIONS_DIR, default_calibration, load_calibration
 
 pytestmark = pytest.mark.realtime
 

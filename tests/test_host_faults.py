@@ -24,7 +24,7 @@ from virtual_vehicles import read_vehicle_record, record_events, virtual_crazyfl
 from cfdeploy.safety import SafetyLimits, crazyflie_dead_man_envelope
 from cfdeploy.session.vehicle_lock import VehicleLock
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
-from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
 
 pytestmark = pytest.mark.realtime
 LIMITS = SafetyLimits()

@@ -31,7 +31,7 @@ from cfdeploy.vehicles.mavlink import load_mavlink_calibration
 from sim.devices.crazyflie import LinkFaults
 from sim.devices.mavlink import DEFAULT_CALIBRATION as PLANT_CALIBRATION
 from sim.devices.mavlink import HOST, VirtualMavlinkVehicle
-from sim.plants.crazyflie_realistic import load_calibration
+from sim.plants.crazyflie_calibration import load_calibration
 
 
 # -- helpers ------------------------------------------------------------------------------------

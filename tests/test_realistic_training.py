@@ -18,7 +18,7 @@ from cfdeploy.training.config import observation_spec
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 from cfdeploy.training.vehicle_randomisation import DEFAULT_SPREADS, SIGMA_SPAN, read_calibration
 from sim.plants import PLANTS
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, default_calibration
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION, default_calibration
 
 
 def _calibration_with_uncertainty(tmp_path, **sigma):

@@ -550,7 +550,8 @@ class RealisticVehicle:
     """The realistic plant (lag, drag, ground effect, a delayed noisy estimate) behind the firmware's thrust map."""
 
     def __init__(self, seed: int = 3):
-        from sim.plants.crazyflie_realistic import CrazyflieRealistic, default_calibration
+        from sim.plants.crazyflie_calibration import default_calibration
+        from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
         self.vehicle_cal = default_calibration()
         self.cal = crazyflie_thrust_calibration(self.vehicle_cal)

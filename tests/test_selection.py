@@ -20,7 +20,7 @@ from repo_paths import ROOT
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 from cfdeploy.training.selection import flight_shortfall, lqi_iacer
 from cfdeploy.training.vehicle_randomisation import read_calibration
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION
 
 
 def _actions(path, observations):

@@ -74,7 +74,7 @@ def _refuse_options(given: dict, what: str) -> None:
 
 
 def _load(path: Optional[Path]):
-    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
+    from sim.plants.crazyflie_calibration import default_calibration, load_calibration
 
     if path is None:
         return default_calibration()
@@ -94,7 +94,7 @@ def _with_sd(value: float, sd: float) -> tuple[str, str]:
 
 def _fit(flights, prior, out_path: Path, name: str, plot: Optional[Path], bootstrap: int, seed: int, until: Optional[float]) -> None:
     from cfdeploy.identification import FITTED, HELD, fit_calibration, recorded
-    from sim.plants.crazyflie_realistic import save_calibration
+    from sim.plants.crazyflie_calibration import save_calibration
 
     with Progress(TextColumn("calibrate"), BarColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err,
                   transient=True) as bar:

@@ -59,7 +59,7 @@ def emulate(
     from dataclasses import replace
 
     from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie, serve_in_foreground
-    from sim.plants.crazyflie_realistic import default_calibration, load_calibration
+    from sim.plants.crazyflie_calibration import default_calibration, load_calibration
 
     try:
         vehicle = load_calibration(calibration) if calibration is not None else default_calibration()
@@ -81,7 +81,7 @@ def _emulate_mavlink(port, gcs_port, autopilot, origin_at_s, duration, loss, los
                      calibration, seed, log) -> None:
     from sim.devices.crazyflie import LinkFaults
     from sim.devices.mavlink import DEFAULT_PORT, HOST, VirtualMavlinkVehicle, serve_in_foreground
-    from sim.plants.crazyflie_realistic import load_calibration
+    from sim.plants.crazyflie_calibration import load_calibration
 
     try:
         plant = load_calibration(calibration) if calibration is not None else None

@@ -30,7 +30,7 @@ import numpy as np
 
 from cfdeploy.identification.logs import FlightLog
 from cfdeploy.identification.model import AltitudeModel, IntegrationGrid
-from sim.plants.crazyflie_realistic import CrazyflieCalibration, default_calibration
+from sim.plants.crazyflie_calibration import CrazyflieCalibration, default_calibration
 
 HORIZONS_S = (1.0, 0.5, 2.0)  # the order --json prints them in: the headline first
 

@@ -45,7 +45,7 @@ from cfdeploy.identification.check import window_errors
 from cfdeploy.identification.logs import FlightLog
 from cfdeploy.identification.model import AltitudeModel, IntegrationGrid, ThrustHistory
 from cfdeploy.runtime.errors import BadInput
-from sim.plants.crazyflie_realistic import CMD_FULL, DRIFT_FIELDS, CrazyflieCalibration
+from sim.plants.crazyflie_calibration import CMD_FULL, DRIFT_FIELDS, CrazyflieCalibration
 
 FIT_STRIDE_S = 0.05
 FIT_HORIZONS_S = (0.5, 1.0)

@@ -34,7 +34,7 @@ from cfdeploy.record import read_run, read_table
 from cfdeploy.record.columns import columns_list, find_column, guess_columns, time_scale
 from cfdeploy.runtime.errors import BadInput
 from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST  # below 1000 is 0, above 60000 is 60000
-from sim.plants.crazyflie_realistic import CMD_FULL
+from sim.plants.crazyflie_calibration import CMD_FULL
 
 CALIBRATE_ROLES = ("time", "y", "vz", "cmd")  # what --columns takes for calibrate, in the order shown
 _GUESS_ORDER = ("time", "ref", "vz", "cmd", "y")  # the reference too, so that "z ref" never becomes the altitude

@@ -31,7 +31,7 @@ import numpy as np
 
 from cfdeploy.identification.logs import FlightLog
 from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST
-from sim.plants.crazyflie_realistic import CMD_FULL, CrazyflieCalibration
+from sim.plants.crazyflie_calibration import CMD_FULL, CrazyflieCalibration
 
 MAX_STEP_S = 0.0125  # the longest RK4 step: an eighth of the shortest thrust lag the fit allows, or less
 

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from cfdeploy.identification.check import check_windows, window_errors  # noqa: E402
 from cfdeploy.identification.logs import FlightLog  # noqa: E402
 from cfdeploy.identification.model import AltitudeModel  # noqa: E402
-from sim.plants.crazyflie_realistic import CrazyflieCalibration  # noqa: E402
+from sim.plants.crazyflie_calibration import CrazyflieCalibration  # noqa: E402
 
 
 def plot_windows(path: Path, log: FlightLog, calibration: CrazyflieCalibration, horizon_s: float = 1.0,

@@ -72,7 +72,7 @@ def envelope_table_markdown() -> str:
     """The dead-man envelope of the default Crazyflie calibration, with the default limits, at 100 Hz, from each of
     ``ENVELOPE_STATES`` with the rotors at hover thrust: the most thrust it sends, the worst case of that thrust, and
     the worst case of full thrust (what was sent before the envelope: the issue's climb)."""
-    from sim.plants.crazyflie_realistic import default_calibration
+    from sim.plants.crazyflie_calibration import default_calibration
 
     limits, vehicle = SafetyLimits(), default_calibration()
     thrust = crazyflie_thrust_calibration(vehicle)

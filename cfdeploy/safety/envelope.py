@@ -281,7 +281,7 @@ def _first_contact_s(z: float, v: float, a: float) -> float:
 
 
 def crazyflie_dead_man_envelope(vehicle: Any, *, keepalive: bool = True, round_trip_s: float = 0.0) -> DeadManEnvelope:
-    """The envelope of a Crazyflie, from its calibration (``sim.plants.crazyflie_realistic.CrazyflieCalibration``).
+    """The envelope of a Crazyflie, from its calibration (``sim.plants.crazyflie_calibration.CrazyflieCalibration``).
 
     keepalive : the host feeds the emergency-stop watchdog (the firmware cuts 1 s after the last
         keepalive, which goes with or before the last setpoint); without it, the commander's 2 s.

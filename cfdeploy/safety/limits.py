@@ -306,7 +306,7 @@ class ThrustCalibration:
 
 def crazyflie_thrust_calibration(vehicle: Any, max_cmd: float = 60000.0) -> ThrustCalibration:
     """From a vehicle calibration with ``weight_n``, ``newtons_per_cmd`` and ``name``
-    (``sim.plants.crazyflie_realistic.CrazyflieCalibration``); ``max_cmd`` is the firmware's clip."""
+    (``sim.plants.crazyflie_calibration.CrazyflieCalibration``); ``max_cmd`` is the firmware's clip."""
     per_cmd = float(vehicle.newtons_per_cmd)
     return ThrustCalibration(
         hover_thrust_n=float(vehicle.weight_n), max_thrust_n=max_cmd * per_cmd, newtons_per_unit=per_cmd, name=str(vehicle.name),

@@ -27,7 +27,7 @@ from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import ActuatorLimits, InputDelay, InputDynamics, InputGain, compose
 from sim.plants import make_plant
 from sim.plants.base import Plant, PlantSpec
-from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle, noise_free
 from sim.scenarios import Perturbation
 

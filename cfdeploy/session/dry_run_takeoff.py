@@ -26,7 +26,7 @@ from cfdeploy.runtime.loop import LeadDecision
 from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety import Phase, SafetyLimits, SafetyMachine, crazyflie_dead_man_envelope, crazyflie_thrust_calibration
 from cfdeploy.safety.phases import PHASE_CODES
-from sim.plants.crazyflie_realistic import CrazyflieCalibration
+from sim.plants.crazyflie_calibration import CrazyflieCalibration
 
 MAX_TAKEOFF_S = 30.0  # longer than any take-off the machine lets run (its own timeouts end one in well under this)
 

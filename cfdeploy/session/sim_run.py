@@ -13,7 +13,7 @@ from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.profiles import Profile
 from cfdeploy.safety.takeoff import Takeoff
 from sim.plants.base import Plant, PlantSpec
-from sim.plants.crazyflie_realistic import CrazyflieCalibration
+from sim.plants.crazyflie_calibration import CrazyflieCalibration
 from sim.scenarios import Perturbation, Scenario
 
 

@@ -43,7 +43,7 @@ from sim.perturbations import (
 )
 from sim.plants import PLANTS, make_plant
 from sim.plants.base import Plant, PlantSpec
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 from sim.plants.realistic_vehicle import VEHICLES, RealisticVehicle
 from sim.scenarios import SCENARIOS, Perturbation, Scenario
 

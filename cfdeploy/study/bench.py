@@ -67,7 +67,7 @@ from cfdeploy.study.ray_engine import cpu_count, ray_session, run_tasks
 from cfdeploy.study.study_tables import bound_note
 from sim.perturbations import MeasurementNoise
 from sim.plants import PLANTS
-from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
 from sim.scenarios import SCENARIOS
 
 DEFAULT_SEEDS = 5

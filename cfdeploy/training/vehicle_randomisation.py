@@ -31,12 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.plants.crazyflie_realistic import (
-    DEFAULT_CALIBRATION,
-    CrazyflieCalibration,
-    calibration_from_dict,
-    load_calibration,
-)
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION, CrazyflieCalibration, calibration_from_dict, load_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle
 
 VEHICLES = ("reduced", "realistic")  # what cfdeploy train --vehicle takes

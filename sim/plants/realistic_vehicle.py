@@ -18,7 +18,8 @@ from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST  # the firmwar
 from sim.perturbations import PlantWrapper
 from sim.plants import PLANTS
 from sim.plants.base import LinearModel, PlantSpec
-from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
+from sim.plants.crazyflie_calibration import CrazyflieCalibration, default_calibration
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
 VEHICLES = ("reduced", "realistic")  # what cfdeploy sim --vehicle takes (the Crazyflie)
 # The realistic vehicle's RK4 substep: 2.5 ms is 1/32 of its thrust lag, divides the control period and the

@@ -12,7 +12,7 @@ from cfdeploy.vehicles.crazyflie.backend import CrazyflieBackend
 from cfdeploy.vehicles.crazyflie.reboot import power_cycle
 from cfdeploy.vehicles.crazyflie.uri import check_uri
 from cfdeploy.vehicles.vehicle import CRAZYFLIE, FlightBackend, VehicleKind
-from sim.plants.crazyflie_realistic import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
+from sim.plants.crazyflie_calibration import DEFAULT_CALIBRATION, CrazyflieCalibration, load_calibration
 
 _PYMAVLINK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:", "serial:")
 LOG_PERIOD_MS = 10  # the firmware streams a log block at most every 10 ms

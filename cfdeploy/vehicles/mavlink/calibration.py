@@ -14,7 +14,7 @@ from typing import Any
 
 from cfdeploy.safety import G0_M_S2, ThrustCalibration
 from sim.plants.calibration import checked_fields, read_calibration_json
-from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR
+from sim.plants.crazyflie_calibration import CALIBRATIONS_DIR
 
 DEFAULT_CALIBRATION = CALIBRATIONS_DIR / "quad250_mavlink.json"
 

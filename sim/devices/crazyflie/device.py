@@ -41,7 +41,8 @@ from sim.devices.crazyflie.supervisor import LocalizationService, SupervisorServ
 from sim.devices.link_faults import LinkFaults
 from sim.devices.record import DeviceEvent
 from sim.devices.udp import HOST, VirtualDevice
-from sim.plants.crazyflie_realistic import CrazyflieCalibration, CrazyflieRealistic, default_calibration
+from sim.plants.crazyflie_calibration import CrazyflieCalibration, default_calibration
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
 DEFAULT_PORT = 19850
 

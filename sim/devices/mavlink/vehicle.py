@@ -22,7 +22,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from sim.devices.link_faults import LinkFaults
 from sim.devices.mavlink.autopilot import ACCEPTED, COMPONENT_ID, REAL32, SYSTEM_ID, UNSUPPORTED, Autopilot
 from sim.devices.udp import HOST, VirtualDevice
-from sim.plants.crazyflie_realistic import CALIBRATIONS_DIR, CMD_FULL, CrazyflieCalibration, CrazyflieRealistic, load_calibration
+from sim.plants.crazyflie_calibration import CALIBRATIONS_DIR, CMD_FULL, CrazyflieCalibration, load_calibration
+from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
 DEFAULT_PORT = 14555
 DEFAULT_GCS_PORT = 14550
