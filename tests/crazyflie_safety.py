@@ -17,7 +17,7 @@ from cfdeploy.safety import (
     crazyflie_dead_man_envelope,
     crazyflie_thrust_calibration,
 )
-from sim.plants.crazyflie_realistic import default_calibration
+from sim.plants.crazyflie_calibration import default_calibration
 
 VEHICLE = default_calibration()  # the realistic Crazyflie's calibration: the plant's physics
 THRUST = crazyflie_thrust_calibration(VEHICLE)  # its hover and full thrust in N, and the command per N

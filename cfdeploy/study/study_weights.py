@@ -14,7 +14,7 @@ integral of the error. Each metric's residual is counted in its tolerance:
 M_p in points over ``M_P_POINTS``, every positive figure as the log of ours over
 the study's, over log(1 + ``RATIO``). The margins are the linear ones of the
 sampled loop (the study gives them for its linear LQI); everything else is
-``cfdeploy.session.simulate.measure``'s figures, with no run directory written.
+``cfdeploy.session.simulate.measure_run``'s figures, with no run directory written.
 The study's figures that no weights can give on our plant (``NOT_FITTED``:
 each with the reason, from the study's own other figures) are printed, not
 fitted.
@@ -37,7 +37,7 @@ from cfdeploy.analysis.margins import linear_margins
 from cfdeploy.criteria.study_figures import study_nominal
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop
-from cfdeploy.session.simulate import SimConfig, measure, prepare
+from cfdeploy.session.simulate import SimConfig, measure_run, prepare
 from sim.plants import PLANTS, make_plant
 
 FIT_METRICS = ("t_r", "M_p", "t_s", "ISE", "ITAE", "IACE", "IACER", "u_max", "GM_dB", "DM_s")
@@ -121,14 +121,14 @@ def lqi_figures(plant: str, weights: Weights, margins: str = "linear") -> dict[s
     """
     run = prepare(SimConfig(plant=plant, controller="lqi", Q=list(weights.Q), R=weights.R, margins=margins == "empirical"))
     result = closed_loop(run, run.plant, run.profile)
-    metrics = measure(run, result, margins=margins == "empirical")
-    figures: dict[str, float | None] = dict(metrics["overall"])
+    metrics = measure_run(run, result, margins=margins == "empirical")
+    figures: dict[str, float | None] = dict(metrics.overall)
     if margins == "linear":
         controller = run.controller
         linear = linear_margins(make_plant(plant).linearize(), controller.card.observations, controller.linear_gain(),
                                 1.0 / run.rate_hz)
         figures["GM_dB"], figures["DM_s"] = linear["GM_dB"], linear["DM_s"]
-    if not metrics["stable"]:
+    if not metrics.stable:
         figures = {key: None for key in figures}
     return figures
 
