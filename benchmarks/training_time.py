@@ -34,7 +34,7 @@ from rich.table import Table
 
 def _throughput(plant: str, algo: str, fast: bool, steps: int) -> tuple[float, str]:
     """Control periods per second of a short training of ``steps`` agent steps, and a note (an export that failed)."""
-    from cfdeploy.training.records import TrainingFailed
+    from cfdeploy.training.provenance import TrainingFailed
     from cfdeploy.training.settings import FAST, TrainSettings
     from cfdeploy.training.train import train
 

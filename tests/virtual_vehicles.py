@@ -58,7 +58,7 @@ def virtual_mavlink_vehicle(*, duration_s: float, **options) -> VirtualMavlinkVe
 
 
 def read_vehicle_record(path: Path) -> pd.DataFrame:
-    """A vehicle's own record (``sim.devices.record``) with pandas; ``events`` is "" where nothing happened."""
+    """A vehicle's own record (``sim.devices.vehicle_record``) with pandas; ``events`` is "" where nothing happened."""
     return pd.read_csv(path, keep_default_na=False, dtype={"events": str})
 
 

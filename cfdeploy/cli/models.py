@@ -63,7 +63,7 @@ def models_export(
 ) -> None:
     """Export saved stable-baselines3 trainings to ONNX again, through the parity gate (needs the train extra)."""
     try:
-        from cfdeploy.training.records import TrainingFailed
+        from cfdeploy.training.provenance import TrainingFailed
         from cfdeploy.training.train import export_saved
     except ImportError as exc:
         raise BadInput(f"exporting needs the train extra (pip install -e '.[train]'): {exc.name} is missing") from None

@@ -62,7 +62,7 @@ def train(
     """Train a controller with stable-baselines3 and export it to ONNX with its model card (needs the train extra)."""
     require_train_extra()
     try:
-        from cfdeploy.training.records import TrainingFailed
+        from cfdeploy.training.provenance import TrainingFailed
         from cfdeploy.training.settings import TrainSettings
         from cfdeploy.training.train import train as run_training
     except ImportError as exc:

@@ -48,9 +48,9 @@ from cfdeploy.session.flight_loop import (
     run_flight_loop,
 )
 from cfdeploy.session.run_session import RunSession
-from cfdeploy.session.vehicle_lock import VehicleLock
 from cfdeploy.vehicles.crazyflie import DEFAULT_URI
 from cfdeploy.vehicles.vehicle import FlightBackend, VehicleKind, vehicle_for_uri
+from cfdeploy.vehicles.vehicle_lock import VehicleLock
 from sim.plants import PLANTS
 from sim.plants.crazyflie import CrazyflieParams
 

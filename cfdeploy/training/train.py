@@ -18,7 +18,7 @@ import numpy as np
 
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.export import ExportFailed, export_policy
-from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
+from cfdeploy.training.provenance import TrainingFailed, code_version, plot_curve
 from cfdeploy.training.sb3_models import algorithm_class, continued_model, new_model, training_env
 from cfdeploy.training.selection import Evaluation, Selection
 from cfdeploy.training.settings import ALGORITHMS, TrainSettings

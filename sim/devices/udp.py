@@ -25,7 +25,7 @@ the next one takes the link (noted too).
 
 Every virtual vehicle logs what happens to it (its firmware's decisions, the
 link's mute and death) as ``DeviceEvent`` pairs of time and text
-(``sim.devices.record``); given a ``log_path``, it also writes its own record: its true
+(``sim.devices.vehicle_record``); given a ``log_path``, it also writes its own record: its true
 state at every physics step, with those events, flushed as it goes. A
 vehicle names the record's columns (``_record_columns``), gives their values
 (``_record_values``) and its live event list (``_event_list``), and calls
@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from sim.devices.link_faults import FaultDraws, LinkFaults
-from sim.devices.record import VehicleRecord
+from sim.devices.vehicle_record import VehicleRecord
 
 HOST = "127.0.0.1"
 TICK_S = 0.005  # how often the serve loop wakes when nothing else is due

@@ -23,7 +23,7 @@ from repo_paths import ROOT
 from run_files import PHASE_CODES, phases, profile_csv, read_log
 from virtual_vehicles import floor_contacts, read_vehicle_record, record_events, virtual_crazyflie
 
-from cfdeploy.session.vehicle_lock import VehicleLock
+from cfdeploy.vehicles.vehicle_lock import VehicleLock
 from sim.devices.crazyflie import LinkFaults, VirtualCrazyflie
 
 pytestmark = pytest.mark.realtime

@@ -24,7 +24,7 @@ from repo_paths import ROOT
 from virtual_vehicles import virtual_crazyflie
 
 from cfdeploy.runtime.errors import BadInput
-from cfdeploy.session.vehicle_lock import VehicleLock, lock_path
+from cfdeploy.vehicles.vehicle_lock import VehicleLock, lock_path
 
 if UdpDriver not in cflib.crtp.CLASSES:
     cflib.crtp.init_drivers()
@@ -48,7 +48,7 @@ def test_the_second_lock_on_a_uri_is_refused_in_one_line_naming_the_first(tmp_pa
 def test_a_killed_holder_leaves_the_lock_free():
     uri = f"udp://127.0.0.1:{os.getpid() % 50000 + 10001}"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from cfdeploy.session.vehicle_lock import VehicleLock\n"
+        [sys.executable, "-c", "import sys, time; from cfdeploy.vehicles.vehicle_lock import VehicleLock\n"
          f"lock = VehicleLock({uri!r}).__enter__(); print('held', flush=True); time.sleep(60)"],
         cwd=ROOT, stdout=subprocess.PIPE, text=True,
     )

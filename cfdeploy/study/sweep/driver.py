@@ -16,9 +16,9 @@ from typing import Any, Callable
 from cfdeploy.record import write_json
 from cfdeploy.study.ray_engine import cluster_cpus, missing_extra, ray_session
 from cfdeploy.study.sweep.config import SweepConfig, total_trials
-from cfdeploy.study.sweep.records import config_record, export_best, trial_name, trial_record
 from cfdeploy.study.sweep.score import score_policy
 from cfdeploy.study.sweep.space import hyperparameters
+from cfdeploy.study.sweep.trials import config_record, export_best, trial_name, trial_record
 from cfdeploy.training.selection import Selection
 from cfdeploy.training.settings import FAST, TrainSettings
 from cfdeploy.training.train import train

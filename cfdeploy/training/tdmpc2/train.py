@@ -33,7 +33,7 @@ import torch
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 from cfdeploy.training.export import ExportFailed
-from cfdeploy.training.records import TrainingFailed, code_version, plot_curve
+from cfdeploy.training.provenance import TrainingFailed, code_version, plot_curve
 from cfdeploy.training.tdmpc2.agent import Agent
 from cfdeploy.training.tdmpc2.buffer import EpisodeBuffer
 from cfdeploy.training.tdmpc2.config import TdMpc2Sizes, TdMpc2Training, settings_record

@@ -14,7 +14,7 @@ One module per concern:
 - ``events``: the kinds of event the backend records of what it and the autopilot did.
 - ``backend``: ``MavlinkBackend``: open, arm, apply, disarm, emergency_stop, safe_stop, close.
 - ``leaving``: how ``safe_stop`` leaves the vehicle: disarmed on the ground, LAND in the air, or to its failsafe.
-- ``run_record``: what the backend puts in the run directory (the manifest's backend section, the link figures).
+- ``description``: what the backend puts in the run directory (the manifest's backend section, the link figures).
 - ``kind``: the MAVLink vehicle as a kind of vehicle (``VehicleKind``), and its connect timeout.
 
 The URI check and the calibration are imported with the package; ``MavlinkBackend`` and the

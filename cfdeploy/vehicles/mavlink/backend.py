@@ -80,8 +80,8 @@ from typing import Any
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.telemetry import Telemetry
+from cfdeploy.vehicles.mavlink import description
 from cfdeploy.vehicles.mavlink import events as kinds
-from cfdeploy.vehicles.mavlink import run_record
 from cfdeploy.vehicles.mavlink.autopilots import AUTOPILOTS, PX4, AutopilotProfile, mode_name
 from cfdeploy.vehicles.mavlink.calibration import MavlinkCalibration
 from cfdeploy.vehicles.mavlink.connection import open_connection
@@ -390,15 +390,15 @@ class MavlinkBackend:
         self._closed = True
         self.link.close()
 
-    # -- what the run directory records (run_record) ----------------------------------------------------
+    # -- what the run directory records (description) -------------------------------------------------
     def not_restored(self) -> list[str]:
         """What this flight changed on the autopilot and could not put back (a parameter, the mode), in words."""
         return [e.reason for e in self.events if e.kind in kinds.NOT_RESTORED_KINDS]
 
     def link_figures(self) -> dict[str, Any]:
         """metrics.json's link figures: altitude samples received and lost, MAVLink sequence gaps, round trip, events."""
-        return run_record.link_figures(self)
+        return description.link_figures(self)
 
     def describe(self) -> dict[str, Any]:
         """manifest.json's backend section: the autopilot, the control, the parameters read and changed."""
-        return run_record.backend_description(self)
+        return description.backend_description(self)

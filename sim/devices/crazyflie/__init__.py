@@ -74,8 +74,8 @@ from sim.devices.crazyflie.link import DEVICE_TYPE, FIRMWARE_VERSION, PROTOCOL_V
 from sim.devices.crazyflie.log import LOG_TOC
 from sim.devices.crazyflie.param import PARAM_TOC
 from sim.devices.link_faults import LinkFaults
-from sim.devices.record import DeviceEvent
 from sim.devices.udp import HOST, TICK_S
+from sim.devices.vehicle_record import DeviceEvent
 
 __all__ = [
     "BIT_AUTO_ARMED",

@@ -14,7 +14,7 @@ vehicle over.
 What the vehicle shows besides its replies: ``state()``, a ``VehicleState``
 snapshot for tests and the command line, the values of its log
 variables (``_log_values``), and, given a ``log_path``, its own record
-(``sim.devices.record``): at every physics step its true z and vz, the rotor
+(``sim.devices.vehicle_record``): at every physics step its true z and vz, the rotor
 thrust, the motor command the firmware applies, armed, locked, the
 commander's watchdog, and the firmware's events. Battery sag, fault injection, comes through
 ``set_battery_sag``, the param ``sim.vbatSag``, or the calibration.
@@ -39,8 +39,8 @@ from sim.devices.crazyflie.param import ParamService
 from sim.devices.crazyflie.power import POWER_PREFIX, power_command, what_it_does
 from sim.devices.crazyflie.supervisor import LocalizationService, SupervisorService
 from sim.devices.link_faults import LinkFaults
-from sim.devices.record import DeviceEvent
 from sim.devices.udp import HOST, VirtualDevice
+from sim.devices.vehicle_record import DeviceEvent
 from sim.plants.crazyflie_calibration import CrazyflieCalibration, default_calibration
 from sim.plants.crazyflie_realistic import CrazyflieRealistic
 
@@ -95,7 +95,7 @@ class VirtualCrazyflie(VirtualDevice):
     seed : seed of the plant's estimator noise and the range sensor's noise.
     protocol_version : what the platform service reports (cflib picks its
         emergency-stop route by it: >= 12 supervisor port, below localization).
-    log_path : write the vehicle's own record there (CSV, ``sim.devices.record``), or None.
+    log_path : write the vehicle's own record there (CSV, ``sim.devices.vehicle_record``), or None.
     """
 
     _noun = "virtual Crazyflie"

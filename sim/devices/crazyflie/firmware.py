@@ -25,7 +25,7 @@ vehicle's clock, and every decision is logged as a ``DeviceEvent``.
 
 from __future__ import annotations
 
-from sim.devices.record import DeviceEvent
+from sim.devices.vehicle_record import DeviceEvent
 
 # Firmware constants (crtp_commander_rpyt.c, commander.h, supervisor).
 MIN_THRUST = 1000

@@ -100,7 +100,7 @@ class VirtualMavlinkVehicle(VirtualDevice):
     faults : link faults (``LinkFaults``).
     duration_s : it stops by itself this long after ``start``.
     seed : seed of the plant's estimator noise.
-    log_path : write the vehicle's own record there (CSV, ``sim.devices.record``), or None.
+    log_path : write the vehicle's own record there (CSV, ``sim.devices.vehicle_record``), or None.
     """
 
     _noun = "virtual vehicle"
