@@ -38,7 +38,7 @@ def calibrate(
 ) -> None:
     """Identify the realistic Crazyflie from flight logs (--out cal.json), or check a calibration against a log (--check)."""
     from cfdeploy.identification import CALIBRATE_ROLES, COLUMNS_EXAMPLE, read_flight_log
-    from cfdeploy.record.columns import parse_columns_option
+    from cfdeploy.record.foreign_columns import parse_columns_option
 
     mapping = parse_columns_option(columns, roles=CALIBRATE_ROLES, example=COLUMNS_EXAMPLE)
     if plot is not None and not plot.parent.is_dir():

@@ -28,7 +28,7 @@ def report(
     import_out: Optional[Path] = typer.Option(None, "--import-out", help="--import: the run directory it becomes (default: runs/<time>-import-<name>)"),
 ) -> None:
     """Report runs: metrics, plots and timing; a simulation beside a flight, metric by metric; logs from elsewhere."""
-    from cfdeploy.record.columns import parse_columns_option
+    from cfdeploy.record.foreign_columns import parse_columns_option
     from cfdeploy.record.run_data import label_runs, load_run
     from cfdeploy.reporting.report import build_report, default_report_path, print_document, write_document
     from cfdeploy.session.importer import import_log

@@ -10,7 +10,7 @@ Two kinds of log are read the same way into a ``FlightLog``:
   take-off) through the thrust law its manifest records (``flight_thrust_law``),
   the law the run applied;
 - foreign CSVs (``cfdeploy.record.read_table``), through the same column
-  mapping as ``cfdeploy report --import`` (``cfdeploy.record.columns``), with
+  mapping as ``cfdeploy report --import`` (``cfdeploy.record.foreign_columns``), with
   the roles time, y (the altitude estimate), vz and cmd (the firmware's thrust
   command, 0..65535, not newtons).
 
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from cfdeploy.record import read_run, read_table
-from cfdeploy.record.columns import columns_list, find_column, guess_columns, time_scale
+from cfdeploy.record.foreign_columns import columns_list, find_column, guess_columns, time_scale
 from cfdeploy.runtime.errors import BadInput
 from sim.devices.crazyflie.firmware import MAX_THRUST, MIN_THRUST  # below 1000 is 0, above 60000 is 60000
 from sim.plants.crazyflie_calibration import CMD_FULL

@@ -27,8 +27,8 @@ import numpy as np
 
 from cfdeploy.analysis.metrics import run_metrics, segment_bounds
 from cfdeploy.record import Manifest, Metrics, read_table
-from cfdeploy.record.columns import IMPORT_ROLES as ROLES
-from cfdeploy.record.columns import columns_list, find_column, guess_columns, header_words, time_scale
+from cfdeploy.record.foreign_columns import IMPORT_ROLES as ROLES
+from cfdeploy.record.foreign_columns import columns_list, find_column, guess_columns, header_words, time_scale
 from cfdeploy.runtime.columns import loop_units
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.run_session import RunSession

@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cfdeploy.record.columns import ROLE_WORDS, header_words
+from cfdeploy.record.foreign_columns import ROLE_WORDS, header_words
 from cfdeploy.record.reader import read_run
 from cfdeploy.runtime.card import ModelCard, ObservationSpec
 from cfdeploy.runtime.errors import BadInput

@@ -14,7 +14,7 @@ from repo_paths import REAL_FLIGHT
 
 from cfdeploy.identification import FlightLog, calibration_with, fit_calibration
 from cfdeploy.identification.model import AltitudeModel
-from cfdeploy.record.columns import guess_columns, parse_columns_option
+from cfdeploy.record.foreign_columns import guess_columns, parse_columns_option
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.vehicles.crazyflie.kind import VEHICLE
 from sim.plants.crazyflie_calibration import default_calibration, load_calibration

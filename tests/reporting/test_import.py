@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from repo_paths import REAL_FLIGHT
 
 from cfdeploy.record import read_log, read_table
-from cfdeploy.record.columns import guess_columns
+from cfdeploy.record.foreign_columns import guess_columns
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.importer import import_log
 
