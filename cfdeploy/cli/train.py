@@ -47,7 +47,7 @@ def train(
     exploration_std: Optional[float] = typer.Option(None, help="TD3, DDPG: exploration noise std, fraction of half the action range (default: 0.1 x half the range, in stable-baselines3's scaled space)"),
     vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic), randomised per episode over its calibration's uncertainty"),
     calibration: Optional[List[Path]] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json); given more than once, each episode flies one of them ('default' names the shipped one)"),
-    select_by: Optional[str] = typer.Option(None, help="measure the policy every --select-every steps and export the best: acceptance, study (the study's nominal bound) or flight (the Crazyflie's flight targets on the realistic vehicle of every --calibration)"),
+    select_by: Optional[str] = typer.Option(None, help="measure the policy every --select-every steps and export the best: acceptance, study (the study's nominal bound), cost (the lowest training cost J on the nominal test) or flight (the Crazyflie's flight targets on the realistic vehicle of every --calibration)"),
     select_every: int = typer.Option(5000, help="--select-by: steps between the checkpoints measured"),
     until_met: bool = typer.Option(False, "--until-met", help="--select-by: stop at the first checkpoint that meets the criterion"),
     select_calibration: Optional[List[Path]] = typer.Option(None, help="--select-by flight: the calibrations of the vehicles dry-run (repeatable; 'default': the shipped one; default: the --calibration trained on)"),

@@ -13,7 +13,7 @@ Each criterion gives a checkpoint a *shortfall*: 0 where it meets everything
 the criterion asks, more the further it is from it, so that a checkpoint that
 misses by a little ranks before one that misses by much. Ties among those
 that meet it are broken by the ISE of the nominal test (``flight``: the mean
-ISE of its dry runs, on the vehicles it is to fly). Every criterion
+ISE of its dry runs, on the vehicles it is to fly; ``cost``: J). Every criterion
 counts a failed acceptance check (``cfdeploy models accept``) as a whole unit:
 a controller that is not accepted is not shipped, whatever else it does.
 
@@ -21,6 +21,9 @@ a controller that is not accepted is not shipped, whatever else it does.
 - ``study``: the study's nominal figures (``cfdeploy bench``'s comparison):
   M_p at most the study's plus 5 points, t_s at most 1.1 times the study's,
   the plant's other tests held.
+- ``cost``: the training cost J on the plant's nominal test (the Crazyflie: its
+  multi-step profile), the figure the training optimises (``cfdeploy.criteria.
+  training_cost``); among the accepted checkpoints the lowest J wins.
 - ``flight`` (the Crazyflie): the targets of a controller fit to fly, on the
   dry run of the multi-step profile on the realistic vehicle of every
   calibration trained on: each step's M_p at most 25 %, t_s at most 4 s,
@@ -38,10 +41,11 @@ from cfdeploy.criteria.acceptance import acceptance
 from cfdeploy.criteria.flight_targets import MAX_IACER_RATIO, MAX_OVERSHOOT_PCT, MAX_SETTLING_S, realistic_metrics
 from cfdeploy.criteria.model_runs import ModelRuns
 from cfdeploy.criteria.study_figures import other_tests, study_comparison, study_nominal
+from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.record import Metrics
 from cfdeploy.runtime.errors import BadInput
 
-CRITERIA = ("acceptance", "study", "flight")
+CRITERIA = ("acceptance", "study", "cost", "flight")
 
 
 @dataclass
@@ -133,6 +137,13 @@ def _study(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[flo
     return shortfall, tiebreak, text + ("" if not failed else "; not accepted: " + ", ".join(names))
 
 
+def _cost(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[float, float, str]:
+    failed, _, names, runs = _acceptance_part(onnx, plant)
+    cost = training_cost(plant, runs.result())
+    J = math.inf if cost is None or not math.isfinite(cost.J) else cost.J
+    return float(failed), J, f"J {_fmt(J)}" + ("" if not failed else "; not accepted: " + ", ".join(names))
+
+
 _LQI_IACER: dict[str | None, float] = {}
 
 
@@ -175,7 +186,7 @@ def _flight(selection: Selection, onnx: Path, plant: str, algo: str) -> tuple[fl
 
 
 _CRITERION: dict[str, Callable[[Selection, Path, str, str], tuple[float, float, str]]] = {
-    "acceptance": _acceptance, "study": _study, "flight": _flight}
+    "acceptance": _acceptance, "study": _study, "cost": _cost, "flight": _flight}
 
 
 def _named(calibration: str | None) -> str:

@@ -17,6 +17,8 @@ import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import ROOT
 
+from cfdeploy.criteria.model_runs import ModelRuns
+from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.training.envs import EnvOptions, PlantEnv
 from cfdeploy.training.selection import flight_shortfall, lqi_iacer
 from cfdeploy.training.vehicle_randomisation import read_calibration
@@ -136,3 +138,21 @@ def test_cli_takes_several_calibrations_and_default_names_the_shipped_one(tmp_pa
     proc = cfdeploy("train", "--plant", "crazyflie", "--algo", "td3", "--vehicle", "realistic", "--calibration", "default",
                     "--calibration", tmp_path / "missing.json", "--steps", 10, "--out", tmp_path / "x")
     assert_one_line_error(proc, "--calibration", "missing.json")
+
+
+@pytest.mark.train
+def test_selection_by_cost_exports_the_accepted_checkpoint_of_lowest_training_cost(tmp_path):
+    out = tmp_path / "cost"
+    proc = cfdeploy("train", "--plant", "nmp", "--algo", "ppo", "--fast", "--steps", 3000, "--select-by", "cost",
+                    "--select-every", 1000, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    selection = json.loads((out / "ppo.train.json").read_text())["selection"]
+    checkpoints = selection["checkpoints"]
+    assert selection["criterion"] == "cost" and len(checkpoints) >= 3
+    # Each checkpoint's tiebreak is its J on the nominal step, measured as the bench measures it.
+    for c in checkpoints:
+        runs = ModelRuns(out / "checkpoints" / c["onnx"], "nmp")
+        assert c["tiebreak"] == pytest.approx(training_cost("nmp", runs.result()).J, rel=1e-9)
+        assert c["summary"].startswith("J ")
+    best = min(checkpoints, key=lambda c: (round(c["shortfall"], 9), c["tiebreak"]))
+    assert selection["best_step"] == best["step"]
