@@ -71,7 +71,7 @@ ENVELOPE_RATE_HZ = 100.0  # the shipped controllers' rate: the link bound is max
 def envelope_table_markdown() -> str:
     """The dead-man envelope of the default Crazyflie calibration, with the default limits, at 100 Hz, from each of
     ``ENVELOPE_STATES`` with the rotors at hover thrust: the most thrust it sends, the worst case of that thrust, and
-    the worst case of full thrust (what was sent before the envelope: the issue's climb)."""
+    the worst case of full thrust (what a host could send before the envelope: a climb at full thrust)."""
     from sim.plants.crazyflie_calibration import default_calibration
 
     limits, vehicle = SafetyLimits(), default_calibration()

@@ -32,8 +32,8 @@ class SafetyLimits:
     # preflight
     stale_telemetry_s: float = _limit(
         0.1,
-        "Telemetry streams at 100 Hz: 100 ms is ten missed samples, never jitter; the issue asks for the "
-        "failsafe within 150 ms of the last packet, which this leaves one 10 ms tick and the link's latency.",
+        "Telemetry streams at 100 Hz: 100 ms is ten missed samples, never jitter; the failsafe is "
+        "due within 150 ms of the last packet, which this leaves one 10 ms tick and the link's latency.",
     )
     min_preflight_battery_v: float = _limit(
         3.7,
@@ -62,7 +62,7 @@ class SafetyLimits:
         6.3,
         "The dead-man envelope's bound on the speed at the floor after a dying host's last command: the free fall from "
         "the geofence's top (max_z_m, sqrt(2 g 2 m) = 6.26 m/s), so a host that dies anywhere inside the geofence leaves "
-        "the vehicle no worse than its own height does (the issue's kill mid-climb hit the floor at 6.7 m/s).",
+        "the vehicle no worse than its own height does (a host killed mid-climb, before the envelope, left it to hit the floor at 6.7 m/s).",
     )
     max_round_trip_periods: float = _limit(
         3.0,
@@ -202,7 +202,7 @@ class SafetyLimits:
         0.5,
         "The landing's speed bound at the floor: whatever the link does, it never lets the descent outrun the speed from "
         "which landing_brake_m_s2, applied as late as the state is old, still brakes to this at the floor (the nominal "
-        "descent is 0.3 m/s; the issue's failsafe landings on a slow link hit at 1.5 to 1.9 m/s).",
+        "descent is 0.3 m/s; failsafe landings on a slow link, before this bound, hit at 1.5 to 1.9 m/s).",
     )
     landing_brake_m_s2: float = _limit(
         3.0,

@@ -1,7 +1,7 @@
 """One vehicle, one pilot: a lock per vehicle URI on the host, taken before a flight sends anything.
 
 A second ``cfdeploy fly`` on the URI of a flight already running would take
-its link over (the issue's: the first lost its telemetry and emergency
+its link over (it happened: the first lost its telemetry and emergency
 stopped at 0.5 m). ``VehicleLock`` is a file per URI in a per-user runtime
 directory (``$XDG_RUNTIME_DIR``, else the temp directory), locked with
 ``fcntl.flock``: the kernel releases it when the process ends by any path,
