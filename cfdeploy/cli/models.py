@@ -30,17 +30,20 @@ def models_lqi(
     plant: list[str] = typer.Option([], help="plants to export (default: all)"),
     root: Optional[Path] = typer.Option(None, help="trained_models directory"),
 ) -> None:
-    """Export each plant's LQI baseline as a linear ONNX graph (trained_models/<plant>/lqi.onnx)."""
-    from cfdeploy.controllers.export_lqi import export_lqi
+    """Export each plant's LQI baseline as a linear ONNX graph (trained_models/<plant>/lqi.onnx; for the Crazyflie
+    lqi.onnx on the flight weights and lqi_study.onnx on the study's)."""
+    from cfdeploy.controllers.export_lqi import export_lqi, shipped_lqis
     from cfdeploy.controllers.load import trained_models_dir
     from sim.plants import PLANTS
 
     for name in plant or list(PLANTS):
         if name not in PLANTS:
             raise BadInput(f"unknown plant {name!r}; choose one of {', '.join(PLANTS)}")
-        path = (root or trained_models_dir()) / name / "lqi.onnx"
-        error = export_lqi(name, path)
-        err.print(f"{path}: parity error {error:.2g}")
+    for name in plant or list(PLANTS):
+        for file, weights in shipped_lqis(name).items():
+            path = (root or trained_models_dir()) / name / file
+            error = export_lqi(name, path, weights=weights)
+            err.print(f"{path} ({weights} weights): parity error {error:.2g}", highlight=False, soft_wrap=True)
 
 
 @models_app.command("table")

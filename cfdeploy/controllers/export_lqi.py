@@ -17,20 +17,36 @@ from cfdeploy.controllers.onnx_io import linear_policy_graph
 from sim.plants import PLANTS, make_plant
 from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
+# The LQIs a plant ships, file name -> the weights it is designed on: every plant's lqi.onnx on its own (the study's)
+# weights, except the Crazyflie's, which is its flight LQI (what ``cfdeploy fly --policy lqi`` flies), with the LQI on
+# the study's weights beside it (the bench's and the study tables' LQI: unfit to fly, docs/study.md).
+SHIPPED_LQIS = {"crazyflie": {"lqi.onnx": "flight", "lqi_study.onnx": "study"}}
 
-def export_lqi(plant: str, path: Path, samples: int = 10_000) -> float:
+
+def shipped_lqis(plant: str) -> dict[str, str]:
+    """The LQI files ``plant`` ships (in trained_models/<plant>/) and the weights of each: "study" or "flight"."""
+    return SHIPPED_LQIS.get(plant, {"lqi.onnx": "study"})
+
+
+def export_lqi(plant: str, path: Path, samples: int = 10_000, weights: str | None = None) -> float:
     """The plant's LQI as a linear ONNX graph with its card; returns the parity error against the Python LQI.
 
-    The Crazyflie's is its flight LQI (``sim.plants.crazyflie.FLIGHT_Q``, ``FLIGHT_R``: what ``cfdeploy fly
-    --policy lqi`` flies); every other plant's is designed on its own (the study's) weights.
+    ``weights``: "study" (the plant's spec: the study's), or "flight" (the Crazyflie's flight weights,
+    ``sim.plants.crazyflie.FLIGHT_Q``, ``FLIGHT_R``); None: what the plant's lqi.onnx is designed on (``shipped_lqis``:
+    the Crazyflie's flight weights, every other plant's study weights).
     """
     import onnx
     import onnxruntime as ort
 
-    if plant == "crazyflie":  # the shipped Crazyflie LQI is the one that flies: on the flight weights
+    weights = weights or shipped_lqis(plant)["lqi.onnx"]
+    if weights == "flight":
+        if plant != "crazyflie":
+            raise ValueError(f"the flight weights are the Crazyflie's, not the {plant} plant's")
         controller = design_lqi(make_plant(plant), list(FLIGHT_Q), FLIGHT_R, weights="flight")
-    else:
+    elif weights == "study":
         controller = design_lqi(make_plant(plant))
+    else:
+        raise ValueError(f"weights must be 'study' or 'flight', not {weights!r}")
     card = controller.card
     graph = linear_policy_graph(controller.linear_gain(), card.action.low, card.action.high, card)
     rng = np.random.default_rng(0)
