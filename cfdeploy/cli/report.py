@@ -64,7 +64,7 @@ def report(
     if not loaded:
         raise BadInput(skipped[0] if len(skipped) == 1 else f"no run could be read ({'; '.join(skipped)})")
     loaded = label_runs(loaded)  # labels over the whole set; refuses a mix of plants (each run is read once)
-    document = build_report(loaded)
+    document = build_report(loaded, _optimum_beside(loaded[0]) if len(loaded) == 1 else None)
     document.flags[:0] = [f"left out: {reason}" for reason in skipped]
     for reason in skipped:
         error_line(reason, prefix="warning: left out: ")
@@ -73,3 +73,22 @@ def report(
     written = write_document(document, target)
     err.print(f"report: {written[0]}" + (f" (and {len(written) - 1} PNGs beside it)" if len(written) > 1 else ""),
               highlight=False, markup=False, soft_wrap=True)
+
+
+def _optimum_beside(run):
+    """The optimum of a simulated run's test, where it is its plant's nominal benchmark test (J* and its response, for the
+    report to draw beside it); None for any other run (a flight, a perturbed run, the realistic vehicle), or where the
+    optimum cannot be solved (CasADi missing: a line says so)."""
+    from cfdeploy.criteria.judgement import run_beside_optimum
+    from cfdeploy.reporting.report import OptimumBeside
+
+    try:
+        beside = run_beside_optimum(run)
+    except BadInput as exc:
+        error_line(f"J* left out of the report: {exc}", prefix="warning: ")
+        return None
+    if beside is None:
+        return None
+    best = beside.best
+    overall = best.metrics()["overall"]
+    return OptimumBeside(beside.J, best.J_measured, best.t, best.y, best.u, overall.get("M_p"), overall.get("t_s"))

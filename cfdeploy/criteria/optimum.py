@@ -154,10 +154,7 @@ def optimum(plant: str, profile: str | None = None, bound: ResponseBound | None 
     Raises BadInput for an unknown plant, a test without an optimum, a bad profile or bound, or CasADi
     missing. An infeasible bound is a result: ``status.success`` is False and says why.
     """
-    if plant not in PLANTS:
-        raise BadInput(f"no optimum for plant {plant!r}: the plants are {', '.join(PLANTS)}")
-    if test not in TESTS:
-        raise BadInput(f"no optimum for the {test!r} test: only {', '.join(TESTS)} (a perturbed test's noise is random)")
+    check_defined(plant, test)
     if bound is not None:
         bound.check()
     spec = PLANTS[plant].spec
@@ -167,6 +164,14 @@ def optimum(plant: str, profile: str | None = None, bound: ResponseBound | None 
     except ImportError as exc:
         raise BadInput(f"the optimum needs CasADi, the optimum extra ({OPTIMUM_EXTRA}): {exc.name} is missing") from None
     return _solve(spec, shaped, bound)
+
+
+def check_defined(plant: str, test: str = "nominal") -> None:
+    """BadInput (one line) unless ``plant``'s ``test`` has an optimum: a known plant, and a test in ``TESTS``."""
+    if plant not in PLANTS:
+        raise BadInput(f"no optimum for plant {plant!r}: the plants are {', '.join(PLANTS)}")
+    if test not in TESTS:
+        raise BadInput(f"no optimum for the {test!r} test: only {', '.join(TESTS)} (a perturbed test's noise is random)")
 
 
 def test_ticks(spec: PlantSpec, profile: Profile) -> tuple[np.ndarray, np.ndarray]:

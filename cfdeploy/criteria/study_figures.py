@@ -39,6 +39,10 @@ from sim.scenarios import SCENARIOS
 
 DATA = Path(__file__).parent / "data" / "study_nominal.json"
 LEARNED = ("ddpg", "td3", "ppo", "tdmpc2")
+# An LQI designed on the study's weights, shipped beside a plant's own LQI where that one is designed on other weights
+# (the Crazyflie's: lqi.onnx is the flight LQI, on the flight weights): it, not the plant's own, is set beside the
+# study's LQI figures.
+STUDY_LQI = "lqi_study"
 WORSE_MARK = "✗"  # before the verdict of a controller worse than the study's
 
 
@@ -147,22 +151,36 @@ class Comparison:
                 **(self.verdict.to_dict() if self.verdict is not None else {"verdict": None, "reasons": ["the study has no figure"]})}
 
 
+def figure_name(controller: str, beside_study_lqi: bool = False) -> str | None:
+    """Which of the study's figures ``controller`` (a shipped file's stem) is set beside: its own; the study's LQI's for
+    the LQI on the study's weights (``STUDY_LQI``); none for a plant's own LQI where that one ships beside it
+    (``beside_study_lqi``: the Crazyflie's flight LQI, on other weights)."""
+    if controller == STUDY_LQI:
+        return "lqi"
+    if controller == "lqi" and beside_study_lqi:
+        return None
+    return controller
+
+
 def compare(plant: str, controller: str, M_p: float | None, t_s: float | None, holds: dict[str, bool],
-            table: StudyTable | None = None) -> Comparison:
-    """``controller``'s nominal M_p and t_s on ``plant`` beside the study's figure, with its verdict."""
+            table: StudyTable | None = None, beside_study_lqi: bool = False) -> Comparison:
+    """``controller``'s nominal M_p and t_s on ``plant`` beside the study's figure (``figure_name``), with its verdict."""
     table = table or study_nominal()
-    study = table.figure(plant, controller)
+    name = figure_name(controller, beside_study_lqi)
+    study = None if name is None else table.figure(plant, name)
     return Comparison(controller, M_p, t_s, holds, study, None if study is None else verdict(table, study, M_p, t_s, holds))
 
 
-def study_comparison(plant: str, controller: str, runs: ModelRuns, others: list[str], margins: bool = False) -> Comparison:
+def study_comparison(plant: str, controller: str, runs: ModelRuns, others: list[str], margins: bool = False,
+                     beside_study_lqi: bool = False) -> Comparison:
     """The controller's nominal M_p and t_s and whether it held each of ``others`` (stable), against the study's figure.
 
     ``margins``: take the nominal figures from the run measured with margins (the table's), the same loop either way.
+    ``beside_study_lqi``: an LQI on the study's weights ships beside this plant's own LQI (``figure_name``).
     """
     overall = runs.metrics(scenario="nominal", margins=margins).overall or {}
     holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).stable) for scenario in others}
-    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds)
+    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds, beside_study_lqi=beside_study_lqi)
 
 
 def other_tests(plant: str) -> list[str]:

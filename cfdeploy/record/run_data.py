@@ -12,7 +12,7 @@ each once, and labels them for the columns of a table.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -46,6 +46,7 @@ class RunData:
     timing: dict[str, Any]  # timing integrity of the whole log (``timing_integrity``)
     notes: list[str]  # what makes this run's part of a report partial
     label: str = ""
+    columns: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # the whole log, every column as read
 
     @property
     def kind(self) -> str:
@@ -163,7 +164,7 @@ def load_run(path: Path) -> RunData:
     timing = timing_integrity(cols["t"], m.rate_hz, cols.get("late"), cols.get("meas_age"))
     if "overruns" in metrics.timing:
         timing["overruns"] = metrics.timing["overruns"]
-    return RunData(path, m, metrics, t, r, y, u, has_r, has_u, timing, notes)
+    return RunData(path, m, metrics, t, r, y, u, has_r, has_u, timing, notes, columns=dict(cols))
 
 
 def load_runs(paths: Iterable[Path]) -> list[RunData]:

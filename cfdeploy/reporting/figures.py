@@ -68,6 +68,7 @@ class Trace:
     t: np.ndarray
     y: np.ndarray
     u: np.ndarray | None
+    dashed: bool = False  # drawn dashed, in red: a response beside the run's (the optimum's), not a run
 
 
 def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | None, title: str, y_unit: str,
@@ -76,11 +77,13 @@ def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | 
     fig, ax_y, ax_u = _two_panels()
     if reference is not None:
         ax_y.step(reference[0], reference[1], where="post", color="k", ls="--", lw=1.2, label="reference")
-    for i, trace in enumerate(traces):
-        color = f"C{i % 10}"
-        ax_y.plot(trace.t, trace.y, color=color, lw=1.4, label=trace.label)
+    runs = 0
+    for trace in traces:
+        color, style = ("C3", "--") if trace.dashed else (f"C{runs % 10}", "-")
+        runs += not trace.dashed
+        ax_y.plot(trace.t, trace.y, color=color, ls=style, lw=1.4, label=trace.label)
         if trace.u is not None and np.isfinite(trace.u).any():
-            ax_u.step(trace.t, trace.u, where="post", color=color, lw=1.0, label=trace.label)
+            ax_u.step(trace.t, trace.u, where="post", color=color, ls=style, lw=1.0, label=trace.label)
     ax_y.set_ylabel(f"output [{y_unit}]")
     ax_y.set_title(title, fontsize=10)
     ax_y.grid(alpha=0.3)
@@ -88,6 +91,8 @@ def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | 
     ax_u.set_ylabel(f"{u_name} [{u_unit}]")
     ax_u.set_xlabel("time [s]")
     ax_u.grid(alpha=0.3)
+    if any(trace.dashed for trace in traces):
+        ax_u.legend(loc="best", fontsize=8)
     fig.tight_layout()
     return _png(fig)
 

@@ -40,7 +40,7 @@ from cfdeploy.reporting.format import fmt
 from cfdeploy.reporting.html import html_document
 from cfdeploy.reporting.markdown import markdown_document
 from cfdeploy.reporting.several import several_report
-from cfdeploy.reporting.single import single_report
+from cfdeploy.reporting.single import OptimumBeside, single_report
 from cfdeploy.reporting.terminal import print_document
 from cfdeploy.reporting.writer import write_document
 from cfdeploy.runtime.errors import BadInput
@@ -53,12 +53,15 @@ def order_for_comparison(runs: list[RunData]) -> list[RunData]:
     return runs
 
 
-def build_report(runs: list[RunData]) -> Document:
-    """The report the runs make: one run's, two side by side (A the simulation, where one is), or several."""
+def build_report(runs: list[RunData], optimum: OptimumBeside | None = None) -> Document:
+    """The report the runs make: one run's, two side by side (A the simulation, where one is), or several.
+
+    ``optimum``: one run's test's optimum (J* and its response), computed by the caller: drawn beside it.
+    """
     if not runs:
         raise BadInput("give one or more run directories, or --import FILE.csv")
     if len(runs) == 1:
-        return single_report(runs[0])
+        return single_report(runs[0], optimum)
     if len(runs) == 2:
         a, b = order_for_comparison(runs)
         return comparison_report(a, b)
@@ -73,7 +76,7 @@ def default_report_path(runs: list[RunData], root: Path = Path("runs")) -> Path:
 
 
 __all__ = [
-    "Cell", "Document", "Figure", "Paragraph", "RunData", "Section", "Spread", "Table", "Trace", "build_report",
+    "Cell", "Document", "Figure", "OptimumBeside", "Paragraph", "RunData", "Section", "Spread", "Table", "Trace", "build_report",
     "comparison_report", "default_report_path", "fmt", "html_document", "load_run", "load_runs", "markdown_document",
     "order_for_comparison", "overlay_png", "print_document", "several_report", "single_report",
     "write_document",

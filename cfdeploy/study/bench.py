@@ -55,14 +55,17 @@ from cfdeploy import __version__
 from cfdeploy.analysis.compare import spread
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.controllers.load import read_card
-from cfdeploy.criteria.study_figures import study_nominal
+from cfdeploy.criteria.judgement import LABEL_LEGEND, cached_optimum, study_bound
+from cfdeploy.criteria.optimum import check_defined
+from cfdeploy.criteria.study_figures import LEARNED, STUDY_LQI, study_nominal
+from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.record import write_json
 from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table, Trace, overlay_png, write_document
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure_run, prepare
-from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text, response_cell, study_table
-from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, judged_table, margin_summary, margin_text, optimum_paragraph, response_cell, study_table
+from cfdeploy.study.model_table import ALGORITHM_ORDER, STUDY_LQI_NOTE, has_study_lqi, order_key, row_name, shipped_models
 from cfdeploy.study.ray_engine import cpu_count, ray_session, run_tasks
 from cfdeploy.study.study_tables import bound_note
 from sim.perturbations import MeasurementNoise
@@ -122,9 +125,31 @@ def bench_tests(plant: str) -> list[BenchTest]:
     return tests
 
 
+def runs_test(controller: str, test: BenchTest, study_lqi_beside: bool) -> bool:
+    """Whether ``controller`` runs ``test``: every one runs every test of its plant, except where a plant ships an LQI on
+    the study's weights beside its own (the Crazyflie): that one runs the reduced model's tests (the study's), and the
+    plant's own LQI (the flight LQI) the realistic vehicle's (a flight's dry run)."""
+    if controller == STUDY_LQI:
+        return test.vehicle == "reduced"
+    if controller == "lqi" and study_lqi_beside:
+        return test.vehicle == "realistic"
+    return True
+
+
+def optimum_bounds(plant: str, controllers: list[str]) -> dict[str, Any]:
+    """The bounds the bench solves ``plant``'s optimum within: None (J*), and each learned controller's study bound."""
+    table = study_nominal()
+    bounds: dict[str, Any] = {"": None}
+    for name in controllers:
+        figure = table.figure(plant, name) if name in LEARNED else None
+        if figure is not None:
+            bounds[name] = study_bound(figure, table)
+    return bounds
+
+
 @dataclass(frozen=True)
 class Job:
-    kind: str  # "run" or "margins"
+    kind: str  # "run", "margins", or "optimum" (J* of the plant's nominal test, or J*_bound within ``bound``)
     test: BenchTest
     controller: str
     model: str  # the ONNX file
@@ -132,9 +157,12 @@ class Job:
     trace: bool = False
     per_test: bool = False  # margins with the test's structural perturbations
     cost: float = 1.0  # a rough estimate of its seconds, to start the longest first
+    bound: Any = None  # an optimum job's ResponseBound (None: J*)
 
 
 def _estimated_cost(job: Job) -> float:
+    if job.kind == "optimum":  # the AUV's is a nonlinear programme (about 3 s), the others QPs
+        return {"auv": 3.5, "crazyflie": 1.0}.get(job.test.plant, 0.2)
     operational = job.test.scenario == "operational"
     realistic = job.test.vehicle == "realistic"
     if job.kind == "margins":
@@ -176,7 +204,7 @@ def plan(config: BenchConfig) -> Plan:
     for plant in plants:
         if plant not in PLANTS:
             raise BadInput(f"unknown plant {plant!r}; choose one of {', '.join(PLANTS)}")
-    known = sorted({p.stem for paths in shipped.values() for p in paths}, key=lambda s: (ALGORITHM_ORDER.index(s) if s in ALGORITHM_ORDER else 99, s))
+    known = sorted({p.stem for paths in shipped.values() for p in paths}, key=order_key)
     if config.controllers:
         for name in config.controllers:
             if name not in known:
@@ -186,7 +214,10 @@ def plan(config: BenchConfig) -> Plan:
     controllers: dict[str, list[tuple[str, str]]] = {}
     jobs: list[Job] = []
     for plant in plants:
-        paths = [p for p in shipped.get(plant, []) if not config.controllers or p.stem in config.controllers]
+        check_defined(plant)  # J* of its nominal test: a plant without one is refused before anything runs
+    for plant in plants:
+        paths = [p for p in shipped.get(plant, []) if not config.controllers or p.stem in config.controllers
+                 or (p.stem == STUDY_LQI and "lqi" in config.controllers)]  # lqi: both of a plant's LQIs
         missing = [a for a in ALGORITHM_ORDER if a not in {p.stem for p in shipped.get(plant, [])}]
         if missing:
             notes.append(f"{plant}: not shipped: {', '.join(missing)}")
@@ -194,11 +225,17 @@ def plan(config: BenchConfig) -> Plan:
             notes.append(f"{plant}: none of the controllers asked for is shipped; left out")
             continue
         controllers[plant] = [(p.stem, str(p)) for p in paths]
+        both = has_study_lqi(shipped.get(plant, []))
         plant_tests = bench_tests(plant)
         tests += plant_tests
+        nominal = next(t for t in plant_tests if t.scenario == "nominal" and t.vehicle == "reduced")
+        for name, bound in optimum_bounds(plant, [c for c, _ in controllers[plant]]).items():
+            jobs.append(Job("optimum", nominal, name, "", bound=bound))
         for name, model in controllers[plant]:
             margin_done: set[tuple] = set()
             for test in plant_tests:
+                if not runs_test(name, test, both):
+                    continue
                 seeds = range(config.seeds) if test.noisy else range(1)
                 for seed in seeds:
                     jobs.append(Job("run", test, name, model, seed, trace=seed == 0))
@@ -239,7 +276,9 @@ def run_job(job: Job) -> dict[str, Any]:
     """Run one job; what it measured (plain data, so it crosses processes)."""
     started = time.perf_counter()
     out: dict[str, Any] = {"kind": job.kind, "test": job.test.key, "controller": job.controller, "seed": job.seed}
-    if job.kind == "margins":
+    if job.kind == "optimum":
+        out["optimum"] = optimum_summary(job.test.plant, job.bound)
+    elif job.kind == "margins":
         # A sampling planner's margins are not defined (cfdeploy.analysis.margin_search.PLANNER_NOT_DEFINED): its policy
         # prior's are measured instead (the prior runs alone, without the planner) and reported beside, as the prior's.
         plan = not _has_planner(job.model)
@@ -254,10 +293,27 @@ def run_job(job: Job) -> dict[str, Any]:
         out.update({"status": metrics.status, "stable": metrics.stable, "settled": metrics.settled,
                     "instability": metrics.instability, "overall": metrics.overall,
                     "segments": metrics.segments if measured else None})
+        if job.test.scenario == "nominal" and job.test.vehicle == "reduced":  # the test the training cost's J* is of
+            cost = training_cost(job.test.plant, result)
+            out["J"], out["integral_e_end"] = (None, None) if cost is None else (cost.J, cost.integral_e_end)
         if job.trace:
             out["trace"] = _trace(result)
     out["wall_s"] = time.perf_counter() - started
     return out
+
+
+def optimum_summary(plant: str, bound: Any) -> dict[str, Any]:
+    """An optimum job's result, plain data: J (training_cost on the optimal response), its M_p, M_u and t_s, the bound
+    and the solver's status; or the one line that says why there is none (CasADi missing)."""
+    try:
+        found = cached_optimum(plant, bound)
+    except BadInput as exc:
+        return {"error": " ".join(str(exc).split())}
+    overall = found.metrics()["overall"]
+    return {"J": found.J_measured if found.status.success else None, "M_p": overall["M_p"], "M_u": overall["M_u"],
+            "t_s": overall["t_s"], "success": found.status.success, "solver": found.status.message,
+            "solve_s": found.status.solve_s,
+            "bound": None if bound is None else {"max_overshoot_pct": bound.max_overshoot_pct, "max_settling_s": bound.max_settling_s}}
 
 
 # -- the whole bench -----------------------------------------------------------------------------------
@@ -286,7 +342,9 @@ def run_bench(config: BenchConfig, progress: Callable[[int, int, str], None] | N
         nonlocal finished
         results[index], finished = result, finished + 1
         if progress:
-            progress(finished, len(jobs), f"{jobs[index].test.key} {jobs[index].controller}")
+            job = jobs[index]
+            what = job.controller if job.kind != "optimum" else ("J*_bound " + job.controller if job.controller else "J*")
+            progress(finished, len(jobs), f"{job.test.key} {what}")
 
     if config.address is not None:
         with ray_session(config.address) as ray:
@@ -309,7 +367,7 @@ def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
     for item in result.results:
         if item["kind"] == "run":
             runs.setdefault((item["test"], item["controller"]), []).append(item)
-        else:
+        elif item["kind"] == "margins":
             margins[(item["test"], item["controller"])] = item["margins"]
     tests = {t.key: t for t in result.plan.tests}
     table: dict[str, dict[str, dict[str, Any]]] = {}
@@ -328,6 +386,9 @@ def summarise(result: BenchResult) -> dict[str, dict[str, dict[str, Any]]]:
                     row[key] = spread([m.get(key) if m else None])
                 else:
                     row[key] = spread((i.get("overall") or {}).get(key) for i in items)
+            costs = [i["J"] for i in items if "J" in i]
+            if costs:
+                row["J"] = spread(costs)
             row["stable"] = (sum(1 for i in items if i.get("stable")), len(items))
             row["responses"] = [response_label(i.get("status"), i.get("stable"), i.get("settled")) for i in items]
             row["margins"] = m
@@ -378,27 +439,38 @@ def bench_document(result: BenchResult) -> Any:
              Paragraph("A noisy test (measurement noise, or the realistic vehicle's estimator) is run once per seed: a cell is "
                        "the mean ± the sample standard deviation over the seeds, and (k/n) says the metric exists in only k of "
                        "the n seeds (a step that did not settle has no t_s). 'response' says how the runs ended.")]
-    setup += [Paragraph(RESPONSE_LEGEND), Paragraph(MARGIN_LEGEND), Paragraph(bound_note())]
+    setup += [Paragraph(RESPONSE_LEGEND), Paragraph(MARGIN_LEGEND), Paragraph(bound_note()), Paragraph(LABEL_LEGEND)]
+    if any(has_study_lqi([Path(m) for _, m in paths]) for paths in result.plan.controllers.values()):
+        setup.append(Paragraph(STUDY_LQI_NOTE.replace("the realistic vehicle's table", "the realistic vehicle's test here")))
     setup += [Paragraph(note) for note in result.plan.notes]
     doc.sections.append(Section("Setup", setup))
+    optima: dict[str, dict[str, dict[str, Any]]] = {}
+    for item in result.results:
+        if item["kind"] == "optimum":
+            optima.setdefault(item["test"].split("/")[0], {})[item["controller"]] = item["optimum"]
     for plant in PLANTS:
         tests = [t for t in result.plan.tests if t.plant == plant]
         if not tests:
             continue
+        both = has_study_lqi([Path(m) for _, m in result.plan.controllers.get(plant, [])])
+        names = {c: row_name(c, both) for c, _ in result.plan.controllers.get(plant, [])}
         doc.sections.append(Section(f"{plant}: {PLANTS[plant].spec.title}"))
         section = doc.sections[-1]
         for test in tests:
             rows = []
             for controller, row in summary.get(test.key, {}).items():
                 cells = [margin_text(row["margins"], key) if key in ("GM_dB", "DM_s") else row[key].text() for key in METRIC_KEYS]
-                rows.append([controller, *cells, response_cell(row["responses"])])
+                rows.append([names.get(controller, controller), *cells, response_cell(row["responses"])])
             seeds = f"{config.seeds} seeds" if test.noisy else "noise-free: one run"
             section.blocks.append(Table(f"{plant}, {test.title} ({seeds})", ["controller", *METRIC_KEYS, "response"], rows,
                                         test.description))
             if test.scenario == "nominal" and test.vehicle == "reduced":
-                table, data = study_table(plant, test, summary, tests)
+                table, data = study_table(plant, test, summary, tests, names)
                 section.blocks.append(table)
                 doc.data.setdefault("study", {})[plant] = data
+                judged, labels = judged_table(plant, test, summary, data, optima.get(plant, {}), names)
+                section.blocks += [optimum_paragraph(plant, optima.get(plant, {})), judged]
+                doc.data.setdefault("optimum", {})[plant] = {"optima": optima.get(plant, {}), "judged": labels}
             png = _overlay_png(test, result)
             if png is not None:
                 section.blocks.append(Figure(png, f"{plant}, {test.title}: every controller's output and command",
@@ -423,6 +495,7 @@ def write_bench(result: BenchResult, out_dir: Path, doc: Any = None) -> list[Pat
     data = {
         "config": config, "started_utc": result.started_utc, "wall_s": result.wall_s, "notes": result.plan.notes,
         "summary": doc.data["summary"], "study": {**study_nominal().to_dict(), "verdicts": doc.data.get("study", {})},
+        "optimum": doc.data.get("optimum", {}),
         "results": [{k: v for k, v in item.items() if k != "trace"} for item in result.results],
     }
     write_json(out_dir / "bench.json", data)

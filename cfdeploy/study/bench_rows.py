@@ -9,6 +9,8 @@
   holds (``cfdeploy.analysis.margin_search``).
 - ``study_table``: each controller's nominal M_p and t_s beside the study's
   (``cfdeploy.criteria.study_figures``), with the verdict.
+- ``judged_table`` and ``optimum_paragraph``: each controller's J beside J*
+  and J*_bound, and its label, judged by both (``cfdeploy.criteria.judgement``).
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from collections import Counter
 from typing import Any
 
 from cfdeploy.analysis.margin_search import PLANNER_NOT_DEFINED
+from cfdeploy.criteria.judgement import judge
 from cfdeploy.criteria.study_figures import WORSE_MARK, compare
-from cfdeploy.reporting.document import Cell, Table
+from cfdeploy.reporting.document import Cell, Paragraph, Table
 from cfdeploy.reporting.format import fmt
 from cfdeploy.study.study_tables import COMPARISON_COLUMNS, comparison_cells
 
@@ -81,8 +84,11 @@ def _mean(spread: Any) -> float | None:
     return spread.mean if spread.mean is not None and spread.n == spread.of else None
 
 
-def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], tests: list[Any]) -> tuple[Table, dict[str, Any]]:
-    """The nominal test's M_p and t_s beside the study's, a row per controller; and the same for bench.json."""
+def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], tests: list[Any],
+                names: dict[str, str] | None = None) -> tuple[Table, dict[str, Any]]:
+    """The nominal test's M_p and t_s beside the study's, a row per controller (``names``: its row's name, default its
+    own); and the same for bench.json."""
+    names = names or {}
     others = [t for t in tests if t.plant == plant and t.vehicle == nominal.vehicle and t.key != nominal.key]
     rows, data = [], {}
     for controller, row in summary.get(nominal.key, {}).items():
@@ -93,9 +99,60 @@ def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str,
                 k, n = other["stable"]
                 holds[test.scenario] = k == n
         item = compare(plant, controller, _mean(row["M_p"]), _mean(row["t_s"]), holds)
-        cells = comparison_cells(item, fmt)
+        cells = comparison_cells(item, fmt, names.get(controller))
         worse = item.verdict is not None and not item.verdict.within
         rows.append([*cells[:-1], Cell(cells[-1], worse)])
         data[controller] = item.to_dict()
     note = f"The study's figures, the bound and {WORSE_MARK}: see Setup."
     return Table(f"{plant}, {nominal.title}: ours beside the study's", COMPARISON_COLUMNS, rows, note), data
+
+
+def optimum_paragraph(plant: str, optima: dict[str, dict[str, Any]]) -> Paragraph:
+    """The plant's J* (and its optimal response's M_p and t_s), and J*_bound within each learned algorithm's study bound;
+    or why there is none. ``optima``: name ("" for J*, else the algorithm) -> the optimum job's summary."""
+    best = optima.get("")
+    if best is None or best.get("error") or best.get("J") is None:
+        why = (best or {}).get("error") or (best or {}).get("solver") or "not solved"
+        return Paragraph(f"{plant}: J* left out: {why}.")
+    bounds = []
+    for name, item in optima.items():
+        if not name:
+            continue
+        bound = item.get("bound") or {}
+        within = f"M_p <= {fmt(bound.get('max_overshoot_pct'))} %, t_s <= {fmt(bound.get('max_settling_s'))} s"
+        value = fmt(item["J"]) if item.get("J") is not None else f"none ({item.get('error') or item.get('solver')})"
+        bounds.append(f"{name} ({within}) {value}")
+    return Paragraph(f"{plant}: J* = {fmt(best['J'])}, the lowest J (training cost) any input within the plant's bounds "
+                     f"achieves on the nominal test; the optimal response overshoots by M_p {fmt(best.get('M_p'))} % "
+                     f"(M_u {fmt(best.get('M_u'))} %) and settles in t_s {fmt(best.get('t_s'))} s. J*_bound, the lowest J "
+                     f"within each algorithm's study bound: " + ("; ".join(bounds) or "-") + ".")
+
+
+def judged_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], verdicts: dict[str, Any],
+                 optima: dict[str, dict[str, Any]], names: dict[str, str] | None = None) -> tuple[Table, dict[str, Any]]:
+    """J, J/J*, J*_bound and the label of each controller on the nominal test, judged by both; and the same for bench.json.
+
+    ``verdicts``: the study table's data (controller -> its comparison's dict); ``optima``: as ``optimum_paragraph``'s.
+    """
+    names = names or {}
+    best = optima.get("", {})
+    J_star = best.get("J")
+    rows, data = [], {}
+    for controller, row in summary.get(nominal.key, {}).items():
+        spread = row.get("J")
+        J = _mean(spread) if spread is not None else None
+        verdict = (verdicts.get(controller) or {}).get("verdict")
+        within = None if verdict is None else verdict == "within"
+        bounded = optima.get(controller)
+        J_bound = None if bounded is None else bounded.get("J")
+        if bounded is None:  # the LQI, or a controller the study has no figure of: J/J* only
+            judgement = judge(None, J, J_star, None)
+        else:
+            judgement = judge(within, J, J_star, J_bound)
+        rows.append([names.get(controller, controller), fmt(J), fmt(judgement.ratio), fmt(J_bound), fmt(judgement.bound_ratio),
+                     Cell(judgement.label or "-", judgement.label == "dominated")])
+        data[controller] = judgement.to_dict()
+    columns = ["controller", "J", "J/J*", "J*_bound", "J/J*_bound", "judged by both"]
+    note = (f"J* = {fmt(J_star)}. J*_bound: within the study's bound for that algorithm; '-': the LQI, or no figure of the "
+            "study's to bound it. Judged by both: see Setup.")
+    return Table(f"{plant}, {nominal.title}: J (training cost) beside J*, judged by both", columns, rows, note), data

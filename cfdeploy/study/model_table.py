@@ -8,10 +8,12 @@ from pathlib import Path
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.controllers.load import read_card, trained_models_dir
 from cfdeploy.criteria.acceptance import acceptance
+from cfdeploy.criteria.judgement import LABEL_LEGEND, PlantOptima, plant_optima
 from cfdeploy.criteria.model_runs import ModelRuns
-from cfdeploy.criteria.study_figures import other_tests, study_comparison
+from cfdeploy.criteria.study_figures import STUDY_LQI, figure_name, other_tests, study_comparison
 from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.reporting.format import fmt
+from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.simulate import default_profile
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, margin_summary, margin_text
 from cfdeploy.study.realistic_table import NOTES, notes_section, realistic_section
@@ -22,16 +24,42 @@ ALGORITHM_ORDER = ("lqi", "ddpg", "td3", "ppo", "tdmpc2")
 PLANNER_SUFFIX = ".planner.onnx"  # a TD-MPC2 planner graph: the companion of a controller, not one itself
 
 
+def order_key(stem: str) -> tuple[float, str]:
+    """Where a shipped controller's row goes: ALGORITHM_ORDER, the LQI on the study's weights beside the plant's own LQI."""
+    if stem == STUDY_LQI:
+        return (ALGORITHM_ORDER.index("lqi") + 0.5, stem)
+    return (ALGORITHM_ORDER.index(stem) if stem in ALGORITHM_ORDER else 99, stem)
+
+
 def shipped_models(root: Path | None = None) -> dict[str, list[Path]]:
     """The controllers in trained_models/ per plant, in ALGORITHM_ORDER (planner graphs left out)."""
     root = root or trained_models_dir()
     found: dict[str, list[Path]] = {}
     for plant in PLANTS:
         controllers = (p for p in (root / plant).glob("*.onnx") if not p.name.endswith(PLANNER_SUFFIX))
-        paths = sorted(controllers, key=lambda p: (ALGORITHM_ORDER.index(p.stem) if p.stem in ALGORITHM_ORDER else 99, p.stem))
+        paths = sorted(controllers, key=lambda p: order_key(p.stem))
         if paths:
             found[plant] = paths
     return found
+
+
+def has_study_lqi(paths: list[Path]) -> bool:
+    """An LQI on the study's weights ships beside the plant's own (the Crazyflie: lqi.onnx is its flight LQI)."""
+    return any(p.stem == STUDY_LQI for p in paths)
+
+
+def row_name(stem: str, study_lqi_beside: bool) -> str:
+    """A controller's row: its file's stem, the two LQIs of a plant that ships both named by their weights."""
+    if stem == STUDY_LQI:
+        return "lqi (study weights)"
+    if stem == "lqi" and study_lqi_beside:
+        return "lqi (flight weights)"
+    return stem
+
+
+def flies(stem: str) -> bool:
+    """Whether a shipped controller is one to fly (the realistic vehicle's table): not the LQI on the study's weights."""
+    return stem != STUDY_LQI
 
 
 def catalog_markdown(root: Path | None = None) -> str:
@@ -55,10 +83,15 @@ def catalog_markdown(root: Path | None = None) -> str:
         "",
         "Each plant's nominal test is set beside the study's own figures (\"beside the study\"). " + bound_note(),
         "",
+        LABEL_LEGEND,
+        "",
+        STUDY_LQI_NOTE,
+        "",
         f"Generated {_dt.date.today().isoformat()}.",
     ]
     for plant, paths in shipped_models(root).items():
         spec = PLANTS[plant].spec
+        both = has_study_lqi(paths)
         tests = ["nominal", *other_tests(plant)]
         runs = {path: ModelRuns(path, plant) for path in paths}  # the nominal row is also an acceptance check: run once
         lines += ["", f"## {plant}: {spec.title}", ""]
@@ -73,7 +106,7 @@ def catalog_markdown(root: Path | None = None) -> str:
                 row = [margin_text(margins, k) if margins and k in ("GM_dB", "DM_s") else fmt((metrics.overall or {}).get(k))
                        for k in METRIC_KEYS]
                 response = response_label(metrics.status, metrics.stable, metrics.settled)
-                lines.append(f"| {path.stem} | " + " | ".join(row) + f" | {response} |")
+                lines.append(f"| {row_name(path.stem, both)} | " + " | ".join(row) + f" | {response} |")
             lines.append("")
         lines += study_lines(plant, paths, runs, tests[1:])
         lines += ["### acceptance and training", "", "| controller | acceptance | steps | seed | wall time [s] | parity error | trained with |",
@@ -90,28 +123,61 @@ def catalog_markdown(root: Path | None = None) -> str:
                 seed = f"{before.get('seed', '-')}, then {seed}"
                 wall = f"{before.get('wall_time_s', '-')} + {wall}"
             lines.append(
-                f"| {path.stem} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
+                f"| {row_name(path.stem, both)} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
                 f"{training.get('library', training.get('method', '-'))}"
                 f"{', warm-started from the ' + training['warm_start']['controller'].upper() if training.get('warm_start') else ''} |"
             )
         if plant == "crazyflie":
-            lines += realistic_section(paths)
+            lines += realistic_section([p for p in paths if flies(p.stem)])
     lines += notes_section(root)
     return "\n".join(lines) + "\n"
 
 
+def optima_of(plant: str) -> tuple[PlantOptima | None, str | None]:
+    """J* and the study's bounds' J*_bound of ``plant`` (solved once a process), or None and why (CasADi missing, say)."""
+    try:
+        return plant_optima(plant), None
+    except BadInput as exc:
+        return None, str(exc)
+
+
+def optimum_line(optima: PlantOptima | None, why: str | None) -> str:
+    """The plant's J* and its optimal response's M_p and t_s, in one sentence; or why it is left out."""
+    if optima is None:
+        return f"J* left out: {why}."
+    overall = optima.best.metrics()["overall"]
+    bounds = "; ".join(f"{algo} {fmt(optima.J_star_bound(algo))}" for algo in optima.bounds)
+    return (f"J* = {fmt(optima.J_star)}: the lowest J any input within the plant's bounds achieves on this test; its response "
+            f"overshoots by M_p {fmt(overall['M_p'])} % and settles in t_s {fmt(overall['t_s'])} s (docs/optimum.md). "
+            f"J*_bound within each algorithm's study bound: {bounds or '-'}.")
+
+
 def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], others: list[str]) -> list[str]:
-    """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, and the verdict."""
+    """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, the verdict, and
+    J beside J* with the label of each learned controller (judged by both)."""
     held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
-    columns = [*COMPARISON_COLUMNS, "J (training cost)", "integral of e at the end"]
+    both = has_study_lqi(paths)
+    optima, why = optima_of(plant)
+    columns = [*COMPARISON_COLUMNS, "J (training cost)", "J/J*", "integral of e at the end", "judged by both"]
     lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
              "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for path in paths:
-        item = study_comparison(plant, path.stem, runs[path], others, margins=True)
+        item = study_comparison(plant, path.stem, runs[path], others, margins=True, beside_study_lqi=both)
         cost = training_cost(plant, runs[path].result(scenario="nominal"))
-        cost_cells = ["-", "-"] if cost is None else [fmt(cost.J), fmt(cost.integral_e_end)]
-        lines.append("| " + " | ".join([*comparison_cells(item, fmt), *cost_cells]) + " |")
-    return [*lines, "", COST_NOTE, ""]
+        J = None if cost is None else cost.J
+        within = None if item.verdict is None else item.verdict.within
+        judged = optima.judge(figure_name(path.stem, both) or path.stem, within, J) if optima is not None else None
+        cost_cells = ["-", "-", "-"] if cost is None else [fmt(cost.J), fmt(judged.ratio if judged else None), fmt(cost.integral_e_end)]
+        label = judged.label if judged is not None and judged.label else "-"
+        lines.append("| " + " | ".join([*comparison_cells(item, fmt, row_name(path.stem, both)), *cost_cells, label]) + " |")
+    return [*lines, "", optimum_line(optima, why), "", COST_NOTE, ""]
+
+
+STUDY_LQI_NOTE = ("The Crazyflie ships two LQIs: 'lqi (flight weights)', lqi.onnx, the one that flies (cfdeploy fly --policy "
+                  "lqi, the realistic vehicle's table, the flight targets' reference IACER), designed on the flight weights; "
+                  "and 'lqi (study weights)', lqi_study.onnx, designed on the study's weights (identified from its LQI row), "
+                  "which is set beside the study's LQI and is unfit to fly (it fails the acceptance of a Crazyflie controller: "
+                  "it saturates its thrust on every step).")
 
 
 COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/criteria/training_cost.py): the "

@@ -13,13 +13,14 @@ from cfdeploy.criteria.study_figures import WORSE_MARK, Comparison, StudyTable, 
 COMPARISON_COLUMNS = ["controller", "M_p ours", "M_p study", "t_s ours", "t_s study", "other tests", "vs the study"]
 
 
-def comparison_cells(item: Comparison, fmt: Any) -> list[str]:
-    """A row of the comparison table as text (``fmt`` writes a number); the verdict last, marked where ours is worse."""
+def comparison_cells(item: Comparison, fmt: Any, name: str | None = None) -> list[str]:
+    """A row of the comparison table as text (``fmt`` writes a number; ``name`` the row's, default the controller's);
+    the verdict last, marked where ours is worse."""
     study = item.study
     failed = [test for test, ok in item.holds.items() if not ok]
     holds = ("NOT held: " + ", ".join(failed)) if failed else ("held" if item.holds else "-")
     text = "-" if item.verdict is None else item.verdict.cell
-    return [item.controller, fmt(item.M_p), fmt(study.M_p) if study else "-", fmt(item.t_s), fmt(study.t_s) if study else "-", holds, text]
+    return [name or item.controller, fmt(item.M_p), fmt(study.M_p) if study else "-", fmt(item.t_s), fmt(study.t_s) if study else "-", holds, text]
 
 
 def bound_note(table: StudyTable | None = None) -> str:

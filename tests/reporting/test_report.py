@@ -86,6 +86,25 @@ def test_one_run_as_markdown_with_its_plot_beside_it(runs, tmp_path):
     assert "| robustness: |" in text and "| GM_dB | 32.5" in text and "empirical margins" in text
 
 
+def test_a_nominal_run_is_reported_with_J_over_J_star_and_the_optimum_beside_it(runs, tmp_path):
+    out = tmp_path / "j" / "one.md"
+    proc = cfdeploy("report", runs / "nmp", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    text = out.read_text()
+    line = next(line for line in text.splitlines() if line.startswith("J (training cost)"))
+    J, ratio = (float(x) for x in re.match(r"J \(training cost\) ([\d.]+), J/J\* ([\d.]+): J\* = 3.066", line).groups())
+    assert ratio == pytest.approx(J / 3.0662, rel=1e-3) and J > 100  # the LQI: designed for another integral
+    assert "J/J*" in proc.stdout
+
+
+def test_a_run_that_is_not_a_nominal_benchmark_has_no_J_star(runs, tmp_path):
+    noisy = sim(tmp_path / "noisy", "--plant", "nmp", "--controller", "lqi", "--no-margins", "--noise", "0.05")
+    for run in (noisy, runs / "nmp"):  # a perturbed run; and a run beside another (the optimum is one run's)
+        proc = cfdeploy("report", *([run] if run == noisy else [run, noisy]), "--out", tmp_path / f"{run.name}.md")
+        assert proc.returncode == 0, proc.stderr
+        assert "J/J*" not in (tmp_path / f"{run.name}.md").read_text()
+
+
 # -- a run beside another ------------------------------------------------------------------------------
 
 

@@ -68,8 +68,12 @@ def test_shipped_model_loads_and_passes_its_plants_acceptance(path):
     assert math.isfinite(controller.act([0.0] * len(controller.card.observations)))
     checks = acceptance(path, plant)
     failed = [f"{c.name}: {c.reason}" for c in checks if not c.passed]
-    assert not failed, failed
     assert len(checks) == (4 if plant == "crazyflie" else 1)
+    if path.stem == "lqi_study":  # the Crazyflie's LQI on the study's weights, shipped to compare, unfit to fly
+        assert controller.card.cost["weights"] == "study"
+        assert failed and any(c.passed for c in checks if c.name == "multistep"), failed  # it tracks the study's test
+        return
+    assert not failed, failed
 
 
 def test_session_is_set_for_latency():

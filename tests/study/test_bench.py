@@ -76,12 +76,17 @@ def test_the_default_bench_covers_the_study():
     shipped = shipped_models()
     for plant, paths in shipped.items():
         for path in paths:
+            if plant == "crazyflie" and path.stem == "lqi":  # the flight LQI flies the realistic vehicle's test
+                assert ("crazyflie/nominal/multistep/realistic", "lqi", 0) in runs
+                continue
             assert (f"{plant}/nominal/{'multistep' if plant == 'crazyflie' else 'step'}", path.stem, 0) in runs
     assert ("auv/operational/step", "lqi", 4) in runs  # the AUV's operational test, 5 seeds
     assert ("crazyflie/nominal/multistep/realistic", "td3", 4) in runs  # the realistic vehicle
     assert ("crazyflie/nominal/multistep", "td3", 1) not in runs  # noise-free tests run once
     margins = [j for j in the_plan.jobs if j.kind == "margins"]
-    assert len(margins) == sum(len(p) for p in shipped.values()) + len(shipped.get("crazyflie", []))
+    # A margin job per controller and model it runs on: the Crazyflie's learned ones on both, its two LQIs on one each.
+    learned = [p for p in shipped.get("crazyflie", []) if p.stem not in ("lqi", "lqi_study")]
+    assert len(margins) == sum(len(p) for p in shipped.values()) + len(learned)
     assert the_plan.jobs[0].cost >= the_plan.jobs[-1].cost  # the longest first
 
 
