@@ -176,8 +176,9 @@ def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], othe
 STUDY_LQI_NOTE = ("The Crazyflie ships two LQIs: 'lqi (flight weights)', lqi.onnx, the one that flies (cfdeploy fly --policy "
                   "lqi, the realistic vehicle's table, the flight targets' reference IACER), designed on the flight weights; "
                   "and 'lqi (study weights)', lqi_study.onnx, designed on the study's weights (identified from its LQI row), "
-                  "which is set beside the study's LQI and is unfit to fly (it fails the acceptance of a Crazyflie controller: "
-                  "it saturates its thrust on every step).")
+                  "which is set beside the study's LQI and is unfit to fly (it saturates its thrust on every step, and fails a "
+                  "Crazyflie controller's acceptance: unstable on the 1 m step, and with the mass at -/+20 %, 20 ms delay "
+                  "and noise).")
 
 
 COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/criteria/training_cost.py): the "
