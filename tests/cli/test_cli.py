@@ -77,7 +77,7 @@ def test_manifest_says_what_ran(nmp_run):
     assert manifest["scenario"]["name"] == "nominal"
     assert manifest["controller"]["algorithm"] == "lqi"
     assert len(manifest["controller"]["card_sha256"]) == 64
-    assert manifest["controller"]["card"]["cost"] == {"Q": [0.0, 0.0, 1.0], "R": 1.0}
+    assert manifest["controller"]["card"]["cost"] == {"Q": [0.0, 0.0, 1.0], "R": 1.0, "weights": "study"}
     assert manifest["loop"]["clock"] == "simulated" and manifest["loop"]["rate_hz"] == 10.0
     assert manifest["profile"]["steps"] == [[0.0, 1.0]]
     assert "numpy" in manifest["backend"]["versions"]

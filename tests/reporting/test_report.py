@@ -173,9 +173,10 @@ def test_a_flight_beside_its_simulation(flight_and_sim, tmp_path):
 
 @pytest.mark.slow
 def test_several_runs_one_column_each_and_the_spread_of_repeats(tmp_path):
-    paths = [sim(tmp_path / f"s{seed}", "--plant", "crazyflie", "--scenario", "perturbed", "--no-margins", "--seed", str(seed))
-             for seed in range(3)]
-    other = sim(tmp_path / "nominal", "--plant", "crazyflie", "--no-margins")
+    # The flight LQI's weights: the study's make an LQI that the perturbed test's 20 ms delay destabilises.
+    flight = ("--plant", "crazyflie", "--Q", "5,0.5,10", "--R", "20", "--no-margins")
+    paths = [sim(tmp_path / f"s{seed}", *flight, "--scenario", "perturbed", "--seed", str(seed)) for seed in range(3)]
+    other = sim(tmp_path / "nominal", *flight)
     proc = cfdeploy("report", *paths, other, "--out", tmp_path / "all.md")
     assert proc.returncode == 0, proc.stderr
     text = (tmp_path / "all.md").read_text()
