@@ -26,6 +26,7 @@ from cfdeploy.session.simulate import SimConfig, prepare
 from cfdeploy.vehicles.plant import PlantBackend
 from sim.perturbations import InputDelay, InputGain, compose
 from sim.plants.base import LinearModel, LinearPlant, PlantSpec, signal_rows
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
 ERROR_ONLY = (ObservationSpec("e", "error", "-"),)
 
@@ -133,7 +134,8 @@ def test_crazyflie_lqi_linear_margins_equal_the_hand_built_loop() -> None:
 
 @pytest.mark.slow
 def test_crazyflie_lqi_linear_and_empirical_margins_agree() -> None:
-    margins = margin_tests(prepare(SimConfig(plant="crazyflie")))
+    # The flight LQI's weights: on the study's its multi-step runs into the thrust bound, where no linear margin holds.
+    margins = margin_tests(prepare(SimConfig(plant="crazyflie", Q=list(FLIGHT_Q), R=FLIGHT_R)))
     linear, empirical = margins["linear"], margins["empirical"]
     assert linear["stable"] and empirical["stable"]
     assert not empirical["GM_at_limit"] and not empirical["DM_at_limit"]

@@ -27,6 +27,7 @@ from cfdeploy.controllers.onnx_io import CARD_KEY, OPSET, attach_card, card_of, 
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.criteria.acceptance import acceptance
 from sim.plants import PLANTS, make_plant
+from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
 # At collection time: models shipped later are covered too. A TD-MPC2 planner graph is its controller's companion.
 SHIPPED = sorted(p for p in MODELS.glob("*/*.onnx") if not p.name.endswith(".planner.onnx"))
@@ -91,9 +92,13 @@ def test_session_is_set_for_latency():
 @pytest.mark.slow
 def test_exported_lqi_runs_as_the_python_lqi(plant, tmp_path):
     py, ox = tmp_path / "python", tmp_path / "onnx"
-    proc = cfdeploy("sim", "--plant", plant, "--controller", "lqi", "--out", py)
+    # The Crazyflie's lqi.onnx is its flight LQI, on the flight weights (the study's saturate on every step, where
+    # float32 rounding of the command is carried on by a loop at the edge of its stability).
+    weights = ("--Q", ",".join(str(q) for q in FLIGHT_Q), "--R", str(FLIGHT_R)) if plant == "crazyflie" else ()
+    proc = cfdeploy("sim", "--plant", plant, "--controller", "lqi", *weights, "--out", py)
     assert proc.returncode == 0, proc.stderr
-    proc = cfdeploy("sim", "--policy", MODELS / plant / "lqi.onnx", "--out", ox)
+    exported = MODELS / plant / "lqi.onnx"
+    proc = cfdeploy("sim", "--policy", exported, "--out", ox)
     assert proc.returncode == 0, proc.stderr
 
     # Tick by tick: the ONNX graph runs in float32, so the command may differ by a few roundings of
@@ -102,7 +107,7 @@ def test_exported_lqi_runs_as_the_python_lqi(plant, tmp_path):
     assert list(log_py.columns) == list(log_ox.columns) and len(log_py) == len(log_ox)
     u = next(c for c in log_py.columns if c.startswith("u ["))
     y = next(c for c in log_py.columns if c.startswith("y ["))
-    K = np.asarray(read_card(MODELS / plant / "lqi.onnx").training["K"])
+    K = np.asarray(read_card(exported).training["K"])
     obs = log_py[[c for c in log_py.columns if c.startswith("obs.")]].to_numpy()
     u_tol = 4 * EPS32 * float(np.max(np.abs(obs) @ np.abs(K)))
     assert np.max(np.abs(log_py[u] - log_ox[u])) <= u_tol

@@ -226,6 +226,9 @@ def test_early_stopping_judges_each_plant_and_algorithm_against_its_own_trials()
 def _figures(path: Path) -> dict:
     data = json.loads(path.read_text())
     results = [{k: v for k, v in item.items() if k != "wall_s"} for item in data["results"]]
+    for item in results:  # an optimum's solve time is timing, as a job's wall time
+        if "optimum" in item:
+            item["optimum"] = {k: v for k, v in item["optimum"].items() if k != "solve_s"}
     return {"summary": data["summary"], "results": results, "notes": data["notes"]}
 
 
@@ -238,7 +241,7 @@ def test_bench_on_ray_gives_the_figures_of_the_process_pool(tmp_path, ray_head):
     assert on_ray.returncode == 0 and pooled.returncode == 0, (on_ray.stderr, pooled.stderr)
     assert f"as Ray tasks on {ray_head}" in on_ray.stderr and "on 2 worker process(es)" in pooled.stderr
     ray_figures, pool_figures = _figures(tmp_path / "ray" / "bench.json"), _figures(tmp_path / "pool" / "bench.json")
-    assert len(ray_figures["results"]) == 8  # 2 controllers: nominal, perturbed x 2 seeds, margins
+    assert len(ray_figures["results"]) == 10  # 2 controllers: nominal, perturbed x 2 seeds, margins; J*, TD3's J*_bound
     assert ray_figures == pool_figures
 
 

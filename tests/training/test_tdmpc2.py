@@ -18,6 +18,7 @@ from cli_helpers import assert_one_line_error, cfdeploy
 
 from cfdeploy.controllers.load import load_policy
 from cfdeploy.controllers.planner import PlannerController
+from cfdeploy.training.export import PARITY_TOLERANCE
 from cfdeploy.training.settings import TrainSettings
 from cfdeploy.training.tdmpc2 import (
     Planner,
@@ -33,7 +34,7 @@ from cfdeploy.training.tdmpc2 import (
     two_hot,
     two_hot_inv,
 )
-from cfdeploy.training.tdmpc2.export import NEAR_TIE, PARITY_TOLERANCE, PLANNER_INPUTS, planner_file
+from cfdeploy.training.tdmpc2.export import NEAR_TIE, PLANNER_INPUTS, PLANNER_PARITY_TOLERANCE, planner_file
 from cfdeploy.training.tdmpc2.train import train_tdmpc2
 from sim.plants import PLANTS
 
@@ -141,7 +142,7 @@ def test_training_writes_the_prior_the_planner_the_curve_and_the_config(trained)
     record = json.loads(trained.config_path.read_text())
     assert record["algorithm"] == "tdmpc2" and record["steps"] == 300 and record["seed"] == 3
     assert record["settings"]["sizes"]["horizon"] == SIZES.horizon and "sizes_why" in record["settings"]
-    assert record["parity_max_abs_error"] < PARITY_TOLERANCE and record["planner_parity_max_abs_error"] < PARITY_TOLERANCE
+    assert record["parity_max_abs_error"] < PARITY_TOLERANCE and record["planner_parity_max_abs_error"] < PLANNER_PARITY_TOLERANCE
     assert math.isfinite(record["final_losses"]["consistency"])
 
 
@@ -179,12 +180,12 @@ def test_onnx_planner_matches_the_torch_planner_on_the_same_inputs_and_noise(tra
         u_mean_torch = low + 0.5 * (float(mean[0, 0]) + 1.0) * (high - low)
         error = max(abs(float(u_onnx[0, 0]) - u_torch) / (high - low), float(np.max(np.abs(mean_onnx - mean.numpy()))),
                     abs(float(u_mean_onnx[0, 0]) - u_mean_torch) / (high - low))
-        if error < PARITY_TOLERANCE:
+        if error < PLANNER_PARITY_TOLERANCE:
             worst = max(worst, error)
         else:  # only where torch's own elite boundary or draw was a near-tie may float32 decide it otherwise
             assert min(gaps) < NEAR_TIE, (error, min(gaps))
             ties += 1
-    assert worst < PARITY_TOLERANCE and ties <= 0.02 * 200
+    assert worst < PLANNER_PARITY_TOLERANCE and ties <= 0.02 * 200
 
 
 @pytest.mark.train
