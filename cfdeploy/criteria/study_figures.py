@@ -29,6 +29,7 @@ settles has no t_s and is worse.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -39,10 +40,11 @@ from sim.scenarios import SCENARIOS
 
 DATA = Path(__file__).parent / "data" / "study_nominal.json"
 LEARNED = ("ddpg", "td3", "ppo", "tdmpc2")
-# An LQI designed on the study's weights, shipped beside a plant's own LQI where that one is designed on other weights
-# (the Crazyflie's: lqi.onnx is the flight LQI, on the flight weights): it, not the plant's own, is set beside the
-# study's LQI figures.
-STUDY_LQI = "lqi_study"
+ALGORITHMS = ("lqi", *LEARNED)
+# A study controller: <algo>_study.onnx, designed or trained on the study's weights, shipped beside a plant's own
+# <algo>.onnx where that one is on other weights (the Crazyflie's flight controllers, on the flight weights). It, not
+# the plant's own, is set beside the study's figures for its algorithm.
+STUDY_SUFFIX = "_study"
 WORSE_MARK = "✗"  # before the verdict of a controller worse than the study's
 
 
@@ -151,36 +153,68 @@ class Comparison:
                 **(self.verdict.to_dict() if self.verdict is not None else {"verdict": None, "reasons": ["the study has no figure"]})}
 
 
-def figure_name(controller: str, beside_study_lqi: bool = False) -> str | None:
-    """Which of the study's figures ``controller`` (a shipped file's stem) is set beside: its own; the study's LQI's for
-    the LQI on the study's weights (``STUDY_LQI``); none for a plant's own LQI where that one ships beside it
-    (``beside_study_lqi``: the Crazyflie's flight LQI, on other weights)."""
-    if controller == STUDY_LQI:
-        return "lqi"
-    if controller == "lqi" and beside_study_lqi:
+def study_twin(stem: str) -> str:
+    """The file stem of the study controller of ``stem``'s algorithm.
+
+    >>> study_twin("ppo")
+    'ppo_study'
+    """
+    return stem + STUDY_SUFFIX
+
+
+def twin_of(stem: str) -> str | None:
+    """The algorithm whose study controller ``stem`` (a shipped file's stem) is; None where it is not one.
+
+    >>> twin_of("lqi_study"), twin_of("ppo")
+    ('lqi', None)
+    """
+    if not stem.endswith(STUDY_SUFFIX):
+        return None
+    algorithm = stem[: -len(STUDY_SUFFIX)]
+    return algorithm if algorithm in ALGORITHMS else None
+
+
+def study_twins(stems: Iterable[str]) -> frozenset[str]:
+    """The algorithms among ``stems`` (a plant's shipped files' stems) that ship a study controller, ``<algo>_study``:
+    for each, that one is set beside the study's figures, and ``<algo>`` itself, where it ships, is a flight controller.
+
+    >>> sorted(study_twins(["lqi", "lqi_study", "ppo", "ppo_study", "td3"]))
+    ['lqi', 'ppo']
+    """
+    return frozenset(algorithm for algorithm in map(twin_of, stems) if algorithm is not None)
+
+
+def figure_name(controller: str, twins: Collection[str] = ()) -> str | None:
+    """Which of the study's figures ``controller`` (a shipped file's stem) is set beside: its own; its algorithm's for a
+    study controller (``ppo_study``: the study's PPO); none for a plant's own controller of an algorithm in ``twins``
+    (``study_twins``: the Crazyflie's flight controller, on other weights, where the study controller ships beside it)."""
+    algorithm = twin_of(controller)
+    if algorithm is not None:
+        return algorithm
+    if controller in twins:
         return None
     return controller
 
 
 def compare(plant: str, controller: str, M_p: float | None, t_s: float | None, holds: dict[str, bool],
-            table: StudyTable | None = None, beside_study_lqi: bool = False) -> Comparison:
+            table: StudyTable | None = None, twins: Collection[str] = ()) -> Comparison:
     """``controller``'s nominal M_p and t_s on ``plant`` beside the study's figure (``figure_name``), with its verdict."""
     table = table or study_nominal()
-    name = figure_name(controller, beside_study_lqi)
+    name = figure_name(controller, twins)
     study = None if name is None else table.figure(plant, name)
     return Comparison(controller, M_p, t_s, holds, study, None if study is None else verdict(table, study, M_p, t_s, holds))
 
 
 def study_comparison(plant: str, controller: str, runs: ModelRuns, others: list[str], margins: bool = False,
-                     beside_study_lqi: bool = False) -> Comparison:
+                     twins: Collection[str] = ()) -> Comparison:
     """The controller's nominal M_p and t_s and whether it held each of ``others`` (stable), against the study's figure.
 
     ``margins``: take the nominal figures from the run measured with margins (the table's), the same loop either way.
-    ``beside_study_lqi``: an LQI on the study's weights ships beside this plant's own LQI (``figure_name``).
+    ``twins``: the algorithms whose study controller ships beside this plant's own (``figure_name``).
     """
     overall = runs.metrics(scenario="nominal", margins=margins).overall or {}
     holds = {scenario: bool(runs.metrics(scenario=scenario, margins=False).stable) for scenario in others}
-    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds, beside_study_lqi=beside_study_lqi)
+    return compare(plant, controller, overall.get("M_p"), overall.get("t_s"), holds, twins=twins)
 
 
 def other_tests(plant: str) -> list[str]:

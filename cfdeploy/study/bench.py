@@ -17,7 +17,11 @@ table says how each test's runs ended (settled, not settled, unstable).
 
 Every shipped controller (trained_models/<plant>/*.onnx: LQI, DDPG, TD3, PPO,
 TD-MPC2, as far as each is shipped) runs every test of its plant through the
-one loop (``cfdeploy.session.simulate``). A test with noise (measurement noise, or
+one loop (``cfdeploy.session.simulate``); where the Crazyflie ships an
+algorithm's study controller (``ppo_study.onnx``: the reduced model, the
+study's weights) beside its flight controller (``ppo.onnx``), the study one
+runs the reduced model's tests and the flight one the realistic vehicle's
+(``runs_test``). A test with noise (measurement noise, or
 the realistic vehicle's estimator) runs once per seed and is reported as mean
 and sample standard deviation; a noise-free test runs once.
 
@@ -44,6 +48,7 @@ import math
 import os
 import platform
 import time
+from collections.abc import Collection
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -57,7 +62,7 @@ from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
 from cfdeploy.controllers.load import read_card
 from cfdeploy.criteria.judgement import LABEL_LEGEND, cached_optimum, study_bound
 from cfdeploy.criteria.optimum import check_defined
-from cfdeploy.criteria.study_figures import LEARNED, STUDY_LQI, study_nominal
+from cfdeploy.criteria.study_figures import LEARNED, figure_name, study_nominal, twin_of
 from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.record import write_json
 from cfdeploy.reporting.report import Document, Figure, Paragraph, Section, Table, Trace, overlay_png, write_document
@@ -65,7 +70,7 @@ from cfdeploy.runtime.errors import BadInput
 from cfdeploy.session.closed_loop import closed_loop, margin_tests
 from cfdeploy.session.simulate import SimConfig, default_profile, measure_run, prepare
 from cfdeploy.study.bench_rows import MARGIN_LEGEND, RESPONSE_LEGEND, judged_table, margin_summary, margin_text, optimum_paragraph, response_cell, study_table
-from cfdeploy.study.model_table import ALGORITHM_ORDER, STUDY_LQI_NOTE, has_study_lqi, order_key, row_name, shipped_models
+from cfdeploy.study.model_table import ALGORITHM_ORDER, on_study_weights, order_key, row_name, shipped_models, shipped_twins, study_twins_note
 from cfdeploy.study.ray_engine import cpu_count, ray_session, run_tasks
 from cfdeploy.study.study_tables import bound_note
 from sim.perturbations import MeasurementNoise
@@ -125,25 +130,29 @@ def bench_tests(plant: str) -> list[BenchTest]:
     return tests
 
 
-def runs_test(controller: str, test: BenchTest, study_lqi_beside: bool) -> bool:
-    """Whether ``controller`` runs ``test``: every one runs every test of its plant, except where a plant ships an LQI on
-    the study's weights beside its own (the Crazyflie): that one runs the reduced model's tests (the study's), and the
-    plant's own LQI (the flight LQI) the realistic vehicle's (a flight's dry run)."""
-    if controller == STUDY_LQI:
+def runs_test(controller: str, test: BenchTest, twins: Collection[str]) -> bool:
+    """Whether ``controller`` runs ``test``: every one runs every test of its plant, except the two of an algorithm in
+    ``twins`` (``shipped_twins``: the Crazyflie's that ship a study controller, ``ppo_study``, beside the flight one,
+    ``ppo``): the study controller runs the reduced model's tests (the study's), and the flight controller the realistic
+    vehicle's (a flight's dry run)."""
+    if twin_of(controller) is not None:
         return test.vehicle == "reduced"
-    if controller == "lqi" and study_lqi_beside:
+    if controller in twins:
         return test.vehicle == "realistic"
     return True
 
 
-def optimum_bounds(plant: str, controllers: list[str]) -> dict[str, Any]:
-    """The bounds the bench solves ``plant``'s optimum within: None (J*), and each learned controller's study bound."""
+def optimum_bounds(plant: str, controllers: list[str], twins: Collection[str] = ()) -> dict[str, Any]:
+    """The bounds the bench solves ``plant``'s optimum within: None (J*, under ""), and the study bound of each learned
+    algorithm of ``controllers`` set beside the study's figures (``figure_name``: ppo_study's is the PPO's), under its
+    algorithm's name."""
     table = study_nominal()
     bounds: dict[str, Any] = {"": None}
     for name in controllers:
-        figure = table.figure(plant, name) if name in LEARNED else None
+        algorithm = figure_name(name, twins)
+        figure = table.figure(plant, algorithm) if algorithm in LEARNED else None
         if figure is not None:
-            bounds[name] = study_bound(figure, table)
+            bounds[algorithm] = study_bound(figure, table)
     return bounds
 
 
@@ -217,7 +226,7 @@ def plan(config: BenchConfig) -> Plan:
         check_defined(plant)  # J* of its nominal test: a plant without one is refused before anything runs
     for plant in plants:
         paths = [p for p in shipped.get(plant, []) if not config.controllers or p.stem in config.controllers
-                 or (p.stem == STUDY_LQI and "lqi" in config.controllers)]  # lqi: both of a plant's LQIs
+                 or twin_of(p.stem) in config.controllers]  # ppo: both of a plant's PPOs, the flight and the study one
         missing = [a for a in ALGORITHM_ORDER if a not in {p.stem for p in shipped.get(plant, [])}]
         if missing:
             notes.append(f"{plant}: not shipped: {', '.join(missing)}")
@@ -225,16 +234,18 @@ def plan(config: BenchConfig) -> Plan:
             notes.append(f"{plant}: none of the controllers asked for is shipped; left out")
             continue
         controllers[plant] = [(p.stem, str(p)) for p in paths]
-        both = has_study_lqi(shipped.get(plant, []))
+        twins = shipped_twins(shipped.get(plant, []))
+        notes += [f"{plant}: {p.name} is a study controller, but its card is not on the study's weights (its cost's Q, R)"
+                  for p in paths if twin_of(p.stem) is not None and not on_study_weights(p)]
         plant_tests = bench_tests(plant)
         tests += plant_tests
         nominal = next(t for t in plant_tests if t.scenario == "nominal" and t.vehicle == "reduced")
-        for name, bound in optimum_bounds(plant, [c for c, _ in controllers[plant]]).items():
+        for name, bound in optimum_bounds(plant, [c for c, _ in controllers[plant]], twins).items():
             jobs.append(Job("optimum", nominal, name, "", bound=bound))
         for name, model in controllers[plant]:
             margin_done: set[tuple] = set()
             for test in plant_tests:
-                if not runs_test(name, test, both):
+                if not runs_test(name, test, twins):
                     continue
                 seeds = range(config.seeds) if test.noisy else range(1)
                 for seed in seeds:
@@ -440,8 +451,9 @@ def bench_document(result: BenchResult) -> Any:
                        "the mean ± the sample standard deviation over the seeds, and (k/n) says the metric exists in only k of "
                        "the n seeds (a step that did not settle has no t_s). 'response' says how the runs ended.")]
     setup += [Paragraph(RESPONSE_LEGEND), Paragraph(MARGIN_LEGEND), Paragraph(bound_note()), Paragraph(LABEL_LEGEND)]
-    if any(has_study_lqi([Path(m) for _, m in paths]) for paths in result.plan.controllers.values()):
-        setup.append(Paragraph(STUDY_LQI_NOTE.replace("the realistic vehicle's table", "the realistic vehicle's test here")))
+    crazyflie_twins = shipped_twins([Path(m) for _, m in result.plan.controllers.get("crazyflie", [])])
+    if crazyflie_twins:
+        setup.append(Paragraph(study_twins_note(crazyflie_twins, bench=True)))
     setup += [Paragraph(note) for note in result.plan.notes]
     doc.sections.append(Section("Setup", setup))
     optima: dict[str, dict[str, dict[str, Any]]] = {}
@@ -452,8 +464,8 @@ def bench_document(result: BenchResult) -> Any:
         tests = [t for t in result.plan.tests if t.plant == plant]
         if not tests:
             continue
-        both = has_study_lqi([Path(m) for _, m in result.plan.controllers.get(plant, [])])
-        names = {c: row_name(c, both) for c, _ in result.plan.controllers.get(plant, [])}
+        twins = shipped_twins([Path(m) for _, m in result.plan.controllers.get(plant, [])])
+        names = {c: row_name(c, twins) for c, _ in result.plan.controllers.get(plant, [])}
         doc.sections.append(Section(f"{plant}: {PLANTS[plant].spec.title}"))
         section = doc.sections[-1]
         for test in tests:
@@ -465,10 +477,10 @@ def bench_document(result: BenchResult) -> Any:
             section.blocks.append(Table(f"{plant}, {test.title} ({seeds})", ["controller", *METRIC_KEYS, "response"], rows,
                                         test.description))
             if test.scenario == "nominal" and test.vehicle == "reduced":
-                table, data = study_table(plant, test, summary, tests, names)
+                table, data = study_table(plant, test, summary, tests, names, twins)
                 section.blocks.append(table)
                 doc.data.setdefault("study", {})[plant] = data
-                judged, labels = judged_table(plant, test, summary, data, optima.get(plant, {}), names)
+                judged, labels = judged_table(plant, test, summary, data, optima.get(plant, {}), names, twins)
                 section.blocks += [optimum_paragraph(plant, optima.get(plant, {})), judged]
                 doc.data.setdefault("optimum", {})[plant] = {"optima": optima.get(plant, {}), "judged": labels}
             png = _overlay_png(test, result)

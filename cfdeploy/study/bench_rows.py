@@ -16,11 +16,12 @@
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Collection
 from typing import Any
 
 from cfdeploy.analysis.margin_search import PLANNER_NOT_DEFINED
 from cfdeploy.criteria.judgement import judge
-from cfdeploy.criteria.study_figures import WORSE_MARK, compare
+from cfdeploy.criteria.study_figures import WORSE_MARK, compare, figure_name
 from cfdeploy.reporting.document import Cell, Paragraph, Table
 from cfdeploy.reporting.format import fmt
 from cfdeploy.study.study_tables import COMPARISON_COLUMNS, comparison_cells
@@ -85,9 +86,10 @@ def _mean(spread: Any) -> float | None:
 
 
 def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], tests: list[Any],
-                names: dict[str, str] | None = None) -> tuple[Table, dict[str, Any]]:
+                names: dict[str, str] | None = None, twins: Collection[str] = ()) -> tuple[Table, dict[str, Any]]:
     """The nominal test's M_p and t_s beside the study's, a row per controller (``names``: its row's name, default its
-    own); and the same for bench.json."""
+    own; ``twins``: the algorithms whose study controller ships beside the plant's own, ``figure_name``); and the same
+    for bench.json."""
     names = names or {}
     others = [t for t in tests if t.plant == plant and t.vehicle == nominal.vehicle and t.key != nominal.key]
     rows, data = [], {}
@@ -98,7 +100,7 @@ def study_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str,
             if other is not None:
                 k, n = other["stable"]
                 holds[test.scenario] = k == n
-        item = compare(plant, controller, _mean(row["M_p"]), _mean(row["t_s"]), holds)
+        item = compare(plant, controller, _mean(row["M_p"]), _mean(row["t_s"]), holds, twins=twins)
         cells = comparison_cells(item, fmt, names.get(controller))
         worse = item.verdict is not None and not item.verdict.within
         rows.append([*cells[:-1], Cell(cells[-1], worse)])
@@ -129,10 +131,12 @@ def optimum_paragraph(plant: str, optima: dict[str, dict[str, Any]]) -> Paragrap
 
 
 def judged_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str, Any]]], verdicts: dict[str, Any],
-                 optima: dict[str, dict[str, Any]], names: dict[str, str] | None = None) -> tuple[Table, dict[str, Any]]:
+                 optima: dict[str, dict[str, Any]], names: dict[str, str] | None = None,
+                 twins: Collection[str] = ()) -> tuple[Table, dict[str, Any]]:
     """J, J/J*, J*_bound and the label of each controller on the nominal test, judged by both; and the same for bench.json.
 
-    ``verdicts``: the study table's data (controller -> its comparison's dict); ``optima``: as ``optimum_paragraph``'s.
+    ``verdicts``: the study table's data (controller -> its comparison's dict); ``optima``: as ``optimum_paragraph``'s
+    (a study controller, ppo_study, is judged by its algorithm's J*_bound: ``figure_name``, with ``twins``).
     """
     names = names or {}
     best = optima.get("", {})
@@ -143,7 +147,8 @@ def judged_table(plant: str, nominal: Any, summary: dict[str, dict[str, dict[str
         J = _mean(spread) if spread is not None else None
         verdict = (verdicts.get(controller) or {}).get("verdict")
         within = None if verdict is None else verdict == "within"
-        bounded = optima.get(controller)
+        algorithm = figure_name(controller, twins)
+        bounded = optima.get(algorithm) if algorithm else None  # optima[""] is J*'s, not a bound
         J_bound = None if bounded is None else bounded.get("J")
         if bounded is None:  # the LQI, or a controller the study has no figure of: J/J* only
             judgement = judge(None, J, J_star, None)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import datetime as _dt
+import math
+from collections.abc import Collection
 from pathlib import Path
 
 from cfdeploy.analysis.metrics import METRIC_KEYS, response_label
@@ -10,7 +12,7 @@ from cfdeploy.controllers.load import read_card, trained_models_dir
 from cfdeploy.criteria.acceptance import acceptance
 from cfdeploy.criteria.judgement import LABEL_LEGEND, PlantOptima, plant_optima
 from cfdeploy.criteria.model_runs import ModelRuns
-from cfdeploy.criteria.study_figures import STUDY_LQI, figure_name, other_tests, study_comparison
+from cfdeploy.criteria.study_figures import figure_name, other_tests, study_comparison, study_twin, study_twins, twin_of
 from cfdeploy.criteria.training_cost import training_cost
 from cfdeploy.reporting.format import fmt
 from cfdeploy.runtime.errors import BadInput
@@ -25,9 +27,11 @@ PLANNER_SUFFIX = ".planner.onnx"  # a TD-MPC2 planner graph: the companion of a 
 
 
 def order_key(stem: str) -> tuple[float, str]:
-    """Where a shipped controller's row goes: ALGORITHM_ORDER, the LQI on the study's weights beside the plant's own LQI."""
-    if stem == STUDY_LQI:
-        return (ALGORITHM_ORDER.index("lqi") + 0.5, stem)
+    """Where a shipped controller's row goes: ALGORITHM_ORDER, a study controller (``ppo_study``) just after the plant's
+    own controller of its algorithm."""
+    algorithm = twin_of(stem)
+    if algorithm is not None:
+        return (ALGORITHM_ORDER.index(algorithm) + 0.5, stem)
     return (ALGORITHM_ORDER.index(stem) if stem in ALGORITHM_ORDER else 99, stem)
 
 
@@ -43,28 +47,72 @@ def shipped_models(root: Path | None = None) -> dict[str, list[Path]]:
     return found
 
 
-def has_study_lqi(paths: list[Path]) -> bool:
-    """An LQI on the study's weights ships beside the plant's own (the Crazyflie: lqi.onnx is its flight LQI)."""
-    return any(p.stem == STUDY_LQI for p in paths)
+def shipped_twins(paths: list[Path]) -> frozenset[str]:
+    """The algorithms of which a plant ships a study controller, ``<algo>_study.onnx``, among ``paths`` (the Crazyflie:
+    beside its flight controllers, ``<algo>.onnx``, on the flight weights)."""
+    return study_twins(p.stem for p in paths)
 
 
-def row_name(stem: str, study_lqi_beside: bool) -> str:
-    """A controller's row: its file's stem, the two LQIs of a plant that ships both named by their weights."""
-    if stem == STUDY_LQI:
-        return "lqi (study weights)"
-    if stem == "lqi" and study_lqi_beside:
-        return "lqi (flight weights)"
+def row_name(stem: str, twins: Collection[str]) -> str:
+    """A controller's row: its file's stem; the two of an algorithm in ``twins`` (``shipped_twins``) named by their
+    weights, "ppo (study weights)" for ppo_study and "ppo (flight weights)" for ppo."""
+    algorithm = twin_of(stem)
+    if algorithm is not None:
+        return f"{algorithm} (study weights)"
+    if stem in twins:
+        return f"{stem} (flight weights)"
     return stem
 
 
 def flies(stem: str) -> bool:
-    """Whether a shipped controller is one to fly (the realistic vehicle's table): not the LQI on the study's weights."""
-    return stem != STUDY_LQI
+    """Whether a shipped controller is one to fly (the realistic vehicle's table): not a study controller."""
+    return twin_of(stem) is None
+
+
+def on_study_weights(path: Path) -> bool:
+    """Whether the model at ``path`` is on its plant's study weights: its card's cost names them ("weights": "study"),
+    or its Q and R are the plant's (a learned controller's card names no weights)."""
+    card = read_card(path)
+    if card.cost.get("weights") is not None:
+        return card.cost["weights"] == "study"
+    spec = PLANTS[card.plant].spec
+    Q, R = card.cost.get("Q"), card.cost.get("R")
+    return Q is not None and R is not None and len(Q) == len(spec.Q) and \
+        all(math.isclose(a, b, rel_tol=1e-9) for a, b in zip(Q, spec.Q)) and math.isclose(R, spec.R, rel_tol=1e-9)
+
+
+def study_twins_note(twins: Collection[str], bench: bool = False) -> str:
+    """What the Crazyflie's two kinds of controller are and how the tables (``bench``: the bench's) read them;
+    ``twins``: the algorithms it ships in both kinds."""
+    names = sorted(twins, key=ALGORITHM_ORDER.index)
+    if bench:
+        where = ("the study controller alone runs the reduced model's tests and is set beside the study's figures for its "
+                 "algorithm, the flight one alone the realistic vehicle's test")
+        alone = "that one runs every test and is set beside the study's figures"
+    else:
+        where = ("the study controller is the one set beside the study's figures for its algorithm, the flight one the "
+                 "one in the realistic vehicle's table")
+        alone = "that one is set beside the study's figures and is in the realistic vehicle's table"
+    text = ("The Crazyflie ships two kinds of controller. A flight controller, named by its algorithm alone (ppo.onnx), is "
+            "one to fly (cfdeploy fly --policy ppo): designed or trained on the flight weights, it is measured on the "
+            "realistic vehicle against the flight targets (the flight LQI's IACER is their reference). A study controller, "
+            "its algorithm's name with _study (ppo_study.onnx), is designed or trained on the reduced model with the study's "
+            "weights (identified from its LQI row), as the study's controllers were, and is not flown. Where an algorithm "
+            "ships both, the two are named by their weights, 'ppo (study weights)' and 'ppo (flight weights)': "
+            f"{where}. Where it ships only its flight controller, {alone}. Shipped in both kinds: "
+            f"{', '.join(study_twin(n) + '.onnx beside ' + n + '.onnx' for n in names)}.")
+    if "lqi" in names:
+        text += (" The LQI on the study's weights is unfit to fly: it saturates its thrust on every step, and fails a "
+                 "Crazyflie controller's acceptance (unstable on the 1 m step, and with the mass at -/+20 %, 20 ms delay "
+                 "and noise).")
+    return text
 
 
 def catalog_markdown(root: Path | None = None) -> str:
     """trained_models/README.md: every shipped controller's metrics per plant and test, and how it was trained."""
     root = root or trained_models_dir()
+    shipped = shipped_models(root)
+    crazyflie_twins = shipped_twins(shipped.get("crazyflie", []))
     lines = [
         "# Shipped controllers",
         "",
@@ -85,13 +133,12 @@ def catalog_markdown(root: Path | None = None) -> str:
         "",
         LABEL_LEGEND,
         "",
-        STUDY_LQI_NOTE,
-        "",
+        *([study_twins_note(crazyflie_twins), ""] if crazyflie_twins else []),
         f"Generated {_dt.date.today().isoformat()}.",
     ]
-    for plant, paths in shipped_models(root).items():
+    for plant, paths in shipped.items():
         spec = PLANTS[plant].spec
-        both = has_study_lqi(paths)
+        twins = shipped_twins(paths)
         tests = ["nominal", *other_tests(plant)]
         runs = {path: ModelRuns(path, plant) for path in paths}  # the nominal row is also an acceptance check: run once
         lines += ["", f"## {plant}: {spec.title}", ""]
@@ -106,7 +153,7 @@ def catalog_markdown(root: Path | None = None) -> str:
                 row = [margin_text(margins, k) if margins and k in ("GM_dB", "DM_s") else fmt((metrics.overall or {}).get(k))
                        for k in METRIC_KEYS]
                 response = response_label(metrics.status, metrics.stable, metrics.settled)
-                lines.append(f"| {row_name(path.stem, both)} | " + " | ".join(row) + f" | {response} |")
+                lines.append(f"| {row_name(path.stem, twins)} | " + " | ".join(row) + f" | {response} |")
             lines.append("")
         lines += study_lines(plant, paths, runs, tests[1:])
         lines += ["### acceptance and training", "", "| controller | acceptance | steps | seed | wall time [s] | parity error | trained with |",
@@ -123,7 +170,7 @@ def catalog_markdown(root: Path | None = None) -> str:
                 seed = f"{before.get('seed', '-')}, then {seed}"
                 wall = f"{before.get('wall_time_s', '-')} + {wall}"
             lines.append(
-                f"| {row_name(path.stem, both)} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
+                f"| {row_name(path.stem, twins)} | {verdict} | {steps} | {seed} | {wall} | {fmt(card.export.get('parity_max_abs_error'))} | "
                 f"{training.get('library', training.get('method', '-'))}"
                 f"{', warm-started from the ' + training['warm_start']['controller'].upper() if training.get('warm_start') else ''} |"
             )
@@ -156,29 +203,21 @@ def study_lines(plant: str, paths: list[Path], runs: dict[Path, ModelRuns], othe
     """The markdown lines of a plant's "beside the study" table: nominal M_p and t_s beside the study's, the verdict, and
     J beside J* with the label of each learned controller (judged by both)."""
     held = f"; other tests: {' and '.join(others)}, held where stable" if others else ""
-    both = has_study_lqi(paths)
+    twins = shipped_twins(paths)
     optima, why = optima_of(plant)
     columns = [*COMPARISON_COLUMNS, "J (training cost)", "J/J*", "integral of e at the end", "judged by both"]
     lines = [f"### beside the study (the nominal test's M_p and t_s{held})", "",
              "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     for path in paths:
-        item = study_comparison(plant, path.stem, runs[path], others, margins=True, beside_study_lqi=both)
+        item = study_comparison(plant, path.stem, runs[path], others, margins=True, twins=twins)
         cost = training_cost(plant, runs[path].result(scenario="nominal"))
         J = None if cost is None else cost.J
         within = None if item.verdict is None else item.verdict.within
-        judged = optima.judge(figure_name(path.stem, both) or path.stem, within, J) if optima is not None else None
+        judged = optima.judge(figure_name(path.stem, twins) or path.stem, within, J) if optima is not None else None
         cost_cells = ["-", "-", "-"] if cost is None else [fmt(cost.J), fmt(judged.ratio if judged else None), fmt(cost.integral_e_end)]
         label = judged.label if judged is not None and judged.label else "-"
-        lines.append("| " + " | ".join([*comparison_cells(item, fmt, row_name(path.stem, both)), *cost_cells, label]) + " |")
+        lines.append("| " + " | ".join([*comparison_cells(item, fmt, row_name(path.stem, twins)), *cost_cells, label]) + " |")
     return [*lines, "", optimum_line(optima, why), "", COST_NOTE, ""]
-
-
-STUDY_LQI_NOTE = ("The Crazyflie ships two LQIs: 'lqi (flight weights)', lqi.onnx, the one that flies (cfdeploy fly --policy "
-                  "lqi, the realistic vehicle's table, the flight targets' reference IACER), designed on the flight weights; "
-                  "and 'lqi (study weights)', lqi_study.onnx, designed on the study's weights (identified from its LQI row), "
-                  "which is set beside the study's LQI and is unfit to fly (it saturates its thrust on every step, and fails a "
-                  "Crazyflie controller's acceptance: unstable on the 1 m step, and with the mass at -/+20 %, 20 ms delay "
-                  "and noise).")
 
 
 COST_NOTE = ("J: the cost the learned controllers were trained to minimise, on this run (cfdeploy/criteria/training_cost.py): the "

@@ -11,9 +11,10 @@ import pytest
 from cli_helpers import assert_one_line_error, cfdeploy
 from repo_paths import MODELS
 
+from cfdeploy.criteria.study_figures import twin_of
 from cfdeploy.session.simulate import SimConfig, execute, prepare
 from cfdeploy.study.bench import BenchConfig, BenchTest, Job, plan, run_job
-from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models
+from cfdeploy.study.model_table import ALGORITHM_ORDER, shipped_models, shipped_twins
 from sim.plants.crazyflie_calibration import default_calibration
 from sim.plants.realistic_vehicle import RealisticVehicle
 
@@ -74,19 +75,23 @@ def test_the_default_bench_covers_the_study():
     the_plan = plan(BenchConfig())
     runs = {(j.test.key, j.controller, j.seed) for j in the_plan.jobs if j.kind == "run"}
     shipped = shipped_models()
+    twins = shipped_twins(shipped["crazyflie"])
+    assert {"lqi", "ppo"} <= twins  # the study controllers shipped: lqi_study.onnx, ppo_study.onnx
     for plant, paths in shipped.items():
         for path in paths:
-            if plant == "crazyflie" and path.stem == "lqi":  # the flight LQI flies the realistic vehicle's test
-                assert ("crazyflie/nominal/multistep/realistic", "lqi", 0) in runs
+            if plant == "crazyflie" and path.stem in twins:  # a flight controller beside its study one: a flight's dry run
+                assert ("crazyflie/nominal/multistep/realistic", path.stem, 0) in runs
+                assert ("crazyflie/nominal/multistep", path.stem, 0) not in runs
                 continue
             assert (f"{plant}/nominal/{'multistep' if plant == 'crazyflie' else 'step'}", path.stem, 0) in runs
     assert ("auv/operational/step", "lqi", 4) in runs  # the AUV's operational test, 5 seeds
     assert ("crazyflie/nominal/multistep/realistic", "td3", 4) in runs  # the realistic vehicle
     assert ("crazyflie/nominal/multistep", "td3", 1) not in runs  # noise-free tests run once
     margins = [j for j in the_plan.jobs if j.kind == "margins"]
-    # A margin job per controller and model it runs on: the Crazyflie's learned ones on both, its two LQIs on one each.
-    learned = [p for p in shipped.get("crazyflie", []) if p.stem not in ("lqi", "lqi_study")]
-    assert len(margins) == sum(len(p) for p in shipped.values()) + len(learned)
+    # A margin job per controller and model it runs on: the Crazyflie's on both, except a flight controller and its
+    # study one, on one each.
+    on_both = [p for p in shipped["crazyflie"] if p.stem not in twins and twin_of(p.stem) is None]
+    assert len(margins) == sum(len(p) for p in shipped.values()) + len(on_both)
     assert the_plan.jobs[0].cost >= the_plan.jobs[-1].cost  # the longest first
 
 

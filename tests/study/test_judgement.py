@@ -71,8 +71,8 @@ def test_the_crazyflie_ships_an_lqi_on_the_study_weights_beside_its_flight_lqi()
     assert study.export["parity_max_abs_error"] < 1e-5
     paths = shipped_models()["crazyflie"]
     assert [p.stem for p in paths][:2] == ["lqi", "lqi_study"]  # each once, side by side
-    assert row_name("lqi_study", True) == "lqi (study weights)" and row_name("lqi", True) == "lqi (flight weights)"
-    assert row_name("lqi", False) == "lqi"
+    assert row_name("lqi_study", {"lqi"}) == "lqi (study weights)" and row_name("lqi", {"lqi"}) == "lqi (flight weights)"
+    assert row_name("lqi", ()) == "lqi"
 
 
 def test_the_bench_judges_the_study_lqi_on_the_reduced_model_and_flies_the_flight_lqi():
@@ -83,7 +83,7 @@ def test_the_bench_judges_the_study_lqi_on_the_reduced_model_and_flies_the_fligh
     assert ("crazyflie/nominal/multistep", "lqi") not in runs and ("crazyflie/nominal/multistep/realistic", "lqi_study") not in runs
     # The study's LQI figure goes beside the LQI on its weights, none beside the flight LQI.
     assert compare("crazyflie", "lqi_study", 20.0, 4.0, {}).study.M_p == study_nominal().figure("crazyflie", "lqi").M_p
-    assert compare("crazyflie", "lqi", 0.3, 3.0, {}, beside_study_lqi=True).study is None
+    assert compare("crazyflie", "lqi", 0.3, 3.0, {}, twins={"lqi"}).study is None
     optima = [j for j in the_plan.jobs if j.kind == "optimum"]
     assert [(j.controller, j.bound) for j in optima] == [("", None)]  # J* alone: no learned controller asked for
 
