@@ -24,7 +24,8 @@ def bench(
     """Reproduce the benchmark study: every shipped controller on every plant's tests; tables and figures."""
     from cfdeploy.record import claim_run_dir, new_run_dir
     from cfdeploy.reporting.report import print_document
-    from cfdeploy.study.bench import BenchConfig, bench_document, plan, run_bench, write_bench
+    from cfdeploy.study.bench import BenchConfig, plan, run_bench
+    from cfdeploy.study.bench_report import bench_document, write_bench
 
     names = [name.strip() for item in plant for name in item.split(",") if name.strip()]
     config = BenchConfig(plants=names or None, controllers=[c.strip() for c in controllers.split(",") if c.strip()] if controllers else None,

@@ -9,7 +9,8 @@ from importlib import resources
 import pytest
 
 from cfdeploy.criteria.study_figures import LEARNED, StudyFigure, compare, study_nominal, verdict
-from cfdeploy.study.bench import BenchConfig, run_bench, write_bench
+from cfdeploy.study.bench import BenchConfig, run_bench
+from cfdeploy.study.bench_report import write_bench
 from sim.plants import PLANTS
 
 
