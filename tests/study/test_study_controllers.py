@@ -85,9 +85,9 @@ def test_the_bench_runs_the_study_ppo_on_the_reduced_model_and_the_flight_ppo_on
 
 
 def test_an_algorithm_without_a_study_controller_runs_every_test(tmp_path):
-    # As the shipped TD3: one file, on every test, the reduced model's and the realistic vehicle's.
-    runs = _runs(plan(BenchConfig(plants=["crazyflie"], controllers=["td3"])))
-    assert runs == {(key, "td3") for key in (*REDUCED, REALISTIC)}
+    # As the shipped TD-MPC2: one file, on every test, the reduced model's and the realistic vehicle's.
+    runs = _runs(plan(BenchConfig(plants=["crazyflie"], controllers=["tdmpc2"])))
+    assert runs == {(key, "tdmpc2") for key in (*REDUCED, REALISTIC)}
     # And the PPO, where no ppo_study.onnx ships beside it.
     (tmp_path / "crazyflie").mkdir()
     shutil.copy(CRAZYFLIE / "ppo.onnx", tmp_path / "crazyflie" / "ppo.onnx")
