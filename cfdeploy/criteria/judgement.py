@@ -146,16 +146,6 @@ class PlantOptima:
             return Judgement(None, J, self.J_star, None)
         return judge(within, J, self.J_star, self.J_star_bound(algorithm))
 
-    def summary(self) -> dict[str, Any]:
-        """Plain data (bench.json's "optimum"): J*, its response's M_p and t_s, and each algorithm's bound and J*_bound."""
-        overall = self.best.metrics()["overall"]
-        return {"J_star": self.J_star, "M_p": overall["M_p"], "M_u": overall["M_u"], "t_s": overall["t_s"],
-                "solver": self.best.status.message,
-                "bounds": {algo: {"max_overshoot_pct": b.max_overshoot_pct, "max_settling_s": b.max_settling_s,
-                                  "J_star_bound": self.J_star_bound(algo),
-                                  "solver": None if self.bounded[algo] is None else self.bounded[algo].status.message}
-                           for algo, b in self.bounds.items()}}
-
 
 def plant_optima(plant: str, algorithms: tuple[str, ...] | list[str] = LEARNED) -> PlantOptima:
     """J* of ``plant``'s nominal test and J*_bound within the study's bound of each of ``algorithms`` the study has a
