@@ -367,7 +367,7 @@ def test_what_could_not_be_put_back_is_said_on_stderr_recorded_and_exits_1(tmp_p
         state = v.state()
     assert proc.returncode == 1, proc.stderr
     [line] = [line for line in proc.stderr.splitlines() if line.startswith("not put back on the vehicle: ")]
-    assert line == "not put back on the vehicle: mode GUIDED_NOGPS, not put back to STABILIZE (no answer to 10 tries); set it right from a ground station"
+    assert line == "not put back on the vehicle: mode GUIDED_NOGPS, not put back to STABILIZE (no answer to 20 tries); set it right from a ground station"
     assert state.mode == "GUIDED_NOGPS" and not state.armed and state.params["FS_GCS_ENABLE"] == 0  # (the parameters went back)
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     kinds = [e["kind"] for e in metrics["link"]["autopilot_events"]]

@@ -43,7 +43,8 @@ SETPOINT_TIMEOUT_S = 0.5
 # altitude without our heartbeat before it lands. At most 5 s: ArduPilot's default, and the least PX4 takes. Our
 # heartbeat goes out at 5 Hz (the link's), so even at 30 % loss 25 missed in a row never happen by chance.
 LINK_LOSS_TIMEOUT_S = 5.0
-RESTORE_RETRIES = 10  # putting a parameter or the mode back: 10 x 0.5 s, for a lossy link
+RESTORE_RETRIES = 20  # putting a parameter or the mode back: 20 x 0.5 s, for a lossy link (at 30 % loss each way
+# a request and its answer both arrive half the time: 20 tries all fail once in a million, 10 once in a thousand)
 STATUS_PERIOD_S = 1.0  # how often a wait says what it waits for
 
 log = logging.getLogger("cfdeploy.vehicles.mavlink")
@@ -246,7 +247,7 @@ class VehicleSetup:
     # -- putting it back ------------------------------------------------------------------------------
     def restore(self) -> None:
         """The parameters it changed and the mode back as they were, once the vehicle is disarmed on the ground
-        (each retried for up to 5 s); what it cannot put back is recorded once, with why. Idempotent."""
+        (each retried for up to 10 s); what it cannot put back is recorded once, with why. Idempotent."""
         link = self.link
         for name, change in self.parameter_changes.items():
             if not change.get("changed") or "restored" in change:
