@@ -143,6 +143,7 @@ def track_dead_reckoning(s: FlightState, phase: Phase, k: TickInputs) -> None:
             s.reckoning_error_m = tel.z_m - r.z_m  # (the sample is a tick old at most: a few mm at a hold's speeds)
         r.observe(sampled_s, tel.z_m, tel.vz_m_s, s.rotor_thrust_n)
         r.sample_t_s = tel.t_s
+    r.ground_effect_margin_m = s.limits.blind_error_m if phase is Phase.BLIND_DESCENT else 0.0  # (as last tick's command)
     r.advance(k.t_s, s.last_thrust_n)
 
 
@@ -284,11 +285,12 @@ def gap_too_long(s: FlightState, k: TickInputs) -> str | None:
 
 
 def blind_touchdown(s: FlightState, k: TickInputs) -> str | None:
-    r = s.reckoning
-    if r is None or r.z_m > -s.limits.blind_overshoot_m:
+    r, lim = s.reckoning, s.limits
+    under_m = lim.blind_error_m + lim.blind_overshoot_m
+    if r is None or r.z_m > -under_m:
         return None
-    return (f"the dead-reckoned altitude is {r.z_m:.3f} m, {s.limits.blind_overshoot_m:g} m under the floor: on the floor "
-            "whatever the estimate's error, motors off")
+    return (f"the dead-reckoned altitude is {r.z_m:.3f} m, {under_m:g} m under the floor: on the floor "
+            f"whatever the estimate's error (up to {lim.blind_error_m:g} m), motors off")
 
 
 def estimate_not_finite(s: FlightState, k: TickInputs) -> str | None:

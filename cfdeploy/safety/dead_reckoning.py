@@ -18,12 +18,22 @@ brake (``landing_brake_m_s2``):
 - the blind descent: the landing's rate (``landing_rate_m_s``), on the velocity
   term alone: nothing is measured, so there is no altitude to catch up with, and
   a PD on a ramp started from rest would overshoot the rate (0.34 m/s for 0.3)
-  catching up with it.
+  catching up with it. Its ground effect is counted ``blind_error_m`` higher
+  than the estimate (``ground_effect_margin_m``): taken out at the estimate, a
+  vehicle that lags its estimate by 10 cm would get, still 10 cm up, the half
+  hover thrust made for the cushion at the floor, and drop (0.8 m/s); taken
+  out higher, the cushion slows the vehicle wherever it really is, and the
+  descent follows the estimate down to the floor. And its thrust falls no
+  faster than ``blind_letdown_per_s`` of the hover per second (the machine
+  bounds it): a vehicle that reached its cushion before its estimate floats
+  there, an undamped spring, and a thrust made for the estimate sinking through
+  the cushion at 0.3 m/s would let it down from rest at up to twice that;
+  slowly, it follows its float height down.
 
 Open loop, its error grows with the square of the time (a thrust error of
 1 % of hover is 5 cm after a second), which is why a hold is short
 (``gap_hold_s``) and a blind descent ends on the floor with a margin
-(``blind_overshoot_m``).
+(``blind_error_m`` and ``blind_overshoot_m``).
 """
 
 from __future__ import annotations
@@ -52,13 +62,16 @@ class DeadReckoning:
     vz_m_s: float = math.nan
     rotor_n: float = 0.0
     sample_t_s: float | None = None  # the time stamp of the sample it was last reset by
+    ground_effect_margin_m: float = 0.0  # ground effect counted this much higher (a blind descent: blind_error_m)
 
     @property
     def mass_kg(self) -> float:
         return self.envelope.mass_kg if self.envelope is not None else self.hover_n / G0_M_S2
 
     def ground_effect(self, z_m: float) -> float:
-        return self.envelope.ground_effect(z_m) if self.envelope is not None else 0.0
+        """The model's ground effect at ``z_m``, taken ``ground_effect_margin_m`` higher (the model and the command
+        alike, so the two agree)."""
+        return self.envelope.ground_effect(z_m + self.ground_effect_margin_m) if self.envelope is not None else 0.0
 
     def drag_n_per_mps(self) -> float:
         return self.envelope.drag_n_per_mps if self.envelope is not None else 0.0

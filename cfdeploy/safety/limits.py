@@ -114,11 +114,26 @@ class SafetyLimits:
         "USB hiccup, a host pause) last tens to a few hundred ms, and dead reckoning from the last sample drifts with "
         "the square of the time (a 2 % hover-thrust error: 2.5 cm and 0.12 m/s after the 0.6 s of gap this allows).",
     )
+    blind_error_m: float = _limit(
+        0.10,
+        "How far above its dead-reckoned altitude a vehicle may be by the end of a blind descent (open loop: the "
+        "descent's start from rest and a 1 % thrust error alone put it 5 to 10 cm off in 3 s). The descent counts "
+        "ground effect as if the vehicle were this much higher, so a vehicle that lags its estimate is not pushed onto "
+        "the floor by a thrust made for the cushion under the estimate, and it cuts the motors this much later.",
+    )
+    blind_letdown_per_s: float = _limit(
+        0.2,
+        "How fast a blind descent's thrust may fall, as a share of the hover per second: a vehicle that reached its "
+        "ground-effect cushion before its estimate floats there, an undamped spring; let down as fast as the thrust made "
+        "for the estimate falls through the cushion, it hit the floor at 0.4 to 0.7 m/s, let down at this it follows "
+        "its float height down at under 0.1 m/s (and one that meets the cushion at the estimate is slowed by it).",
+    )
     blind_overshoot_m: float = _limit(
         0.05,
-        "A blind descent cuts the motors once the dead-reckoned altitude is this far under the floor (0.17 s more at "
-        "landing_rate_m_s): an estimate that ran ahead of the vehicle by up to 5 cm still finds it on the floor, and a "
-        "vehicle already down rests there meanwhile on a thrust under its weight.",
+        "A blind descent cuts the motors once the dead-reckoned altitude is this far under the floor, beyond "
+        "blind_error_m (0.5 s more in all at landing_rate_m_s): an estimate that ran ahead of the vehicle by up to "
+        "blind_error_m still finds it on the floor, and a vehicle already down rests there meanwhile on a thrust under "
+        "its weight.",
     )
     # phases
     arm_s: float = _limit(
@@ -253,7 +268,7 @@ class SafetyLimits:
             if f.name not in ("min_rest_z_m", "min_z_m") and value < 0:
                 raise BadInput(f"safety limits: {f.name} must be >= 0, not {value!r}")
         for name in ("takeoff_rate_m_s", "liftoff_thrust_rate", "liftoff_thrust_start", "takeoff_reach_m", "max_tracking_error_m",
-                     "landing_rate_m_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
+                     "landing_rate_m_s", "blind_letdown_per_s", "landing_omega_rad_s", "stale_telemetry_s", "touchdown_z_m",
                      "max_round_trip_periods", "max_touchdown_m_s", "landing_brake_m_s2", "max_uplink_silence_s"):
             if getattr(self, name) <= 0:
                 raise BadInput(f"safety limits: {name} must be > 0")

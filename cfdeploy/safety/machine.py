@@ -373,7 +373,12 @@ class SafetyMachine:
             lim = self.limits
             source, reference = "dead_reckoning", z_ref
             hold_at = None if phase is Phase.BLIND_DESCENT else z_ref  # a descent: the rate alone (dead_reckoning.py)
+            self._state.reckoning.ground_effect_margin_m = lim.blind_error_m if phase is Phase.BLIND_DESCENT else 0.0
             requested = self._state.reckoning.thrust_n(hold_at, vz_ref, lim.landing_omega_rad_s, lim.landing_brake_m_s2)
+            if phase is Phase.BLIND_DESCENT and self._state.last_t_s is not None:  # let down slowly (blind_letdown_per_s)
+                s = self._state
+                letdown_n = lim.blind_letdown_per_s * self.hover_thrust_n * max(tick.t_s - s.last_t_s, 0.0)
+                requested = max(requested, s.last_thrust_n - letdown_n)
         elif phase is Phase.LIFTOFF:
             source, requested, reference = "takeoff", self._state.liftoff.ramp_n(tick.t_s), None
         elif phase in POLICY_PHASES and not tick.policy_asked:

@@ -128,7 +128,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition("gap_too_long", TICK, (P.HOLD,), "held for {gap_hold_s:g} s without telemetry",
                detect.gap_too_long, Action.DESCEND_BLIND, P.BLIND_DESCENT, True),
     Transition("blind_touchdown", TICK, (P.BLIND_DESCENT,),
-               "the dead-reckoned altitude {blind_overshoot_m:g} m under the floor (sinking at {landing_rate_m_s:g} m/s)",
+               "the dead-reckoned altitude {blind_error_m:g} + {blind_overshoot_m:g} m under the floor (sinking at {landing_rate_m_s:g} m/s)",
                detect.blind_touchdown, Action.MOTORS_OFF, P.LANDED),
     # the normal path
     Transition("spool_up", TICK, (P.ARMED,), "zero thrust (the unlock setpoint) sent for {arm_s:g} s",
