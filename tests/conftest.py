@@ -23,6 +23,7 @@ The helpers are plain modules beside this file (pytest puts tests/ on
 error check), ``crazyflie_safety`` (the realistic Crazyflie's calibration,
 thrust law, default limits and dead-man envelope, and a safety machine armed
 on the floor), ``ideal_vehicle`` (an ideal vehicle through the take-off),
+``policies`` (ONNX policies a test makes: the shipped LQI that turns NaN above a height),
 ``repo_paths`` (the repository's files: ROOT, MODELS, REAL_FLIGHT), ``run_files``
 (profile CSVs in, log.csv out: ``profile_csv``, ``read_log``, ``phases``,
 ``wait_for_phase``) and ``virtual_vehicles`` (the virtual Crazyflie and MAVLink

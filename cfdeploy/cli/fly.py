@@ -25,6 +25,8 @@ def fly(
     keepalive: bool = typer.Option(True, "--keepalive/--no-keepalive", help="a Crazyflie: feed the firmware's emergency-stop watchdog (motors cut within 1 s of the host going silent; the vehicle then needs a reboot)"),
     reboot: bool = typer.Option(True, "--reboot/--no-reboot", help="a Crazyflie: reboot it over the radio (cflib's power switch) when it is found locked at connect, and after a flight that leaves it locked (the keepalive's watchdog), so the next flight needs no hands (--no-reboot: leave it; a locked vehicle is refused)"),
     plan: bool = typer.Option(True, "--plan/--no-plan", help="a TD-MPC2 model: fly its MPPI planner (--no-plan: the policy prior alone)"),
+    recovery: Optional[str] = typer.Option(None, help="run-time assurance: fly --policy under a monitor that hands the vehicle to this trusted controller before it leaves its envelope, and back: lqi (the Crazyflie's flight LQI), or a linear controller's .onnx (docs/safety.md); the safety layer stays under both"),
+    latch: bool = typer.Option(False, "--latch", help="with --recovery: once the recovery controller has the vehicle, it keeps it to the end"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<time>-flight-...)"),
 ) -> None:
     """Fly a Crazyflie (cflib) or a PX4/ArduPilot multirotor (pymavlink), real or virtual, under the safety layer; write a run directory."""
@@ -40,7 +42,7 @@ def fly(
         connect_timeout = vehicle_for_uri(uri).default_connect_timeout_s
     flight = prepare_flight(FlightConfig(
         policy=policy, profile=profile, duration_s=duration, uri=uri, calibration=calibration, out=out_dir,
-        connect_timeout_s=connect_timeout, keepalive=keepalive, reboot=reboot, plan=plan,
+        connect_timeout_s=connect_timeout, keepalive=keepalive, reboot=reboot, plan=plan, recovery=recovery, latch=latch,
     ))
     # Ctrl-C lands; a second Ctrl-C during a failsafe landing cuts the motors.
     # Only on a terminal: off one, rich ends a progress display with a blank line (before an error's one line, too).

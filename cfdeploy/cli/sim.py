@@ -45,6 +45,8 @@ def sim(
     planner_action: str = typer.Option("mean", help="a TD-MPC2 planner applies the first step of its refitted mean (mean) or, as the paper, an elite drawn by its score (elite)"),
     vehicle: str = typer.Option("reduced", help="the Crazyflie: the paper's reduced model (reduced), or the realistic vehicle a flight meets (realistic: thrust map and lag, drag, ground effect, the floor, a delayed noisy estimate; the dry run of cfdeploy fly)"),
     calibration: Optional[Path] = typer.Option(None, help="--vehicle realistic: its calibration JSON (default: sim/plants/calibrations/cf21plus_default.json)"),
+    recovery: Optional[str] = typer.Option(None, help="run-time assurance: fly --policy under a monitor that hands the vehicle to this trusted controller before it leaves its envelope, and back: lqi (the plant's LQI), or a linear controller's .onnx for the same plant (docs/safety.md)"),
+    latch: bool = typer.Option(False, "--latch", help="with --recovery: once the recovery controller has the vehicle, it keeps it to the end"),
     as_json: bool = typer.Option(False, "--json", help="print metrics.json to stdout"),
 ) -> None:
     """Run a controller against a software plant and write a run directory."""
@@ -53,7 +55,7 @@ def sim(
     config = SimConfig(
         plant=plant, controller=controller, policy=policy, scenario=scenario, profile=profile, duration_s=duration, rate_hz=rate,
         realtime=realtime, seed=seed, Q=parse_floats(q, "--Q"), R=r_weight, out=out_dir, margins=margins, plan=plan,
-        planner_action=planner_action, vehicle=vehicle, calibration=calibration,
+        planner_action=planner_action, vehicle=vehicle, calibration=calibration, recovery=recovery, latch=latch,
         perturb=PerturbationOptions(
             disturbance=disturbance, disturbance_time_s=disturbance_time, disturbance_entry=disturbance_at,
             noise_sigma=noise, noise_time_s=noise_time, delay_s=delay, saturation=saturation, rate_limit=rate_limit,

@@ -56,6 +56,16 @@ OVERRUN_POLICY = ("skip, never burst: a tick that starts a whole period or more 
                   "missed, counts each as an overrun, and the loop goes on on its time grid")
 
 
+class Assured(Protocol):
+    """A policy under run-time assurance (``cfdeploy.assurance.Assurance``): it builds the observation, asks the
+    policy, and decides who flies the tick."""
+
+    def reset(self) -> None: ...
+
+    def step(self, signals: dict[str, float], r: float, t: float) -> tuple[float, list[float], float, int]:
+        """(the command, the policy's observation, the compute time in s, who is in control)."""
+
+
 class Monitor(Protocol):
     def check(self, t: float, measurement: Measurement, y: float, r: float, u: float) -> Event | None:
         """An event that must end the run, or None."""
@@ -92,6 +102,7 @@ class LoopResult:
     events: list[Event] = field(default_factory=list)
     overruns: int = 0
     status: str = "complete"
+    assurance: dict | None = None  # a run under run-time assurance: its hand-overs and the monitor's settings and cost
 
     def array(self, name: str) -> np.ndarray:
         i = self.columns.index(name)
@@ -302,11 +313,13 @@ class ProfileSupervisor:
 
 
 def run_ticks(backend, controller: Controller, builder: ObservationBuilder, schedule: Schedule, supervisor: Supervisor,
-              result: LoopResult, sink: RowSink | None = None) -> LoopResult:
+              result: LoopResult, sink: RowSink | None = None, assured: Assured | None = None) -> LoopResult:
     """The loop: every tick of ``schedule``, decided by ``supervisor``, one row each into ``result`` (and ``sink``).
 
     The observation builder and the controller are reset at the first tick the
     policy is in control. The caller owns the backend's context (and so its safe stop).
+    ``assured``: the policy under run-time assurance, which asks it and decides who flies each tick (its row ends
+    with who did, ``CONTROL_COLUMN``).
     """
     perf = time.perf_counter
     act, build, read = controller.act, builder.build, backend.read
@@ -321,19 +334,26 @@ def run_ticks(backend, controller: Controller, builder: ObservationBuilder, sche
         k, start, t, late = tick
         measurement = read(start)
         r = reference(tick)
-        u, obs, compute = math.nan, nan_obs, 0.0
+        u, obs, compute, ctl = math.nan, nan_obs, 0.0, math.nan
         if r is not None and measurement is not None:
             if not in_control:
                 builder.reset()
                 controller.reset()
+                if assured is not None:
+                    assured.reset()
                 in_control = True
-            obs = build(measurement.signals, r, t)
-            c0 = perf()
-            u = act(obs)
-            compute = perf() - c0
+            if assured is None:
+                obs = build(measurement.signals, r, t)
+                c0 = perf()
+                u = act(obs)
+                compute = perf() - c0
+            else:
+                u, obs, compute, ctl = assured.step(measurement.signals, r, t)
         r_row, y, y_meas, extras, done = decide(tick, measurement, r, u, result)
         age = (start - measurement.t_s) * 1e3 if measurement is not None else math.nan
         row = (k, t, r_row, y, y_meas, u, *obs, late * 1e3, compute * 1e3, age, *extras)
+        if assured is not None:
+            row += (ctl,)
         rows.append(row)
         if append is not None:
             append(row)
@@ -355,6 +375,7 @@ def run_loop(
     progress: Callable[[float], None] | None = None,
     max_overruns: int | None = None,
     lead_in: LeadIn | None = None,
+    assured: Assured | None = None,
 ) -> LoopResult:
     """Run ``profile`` at ``rate_hz`` against an opened ``backend``; return every tick's row.
 
@@ -364,11 +385,11 @@ def run_loop(
     up to it is kept.
     """
     n_ticks = int(round(profile.duration_s * rate_hz))
-    result = LoopResult(loop_columns([o.name for o in builder.spec], lead_in=lead_in is not None), [])
+    result = LoopResult(loop_columns([o.name for o in builder.spec], lead_in=lead_in is not None, assured=assured is not None), [])
     supervisor = ProfileSupervisor(backend, clock, profile, rate_hz, n_ticks, monitor, progress, lead_in, builder)
     schedule = DeadlineSchedule(clock, rate_hz, supervisor.n_ticks, max_overruns)
     try:
-        run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
+        run_ticks(backend, controller, builder, schedule, supervisor, result, sink, assured)
     except KeyboardInterrupt:
         result.events.append(Event(clock.now() - schedule.t0, "interrupt", "interrupted by the user (Ctrl-C)"))
         result.status = "interrupted"

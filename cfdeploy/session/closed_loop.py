@@ -12,15 +12,19 @@ always, by bisection (docs/metrics.md).
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import replace
 from typing import Any, Callable
 
 from cfdeploy.analysis import margin_search
+from cfdeploy.assurance.setup import assure
+from cfdeploy.assurance.switch import Assurance
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.runtime.columns import loop_columns, loop_units
 from cfdeploy.runtime.loop import DivergenceMonitor, LeadIn, LoopResult, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
+from cfdeploy.safety import SafetyLimits, crazyflie_thrust_calibration
 from cfdeploy.session.dry_run_takeoff import MachineTakeoff
 from cfdeploy.session.sim_run import SimRun
 from cfdeploy.vehicles.plant import PlantBackend
@@ -35,23 +39,40 @@ STRUCTURAL = (InputDelay, ActuatorLimits, InputDynamics)  # change the loop; dis
 
 
 def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress=None, realtime: bool = False,
-                takeoff: bool = True, lead_in: LeadIn | None = None) -> LoopResult:
+                takeoff: bool = True, lead_in: LeadIn | None = None, assured: bool = False) -> LoopResult:
     """One pass of the loop: the plant backend, the run's controller, the given profile.
 
     On the realistic vehicle the flight's take-off comes first (``takeoff_lead_in``: the flight's safety machine
     flies it; its rows have a ``phase`` column, as a flight's log); ``takeoff`` False leaves it out (the margin
     tests' step from the floor). ``lead_in``: that take-off, made beforehand (to read what it found afterwards).
+    ``assured``: the run's policy under run-time assurance (``run.recovery``; the margin tests probe the policy alone).
     """
     controller = run.controller
     builder = ObservationBuilder(controller.card.observations, "y", 1.0 / run.rate_hz)
     clock = RealTimeClock.for_rate(run.rate_hz) if realtime else SimulatedClock()
     if lead_in is None and takeoff:
         lead_in = takeoff_lead_in(run, profile)
+    assurance = run_assurance(run, builder) if assured and run.recovery is not None else None
     with PlantBackend(plant) as backend, (realtime_thread() if realtime else contextlib.nullcontext()):
-        return run_loop(
+        result = run_loop(
             backend, controller, builder, profile, clock, run.rate_hz, "y",
             monitor=DivergenceMonitor(run.spec.divergence_bound), sink=sink, progress=progress, lead_in=lead_in,
+            assured=assurance,
         )
+    if assurance is not None:
+        result.events = sorted([*result.events, *assurance.stats.events], key=lambda e: -math.inf if e.t_s is None else e.t_s)
+        result.assurance = assurance.summary()
+    return result
+
+
+def run_assurance(run: SimRun, builder: ObservationBuilder) -> Assurance:
+    """The run's policy under run-time assurance, its recovery ready: on the realistic vehicle with its calibration
+    and the flight's safety limits (the dry run of a flight under it)."""
+    limits = SafetyLimits() if run.spec.name == "crazyflie" else None
+    cal = run.vehicle_calibration
+    return assure(run.controller, builder, run.recovery, run.spec, 1.0 / run.rate_hz, calibration=cal, limits=limits,
+                  latch=run.config.latch, thrust=crazyflie_thrust_calibration(cal) if cal is not None else None,
+                  floor_z_m=run.floor_z_m)
 
 
 def takeoff_lead_in(run: SimRun, profile: Profile | None = None) -> MachineTakeoff | None:
@@ -67,7 +88,7 @@ def loop_columns_of(run: SimRun, lead_in: LeadIn | None) -> tuple[list[str], dic
     """The columns of ``closed_loop``'s rows with ``lead_in`` (``takeoff_lead_in``'s) and their units, as the loop
     declares them (``cfdeploy.runtime.columns``): after a take-off "phase" and "u_applied" (what the plant got)."""
     observations = run.controller.card.observations
-    return (loop_columns([o.name for o in observations], lead_in=lead_in is not None),
+    return (loop_columns([o.name for o in observations], lead_in=lead_in is not None, assured=run.recovery is not None),
             loop_units(run.spec.output_unit, run.spec.input_unit, observations))
 
 

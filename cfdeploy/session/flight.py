@@ -22,17 +22,20 @@ after any failsafe, 2 for a refused preflight (and any other BadInput).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from cfdeploy.assurance.setup import recovery_controller
 from cfdeploy.controllers.load import load_policy, resolve_policy
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.planner import PlannerController
 from cfdeploy.record import Manifest, Metrics, check_out_dir
 from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.clock import RealTimeClock, realtime_thread
+from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.loop import OVERRUN_POLICY
 from cfdeploy.runtime.profiles import Profile, load_profile
@@ -73,6 +76,8 @@ class FlightConfig:
     reboot: bool = True  # reboot a vehicle found locked at connect, and one the flight leaves locked (a Crazyflie's keepalive)
     plan: bool = True  # a TD-MPC2 model: fly its MPPI planner (False: the policy prior alone)
     max_ticks: int | None = None  # a cap on the loop (tests); None: until the machine is done
+    recovery: str | None = None  # run-time assurance: the recovery controller (lqi or a file); None: none
+    latch: bool = False  # the recovery, once in control, keeps it
 
 
 @dataclass
@@ -88,6 +93,7 @@ class Flight:
     thrust_scale: float  # the policy's thrust is multiplied by this: vehicle mass / trained mass (1 for the vehicle it was trained for)
     limits: SafetyLimits  # the limits the machine runs (the thrust-rate limit scaled with the thrust)
     envelope: DeadManEnvelope | None = None  # the kind's dead-man envelope (what its firmware does once the host is gone)
+    recovery: Controller | None = None  # run-time assurance's recovery controller (cfdeploy.assurance), None: none
 
     @property
     def safety_limits(self) -> SafetyLimits:
@@ -132,8 +138,12 @@ def prepare_flight(config: FlightConfig) -> Flight:
     # The take-off's ramp waits for what the vehicle's own firmware holds it down for (a MAVLink autopilot's spool-up).
     limits = replace(config.limits, max_thrust_rate_n_s=config.limits.max_thrust_rate_n_s * scale,
                      liftoff_spool_s=max(config.limits.liftoff_spool_s, kind.liftoff_spool_s))
+    recovery = recovery_controller(config.recovery, spec) if config.recovery is not None else None
+    if recovery is None and config.latch:
+        raise BadInput("--latch goes with --recovery")
     return Flight(replace(config, uri=uri), controller, profile, kind, vehicle, calibration_path, thrust, 1.0 / card.period_s,
-                  thrust_scale=scale, limits=limits, envelope=kind.dead_man_envelope(vehicle, config, limits, 1.0 / card.period_s))
+                  thrust_scale=scale, limits=limits, envelope=kind.dead_man_envelope(vehicle, config, limits, 1.0 / card.period_s),
+                  recovery=recovery)
 
 
 def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifest:
@@ -152,6 +162,9 @@ def _manifest(flight: Flight, backend: FlightBackend, t0_unix: float) -> Manifes
             "limits": {name: getattr(limits, name) for name in limits.__dataclass_fields__},
             "dead_man_envelope": flight.envelope.describe() if flight.envelope is not None else None,
             "phase_codes": PHASE_CODES,
+            **({} if flight.recovery is None else {"assurance": {"recovery": {**flight.recovery.describe(),
+                                                                             "card": flight.recovery.card.to_dict()},
+                                                                "latch": flight.config.latch}}),
             "backend": backend.describe(),
             # log.csv's t and every event's t_s are on the loop's clock; t0_unix is that clock's zero in wall time.
             "t0_unix": t0_unix,
@@ -226,6 +239,14 @@ def reboot_after(flight: Flight, backend: FlightBackend, machine: SafetyMachine,
         machine.note(now, "reboot", f"the reboot failed ({record.get('error')}): the vehicle stays locked; power-cycle it", "none")
 
 
+def flight_assurance(flight: Flight):
+    """What ``run_flight_loop`` puts the policy under: None, or (recovery, calibration, limits, latch, thrust, scale) for
+    ``cfdeploy.assurance.setup.assure`` (the limits unscaled: the monitor predicts in the policy's units)."""
+    if flight.recovery is None:
+        return None
+    return flight.recovery, flight.vehicle, flight.config.limits, flight.config.latch, flight.thrust, flight.thrust_scale
+
+
 def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on_connected: Callable[[Path], None] | None = None) -> FlightOutcome:
     """Connect, preflight, fly, land, and write the run directory. BadInput when nothing answers or preflight refuses."""
     cfg = flight.config
@@ -249,11 +270,12 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
             lock.note_run(session.path)
             if on_connected is not None:
                 on_connected(session.path)
-            columns = flight_columns([o.name for o in flight.controller.card.observations])
+            columns = flight_columns([o.name for o in flight.controller.card.observations], assured=flight.recovery is not None)
             try:
                 with session.log(columns, flight_units(flight.controller, flight.kind.command_unit, flight.kind.vbat_unit)) as log:
                     result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
-                                             max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale)
+                                             max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale,
+                                             assured=flight_assurance(flight))
                 if machine.failsafe and (said := backend.own_failsafe()) is not None:
                     machine.note(clock.now(), "vehicle_failsafe", said, "emergency_stop")  # the vehicle's own, before ours
             except BadInput:  # the vehicle refused to arm: nothing flew
@@ -277,6 +299,9 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     metrics.timing, metrics.link = figures["timing"], figures["link"]
     metrics.safety = machine.summary()
     metrics.events = list(machine.events)
+    if result.assurance is not None:
+        metrics.events = sorted([*metrics.events, *result.assurance_events], key=lambda e: -math.inf if e.t_s is None else e.t_s)
+        metrics.sections["assurance"] = result.assurance
 
     def plot(path: Path) -> None:
         plot_run(path, result.array("t"), result.array("r"), result.array("y"), result.array("thrust"), "m", "thrust", "N",

@@ -22,7 +22,7 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -30,7 +30,7 @@ import numpy as np
 from cfdeploy.analysis.metrics import profile_phase_metrics
 from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
 from cfdeploy.runtime.clock import RealTimeClock
-from cfdeploy.runtime.columns import FLIGHT_COLUMNS, FLIGHT_UNITS, loop_columns, loop_units
+from cfdeploy.runtime.columns import CONTROL_COLUMN, FLIGHT_COLUMNS, FLIGHT_UNITS, loop_columns, loop_units
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
@@ -75,11 +75,13 @@ class StopRequests:
 class FlightResult(LoopResult):
     machine: SafetyMachine | None = None
     fly_t_s: float | None = None  # when the profile began (on the loop's clock, like every row's t)
+    assurance_events: list = field(default_factory=list)  # under run-time assurance: its hand-overs
 
 
-def flight_columns(obs_names: list[str]) -> list[str]:
-    """A flight's row: the loop's columns, then ``FLIGHT_COLUMNS`` (``cfdeploy.runtime.columns``)."""
-    return [*loop_columns(obs_names), *FLIGHT_COLUMNS]
+def flight_columns(obs_names: list[str], assured: bool = False) -> list[str]:
+    """A flight's row: the loop's columns, then ``FLIGHT_COLUMNS`` (``cfdeploy.runtime.columns``), then under run-time
+    assurance who was in control (``CONTROL_COLUMN``)."""
+    return [*loop_columns(obs_names), *FLIGHT_COLUMNS, *([CONTROL_COLUMN] if assured else [])]
 
 
 def flight_units(controller: Controller, command_unit: str, vbat_unit: str) -> dict[str, str]:
@@ -168,20 +170,41 @@ def run_flight_loop(
     max_ticks: int | None = None,
     progress: Callable[[str, float], None] | None = None,
     thrust_scale: float = 1.0,
+    assured: tuple | None = None,
 ) -> FlightResult:
     """Fly until the machine is done (armed by preflight before this is called). Every tick is one row.
 
     The loop is the simulation's (``cfdeploy.runtime.loop.run_ticks``), in phase with
-    the vehicle's telemetry, under the safety machine.
+    the vehicle's telemetry, under the safety machine. ``assured``: (recovery, calibration, limits, latch, thrust,
+    thrust scale) to fly the
+    policy under run-time assurance (``cfdeploy.assurance``), as a simulation does; the safety machine stays under it.
     """
     card = controller.card
     builder = ObservationBuilder(card.observations, "y", 1.0 / rate_hz)
-    result = FlightResult(flight_columns([o.name for o in card.observations]), [], machine=machine)
+    assurance = None
+    if assured is not None:
+        from cfdeploy.assurance.setup import assure
+
+        recovery, calibration, limits, latch, thrust, scale = assured
+        assurance = assure(controller, builder, recovery, recovery_spec(recovery), 1.0 / rate_hz, calibration=calibration,
+                           limits=limits, latch=latch, thrust=thrust, thrust_scale=scale, envelope=machine.envelope)
+    result = FlightResult(flight_columns([o.name for o in card.observations], assured=assurance is not None), [], machine=machine)
     backend.arm(clock.now())
     schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
     supervisor = SafetySupervisor(backend, machine, clock, stops, thrust_scale, progress, builder)
-    run_ticks(backend, controller, builder, schedule, supervisor, result, sink)
+    try:
+        run_ticks(backend, controller, builder, schedule, supervisor, result, sink, assurance)
+    finally:
+        if assurance is not None:
+            result.assurance, result.assurance_events = assurance.summary(), list(assurance.stats.events)
     return result
+
+
+def recovery_spec(recovery: Controller):
+    """The plant spec the recovery controller is for (the flight's: the Crazyflie's)."""
+    from sim.plants import PLANTS
+
+    return PLANTS[recovery.card.plant].spec
 
 
 # -- what it measured --------------------------------------------------------------------------------------------

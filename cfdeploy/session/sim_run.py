@@ -54,6 +54,8 @@ class SimConfig:
     planner_action: str = "mean"  # which of the plan's actions is applied: mean or elite (cfdeploy.controllers.planner)
     vehicle: str = "reduced"  # the Crazyflie: the paper's reduced model, or "realistic" (the dry run of a flight)
     calibration: Path | None = None  # the realistic vehicle's calibration JSON (default: the Crazyflie 2.1+'s)
+    recovery: str | None = None  # run-time assurance: the recovery controller (lqi or a file), None: none
+    latch: bool = False  # the recovery, once in control, keeps it
 
 
 @dataclass
@@ -69,6 +71,7 @@ class SimRun:
     controller_label: str = "lqi"
     vehicle_calibration: CrazyflieCalibration | None = None  # set where the plant is the realistic vehicle
     floor_z_m: float | None = None  # the realistic vehicle's floor, where it rests at the run's start (its take-off's start)
+    recovery: Controller | None = None  # run-time assurance's recovery controller (cfdeploy.assurance), None: none
 
     def takeoff(self, profile: Profile | None = None) -> Takeoff | None:
         """The flight's take-off this run flies before ``profile`` (default: its own), or None.

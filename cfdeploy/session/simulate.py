@@ -18,6 +18,7 @@ import numpy as np
 
 from cfdeploy.analysis.metrics import profile_phase_metrics, run_metrics
 from cfdeploy.analysis.timing import loop_timing
+from cfdeploy.assurance.setup import recovery_controller
 from cfdeploy.controllers.load import load_policy, open_model, resolve_policy
 from cfdeploy.controllers.lqi import design_lqi
 from cfdeploy.controllers.planner import PLANNER_ACTIONS
@@ -218,8 +219,15 @@ def prepare(config: SimConfig) -> SimRun:
         controller = design_lqi(make_plant(spec.name), Q, R, period_s=1.0 / rate_hz, weights="flight" if flight else None)
     elif config.Q is not None or config.R is not None:
         raise BadInput("--Q and --R design the LQI; a --policy model carries its own weights")
+    recovery = None
+    if config.recovery is not None:
+        if model_file is None:
+            raise BadInput("--recovery guards a learned --policy; give one")
+        recovery = recovery_controller(config.recovery, spec)
+    elif config.latch:
+        raise BadInput("--latch goes with --recovery")
     return SimRun(config, spec, scenario, profile, perturbations, plant, controller, rate_hz, controller_label(config, policy_path),
-                  vehicle_calibration=calibration, floor_z_m=floor_z_m)
+                  vehicle_calibration=calibration, floor_z_m=floor_z_m, recovery=recovery)
 
 
 def _vehicle_calibration(config: SimConfig) -> CrazyflieCalibration | None:
@@ -263,8 +271,14 @@ def _manifest(run: SimRun, backend_info: dict[str, Any]) -> Manifest:
         sections={
             "scenario": {"name": run.scenario.name, "description": run.scenario.description, "trained_for": run.scenario.trained_for},
             "backend": backend_info, "seed": cfg.seed, **flown_first,
+            **({} if run.recovery is None else {"assurance": assurance_manifest(run)}),
         },
     )
+
+
+def assurance_manifest(run: SimRun) -> dict[str, Any]:
+    """What the manifest records of the run-time assurance: the recovery controller and the monitor's settings."""
+    return {"recovery": {**run.recovery.describe(), "card": run.recovery.card.to_dict()}, "latch": run.config.latch}
 
 
 def measure_run(run: SimRun, result: LoopResult, margins: bool = True) -> Metrics:
@@ -321,8 +335,11 @@ def execute(run: SimRun, progress: Callable[[float], None] | None = None) -> Run
     with session.guard():  # from here an exception marks the manifest "failed" (RunFailed: one line, exit 1)
         lead_in = takeoff_lead_in(run)  # the flight's take-off first, on the realistic vehicle
         with session.log(*loop_columns_of(run, lead_in)) as log:
-            result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime, lead_in=lead_in)
+            result = closed_loop(run, run.plant, run.profile, sink=log, progress=progress, realtime=cfg.realtime, lead_in=lead_in,
+                                 assured=run.recovery is not None)
         metrics = measure_run(run, result, margins=cfg.margins)
+        if result.assurance is not None:
+            metrics.sections["assurance"] = result.assurance
 
     def plot(path: Path) -> None:
         t, r, y, u = (result.array(c) for c in ("t", "r", "y", "u"))
