@@ -74,6 +74,7 @@ class Predictor:
         self.lag_s, self.period_s = float(lag_s), float(period_s)
         self.delay_steps = max(0, int(round(delay_s / step_s)))  # the recovery's commands act this many steps late
         self.max_rate_per_s = float(max_rate_per_s)
+        self.last_worst = self.worst_state = (math.nan, math.nan)  # where the last run (and worst) came closest: (y, speed)
         self.steps = max(1, int(round(horizon_s / step_s)))
         self.step_s = horizon_s / self.steps
         self.observations = observations
@@ -106,6 +107,14 @@ class Predictor:
         self.lag_s_step = 1.0 - math.exp(-self.step_s / self.lag_s) if self.lag_s > 0.0 else 1.0
         self.lag_p_step = 1.0 - math.exp(-self.period_s / self.lag_s) if self.lag_s > 0.0 else 1.0
 
+    def _floor_states(self) -> tuple[int, int] | None:
+        """(the output's state, its speed's state) where the output is a state and the speed its rate (the floor
+        stops them); None otherwise."""
+        if self.speed is None:
+            return None
+        z, v = _unit(self.c), _unit(self.speed)
+        return (z, v) if z is not None and v is not None else None
+
     def command(self, x: list[float], r: float, integral: float) -> float:
         """The recovery's (clipped) command at state ``x`` with reference ``r`` and its integral."""
         y = sum(c * xi for c, xi in zip(self.c, x))
@@ -130,18 +139,19 @@ class Predictor:
         for bias in (-self.bias, self.bias):
             margin, t = self._run(list(x), rotor, r, u_next, bias, envelope, cap)
             if margin < worst_margin:
-                worst_margin, worst_t, self.worst_state = margin, t, getattr(self, "last_worst", (math.nan, math.nan))
+                worst_margin, worst_t, self.worst_state = margin, t, self.last_worst
         return worst_margin, worst_t
 
     def _run(self, x: list[float], rotor: float, r: float, u_next: float, bias: float, envelope: Envelope,
              cap: float = math.inf) -> tuple[float, float]:
-        if self.n == 2 and self.speed is not None:
-            return self._run2(x, rotor, r, u_next, bias, envelope, cap)
+        if self.n == 2 and self._floor_states() == (0, 1) and self.delay_steps <= 1:
+            return self._run_z_vz(x, rotor, r, u_next, bias, envelope, cap)
         return self._run_n(x, rotor, r, u_next, bias, envelope, cap)
 
-    def _run2(self, x: list[float], rotor: float, r: float, u_next: float, bias: float, envelope: Envelope,
-              cap: float) -> tuple[float, float]:
-        """``_run_n`` written out for a plant of two states (the Crazyflie's z, vz): the same steps, a tenth of the time."""
+    def _run_z_vz(self, x: list[float], rotor: float, r: float, u_next: float, bias: float, envelope: Envelope,
+                  cap: float) -> tuple[float, float]:
+        """``_run_n`` written out for the states (z, vz) with z the output and vz its speed (the Crazyflie's) and a
+        dead time of at most one step: the same steps, a fifteenth of the time (it runs twice a tick)."""
         t = 0.0
         if math.isfinite(u_next):
             rotor += (u_next - rotor) * self.lag_p_step
@@ -154,44 +164,56 @@ class Predictor:
         clip = self.integral_clip if self.integral_clip is not None else math.inf
         (a00, a01), (a10, a11) = self.Ad_s
         b0, b1 = self.Bd_s
-        c0, c1 = self.c
-        s0, s1 = self.speed
-        gx0, gx1 = self.g_x
-        ge, gi, gr = self.g_e, self.g_i, self.g_r
+        gz, gv = self.g_x
+        gz -= self.g_e  # (the error r - z folded in)
+        gi, k0 = self.g_i, (self.g_e + self.g_r) * r
         lo, hi, h, lag = self.low, max(min(self.high, cap), self.low), self.step_s, self.lag_s_step
         e_lo, e_hi = envelope.low, envelope.high
         v_max = envelope.max_speed if envelope.max_speed is not None else math.inf
-        x0, x1 = x
-        worst_y = worst_v = math.nan
-        floor = envelope.floor if (c0, c1, s0, s1) == (1.0, 0.0, 0.0, 1.0) else -math.inf
-        worst_margin, worst_t = math.inf, t
+        floor = envelope.floor
+        z, vz = x
+        worst_margin, worst_k, worst_z, worst_v = math.inf, 0, math.nan, math.nan
         du_max = self.max_rate_per_s * h
-        applied = u_first
-        queue = [applied] * self.delay_steps
+        applied = acting = u_first
+        delayed = self.delay_steps == 1
         for k in range(1, self.steps + 1):
-            y = c0 * x0 + c1 * x1
-            u = gx0 * x0 + gx1 * x1 + ge * (r - y) + gi * integral + gr * r
-            u = lo if u < lo else hi if u > hi else u
-            applied = applied + du_max if u > applied + du_max else applied - du_max if u < applied - du_max else u
-            if queue:
-                queue.append(applied)
-                acting = queue.pop(0)
+            u = gz * z + gv * vz + gi * integral + k0
+            if u < lo:
+                u = lo
+            elif u > hi:
+                u = hi
+            if u > applied + du_max:
+                u = applied + du_max
+            elif u < applied - du_max:
+                u = applied - du_max
+            if delayed:
+                acting, applied = applied, u
             else:
-                acting = applied
+                acting = applied = u
             rotor += (acting - rotor) * lag
             v = rotor + bias
-            x0, x1 = a00 * x0 + a01 * x1 + b0 * v, a10 * x0 + a11 * x1 + b1 * v
-            if x0 < floor:  # on the floor: it holds the vehicle up
-                x0, x1 = floor, (x1 if x1 > 0.0 else 0.0)
-            y = c0 * x0 + c1 * x1
-            integral += (r - y) * h
-            integral = -clip if integral < -clip else clip if integral > clip else integral
-            speed = s0 * x0 + s1 * x1
-            margin = min(y - e_lo, e_hi - y, v_max - (speed if speed >= 0.0 else -speed))
-            if margin < worst_margin:
-                worst_margin, worst_t, worst_y, worst_v = margin, t + k * h, y, speed
-        self.last_worst = (worst_y, worst_v) if worst_margin < math.inf else (math.nan, math.nan)
-        return worst_margin, worst_t
+            z, vz = a00 * z + a01 * vz + b0 * v, a10 * z + a11 * vz + b1 * v
+            if z < floor:  # on the floor: it holds the vehicle up
+                z = floor
+                if vz < 0.0:
+                    vz = 0.0
+            integral += (r - z) * h
+            if integral < -clip:
+                integral = -clip
+            elif integral > clip:
+                integral = clip
+            m = z - e_lo
+            if e_hi - z < m:
+                m = e_hi - z
+            if vz >= 0.0:
+                if v_max - vz < m:
+                    m = v_max - vz
+            elif v_max + vz < m:
+                m = v_max + vz
+            if m < worst_margin:
+                worst_margin, worst_k, worst_z, worst_v = m, k, z, vz
+        self.last_worst = (worst_z, worst_v)
+        return worst_margin, t + worst_k * h
 
     def _run_n(self, x: list[float], rotor: float, r: float, u_next: float, bias: float, envelope: Envelope,
                cap: float) -> tuple[float, float]:
@@ -208,10 +230,11 @@ class Predictor:
         clip = self.integral_clip
         h, lag = self.step_s, self.lag_s_step
         Ad, Bd, speed = self.Ad_s, self.Bd_s, self.speed
-        worst_margin, worst_t = math.inf, t
+        worst_margin, worst_t, worst_yv = math.inf, t, (math.nan, math.nan)
         du_max = self.max_rate_per_s * h
         applied = u_first
         queue = [applied] * self.delay_steps
+        on_floor = self._floor_states()
         for _ in range(self.steps):
             u = min(max(min(self.command(x, r, integral), max(cap, self.low)), applied - du_max), applied + du_max)
             applied = u
@@ -220,6 +243,9 @@ class Predictor:
                 u = queue.pop(0)
             rotor += (u - rotor) * lag
             x = _step(Ad, Bd, x, rotor + bias, n)
+            if on_floor is not None and x[on_floor[0]] < envelope.floor:  # on the floor: it holds the vehicle up
+                x[on_floor[0]] = envelope.floor
+                x[on_floor[1]] = max(x[on_floor[1]], 0.0)
             t += h
             y = sum(ci * xi for ci, xi in zip(c, x))
             integral += (r - y) * h
@@ -228,8 +254,15 @@ class Predictor:
             v = sum(si * xi for si, xi in zip(speed, x)) if speed is not None else 0.0
             margin = envelope.margin(y, v)
             if margin < worst_margin:
-                worst_margin, worst_t = margin, t
+                worst_margin, worst_t, worst_yv = margin, t, (y, v)
+        self.last_worst = worst_yv
         return worst_margin, worst_t
+
+
+def _unit(row: list[float]) -> int | None:
+    """The state a row of the output matrix reads alone (a unit row), or None."""
+    ones = [i for i, v in enumerate(row) if v != 0.0]
+    return ones[0] if len(ones) == 1 and row[ones[0]] == 1.0 else None
 
 
 def _discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[list[list[float]], list[float]]:

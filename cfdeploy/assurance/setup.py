@@ -26,7 +26,7 @@ from sim.plants.base import PlantSpec
 
 # A vehicle whose calibration names no lag (a MAVLink autopilot's: its motors, its estimator's and the link's delays)
 VEHICLE_LAG_S, VEHICLE_DELAY_S = 0.1, 0.05
-CAP_BISECTIONS = 6  # the dead-man cap to 1/64 of the thrust range (7 mN on a Crazyflie): the prediction needs no finer
+CAP_BISECTIONS = 5  # the dead-man cap to 1/32 of the thrust range (14 mN on a Crazyflie, taken low): no finer needed
 BIAS_SHARE_MIN = 0.02  # the input bias the monitor allows for, at least: 2 % of the weight (a hover's uncertainty)
 
 

@@ -42,6 +42,7 @@ from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.events import Event
 from cfdeploy.runtime.observation import ObservationBuilder
 
+CAP_TICKS = 5  # a flight's dead-man cap is worked out again every this many ticks (50 ms at 100 Hz)
 POLICY, RECOVERY = 0, 1  # the log's "ctl" column: who is in control (NaN: neither, the policy is not asked)
 
 
@@ -59,7 +60,7 @@ class MonitorSettings:
     lag_s: float = 0.0
     delay_s: float = 0.0
     horizon_s: float = 1.5
-    step_s: float = 0.025
+    step_s: float = 0.04
     max_saturated_s: float = 1.5
     max_rate_per_s: float = math.inf
     rate_ticks: int = 5
@@ -130,6 +131,7 @@ class Assurance:
         self.du_sign = 0
         self.u_turn = math.nan
         self.calm_since: float | None = None
+        self._cap, self._cap_ticks = math.inf, 0
 
     # -- the tick --------------------------------------------------------------------------------------------------
     def step(self, signals: dict[str, float], r: float, t: float) -> tuple[float, list[float], float, int]:
@@ -309,7 +311,10 @@ class Assurance:
         envelope = self.envelope()
         margin, when = self.predictor.worst(x, self.rotor, r, u_next, envelope)
         if self.thrust_cap is not None and margin < 0.5 * self.band():
-            margin, when = self.predictor.worst(x, self.rotor, r, u_next, envelope, self.thrust_cap(x, self.rotor))
+            if self._cap_ticks <= 0:  # (computed again every CAP_TICKS ticks: it moves slowly, and costs)
+                self._cap, self._cap_ticks = self.thrust_cap(x, self.rotor), CAP_TICKS
+            self._cap_ticks -= 1
+            margin, when = self.predictor.worst(x, self.rotor, r, u_next, envelope, self._cap)
         return margin, when
 
     def _state(self, signals: dict[str, float]) -> list[float]:

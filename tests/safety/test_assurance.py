@@ -186,3 +186,14 @@ def test_a_bad_recovery_is_one_line_and_exit_2(tmp_path, args, words):
 def test_fly_refuses_a_bad_recovery_before_connecting(tmp_path):
     proc = cfdeploy("fly", "--policy", "td3", "--recovery", "pid", "--uri", "udp://127.0.0.1:9", "--out", tmp_path / "run")
     assert_one_line_error(proc, "--recovery pid")
+
+
+def test_the_written_out_prediction_is_the_general_one():
+    predictor = crazyflie_assurance().predictor
+    rng = random.Random(5)
+    for _ in range(40):
+        x = [rng.uniform(0.0, 1.5), rng.uniform(-1.5, 1.5)]
+        args = (rng.uniform(-0.1, 0.1), rng.choice((0.5, 1.0)), rng.choice((rng.uniform(-0.2, 0.2), math.nan)),
+                rng.uniform(-predictor.bias, predictor.bias), Envelope(0.4, 1.1, 2.0, 0.0), rng.choice((math.inf, 0.05)))
+        fast = predictor._run_z_vz(list(x), *args)
+        assert predictor._run_n(list(x), *args) == pytest.approx(fast, abs=1e-9)
