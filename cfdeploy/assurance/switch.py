@@ -140,7 +140,8 @@ class Assurance:
         perf = time.perf_counter
         self._track_reference(r, t, signals[self.output])
         builder = self.builder
-        if self.in_control == RECOVERY:
+        flew = self.in_control  # who flies this tick (a hand-back is from the next one on)
+        if flew == RECOVERY:
             held, builder.hold_integral = builder.hold_integral, True  # (the policy's integral waits, as over a gap)
             obs = builder.build(signals, r, t)
             builder.hold_integral = held
@@ -156,16 +157,16 @@ class Assurance:
             m0 = perf()
             why = self._check(signals, r, t, u, compute)
             if why is not None:
-                u = self._hand_over(signals, r, t, u, why)
+                u, flew = self._hand_over(signals, r, t, u, why), RECOVERY
             monitor = perf() - m0
             self.stats.monitor_s.append(monitor)
             compute += monitor
         self._advance_rotor(u, t)
-        if self.in_control == RECOVERY:
+        if flew == RECOVERY:
             self.stats.recovery_ticks += 1
         else:
             self.stats.policy_ticks += 1
-        return u, obs, compute, self.in_control
+        return u, obs, compute, flew
 
     def summary(self) -> dict[str, Any]:
         """What metrics.json records: the hand-overs, the share of the ticks under recovery, the monitor's cost (its

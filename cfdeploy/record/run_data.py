@@ -47,6 +47,7 @@ class RunData:
     notes: list[str]  # what makes this run's part of a report partial
     label: str = ""
     columns: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # the whole log, every column as read
+    ctl: np.ndarray | None = None  # the profile part's "ctl" (run-time assurance: who flew each tick), None: not logged
 
     @property
     def kind(self) -> str:
@@ -164,7 +165,8 @@ def load_run(path: Path) -> RunData:
     timing = timing_integrity(cols["t"], m.rate_hz, cols.get("late"), cols.get("meas_age"))
     if "overruns" in metrics.timing:
         timing["overruns"] = metrics.timing["overruns"]
-    return RunData(path, m, metrics, t, r, y, u, has_r, has_u, timing, notes, columns=dict(cols))
+    ctl = cols["ctl"][mask] if "ctl" in cols else None
+    return RunData(path, m, metrics, t, r, y, u, has_r, has_u, timing, notes, columns=dict(cols), ctl=ctl)
 
 
 def load_runs(paths: Iterable[Path]) -> list[RunData]:

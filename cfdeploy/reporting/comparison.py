@@ -24,6 +24,7 @@ from cfdeploy.analysis.compare import (
     tolerances,
 )
 from cfdeploy.record.run_data import RunData
+from cfdeploy.reporting.assurance import assurance_paragraphs
 from cfdeploy.reporting.document import MATTERS_MARK, Cell, Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
@@ -121,7 +122,7 @@ def comparison_report(a: RunData, b: RunData) -> Document:
     """Run B beside run A (A the reference: the simulation, where one of them is)."""
     doc = Document(f"{a.label} vs {b.label}", subtitle=f"A = {a.path}; B = {b.path}",
                    flags=[f"{r.label}: {n}" for r in (a, b) for n in r.notes])
-    doc.sections.append(Section("Runs", [runs_table([a, b]), *takeoff_paragraphs([a, b])]))
+    doc.sections.append(Section("Runs", [runs_table([a, b]), *takeoff_paragraphs([a, b]), *assurance_paragraphs([a, b])]))
     warnings = []
     if not _profiles_match(a, b):
         warnings.append(f"the profiles differ ({profile_text(a)} vs {profile_text(b)}): the step metrics are not like for like")

@@ -72,9 +72,13 @@ class Trace:
 
 
 def overlay_png(traces: list[Trace], reference: tuple[np.ndarray, np.ndarray] | None, title: str, y_unit: str,
-                u_name: str, u_unit: str) -> bytes:
-    """Reference and every trace's output above, every trace's command below, against time."""
+                u_name: str, u_unit: str, spans: list[tuple[float, float]] | None = None) -> bytes:
+    """Reference and every trace's output above, every trace's command below, against time; ``spans`` shaded (the
+    ticks a recovery controller flew)."""
     fig, ax_y, ax_u = _two_panels()
+    for i, (t0, t1) in enumerate(spans or []):
+        for ax in (ax_y, ax_u):
+            ax.axvspan(t0, t1, color="C2", alpha=0.15, lw=0, label="recovery in control" if i == 0 and ax is ax_y else None)
     if reference is not None:
         ax_y.step(reference[0], reference[1], where="post", color="k", ls="--", lw=1.2, label="reference")
     runs = 0

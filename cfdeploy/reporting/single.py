@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from cfdeploy.record.run_data import RunData
+from cfdeploy.reporting.assurance import assurance_paragraphs, recovery_spans
 from cfdeploy.reporting.document import Document, Figure, Paragraph, Section, Table
 from cfdeploy.reporting.figures import Trace, overlay_png
 from cfdeploy.reporting.format import fmt
@@ -48,6 +49,7 @@ def single_report(run: RunData, optimum: OptimumBeside | None = None) -> Documen
         source = run.manifest.sections.get("source") or {}
         doc.sections[-1].blocks.append(Paragraph("Imported: " + "; ".join(str(n) for n in source.get("notes", []))))
     doc.sections[-1].blocks.extend(takeoff_paragraphs([run]))
+    doc.sections[-1].blocks.extend(assurance_paragraphs([run]))
     blocks: list[Any] = []
     if run.metrics.overall:
         blocks.append(metrics_table(run))
@@ -81,6 +83,6 @@ def _run_figure(run: RunData, optimum: OptimumBeside | None = None) -> Figure | 
     traces = [Trace("output", run.t, run.y, run.u if run.has_u else None)]
     if optimum is not None:
         traces.append(Trace("optimum (J*)", optimum.t, optimum.y, optimum.u, dashed=True))
-    png = overlay_png(traces,
-                      (run.t, run.r) if run.has_r else None, f"{run.label}: {run.path.name}", y_unit, u_name, u_unit)
+    png = overlay_png(traces, (run.t, run.r) if run.has_r else None, f"{run.label}: {run.path.name}", y_unit, u_name, u_unit,
+                      spans=recovery_spans(run.t, run.ctl))
     return Figure(png, f"{run.label}: reference, output and command ({u_name}, {u_unit}) against time", "run")

@@ -8,6 +8,8 @@ than the policy decided, the tick is marked with what decided:
 - a flight's phases other than FLYING (lift-off, take-off, landing, a
   failsafe landing; and the ground phases, where the policy does not run),
   from log.csv's ``phase`` column;
+- the recovery controller of run-time assurance (``--recovery``), from
+  log.csv's ``ctl`` column (``recovery (run-time assurance)``);
 - the safety machine's clamp or rate limit: the thrust sent (``thrust``, N)
   is not ``hover + thrust_scale * (hover / calibration's hover) * u``, the
   hover the take-off found (the manifest's ``takeoff``), or the
@@ -49,6 +51,7 @@ POLICY = "policy"
 SAFETY_CLIP = "safety clip"
 FOREIGN = "unknown (a log from elsewhere)"
 NOT_RUN = "not run"  # the policy did not run on the tick (no reference: on the ground)
+RECOVERY = "recovery (run-time assurance)"  # the recovery controller flew the tick (log.csv's ctl)
 
 
 @dataclass
@@ -287,5 +290,9 @@ def replay_run(run_dir: Path, policy: str | Path) -> Replay:
                 notes.append(f"the command sent: (thrust - {float(hover):g} N hover) / thrust_scale {float(scale):g}")
             u_sent = (np.asarray(columns["thrust"], dtype=float) - np.asarray(hover, dtype=float)) / np.asarray(scale, dtype=float)
     decided = deciders(phase_names, u_logged, u_sent, bound) if run.manifest.kind != "import" else [FOREIGN] * len(u_logged)
+    if "ctl" in columns:  # run-time assurance: the recovery controller flew these ticks, not the policy
+        decided = [RECOVERY if c == 1.0 else who for who, c in zip(decided, columns["ctl"])]
+        if RECOVERY in decided:
+            notes.append("run-time assurance: the ticks the recovery controller flew (log.csv's ctl) are marked, not the policy's")
     return Replay(run.path, policy, run.manifest.kind, np.asarray(columns.get("tick", np.arange(len(u_logged)))),
                   np.asarray(columns["t"]), u_sent, u_logged, u_policy, decided, bound, notes, differences)

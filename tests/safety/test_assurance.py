@@ -113,6 +113,19 @@ def test_the_kept_td3_flies_every_step_under_25_percent_under_the_recovery_and_o
 
 
 @pytest.mark.slow
+def test_the_report_and_replay_say_which_ticks_the_recovery_flew(tmp_path):
+    metrics, run = sim(tmp_path, "--policy", KEPT_TD3, "--recovery", "lqi")
+    proc = cfdeploy("report", run, "--out", tmp_path / "report.md")
+    assert proc.returncode == 0, proc.stderr
+    text = (tmp_path / "report.md").read_text()
+    line = next(line for line in text.splitlines() if "run-time assurance" in line)
+    assert f"{metrics['assurance']['handovers']} hand-over(s)" in line and "shaded in the plot" in line
+    proc = cfdeploy("replay", run, "--policy", KEPT_TD3)
+    assert proc.returncode == 0, proc.stderr
+    assert "recovery (run-time assurance)" in proc.stdout and "0 ticks beyond the bound" in proc.stdout
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", ["td3", "ddpg", "ppo"])
 def test_a_fit_to_fly_controller_is_never_handed_over_and_flies_as_without(tmp_path, policy):
     bare, _ = sim(tmp_path, "--policy", policy, name="bare")
