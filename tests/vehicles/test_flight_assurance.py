@@ -5,7 +5,8 @@ The kept reduced-model TD3 (it overshoots the multistep's second step by over
 the monitor hands the vehicle to the LQI before the step 1 -> 0.5 m undershoots
 past its band, every step stays under 25 %, and the flight lands and disarms
 with exit 0, no failsafe: its hand-overs are events, the log says who flew
-each tick. A policy that turns NaN is recovered, not landed.
+each tick. The same on the virtual MAVLink vehicle (ArduPilot). A policy that
+turns NaN is recovered, not landed.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pytest
 from policies import nan_above
 from repo_paths import ROOT
 from run_files import phases, profile_csv, read_log
-from virtual_vehicles import virtual_crazyflie
+from virtual_vehicles import virtual_crazyflie, virtual_mavlink_vehicle
 
 from cfdeploy.assurance.switch import POLICY, RECOVERY
 from cfdeploy.session.flight import FlightConfig, fly, prepare_flight
@@ -64,3 +65,15 @@ def test_a_policy_that_turns_nan_is_recovered_not_landed(tmp_path):
     flying = log[log["ctl"] == RECOVERY]
     assert abs(flying["y"].iloc[-1] - 1.0) < 0.1  # the recovery flew it to the second level
     assert np.isfinite(log["thrust"]).all()
+
+
+def test_the_kept_td3_under_the_recovery_on_a_mavlink_vehicle(tmp_path):
+    with virtual_mavlink_vehicle(duration_s=120.0) as v:
+        config = FlightConfig(policy=str(KEPT_TD3), profile="multistep", uri=v.uri, out=tmp_path / "run", recovery="lqi",
+                              connect_timeout_s=30.0)
+        outcome = fly(prepare_flight(config))
+    metrics = outcome.metrics
+    assert outcome.exit_code == 0, [(e["kind"], e["reason"]) for e in metrics["events"]]
+    assert max(s["M_p"] for s in metrics["segments"]) <= 25.0, [s["M_p"] for s in metrics["segments"]]
+    assert metrics["assurance"]["handovers"] >= 1 and metrics["safety"]["phase"] == "disarmed"
+    assert "ctl" in read_log(tmp_path / "run").columns
