@@ -21,6 +21,7 @@ from cfdeploy.assurance.switch import Assurance, MonitorSettings
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
 from cfdeploy.runtime.observation import ObservationBuilder
+from cfdeploy.safety.limits import G0_M_S2
 from sim.plants import make_plant
 from sim.plants.base import PlantSpec
 
@@ -28,10 +29,16 @@ from sim.plants.base import PlantSpec
 VEHICLE_LAG_S, VEHICLE_DELAY_S = 0.1, 0.05
 CAP_BISECTIONS = 5  # the dead-man cap to 1/32 of the thrust range (14 mN on a Crazyflie, taken low): no finer needed
 BIAS_SHARE_MIN = 0.02  # the input bias the monitor allows for, at least: 2 % of the weight (a hover's uncertainty)
+# The plants the monitor is built for: its 1.5 s horizon and its band are the Crazyflie's altitude loop's (a plant
+# of slower time scale, or one whose recovery undershoots by design, the non-minimum-phase one, needs its own).
+ASSURED_PLANTS = ("crazyflie",)
 
 
 def recovery_controller(name: str, spec: PlantSpec) -> Controller:
     """The recovery controller ``name`` (``lqi`` or a controller file) for ``spec``'s plant; BadInput otherwise."""
+    if spec.name not in ASSURED_PLANTS:
+        raise BadInput(f"--recovery: run-time assurance is built for the Crazyflie's altitude loop (its envelope, horizon "
+                       f"and vehicle model); the {spec.name} plant has none yet")
     if name == "lqi":
         from cfdeploy.controllers.lqi import design_lqi
 
@@ -130,8 +137,5 @@ def dead_man_cap(envelope, thrust, limits, thrust_scale: float):
 
 
 def _weight_in_policy_units(plant, spec: PlantSpec) -> float:
-    """What the input's bias is a share of: the Crazyflie's weight (N); elsewhere the input's half range."""
-    mass = getattr(plant.params, "m", None)
-    if spec.name == "crazyflie" and mass is not None:
-        return float(mass) * 9.81
-    return 0.5 * (spec.u_bounds[1] - spec.u_bounds[0])
+    """What the input's bias is a share of: the vehicle's weight (N), in the policy's units (the trained plant's)."""
+    return float(plant.params.m) * G0_M_S2

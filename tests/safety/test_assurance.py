@@ -189,6 +189,7 @@ def test_a_policy_that_emits_nan_after_5_s_is_recovered_not_stopped():
     (("--policy", "td3", "--recovery", str(MODELS / "crazyflie" / "ppo.onnx")), ("not linear",)),
     (("--recovery", "lqi"), ("--recovery", "--policy")),
     (("--policy", "td3", "--latch"), ("--latch", "--recovery")),
+    (("--plant", "nmp", "--policy", "td3", "--recovery", "lqi"), ("--recovery", "crazyflie", "nmp")),
 ])
 def test_a_bad_recovery_is_one_line_and_exit_2(tmp_path, args, words):
     proc = cfdeploy("sim", "--out", tmp_path / "run", *args)
