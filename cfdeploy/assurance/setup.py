@@ -5,10 +5,11 @@
 Crazyflie's on its flight weights, as the shipped lqi.onnx) or a carded
 controller file for the same plant whose action is linear in its observation
 (the monitor predicts it). ``assure`` builds the ``Assurance``: the plant's
-linear model in the policy's units, the input lag and bias from the
-vehicle's calibration where there is one (its effective lag; its hover's
-uncertainty, at least 2 % of the weight), and the envelope from the safety
-limits (the geofence, the speed bound) on the Crazyflie.
+linear model in the policy's units; from the vehicle's calibration where
+there is one, the rotors' lag, the command's and estimate's delays and the
+bias (its hover's uncertainty, at least 2 % of the weight); the thrust the
+vehicle has about its hover; the envelope from the safety limits (the
+geofence, the speed bound); and in flight the dead-man envelope's cap.
 """
 
 from __future__ import annotations
@@ -39,14 +40,11 @@ def recovery_controller(name: str, spec: PlantSpec) -> Controller:
     if spec.name not in ASSURED_PLANTS:
         raise BadInput(f"--recovery: run-time assurance is built for the Crazyflie's altitude loop (its envelope, horizon "
                        f"and vehicle model); the {spec.name} plant has none yet")
-    if name == "lqi":
+    if name == "lqi":  # the Crazyflie's flight LQI (its study weights' one is unfit to fly: docs/study.md)
         from cfdeploy.controllers.lqi import design_lqi
+        from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
 
-        if spec.name == "crazyflie":
-            from sim.plants.crazyflie import FLIGHT_Q, FLIGHT_R
-
-            return design_lqi(make_plant(spec.name), list(FLIGHT_Q), FLIGHT_R, weights="flight")
-        return design_lqi(make_plant(spec.name))
+        return design_lqi(make_plant(spec.name), list(FLIGHT_Q), FLIGHT_R, weights="flight")
     path = Path(name)
     if path.suffix != ".onnx" and not path.exists():
         raise BadInput(f"--recovery {name}: not a recovery controller (lqi, or a controller's .onnx file)")
@@ -91,12 +89,11 @@ def assure(policy: Controller, builder: ObservationBuilder, recovery: Controller
         hover_cmd = calibration.hover_cmd() if hasattr(calibration, "hover_cmd") else math.nan
         if hover_sd > 0.0 and math.isfinite(hover_cmd) and hover_cmd > 0.0:
             bias_share = max(bias_share, 2.0 * hover_sd / hover_cmd)  # (two sigma of the hover: a force share)
-    low = high = max_speed = None
-    if limits is not None:
-        high, max_speed = limits.max_z_m, limits.max_abs_vz_m_s  # (the floor is the geofence's: the band bounds the low side)
+    # The geofence's top and speed bound (its floor is the floor: the band bounds the low side).
+    high, max_speed = (limits.max_z_m, limits.max_abs_vz_m_s) if limits is not None else (math.inf, None)
     floor = floor_z_m if floor_z_m is not None else (0.0 if limits is not None else -math.inf)
     settings = MonitorSettings(
-        floor=floor, low=-math.inf if low is None else low, high=math.inf if high is None else high, max_speed=max_speed,
+        floor=floor, high=high, max_speed=max_speed,
         bias=bias_share * weight, lag_s=lag_s, delay_s=delay_s, deadline_s=0.8 * period_s,
         max_rate_per_s=limits.max_thrust_rate_n_s if limits is not None else math.inf, latch=latch,
     )
