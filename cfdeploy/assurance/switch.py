@@ -24,7 +24,7 @@ over a telemetry gap); with ``latch`` the recovery keeps it to the end.
 
 The envelope: the output within the reference's band (``band_share`` of the
 step being flown, and at least ``band_min``, around the levels it goes from
-and to) and within the geofence (``low``, ``high``); the speed under
+and to) and under the geofence's top (``high``; the floor is ``floor``); the speed under
 ``max_speed``. The reference is held over the horizon (the monitor does not
 read the profile ahead).
 """
@@ -37,6 +37,9 @@ from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
+import numpy as np
+
+from cfdeploy.analysis.timing import percentile
 from cfdeploy.assurance.prediction import Envelope, Predictor
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.events import Event
@@ -52,7 +55,6 @@ class MonitorSettings:
 
     band_share: float = 0.15
     band_min: float = 0.03
-    low: float = -math.inf
     high: float = math.inf
     floor: float = -math.inf  # where the vehicle rests (the model stops it there)
     max_speed: float | None = None
@@ -171,10 +173,8 @@ class Assurance:
     def summary(self) -> dict[str, Any]:
         """What metrics.json records: the hand-overs, the share of the ticks under recovery, the monitor's cost (its
         prediction's time per tick, p50 and p99 in microseconds) and its settings."""
-        cost = sorted(self.stats.monitor_s)
-        def pct(q: float) -> float | None:
-            return cost[min(len(cost) - 1, int(q * len(cost)))] * 1e6 if cost else None
-        return {**self.stats.summary(), "monitor_us_p50": pct(0.5), "monitor_us_p99": pct(0.99),
+        cost_us = np.asarray(self.stats.monitor_s) * 1e6
+        return {**self.stats.summary(), "monitor_us_p50": percentile(cost_us, 50), "monitor_us_p99": percentile(cost_us, 99),
                 "recovery": self.recovery.describe().get("algorithm", "recovery"), "settings": self.settings.manifest()}
 
     def band(self) -> float:
@@ -189,7 +189,7 @@ class Assurance:
         lo, hi = sorted((self.r_from, self.r_to))
         band = self.band()
         ahead = self.r_rate * s.horizon_s
-        low = max(lo - band + min(ahead, 0.0), s.low)
+        low = lo - band + min(ahead, 0.0)
         if lo - 2.0 * band <= s.floor:  # a step from (or down to) near the floor: resting on it is inside
             low = min(low, s.floor)
         return Envelope(low, min(hi + band + max(ahead, 0.0), s.high), s.max_speed, s.floor)
@@ -247,32 +247,17 @@ class Assurance:
         """The recovery from this tick, its first command the policy's last applied one (bumpless)."""
         x = self._state(signals)
         u_from = self.u_last if math.isfinite(self.u_last) else 0.0
-        self.rec_builder.reset()
-        self.rec_builder.build(signals, r, t)  # (its clock from this tick on)
-        self.rec_builder.integral = self.predictor.bumpless_integral(x, r, u_from)
-        u = float(self.recovery.act(self._rebuild(signals, r)))
+        b = self.rec_builder
+        b.reset()
+        b.integral, b.hold_integral = self.predictor.bumpless_integral(x, r, u_from), True  # (this tick: as set)
+        u = float(self.recovery.act(b.build(signals, r, t)))
+        b.hold_integral = False
         margin, _ = self._predict(x, r, math.nan)
         self.in_control, self.calm_since = RECOVERY, None
         self.stats.handovers += 1
         self.stats.events.append(Event(t, "handover", f"{why}; the recovery flies (predicted margin {margin:+.3f} m)",
                                        "recovery"))
         return u
-
-    def _rebuild(self, signals: dict[str, float], r: float) -> list[float]:
-        """The recovery's observation now, with its integral as set (not integrated again)."""
-        b = self.rec_builder
-        obs = list(b.obs)
-        error = r - signals[b.output]
-        for i, spec in enumerate(b.spec):
-            if spec.kind == "signal":
-                obs[i] = signals[spec.signal]
-            elif spec.kind == "error":
-                obs[i] = error
-            elif spec.kind == "integral_error":
-                obs[i] = b.integral
-            else:
-                obs[i] = r
-        return obs
 
     def _recovering(self, signals: dict[str, float], r: float, t: float, u: float, obs: list[float]) -> None:
         s = self.settings

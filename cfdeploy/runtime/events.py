@@ -12,6 +12,11 @@ from dataclasses import dataclass
 from typing import Any
 
 
+def in_time_order(*lists: list["Event"]) -> list["Event"]:
+    """The events of ``lists`` together, by time (those without one first)."""
+    return sorted((e for events in lists for e in events), key=lambda e: -math.inf if e.t_s is None else e.t_s)
+
+
 @dataclass
 class Event:
     """Something the run must report: a fault, a failsafe, an instability, an interruption."""

@@ -12,7 +12,6 @@ always, by bisection (docs/metrics.md).
 from __future__ import annotations
 
 import contextlib
-import math
 from dataclasses import replace
 from typing import Any, Callable
 
@@ -21,6 +20,7 @@ from cfdeploy.assurance.setup import assure
 from cfdeploy.assurance.switch import Assurance
 from cfdeploy.runtime.clock import RealTimeClock, SimulatedClock, realtime_thread
 from cfdeploy.runtime.columns import loop_columns, loop_units
+from cfdeploy.runtime.events import in_time_order
 from cfdeploy.runtime.loop import DivergenceMonitor, LeadIn, LoopResult, run_loop
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, builtin_profile
@@ -60,7 +60,7 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
             assured=assurance,
         )
     if assurance is not None:
-        result.events = sorted([*result.events, *assurance.stats.events], key=lambda e: -math.inf if e.t_s is None else e.t_s)
+        result.events = in_time_order(result.events, assurance.stats.events)
         result.assurance = assurance.summary()
     return result
 
@@ -68,9 +68,8 @@ def closed_loop(run: SimRun, plant: Plant, profile: Profile, sink=None, progress
 def run_assurance(run: SimRun, builder: ObservationBuilder) -> Assurance:
     """The run's policy under run-time assurance, its recovery ready: on the realistic vehicle with its calibration
     and the flight's safety limits (the dry run of a flight under it)."""
-    limits = SafetyLimits() if run.spec.name == "crazyflie" else None
     cal = run.vehicle_calibration
-    return assure(run.controller, builder, run.recovery, run.spec, 1.0 / run.rate_hz, calibration=cal, limits=limits,
+    return assure(run.controller, builder, run.recovery, run.spec, 1.0 / run.rate_hz, calibration=cal, limits=SafetyLimits(),
                   latch=run.config.latch, thrust=crazyflie_thrust_calibration(cal) if cal is not None else None,
                   floor_z_m=run.floor_z_m)
 

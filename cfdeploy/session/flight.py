@@ -22,13 +22,13 @@ after any failsafe, 2 for a refused preflight (and any other BadInput).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from cfdeploy.assurance.setup import recovery_controller
+from cfdeploy.assurance.setup import assure, recovery_controller
+from cfdeploy.assurance.switch import Assurance
 from cfdeploy.controllers.load import load_policy, resolve_policy
 from cfdeploy.controllers.onnx_policy import OnnxController
 from cfdeploy.controllers.planner import PlannerController
@@ -37,7 +37,9 @@ from cfdeploy.reporting.figures import plot_run
 from cfdeploy.runtime.clock import RealTimeClock, realtime_thread
 from cfdeploy.runtime.controller import Controller
 from cfdeploy.runtime.errors import BadInput
+from cfdeploy.runtime.events import in_time_order
 from cfdeploy.runtime.loop import OVERRUN_POLICY
+from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.profiles import Profile, load_profile
 from cfdeploy.safety import DeadManEnvelope, SafetyLimits, SafetyMachine, ThrustCalibration
 from cfdeploy.session.flight_loop import (
@@ -239,12 +241,14 @@ def reboot_after(flight: Flight, backend: FlightBackend, machine: SafetyMachine,
         machine.note(now, "reboot", f"the reboot failed ({record.get('error')}): the vehicle stays locked; power-cycle it", "none")
 
 
-def flight_assurance(flight: Flight):
-    """What ``run_flight_loop`` puts the policy under: None, or (recovery, calibration, limits, latch, thrust, scale) for
-    ``cfdeploy.assurance.setup.assure`` (the limits unscaled: the monitor predicts in the policy's units)."""
+def flight_assurance(flight: Flight, machine: SafetyMachine) -> Callable[[ObservationBuilder], Assurance] | None:
+    """How ``run_flight_loop`` puts the policy under run-time assurance (None: it does not): with the vehicle's
+    calibration, thrust and dead-man envelope, and the limits unscaled (the monitor predicts in the policy's units)."""
     if flight.recovery is None:
         return None
-    return flight.recovery, flight.vehicle, flight.config.limits, flight.config.latch, flight.thrust, flight.thrust_scale
+    return lambda builder: assure(flight.controller, builder, flight.recovery, PLANTS[PLANT].spec, 1.0 / flight.rate_hz,
+                                  calibration=flight.vehicle, limits=flight.config.limits, latch=flight.config.latch,
+                                  thrust=flight.thrust, thrust_scale=flight.thrust_scale, envelope=machine.envelope)
 
 
 def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on_connected: Callable[[Path], None] | None = None) -> FlightOutcome:
@@ -275,7 +279,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
                 with session.log(columns, flight_units(flight.controller, flight.kind.command_unit, flight.kind.vbat_unit)) as log:
                     result = run_flight_loop(backend, flight.controller, machine, clock, flight.rate_hz, stops, sink=log,
                                              max_ticks=cfg.max_ticks, progress=progress, thrust_scale=flight.thrust_scale,
-                                             assured=flight_assurance(flight))
+                                             assure=flight_assurance(flight, machine))
                 if machine.failsafe and (said := backend.own_failsafe()) is not None:
                     machine.note(clock.now(), "vehicle_failsafe", said, "emergency_stop")  # the vehicle's own, before ours
             except BadInput:  # the vehicle refused to arm: nothing flew
@@ -300,7 +304,7 @@ def fly(flight: Flight, progress: Callable[[str, float], None] | None = None, on
     metrics.safety = machine.summary()
     metrics.events = list(machine.events)
     if result.assurance is not None:
-        metrics.events = sorted([*metrics.events, *result.assurance_events], key=lambda e: -math.inf if e.t_s is None else e.t_s)
+        metrics.events = in_time_order(metrics.events, result.assurance_events)
         metrics.sections["assurance"] = result.assurance
 
     def plot(path: Path) -> None:

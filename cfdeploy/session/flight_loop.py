@@ -32,7 +32,7 @@ from cfdeploy.analysis.timing import finite_max, loop_timing, percentile
 from cfdeploy.runtime.clock import RealTimeClock
 from cfdeploy.runtime.columns import CONTROL_COLUMN, FLIGHT_COLUMNS, FLIGHT_UNITS, loop_columns, loop_units
 from cfdeploy.runtime.controller import Controller
-from cfdeploy.runtime.loop import OVERRUN_POLICY, Decision, LoopResult, TelemetrySchedule, Tick, run_ticks
+from cfdeploy.runtime.loop import OVERRUN_POLICY, Assured, Decision, LoopResult, TelemetrySchedule, Tick, run_ticks
 from cfdeploy.runtime.observation import ObservationBuilder
 from cfdeploy.runtime.telemetry import Telemetry
 from cfdeploy.safety import AIRBORNE, BLIND, Phase, SafetyMachine
@@ -170,24 +170,17 @@ def run_flight_loop(
     max_ticks: int | None = None,
     progress: Callable[[str, float], None] | None = None,
     thrust_scale: float = 1.0,
-    assured: tuple | None = None,
+    assure: Callable[[ObservationBuilder], Assured] | None = None,
 ) -> FlightResult:
     """Fly until the machine is done (armed by preflight before this is called). Every tick is one row.
 
     The loop is the simulation's (``cfdeploy.runtime.loop.run_ticks``), in phase with
-    the vehicle's telemetry, under the safety machine. ``assured``: (recovery, calibration, limits, latch, thrust,
-    thrust scale) to fly the
-    policy under run-time assurance (``cfdeploy.assurance``), as a simulation does; the safety machine stays under it.
+    the vehicle's telemetry, under the safety machine. ``assure``: puts the policy, given its observation builder,
+    under run-time assurance (``cfdeploy.assurance``), as a simulation does; the safety machine stays under it.
     """
     card = controller.card
     builder = ObservationBuilder(card.observations, "y", 1.0 / rate_hz)
-    assurance = None
-    if assured is not None:
-        from cfdeploy.assurance.setup import assure
-
-        recovery, calibration, limits, latch, thrust, scale = assured
-        assurance = assure(controller, builder, recovery, recovery_spec(recovery), 1.0 / rate_hz, calibration=calibration,
-                           limits=limits, latch=latch, thrust=thrust, thrust_scale=scale, envelope=machine.envelope)
+    assurance = assure(builder) if assure is not None else None
     result = FlightResult(flight_columns([o.name for o in card.observations], assured=assurance is not None), [], machine=machine)
     backend.arm(clock.now())
     schedule = TelemetrySchedule(backend, clock, rate_hz, PHASE_MARGIN, max_ticks)
@@ -198,13 +191,6 @@ def run_flight_loop(
         if assurance is not None:
             result.assurance, result.assurance_events = assurance.summary(), list(assurance.stats.events)
     return result
-
-
-def recovery_spec(recovery: Controller):
-    """The plant spec the recovery controller is for (the flight's: the Crazyflie's)."""
-    from sim.plants import PLANTS
-
-    return PLANTS[recovery.card.plant].spec
 
 
 # -- what it measured --------------------------------------------------------------------------------------------
